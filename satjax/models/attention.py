@@ -1,0 +1,43 @@
+"""Attention layers. Parameter names mirror the PyTorch modules so the converter is a rename table."""
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from satjax.models import rope
+
+
+def torch_linear_init():
+  """PyTorch's default Linear weight init, U(-1/sqrt(fan_in), 1/sqrt(fan_in)), as a Flax kernel init."""
+  return nn.initializers.variance_scaling(1 / 3, "fan_in", "uniform")
+
+
+class Attention(nn.Module):
+  """Multi-head self-attention with a fused [q | k | v] projection.
+
+  `qk_norm` adds per-head LayerNorms on q and k (eps 1e-5, PyTorch's default, as upstream);
+  `rope_base` turns on RoPE2D, applied after the qk-norm and never to v.
+  """
+  num_heads: int
+  qk_norm: bool = False
+  rope_base: float | None = None
+  dtype: Any = jnp.float32
+  kernel_init: Any = torch_linear_init()
+
+  @nn.compact
+  def __call__(self, x: jax.Array, pos: jax.Array | None = None) -> jax.Array:
+    *lead, T, C = x.shape
+    hd = C // self.num_heads
+    dense = lambda n, name: nn.Dense(n, dtype=self.dtype, kernel_init=self.kernel_init, name=name)
+    qkv = dense(3 * C, "qkv")(x).reshape(*lead, T, 3, self.num_heads, hd)
+    q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]  # (..., T, heads, hd)
+    if self.qk_norm:
+      norm = lambda name: nn.LayerNorm(1e-5, dtype=self.dtype, use_fast_variance=False, name=name)
+      q, k = norm("q_norm")(q), norm("k_norm")(k)
+    if self.rope_base is not None:
+      q = rope.apply_rope2d(q, pos, self.rope_base)
+      k = rope.apply_rope2d(k, pos, self.rope_base)
+    out = jax.nn.dot_product_attention(q, k, v)  # (..., T, heads, hd)
+    return dense(C, "proj")(out.reshape(*lead, T, C))

@@ -1,0 +1,24 @@
+"""Test setup: 8 fake CPU devices, so sharding is testable on one CPU. Runs before jax is imported."""
+
+import os
+import pathlib
+
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                           " --xla_force_host_platform_device_count=8").strip()
+
+import pytest  # noqa: E402
+
+SHARED_FIXTURES = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures"
+
+
+def fixture_dir(env_var: str, default: str) -> pathlib.Path:
+  """A fixture folder from `env_var`, else ../shared/fixtures/<default>; it must exist."""
+  path = pathlib.Path(os.environ.get(env_var, SHARED_FIXTURES / default)).resolve()
+  if not path.is_dir():
+    raise pytest.UsageError(f"fixture folder {path} not found; set {env_var} to its location")
+  return path
+
+
+@pytest.fixture(scope="session")
+def pi3_fixtures() -> pathlib.Path:
+  return fixture_dir("SATJAX_PI3_FIXTURES", "pi3")
