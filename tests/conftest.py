@@ -22,3 +22,12 @@ def fixture_dir(env_var: str, default: str) -> pathlib.Path:
 @pytest.fixture(scope="session")
 def pi3_fixtures() -> pathlib.Path:
   return fixture_dir("SATJAX_PI3_FIXTURES", "pi3")
+
+
+def pytest_generate_tests(metafunc):
+  # One test per upstream case file, so another fixture folder brings its own cases.
+  if "pi3_case" in metafunc.fixturenames:
+    cases = sorted(p.name for p in fixture_dir("SATJAX_PI3_FIXTURES", "pi3").glob("io_*.npz"))
+    if not cases:
+      raise pytest.UsageError("no io_*.npz cases in the Pi3 fixture folder")
+    metafunc.parametrize("pi3_case", cases)

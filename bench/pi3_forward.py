@@ -1,0 +1,118 @@
+"""Pi3 forward benchmark: compile time, median forward time, GFLOP/s vs a matmul peak, peak RSS.
+
+  python bench/pi3_forward.py                       # all rows, float32, a fresh process per row
+  python bench/pi3_forward.py --dtypes=float32,bfloat16 --rows=large_224_n1
+
+FLOPs are the matmul/conv FLOPs of the analytic model in shared/fixtures/pi3/TIMINGS.md (2 per
+multiply-add; softmax, norms and elementwise work not counted), so GFLOP/s compares with the
+upstream PyTorch numbers there. The peak is a 2048x2048 float32 matmul timed in the same process.
+Large rows use random weights: speed does not depend on their values.
+"""
+
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+from absl import app, flags
+
+ROWS = {  # name: (preset, B, N, H, W)
+    "tiny": ("tiny", 1, 2, 56, 84),
+    "large_224_n1": ("large", 1, 1, 224, 224),
+    "large_224_n2": ("large", 1, 2, 224, 224),
+    "large_280x504_n1": ("large", 1, 1, 280, 504),
+}
+_ROWS = flags.DEFINE_list("rows", list(ROWS), "rows to run")
+_DTYPES = flags.DEFINE_list("dtypes", ["float32"], "compute dtypes")
+_RUNS = flags.DEFINE_integer("runs", 5, "timed forwards per row (after one warm-up)")
+_ONE = flags.DEFINE_string("one", None, "internal: run one 'row:dtype' in this process")
+
+
+def block_flops(C: int, mlp: int, T: int, b: int) -> float:
+  """One transformer block on b sequences of T tokens: qkv, proj, mlp and the two attention bmms."""
+  return b * (2 * T * C * (4 * C + 2 * mlp) + 4 * T * T * C)
+
+
+def pi3_flops(cfg, B: int, N: int, H: int, W: int) -> float:
+  enc, p = cfg.encoder, cfg.encoder.patch_size
+  P = (H // p) * (W // p)
+  BN, T = B * N, cfg.dec_registers + P
+  flops = 2 * BN * P * enc.width * 3 * p * p  # patch conv
+  flops += enc.depth * block_flops(enc.width, enc.mlp_dim, 1 + enc.num_registers + P, BN)
+  frame = block_flops(cfg.dec_width, cfg.dec_mlp_dim, T, BN)
+  glob = block_flops(cfg.dec_width, cfg.dec_mlp_dim, N * T, B)
+  flops += (cfg.dec_depth // 2) * (frame + glob)
+  for out in (cfg.point_dim, cfg.point_dim, cfg.camera_dim):
+    flops += 2 * BN * T * (2 * cfg.dec_width * cfg.head_width + cfg.head_width * out)
+    flops += cfg.head_depth * block_flops(cfg.head_width, cfg.head_mlp_dim, T, BN)
+  flops += 2 * BN * P * cfg.point_dim * 4 * p * p  # point + conf LinearPts3d
+  flops += 2 * BN * P * 6 * cfg.camera_dim ** 2    # camera head residual MLPs
+  return flops
+
+
+def _median_seconds(fn, runs: int) -> float:
+  fn()  # warm-up
+  times = []
+  for _ in range(runs):
+    t = time.perf_counter()
+    fn()
+    times.append(time.perf_counter() - t)
+  return statistics.median(times)
+
+
+def run_one(row: str, dtype: str, runs: int) -> dict:
+  import jax
+  import jax.numpy as jnp
+  from satjax.models.pi3 import Pi3, Pi3Config
+
+  a = jnp.ones((2048, 2048), jnp.float32)
+  matmul = jax.jit(lambda x: x @ x)
+  peak = 2 * 2048 ** 3 / _median_seconds(lambda: matmul(a).block_until_ready(), 10) / 1e9
+
+  preset, B, N, H, W = ROWS[row]
+  cfg = getattr(Pi3Config, preset)(compute_dtype=dtype)
+  model = Pi3(cfg)
+  images = jax.random.uniform(jax.random.key(101), (B, N, H, W, 3))
+  p = cfg.encoder.patch_size
+  params = jax.jit(model.init)(jax.random.key(0), jnp.zeros((1, 1, p, p, 3)))["params"]
+  forward = jax.jit(lambda params, x: model.apply({"params": params}, x)["points"])
+  t = time.perf_counter()
+  compiled = forward.lower(params, images).compile()
+  compile_s = time.perf_counter() - t
+  seconds = _median_seconds(lambda: compiled(params, images).block_until_ready(), runs)
+  gflop = pi3_flops(cfg, B, N, H, W) / 1e9
+  return dict(row=row, dtype=dtype, preset=preset, N=N, HxW=f"{H}x{W}", compile_s=compile_s,
+              forward_s=seconds, gflop=gflop, gflops=gflop / seconds, peak_gflops=peak,
+              peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20,
+              device=str(jax.devices()[0].device_kind))
+
+
+def main(argv):
+  del argv
+  if _ONE.value:
+    row, dtype = _ONE.value.split(":")
+    print(json.dumps(run_one(row, dtype, _RUNS.value)))
+    return
+  print("| preset | N | HxW | dtype | compile s | median fwd s | GFLOP | GFLOP/s | matmul peak GFLOP/s "
+        "| % of peak | peak RSS GiB |")
+  print("|---|---|---|---|---|---|---|---|---|---|---|")
+  for dtype in _DTYPES.value:
+    for row in _ROWS.value:
+      # A fresh process per row, so compile caches and peak RSS do not leak between rows.
+      out = subprocess.run([sys.executable, __file__, f"--one={row}:{dtype}", f"--runs={_RUNS.value}"],
+                           capture_output=True, text=True)
+      if out.returncode:
+        print(f"| {row} | {dtype} | failed: {out.stderr.strip().splitlines()[-1]} |")
+        continue
+      r = json.loads(out.stdout.strip().splitlines()[-1])
+      print(f"| {r['preset']} | {r['N']} | {r['HxW']} | {dtype} | {r['compile_s']:.1f} | "
+            f"{r['forward_s']:.4f} | {r['gflop']:.1f} | {r['gflops']:.0f} | {r['peak_gflops']:.0f} | "
+            f"{100 * r['gflops'] / r['peak_gflops']:.0f}% | {r['peak_rss_gib']:.2f} |", flush=True)
+  print(f"device: {r['device'] if 'r' in locals() else '?'}")
+
+
+if __name__ == "__main__":
+  sys.path.insert(0, __file__.rsplit("/bench/", 1)[0])
+  app.run(main)
