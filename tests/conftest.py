@@ -22,3 +22,8 @@ def fixture_dir(env_var: str, default: str) -> pathlib.Path:
 @pytest.fixture(scope="session")
 def pi3_fixtures() -> pathlib.Path:
   return fixture_dir("SATJAX_PI3_FIXTURES", "pi3")
+
+
+@pytest.fixture(scope="session")
+def dataset_fixtures() -> pathlib.Path:
+  return fixture_dir("SATJAX_DATASET_FIXTURES", "datasets")

@@ -1,0 +1,107 @@
+"""geo.py against the constants and expected values of the dataset fixtures."""
+
+import json
+
+import numpy as np
+import pytest
+
+from satjax.data import geo
+
+
+@pytest.fixture(scope="module")
+def kitti_expected(dataset_fixtures):
+  return json.loads((dataset_fixtures / "kitti_cvl_mini" / "expected.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def oxford_expected(dataset_fixtures):
+  return json.loads((dataset_fixtures / "oxford_cvl_mini" / "expected.json").read_text())
+
+
+def test_mercator_round_trip_and_definition():
+  lat = np.array([-80.0, -33.9, 0.0, 1.29, 49.015, 51.76, 84.9])
+  lon = np.array([-179.9, 18.4, 0.0, 103.78, 8.42, -1.25, 179.9])
+  x, y = geo.latlon_to_mercator(lat, lon)
+  assert x.shape == lat.shape
+  lat2, lon2 = geo.mercator_to_latlon(x, y)
+  np.testing.assert_allclose(lat2, lat, atol=1e-10)
+  np.testing.assert_allclose(lon2, lon, atol=1e-10)
+  # EPSG:3857 bounds: lon 180 -> pi * R, and the square world at lat 85.0511 deg.
+  xe, ye = geo.latlon_to_mercator(85.05112878, 180.0)
+  np.testing.assert_allclose([xe, ye], [20037508.342789244] * 2, rtol=1e-9)
+
+
+def test_local_metres_from_mercator(kitti_expected):
+  # One degree of latitude is ~111.2 km on the ground; Mercator metres times cos(lat) give it locally.
+  lat0 = 49.0
+  _, y0 = geo.latlon_to_mercator(lat0 - 0.0005, 8.4)
+  _, y1 = geo.latlon_to_mercator(lat0 + 0.0005, 8.4)
+  local = (y1 - y0) * geo.mercator_scale(lat0)
+  assert abs(local - 111.2) < 0.3
+
+
+def test_kitti_meters_per_pixel(kitti_expected):
+  # Zoom 18, @2x tiles, at the peers' fixed latitude.
+  from satjax.data import kitti
+  mpp = geo.meters_per_pixel(18, kitti.KITTI_REF_LAT_DEG, scale=2)
+  np.testing.assert_allclose(mpp, kitti_expected["meters_per_pixel_512"], rtol=1e-9)
+  np.testing.assert_allclose(kitti_expected["shift_range_m"] / mpp, kitti_expected["shift_range_px"],
+                             rtol=1e-9)
+
+
+def test_oxford_meters_per_pixel_is_zoom_20(oxford_expected):
+  # The peers' 0.0924 m/px is Web-Mercator zoom 20 at Oxford's latitude (inference in DATASETS.md).
+  a = np.asarray(oxford_expected["affine_utm_to_px"])
+  e, n = oxford_expected["samples"][0]["easting"], oxford_expected["samples"][0]["northing"]
+  lat, _ = geo.utm_to_latlon(e, n, zone=30)
+  mpp = geo.meters_per_pixel(20, lat)
+  np.testing.assert_allclose(mpp, oxford_expected["meters_per_pixel_full_map"], rtol=2e-3)
+  # The affine's own scale agrees with it too.
+  scale = 1 / np.sqrt(np.abs(np.linalg.det(a[:2])))
+  np.testing.assert_allclose(scale, oxford_expected["meters_per_pixel_full_map"], rtol=3e-3)
+
+
+def test_utm_round_trip_and_oxford_grid_convergence(oxford_expected):
+  lat = np.array([51.70, 51.76, 51.80, 0.0, 30.0])
+  lon = np.array([-1.30, -1.25, -4.0, -3.0, -1.0])
+  e, n = geo.latlon_to_utm(lat, lon, zone=30)
+  np.testing.assert_allclose([e[3], n[3]], [500000.0, 0.0], atol=1e-6)  # equator x central meridian
+  lat2, lon2 = geo.utm_to_latlon(e, n, zone=30)
+  np.testing.assert_allclose(lat2, lat, atol=1e-9)
+  np.testing.assert_allclose(lon2, lon, atol=1e-9)
+  # The fitted UTM -> north-up-map affine is rotated by the grid convergence at the samples.
+  a = np.asarray(oxford_expected["affine_utm_to_px"])
+  map_angle = np.degrees(np.arctan2(a[0, 1], a[0, 0]))  # row change per easting metre
+  s = oxford_expected["samples"][0]
+  lat_s, lon_s = geo.utm_to_latlon(s["easting"], s["northing"], zone=30)
+  gamma = geo.utm_grid_convergence_deg(lat_s, lon_s, zone=30)
+  assert abs(map_angle - gamma) < 0.05, (map_angle, gamma)
+
+
+def test_cut_patch_reads_the_oxford_map_texture(dataset_fixtures, oxford_expected):
+  import cv2
+  root = dataset_fixtures / "oxford_cvl_mini"
+  image = cv2.imread(str(root / "satellite_map_new.png"), cv2.IMREAD_COLOR)[..., ::-1]
+  s = next(s for s in oxford_expected["samples"] if "eccv_ccvpe_float" in s)["eccv_ccvpe_float"]
+  x0, y0, x1, y1 = s["crop800_x0y0_x1y1"]
+  size = x1 - x0
+  patch, m = geo.cut_patch(image, ((x0 + x1) / 2, (y0 + y1) / 2), size)
+  assert patch.shape == (size, size, 3)
+  np.testing.assert_array_equal(patch[0, 0], s["code_texture_at_crop_origin_rgb"])
+  np.testing.assert_array_equal(patch, image[y0:y1, x0:x1])
+  np.testing.assert_allclose(geo.apply_affine(m, [x0, y0]), [0, 0], atol=1e-9)
+
+
+def test_cut_patch_rotation_moves_a_marker_where_the_affine_says():
+  image = np.zeros((300, 400, 3), np.uint8)
+  image[200:204, 250:254] = 255               # marker centred at continuous (252, 202)
+  center, angle = (210.0, 150.0), 37.0
+  patch, m = geo.cut_patch(image, center, 160, out_size=128, angle_deg=angle)
+  rows, cols = np.nonzero(patch[..., 0] > 20)
+  w = patch[rows, cols, 0].astype(np.float64)
+  found = np.array([np.sum((cols + 0.5) * w), np.sum((rows + 0.5) * w)]) / w.sum()
+  want = geo.apply_affine(m, [252.0, 202.0])
+  np.testing.assert_allclose(found, want, atol=0.3)
+  # Counter-clockwise as seen: a point right of the centre moves up.
+  right = geo.apply_affine(geo.rotation_about((0.0, 0.0), 90.0), [1.0, 0.0])
+  np.testing.assert_allclose(right, [0.0, -1.0], atol=1e-12)
