@@ -1,0 +1,527 @@
+"""nuScenes with satellite tiles, read through the official devkit (`pip install nuscenes-devkit`).
+
+DATASETS.md §4. The devkit gives the tables, the calibrated sensors, the ego pose of every sample_data and
+the lidar files; this module adds the satellite side: the map-origin lat/lon of each city, one north-up
+tile of ~250 m x 250 m per sample from a user folder, the noise protocol of §5, and the satjax sample dict.
+
+Frames (all right-handed):
+  global     nuScenes map frame: metres, x east, y north, z up, origin at the map's SW corner
+  world      the satellite frame of SYNTHETIC.md: origin at the patch centre, x east, y north, z up.
+             world = global - (g0_x, g0_y, 0), a pure translation; g0 is chosen so that the sample's ego
+             position lands exactly where the tile's own lat/lon formula puts it (see `sample_world_origin`)
+  ego        x forward, y left, z up;  camera: OpenCV (x right, y down, z forward), as nuScenes stores it.
+
+Layout expected under `dataroot` (the devkit's, plus `satmap/`):
+  <version>/*.json                        the 13 tables (v1.0-trainval, v1.0-mini, ...)
+  samples/CAM_*/..jpg, samples/LIDAR_TOP/..pcd.bin, sweeps/...   as released
+  maps/<map_token>.png                    the devkit checks they exist
+  satmap/<scene_name>/<sample_token>.png  north-up RGB tile, u east, v south
+  satmap/<scene_name>/<sample_token>.json sidecar: centre_lat_deg, centre_lon_deg, width_px, height_px,
+                                          metres_per_pixel, north_up, earth_radius_m
+The satellite folder may live elsewhere (`satmap_dir`).
+
+Install beside jax (the devkit pins numpy<2, which jax 0.10 cannot use; the code paths used here run
+under numpy 2):
+  pip install --no-deps nuscenes-devkit==1.2.0
+  pip install matplotlib scikit-learn Pillow pyquaternion tqdm cachetools scipy \
+      "shapely~=2.0.3" descartes fire parameterized pycocotools
+"""
+
+import dataclasses
+import json
+import math
+import os
+import pathlib
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+
+from satjax.data import BadSampleError
+from satjax.data import geo
+
+CAMERAS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT",
+           "CAM_BACK_RIGHT")
+EARTH_RADIUS_M = 6378137.0   # devkit export_poses.py (export_gps.py uses 6371000: 0.1% = ~2 m at 2 km)
+NOISE_SHIFT_M = 20.0         # §5: +-20 m longitudinal / lateral in the vehicle frame
+NOISE_YAW_DEG = 10.0         # §5: +-10 deg
+
+LAYOUT = """expected nuScenes layout (dataroot):
+  <dataroot>/<version>/{attribute,calibrated_sensor,category,ego_pose,instance,log,map,sample,
+                        sample_annotation,sample_data,scene,sensor,visibility}.json
+  <dataroot>/samples/CAM_FRONT/<logfile>__CAM_FRONT__<timestamp>.jpg ...
+  <dataroot>/samples/LIDAR_TOP/<logfile>__LIDAR_TOP__<timestamp>.pcd.bin
+  <dataroot>/sweeps/...   <dataroot>/maps/<map_token>.png
+  <satmap_dir>/<scene_name>/<sample_token>.png + <sample_token>.json (north-up tile + sidecar)"""
+
+_SIDECAR_KEYS = ("centre_lat_deg", "centre_lon_deg", "width_px", "height_px", "metres_per_pixel")
+
+
+def _missing(what: str, path: os.PathLike) -> FileNotFoundError:
+  return FileNotFoundError(f"nuScenes: {what} not found: {path}\n{LAYOUT}")
+
+
+# --- devkit access ---
+
+def open_nuscenes(dataroot: os.PathLike, version: str = "v1.0-trainval", verbose: bool = False):
+  """`NuScenes(version, dataroot)` after checking the layout, so a wrong path names itself."""
+  root = pathlib.Path(dataroot)
+  if not root.is_dir():
+    raise _missing("dataroot", root)
+  if not (root / version).is_dir():
+    raise _missing(f"table folder for version {version!r}", root / version)
+  for table in ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "log"):
+    if not (root / version / f"{table}.json").is_file():
+      raise _missing(f"table {table}", root / version / f"{table}.json")
+  from nuscenes.nuscenes import NuScenes  # optional extra: imported only when a dataset is opened
+  return NuScenes(version=version, dataroot=str(root), verbose=verbose)
+
+
+def map_origin_latlon(location: str) -> tuple[float, float]:
+  """(lat, lon) degrees of a city's map origin (SW corner), the devkit's REFERENCE_COORDINATES."""
+  from nuscenes.scripts.export_poses import REFERENCE_COORDINATES
+  if location not in REFERENCE_COORDINATES:
+    raise ValueError(f"nuScenes: no map origin for location {location!r}; "
+                     f"known: {sorted(REFERENCE_COORDINATES)}")
+  lat, lon = REFERENCE_COORDINATES[location]
+  return float(lat), float(lon)
+
+
+def pose_matrix(translation: Sequence[float], rotation_wxyz: Sequence[float]) -> np.ndarray:
+  """(4, 4) float64 child->parent transform of a nuScenes record (quaternion w, x, y, z)."""
+  w, x, y, z = np.asarray(rotation_wxyz, np.float64) / np.linalg.norm(rotation_wxyz)
+  T = np.eye(4)
+  T[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+               [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+               [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+  T[:3, 3] = translation
+  return T
+
+
+def quaternion_yaw(rotation_wxyz: Sequence[float]) -> float:
+  """Heading (rad) of the rotated body x axis, 0 = east, counter-clockwise (devkit quaternion_yaw)."""
+  R = pose_matrix((0, 0, 0), rotation_wxyz)
+  return math.atan2(R[1, 0], R[0, 0])
+
+
+def sensor_to_ego(nusc, sd_token: str) -> np.ndarray:
+  """(4, 4) float64 sensor -> ego from the sample_data's calibrated_sensor record."""
+  cs = nusc.get("calibrated_sensor", nusc.get("sample_data", sd_token)["calibrated_sensor_token"])
+  return pose_matrix(cs["translation"], cs["rotation"])
+
+
+def ego_to_global(nusc, sd_token: str) -> np.ndarray:
+  """(4, 4) float64 ego -> global at the sample_data's own timestamp."""
+  ep = nusc.get("ego_pose", nusc.get("sample_data", sd_token)["ego_pose_token"])
+  return pose_matrix(ep["translation"], ep["rotation"])
+
+
+def sensor_to_global(nusc, sd_token: str) -> np.ndarray:
+  """(4, 4) float64 sensor -> global: ego(t_sd) -> global after sensor -> ego."""
+  return ego_to_global(nusc, sd_token) @ sensor_to_ego(nusc, sd_token)
+
+
+def camera_intrinsics(nusc, sd_token: str) -> np.ndarray:
+  """(3, 3) float64 OpenCV intrinsics (pixel centres at integer coordinates)."""
+  cs = nusc.get("calibrated_sensor", nusc.get("sample_data", sd_token)["calibrated_sensor_token"])
+  if not cs["camera_intrinsic"]:
+    raise ValueError(f"nuScenes: sample_data {sd_token} is not a camera")
+  return np.asarray(cs["camera_intrinsic"], np.float64)
+
+
+def sample_ego_pose(nusc, sample_token: str) -> dict:
+  """The sample's ego pose record: the one of its LIDAR_TOP keyframe (timestamp = sample timestamp)."""
+  sd = nusc.get("sample_data", nusc.get("sample", sample_token)["data"]["LIDAR_TOP"])
+  return nusc.get("ego_pose", sd["ego_pose_token"])
+
+
+def scene_location(nusc, scene_token: str) -> str:
+  return nusc.get("log", nusc.get("scene", scene_token)["log_token"])["location"]
+
+
+def scene_sample_tokens(nusc, scene_token: str) -> list[str]:
+  """Keyframe tokens of a scene in time order (following `next`)."""
+  tokens, token = [], nusc.get("scene", scene_token)["first_sample_token"]
+  while token:
+    tokens.append(token)
+    token = nusc.get("sample", token)["next"]
+  return tokens
+
+
+# --- lat/lon: the devkit's great circle from the map origin ---
+
+def global_to_latlon(location: str, x, y, earth_radius_m: float = EARTH_RADIUS_M):
+  """Global (x, y) metres -> (lat, lon) degrees: great-circle destination from the map origin with
+  bearing clockwise from north and distance sqrt(x^2 + y^2), as export_poses.derive_latlon.
+
+  atan2(x, y) equals the devkit's atan(x / y) wherever it is defined (y > 0, the whole map) and also
+  survives y <= 0.
+  """
+  lat0, lon0 = np.radians(map_origin_latlon(location))
+  x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+  bearing, d = np.arctan2(x, y), np.hypot(x, y) / earth_radius_m
+  lat = np.arcsin(np.sin(lat0) * np.cos(d) + np.cos(lat0) * np.sin(d) * np.cos(bearing))
+  lon = lon0 + np.arctan2(np.sin(bearing) * np.sin(d) * np.cos(lat0),
+                          np.cos(d) - np.sin(lat0) * np.sin(lat))
+  return np.degrees(lat), np.degrees(lon)
+
+
+def latlon_to_global(location: str, lat_deg, lon_deg, earth_radius_m: float = EARTH_RADIUS_M):
+  """Inverse of `global_to_latlon`: initial bearing and haversine distance from the map origin."""
+  lat0, lon0 = np.radians(map_origin_latlon(location))
+  lat, lon = np.radians(np.asarray(lat_deg, np.float64)), np.radians(np.asarray(lon_deg, np.float64))
+  dlon = lon - lon0
+  bearing = np.arctan2(np.sin(dlon) * np.cos(lat),
+                       np.cos(lat0) * np.sin(lat) - np.sin(lat0) * np.cos(lat) * np.cos(dlon))
+  h = np.sin((lat - lat0) / 2) ** 2 + np.cos(lat0) * np.cos(lat) * np.sin(dlon / 2) ** 2
+  d = 2 * earth_radius_m * np.arcsin(np.sqrt(h))
+  return d * np.sin(bearing), d * np.cos(bearing)
+
+
+# --- lidar ---
+
+def lidar_points(nusc, lidar_sd_token: str, nsweeps: int = 1, min_distance: float = 1.0) -> np.ndarray:
+  """(P, 4) float32 x, y, z, intensity in the keyframe's LIDAR_TOP frame, read by the devkit.
+
+  nsweeps = 1 reads the keyframe file as it is (no close-point removal, as map_pointcloud_to_image);
+  nsweeps > 1 uses LidarPointCloud.from_file_multisweep (motion-compensated into the keyframe lidar,
+  each sweep cut at `min_distance`).
+  """
+  from nuscenes.utils.data_classes import LidarPointCloud
+  sd = nusc.get("sample_data", lidar_sd_token)
+  path = pathlib.Path(nusc.dataroot) / sd["filename"]
+  if not path.is_file():
+    raise _missing("lidar file", path)
+  if path.stat().st_size % (5 * 4):
+    raise BadSampleError(f"nuScenes: lidar file {path} is truncated or corrupt "
+                         f"({path.stat().st_size} bytes is not a multiple of 5 float32)")
+  if nsweeps == 1:
+    return LidarPointCloud.from_file(str(path)).points.T.copy()
+  pc, _ = LidarPointCloud.from_file_multisweep(nusc, nusc.get("sample", sd["sample_token"]),
+                                               "LIDAR_TOP", "LIDAR_TOP", nsweeps=nsweeps,
+                                               min_distance=min_distance)
+  return pc.points.T.copy()
+
+
+def lidar_to_camera(nusc, lidar_sd_token: str, cam_sd_token: str) -> np.ndarray:
+  """(4, 4) float64 T_cam<-lidar through lidar -> ego(t_lidar) -> global -> ego(t_cam) -> camera.
+
+  Composed in float64 before it touches a point, so no point is carried at ~2 km from the origin
+  in float32 (the devkit's explorer does that and moves pixels by up to ~0.03 px).
+  """
+  return np.linalg.inv(sensor_to_global(nusc, cam_sd_token)) @ sensor_to_global(nusc, lidar_sd_token)
+
+
+def project_points(points: np.ndarray, T_cam_from_pts: np.ndarray, K: np.ndarray, width: int,
+                   height: int, min_dist: float = 1.0):
+  """Project (P, >=3) points into an image, with the devkit explorer's filter.
+
+  Keeps depth > min_dist and 1 < u < W - 1, 1 < v < H - 1 (the devkit's one-pixel border).
+  Returns uv (M, 2) float64, depth (M,) float64, index (M,) int64 into `points`.
+  """
+  xyz = np.asarray(points, np.float64)[:, :3] @ T_cam_from_pts[:3, :3].T + T_cam_from_pts[:3, 3]
+  depth = xyz[:, 2]
+  with np.errstate(divide="ignore", invalid="ignore"):
+    uvw = xyz @ np.asarray(K, np.float64).T          # (P, 3)
+    uv = uvw[:, :2] / uvw[:, 2:3]
+  keep = ((depth > min_dist) & (uv[:, 0] > 1) & (uv[:, 0] < width - 1) & (uv[:, 1] > 1)
+          & (uv[:, 1] < height - 1))
+  index = np.nonzero(keep)[0]
+  return uv[index], depth[index], index
+
+
+def depth_image(uv: np.ndarray, depth: np.ndarray, height: int, width: int) -> np.ndarray:
+  """(H, W) float32 sparse depth, 0 = invalid; a point lands on the pixel whose centre is nearest
+  (integer coordinates, OpenCV intrinsics), the nearest point wins where several do."""
+  out = np.full((height, width), np.inf, np.float32)
+  cols = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, width - 1)
+  rows = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, height - 1)
+  np.minimum.at(out, (rows, cols), depth.astype(np.float32))
+  out[np.isinf(out)] = 0.0
+  return out
+
+
+# --- images ---
+
+def read_image(path: os.PathLike) -> np.ndarray:
+  """(H, W, 3) uint8 RGB; a missing file raises FileNotFoundError, a corrupt or truncated one
+  BadSampleError, each naming the file."""
+  path = pathlib.Path(path)
+  if not path.is_file():
+    raise _missing("image", path)
+  data = path.read_bytes()
+  # OpenCV decodes a truncated JPEG/PNG without an error (grey rest), so look for the end marker.
+  tail = data.rstrip(b"\x00")[-12:]
+  if data[:2] == b"\xff\xd8" and not tail.endswith(b"\xff\xd9"):
+    raise BadSampleError(f"nuScenes: image {path} is truncated (no JPEG end marker)")
+  if data[:8] == b"\x89PNG\r\n\x1a\n" and b"IEND" not in tail:
+    raise BadSampleError(f"nuScenes: image {path} is truncated (no PNG IEND chunk)")
+  bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+  if bgr is None:
+    raise BadSampleError(f"nuScenes: image {path} cannot be decoded")
+  return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+# --- satellite tiles ---
+
+@dataclasses.dataclass(frozen=True)
+class Tile:
+  """A north-up tile's sidecar: centre lat/lon, size in pixels, metres per pixel, sphere radius."""
+  centre_lat_deg: float
+  centre_lon_deg: float
+  width_px: int
+  height_px: int
+  metres_per_pixel: float
+  earth_radius_m: float = EARTH_RADIUS_M
+  image: str = ""
+
+  def latlon_to_metres(self, lat_deg, lon_deg):
+    """(east, north) metres from the tile centre: R cos(lat_c) dlon, R dlat (the sidecar's model)."""
+    R = self.earth_radius_m
+    east = R * math.cos(math.radians(self.centre_lat_deg)) * np.radians(
+        np.asarray(lon_deg, np.float64) - self.centre_lon_deg)
+    north = R * np.radians(np.asarray(lat_deg, np.float64) - self.centre_lat_deg)
+    return east, north
+
+  def metres_to_pixel(self, east, north):
+    """Continuous (u, v): u east, v south, centre (W/2, H/2)."""
+    return (self.width_px / 2 + np.asarray(east) / self.metres_per_pixel,
+            self.height_px / 2 - np.asarray(north) / self.metres_per_pixel)
+
+  def latlon_to_pixel(self, lat_deg, lon_deg):
+    return self.metres_to_pixel(*self.latlon_to_metres(lat_deg, lon_deg))
+
+
+def tile_paths(satmap_dir: os.PathLike, scene_name: str, sample_token: str):
+  """(png, json) paths of a sample's tile."""
+  folder = pathlib.Path(satmap_dir) / scene_name
+  return folder / f"{sample_token}.png", folder / f"{sample_token}.json"
+
+
+def read_tile(satmap_dir: os.PathLike, scene_name: str, sample_token: str):
+  """(image (H, W, 3) uint8 RGB, Tile) of a sample; errors name the file and the layout."""
+  png, side = tile_paths(satmap_dir, scene_name, sample_token)
+  if not side.is_file():
+    raise _missing("satellite sidecar", side)
+  try:
+    meta = json.loads(side.read_text())
+  except json.JSONDecodeError as e:
+    raise BadSampleError(f"nuScenes: satellite sidecar {side} is not valid JSON: {e}") from e
+  absent = [k for k in _SIDECAR_KEYS if k not in meta]
+  if absent:
+    raise BadSampleError(f"nuScenes: satellite sidecar {side} lacks {absent}")
+  if not meta.get("north_up", True):
+    raise BadSampleError(f"nuScenes: satellite sidecar {side}: only north-up tiles are supported")
+  if meta["width_px"] != meta["height_px"]:
+    raise BadSampleError(f"nuScenes: satellite sidecar {side}: tiles must be square")
+  image_path = side.parent / meta.get("image", png.name)
+  image = read_image(image_path)
+  if image.shape[:2] != (meta["height_px"], meta["width_px"]):
+    raise BadSampleError(f"nuScenes: tile {image_path} is {image.shape[1]}x{image.shape[0]} px, "
+                         f"sidecar {side} says {meta['width_px']}x{meta['height_px']}")
+  tile = Tile(float(meta["centre_lat_deg"]), float(meta["centre_lon_deg"]), int(meta["width_px"]),
+              int(meta["height_px"]), float(meta["metres_per_pixel"]),
+              float(meta.get("earth_radius_m", EARTH_RADIUS_M)), str(image_path))
+  return image, tile
+
+
+def sample_world_origin(location: str, ego_xy: Sequence[float], tile: Tile,
+                        earth_radius_m: float = EARTH_RADIUS_M) -> np.ndarray:
+  """(2,) float64 global (x, y) of the world origin (= the tile centre) for one sample.
+
+  The ego goes global -> lat/lon (devkit great circle) -> tile metres (sidecar model); the origin is
+  placed so the ego lands there exactly. Everything else follows rigidly (a translation): over a
+  250 m tile the two Earth models differ by < 1 mm in relative position.
+  """
+  lat, lon = global_to_latlon(location, ego_xy[0], ego_xy[1], earth_radius_m)
+  east, north = tile.latlon_to_metres(lat, lon)
+  return np.array([ego_xy[0] - east, ego_xy[1] - north], np.float64)
+
+
+# --- noise protocol (DATASETS.md §5) ---
+
+def eval_noise(sample_token: str, seed: int = 0) -> np.ndarray:
+  """(3,) float64 (u, v, theta) in [-1, 1), fixed per sample for evaluation.
+
+  The documented stream: numpy `default_rng(SeedSequence([seed, int(sample_token, 16)])).uniform(-1, 1, 3)`.
+  Keyed by the sample token, not the index, so the noise of a sample does not depend on which scenes
+  or samples a split holds, nor on their order.
+  """
+  ss = np.random.SeedSequence([int(seed), int(sample_token, 16)])
+  return np.random.default_rng(ss).uniform(-1.0, 1.0, 3)
+
+
+def noisy_pose(x: float, y: float, yaw: float, noise_uvt: Sequence[float],
+               shift_m: float = NOISE_SHIFT_M, yaw_deg: float = NOISE_YAW_DEG) -> np.ndarray:
+  """(3,) float64 coarse pose (x, y, yaw rad): u*shift along the heading, v*shift to its left, yaw +
+  theta*yaw_deg, i.e. a square in the vehicle frame, as the KITTI peers."""
+  u, v, t = noise_uvt
+  c, s = math.cos(yaw), math.sin(yaw)
+  return np.array([x + shift_m * (u * c - v * s), y + shift_m * (u * s + v * c),
+                   yaw + math.radians(t * yaw_deg)], np.float64)
+
+
+# --- the source ---
+
+@dataclasses.dataclass(frozen=True)
+class _View:
+  sample_token: str
+  cam_sd: str
+  lidar_sd: str
+
+
+class NuScenesSource:
+  """Random-access nuScenes + satellite samples (`len(source)`, `source[i]` -> sample dict).
+
+  One sample = a keyframe with `cameras` (and the same cameras at `history` previous keyframes), its
+  tile cut to the satellite frame, lidar depth and the noisy prior. Samples with fewer than `history`
+  earlier keyframes in their scene are left out.
+
+  Args:
+    dataroot: the devkit dataroot; version: "v1.0-trainval", "v1.0-mini", ...
+    split: a devkit split name (create_splits_scenes: "train", "val", "mini_train", ...), a list of
+      scene names, or None for every scene of the version.
+    satmap_dir: tile folder; default <dataroot>/satmap.
+    training: fresh noise per access (from `seed`, or OS entropy if None); else `eval_noise(token, seed)`.
+    nsweeps: lidar sweeps accumulated for the depth maps (1 = the keyframe only).
+    satellite_size: resize the tile to this many pixels (INTER_AREA), None = as stored.
+    centre_on_prior: cut a tile-sized, north-up patch centred on the noisy prior (black outside the
+      tile, as the KITTI peers' translated tiles); the world origin moves with it.
+  """
+
+  def __init__(self, dataroot, version="v1.0-trainval", split=None, satmap_dir=None,
+               cameras=("CAM_FRONT",), history=0, training=False, seed=0, nsweeps=1,
+               min_dist=1.0, satellite_size=None, centre_on_prior=False,
+               earth_radius_m=EARTH_RADIUS_M, nusc=None):
+    self.nusc = nusc if nusc is not None else open_nuscenes(dataroot, version)
+    self.satmap_dir = pathlib.Path(satmap_dir or pathlib.Path(self.nusc.dataroot) / "satmap")
+    if not self.satmap_dir.is_dir():
+      raise _missing("satellite folder", self.satmap_dir)
+    self.cameras = tuple(cameras)
+    bad = [c for c in self.cameras if c not in CAMERAS]
+    if bad:
+      raise ValueError(f"nuScenes: unknown cameras {bad}; choose from {CAMERAS}")
+    self.history, self.training, self.seed = int(history), bool(training), seed
+    self.nsweeps, self.min_dist = int(nsweeps), float(min_dist)
+    self.satellite_size, self.centre_on_prior = satellite_size, bool(centre_on_prior)
+    self.earth_radius_m = float(earth_radius_m)
+    self._rng = np.random.default_rng(seed)
+    self.scenes = self._select_scenes(split)
+    self.samples = []            # [(scene_name, [sample tokens, query first, then older])]
+    for scene in self.scenes:
+      tokens = scene_sample_tokens(self.nusc, scene["token"])
+      for i in range(self.history, len(tokens)):
+        self.samples.append((scene["name"], tokens[i - self.history:i + 1][::-1]))
+
+  def _select_scenes(self, split):
+    scenes = self.nusc.scene
+    if split is None:
+      return list(scenes)
+    if isinstance(split, str):
+      from nuscenes.utils.splits import create_splits_scenes
+      splits = create_splits_scenes()
+      if split not in splits:
+        raise ValueError(f"nuScenes: unknown split {split!r}; devkit splits: {sorted(splits)}")
+      names = set(splits[split])
+    else:
+      names = set(split)
+    return [s for s in scenes if s["name"] in names]
+
+  def __len__(self) -> int:
+    return len(self.samples)
+
+  def noise(self, index: int) -> np.ndarray:
+    """(3,) (u, v, theta) for sample `index`: fresh in training, `eval_noise` otherwise."""
+    if self.training:
+      return self._rng.uniform(-1.0, 1.0, 3)
+    return eval_noise(self.samples[index][1][0], self.seed)
+
+  def __getitem__(self, index: int) -> dict[str, Any]:
+    return self.load(index, self.noise(index))
+
+  def load(self, index: int, noise_uvt: Sequence[float]) -> dict[str, Any]:
+    """The sample dict of `index` with a given noise (u, v, theta) in [-1, 1]."""
+    nusc = self.nusc
+    scene_name, tokens = self.samples[index]
+    token = tokens[0]
+    sample = nusc.get("sample", token)
+    location = scene_location(nusc, sample["scene_token"])
+    ego = sample_ego_pose(nusc, token)
+    ego_xy = np.asarray(ego["translation"][:2], np.float64)
+    yaw = quaternion_yaw(ego["rotation"])
+
+    sat, tile = read_tile(self.satmap_dir, scene_name, token)
+    origin = sample_world_origin(location, ego_xy, tile, self.earth_radius_m)
+    gps_true = np.array([*(ego_xy - origin), yaw])
+    gps_noisy = noisy_pose(*gps_true, noise_uvt)
+    mpp = tile.metres_per_pixel
+    if self.centre_on_prior:
+      # A north-up patch of the tile's size centred on the prior: the world origin moves there.
+      centre = np.array(tile.metres_to_pixel(gps_noisy[0], gps_noisy[1]))
+      sat, _ = geo.cut_patch(sat, centre, tile.width_px)
+      origin = origin + gps_noisy[:2]
+      gps_true[:2] -= gps_noisy[:2]
+      gps_noisy[:2] = 0.0
+    size = sat.shape[0]
+    if self.satellite_size and self.satellite_size != size:
+      sat = cv2.resize(sat, (self.satellite_size, self.satellite_size), interpolation=cv2.INTER_AREA
+                       if self.satellite_size < size else cv2.INTER_LINEAR)
+      mpp *= size / self.satellite_size
+      size = self.satellite_size
+    to_world = np.eye(4)
+    to_world[:2, 3] = -origin    # global -> world
+
+    images, depths, Ks, poses, stamps, names = [], [], [], [], [], []
+    for tok in tokens:
+      s = nusc.get("sample", tok)
+      lidar_sd = s["data"]["LIDAR_TOP"]
+      points = None
+      for cam in self.cameras:
+        if cam not in s["data"]:
+          raise BadSampleError(f"nuScenes: sample {tok} has no {cam} keyframe")
+        cam_sd = s["data"][cam]
+        rec = nusc.get("sample_data", cam_sd)
+        image = read_image(pathlib.Path(nusc.dataroot) / rec["filename"])
+        H, W = image.shape[:2]
+        if (W, H) != (rec["width"], rec["height"]):
+          raise BadSampleError(f"nuScenes: image {rec['filename']} is {W}x{H} px, the table says "
+                               f"{rec['width']}x{rec['height']}")
+        if points is None:
+          points = lidar_points(nusc, lidar_sd, self.nsweeps, self.min_dist)   # (P, 4)
+        K = camera_intrinsics(nusc, cam_sd)
+        uv, z, _ = project_points(points, lidar_to_camera(nusc, lidar_sd, cam_sd), K, W, H,
+                                  self.min_dist)
+        images.append(image.astype(np.float32) / 255.0)
+        depths.append(depth_image(uv, z, H, W))
+        Ks.append(K)
+        poses.append(to_world @ sensor_to_global(nusc, cam_sd))
+        stamps.append(rec["timestamp"])
+        names.append(cam)
+
+    cam_xy = np.stack(poses)[:, :2, 3]                                   # (N, 2) world metres
+    px = np.stack([size / 2 + cam_xy[:, 0] / mpp, size / 2 - cam_xy[:, 1] / mpp], -1)
+    ego_px = np.array([size / 2 + gps_true[0] / mpp, size / 2 - gps_true[1] / mpp])
+    if not (geo.inside(ego_px, size) and np.all(geo.inside(px, size))):
+      raise BadSampleError(f"nuScenes: ground truth of sample {token} falls outside its satellite "
+                           f"patch {tile.image} (ego pixel {ego_px.round(1).tolist()}, "
+                           f"cameras {px.round(1).tolist()}, patch {size} px)")
+    lat, lon = global_to_latlon(location, ego_xy[0], ego_xy[1], self.earth_radius_m)
+    return {
+        "images": np.stack(images),                          # (N, H, W, 3) float32 [0, 1]
+        "depth": np.stack(depths),                           # (N, H, W) metres, 0 = invalid
+        "intrinsics": np.stack(Ks).astype(np.float32),       # (N, 3, 3)
+        "cam_to_world": np.stack(poses).astype(np.float32),  # (N, 4, 4) OpenCV camera -> world
+        "satellite": sat.astype(np.float32) / 255.0,         # (S, S, 3) north-up
+        "meters_per_pixel": np.float32(mpp),
+        "gps_noisy": gps_noisy.astype(np.float32),           # (3,) x, y m, yaw rad (0 = east, CCW)
+        "lat_lon": np.array([lat, lon], np.float64),         # (2,) true ego position, degrees
+        # nuScenes only
+        "gps_true": gps_true.astype(np.float32),             # (3,) ego at the sample timestamp
+        "noise_uvt": np.asarray(noise_uvt, np.float32),      # (3,) labels in [-1, 1]
+        "world_origin_global": origin,                       # (2,) float64: global = world + this
+        "timestamps": np.asarray(stamps, np.int64),          # (N,) microseconds
+        "sample_token": token,
+        "scene_name": scene_name,
+        "location": location,
+        "cameras": tuple(names),
+    }
