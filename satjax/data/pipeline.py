@@ -1,0 +1,465 @@
+"""The grain input pipeline: sources -> shuffled, host-sharded, transformed, static-shape batches.
+
+  per source k:  range(len) -> shuffle(seed_k, reshuffled every epoch) -> [host::host_count] -> repeat
+                 -> map(source[i])
+  mix by weights (grain's proportional interleave; a single source skips it)
+  -> random_map: pick views, decode (cv2), resize + crop with the intrinsics updated, satellite to S
+  -> to_iter_dataset (thread prefetch) -> skip-and-batch (static shapes) -> optional mp_prefetch
+
+Static shapes. Every batch has the same shapes whatever N each sample has: `num_views` (config) is a
+fixed maximum; each sample keeps n in [min_views, num_views] consecutive frames (random n and start
+when `random_views`, else the first min(num_views, M)) and is padded to `num_views` with a boolean
+`view_mask` (B, num_views). One compiled train step then serves all N, sources with different N mix in
+one batch, and `min_views == num_views` gives a fixed N per config through the same code path.
+Padded views have zero images and depth (depth 0 = invalid) and repeat the last real view's
+intrinsics and pose, so nothing downstream divides by zero. An incomplete final batch (finite
+epochs, `drop_remainder=False`) is padded with copies of its last sample and `sample_mask` False.
+
+Bad samples. A `BadSampleError` from a source, from decoding (missing, corrupt or truncated image) or
+from the pipeline's own checks (fewer views than `min_views`, ground-truth camera outside the satellite
+patch) is, with `skip_bad_samples`, skipped and counted: `batch["stats"]["num_skipped"]` is the number
+of samples dropped while filling that batch (sum it on the host; with mp workers it is still exact).
+Without `skip_bad_samples` the error propagates, its message naming the source, index and file.
+
+State. Everything is a pure function of (seed, position), so `iterator.get_state()` (a small JSON dict)
+and `set_state` resume on exactly the next sample; `grain.checkpoint.CheckpointSave/Restore` store it
+inside an Orbax checkpoint. Restore with the same sources, config, shard and `num_workers`.
+
+Sources must be pure functions of the index for that (no global RNG in `__getitem__`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import cv2
+import grain
+import jax
+import ml_collections
+import numpy as np
+
+from satjax.data import BadSampleError
+
+Array = np.ndarray
+STATS_KEY = "stats"
+_JPEG_SOI, _JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def default_config() -> ml_collections.ConfigDict:
+  """The `data` block of a training config, with the defaults used by the synthetic world."""
+  return ml_collections.ConfigDict(dict(
+      batch_size=8,  # global, over all hosts
+      image_size=(112, 224),  # (H, W) after resize + crop
+      satellite_size=128,  # S; meters_per_pixel is rescaled with it
+      num_views=3,  # static maximum N; shorter samples are padded and masked
+      min_views=1,
+      random_views=True,  # random n in [min_views, num_views] and random start; else the first frames
+      random_crop=True,  # random crop offset after the cover-resize; else centred
+      shuffle=True,
+      seed=0,
+      num_epochs=-1,  # -1: repeat forever
+      drop_remainder=True,
+      skip_bad_samples=False,
+      extra_keys=(),  # further per-sample keys to batch (same shape in every source)
+      num_threads=2,  # thread prefetch of the MapDataset part (grain ReadOptions)
+      prefetch_buffer_size=8,
+      num_workers=0,  # >0: grain mp_prefetch with that many processes
+      worker_buffer_size=2,
+  ))
+
+
+# ---------------------------------------------------------------------------------------------
+# Decoding
+
+
+def decode_image(data: bytes, name: str, flags: int = cv2.IMREAD_COLOR) -> Array:
+  """Decodes PNG/JPEG bytes with cv2; a truncated or corrupt file raises BadSampleError naming it.
+
+  cv2 decodes a truncated JPEG into a partly grey image with only a warning, so the end markers are
+  checked first: a JPEG must end with EOI, a PNG with its IEND chunk.
+  """
+  tail = data.rstrip(b"\x00")[-12:]
+  if data[:2] == _JPEG_SOI and not tail.endswith(_JPEG_EOI):
+    raise BadSampleError(f"{name}: truncated JPEG (no end-of-image marker), {len(data)} bytes")
+  if data[:8] == _PNG_SIGNATURE and b"IEND" not in tail:
+    raise BadSampleError(f"{name}: truncated PNG (no IEND chunk), {len(data)} bytes")
+  image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+  if image is None:
+    raise BadSampleError(f"{name}: cv2 cannot decode this image ({len(data)} bytes)")
+  return image
+
+
+def _read_bytes(item, what: str) -> tuple[bytes, str]:
+  if isinstance(item, (str, os.PathLike)):
+    path = os.fspath(item)
+    try:
+      with open(path, "rb") as f:
+        return f.read(), path
+    except FileNotFoundError:
+      raise BadSampleError(f"{what}: image file {path} not found") from None
+  return bytes(item), what
+
+
+def _is_encoded(item) -> bool:
+  return isinstance(item, (str, os.PathLike, bytes, bytearray, memoryview))
+
+
+def load_image(item, what: str = "image") -> Array:
+  """An RGB image as float32 (H, W, 3) in [0, 1] from a path, encoded bytes or an array."""
+  if _is_encoded(item):
+    data, name = _read_bytes(item, what)
+    image = decode_image(data, name, cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
+    image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+  else:
+    image, name = np.asarray(item), what
+  if image.ndim != 3 or image.shape[-1] != 3:
+    raise BadSampleError(f"{name}: expected an (H, W, 3) image, got shape {image.shape}")
+  if image.dtype == np.uint8:
+    return image.astype(np.float32) / 255.0
+  if image.dtype == np.uint16:
+    return image.astype(np.float32) / 65535.0
+  return image.astype(np.float32)
+
+
+def load_depth(item, what: str = "depth", png_scale: float = 256.0) -> Array:
+  """Depth in metres, float32 (H, W), 0 = invalid, from an array or a 16-bit PNG (value / png_scale,
+  KITTI's convention being 256)."""
+  if _is_encoded(item):
+    data, name = _read_bytes(item, what)
+    depth = decode_image(data, name, cv2.IMREAD_UNCHANGED)
+    if depth.ndim != 2:
+      raise BadSampleError(f"{name}: a depth PNG must have one channel, got shape {depth.shape}")
+    return depth.astype(np.float32) / np.float32(png_scale)
+  depth = np.asarray(item, np.float32)
+  if depth.ndim != 2:
+    raise BadSampleError(f"{what}: expected an (H, W) depth map, got shape {depth.shape}")
+  return depth
+
+
+# ---------------------------------------------------------------------------------------------
+# Geometry of resize and crop
+
+
+def resize_and_crop(image: Array, depth: Array | None, intrinsics: Array, size: Sequence[int],
+                    rng: np.random.Generator | None = None) -> tuple[Array, Array | None, Array]:
+  """Resizes so the image covers `size` = (H', W') keeping its aspect, then crops to it.
+
+  The crop is centred, or uniformly random with `rng`. Pixel convention: OpenCV's, pixel (u, v) is
+  centred at integer (u, v); cv2.resize maps centres, so x' = s (x + 0.5) - 0.5 and the intrinsics
+  become K' = T S K with S that map and T the crop shift. Images use INTER_AREA to shrink and
+  INTER_LINEAR to grow; depth uses INTER_NEAREST_EXACT (no blending across edges or with 0 = invalid).
+  """
+  out_h, out_w = int(size[0]), int(size[1])
+  h, w = image.shape[:2]
+  if depth is not None and depth.shape != (h, w):
+    raise BadSampleError(f"depth shape {depth.shape} differs from image shape {(h, w)}")
+  scale = max(out_h / h, out_w / w)
+  new_h, new_w = max(out_h, round(h * scale)), max(out_w, round(w * scale))
+  if (new_h, new_w) != (h, w):
+    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+    image = cv2.resize(image, (new_w, new_h), interpolation=interp)
+    if depth is not None:
+      depth = cv2.resize(depth, (new_w, new_h), interpolation=cv2.INTER_NEAREST_EXACT)
+  sx, sy = new_w / w, new_h / h
+  if rng is None:
+    y0, x0 = (new_h - out_h) // 2, (new_w - out_w) // 2
+  else:
+    y0, x0 = int(rng.integers(0, new_h - out_h + 1)), int(rng.integers(0, new_w - out_w + 1))
+  image = image[y0:y0 + out_h, x0:x0 + out_w]
+  if depth is not None:
+    depth = depth[y0:y0 + out_h, x0:x0 + out_w]
+  pixel_map = np.array([[sx, 0.0, 0.5 * sx - 0.5 - x0],
+                        [0.0, sy, 0.5 * sy - 0.5 - y0],
+                        [0.0, 0.0, 1.0]])
+  intrinsics = (pixel_map @ np.asarray(intrinsics, np.float64)).astype(np.float32)
+  return np.ascontiguousarray(image), (None if depth is None else np.ascontiguousarray(depth)), \
+      intrinsics
+
+
+def resize_satellite(satellite: Array, meters_per_pixel: float, size: int) -> tuple[Array, float]:
+  """Resizes a square north-up patch to (size, size); metres per pixel scale by S_old / S_new.
+
+  The world origin stays at the patch centre (S/2, S/2 in edge coordinates), so poses are unchanged.
+  """
+  s = satellite.shape[0]
+  if satellite.shape[:2] != (s, s):
+    raise BadSampleError(f"satellite patch must be square, got shape {satellite.shape}")
+  if s != size:
+    interp = cv2.INTER_AREA if size < s else cv2.INTER_LINEAR
+    satellite = cv2.resize(satellite, (size, size), interpolation=interp)
+  return np.ascontiguousarray(satellite, np.float32), float(meters_per_pixel) * s / size
+
+
+# ---------------------------------------------------------------------------------------------
+# Per-sample transforms (grain transforms are classes so that mp_prefetch can pickle them)
+
+
+class _Skipped:
+  """Stands in for a sample that raised BadSampleError under `skip_bad_samples`."""
+
+  def __init__(self, message: str):
+    self.message = message
+
+
+class _Load(grain.transforms.Map):
+  """index -> the source's sample dict, tagged with its source and index."""
+
+  def __init__(self, source, source_id: int, name: str, skip_bad_samples: bool):
+    self._source, self._source_id, self._name = source, source_id, name
+    self._skip = skip_bad_samples
+
+  def map(self, index):
+    index = int(index)
+    try:
+      sample = self._source[index]
+    except BadSampleError as e:
+      message = f"{self._name}[{index}]: {e}"
+      if self._skip:
+        return _Skipped(message)
+      raise BadSampleError(message) from e
+    sample = dict(sample)
+    sample["source_id"], sample["index"], sample["_name"] = self._source_id, index, \
+        f"{self._name}[{index}]"
+    return sample
+
+
+class _Transform(grain.transforms.RandomMap):
+  """Raw sample -> fixed-shape sample: views picked, decoded, resized + cropped, satellite resized."""
+
+  def __init__(self, config):
+    self._size = tuple(config.image_size)
+    self._sat_size = int(config.satellite_size)
+    self._num_views, self._min_views = int(config.num_views), int(config.min_views)
+    self._random_views, self._random_crop = bool(config.random_views), bool(config.random_crop)
+    self._skip = bool(config.skip_bad_samples)
+    self._extra_keys = tuple(config.extra_keys)
+    if not 1 <= self._min_views <= self._num_views:
+      raise ValueError(f"need 1 <= min_views <= num_views, got {self._min_views}, {self._num_views}")
+
+  def random_map(self, element, rng: np.random.Generator):
+    if isinstance(element, _Skipped):
+      return element
+    try:
+      return self._transform(element, rng)
+    except BadSampleError as e:
+      message = f"{element['_name']}: {e}"
+      if self._skip:
+        return _Skipped(message)
+      raise BadSampleError(message) from e
+
+  def _transform(self, sample: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
+    name = sample["_name"]
+    images, depths = sample["images"], sample["depth"]
+    count = len(images)
+    if count < self._min_views:
+      raise BadSampleError(f"has {count} views, the config needs min_views={self._min_views}")
+    if len(depths) != count or len(sample["intrinsics"]) != count or \
+        len(sample["cam_to_world"]) != count:
+      raise BadSampleError(f"images, depth, intrinsics and cam_to_world disagree on N={count}")
+    n = min(self._num_views, count)
+    if self._random_views:
+      n = min(int(rng.integers(self._min_views, self._num_views + 1)), count)
+    start = int(rng.integers(0, count - n + 1)) if self._random_views else 0
+    views = range(start, start + n)
+
+    out_h, out_w = self._size
+    out_images = np.zeros((self._num_views, out_h, out_w, 3), np.float32)
+    out_depth = np.zeros((self._num_views, out_h, out_w), np.float32)
+    out_k = np.zeros((self._num_views, 3, 3), np.float32)
+    out_pose = np.zeros((self._num_views, 4, 4), np.float32)
+    png_scale = float(sample.get("depth_png_scale", 256.0))
+    crop_rng = rng if self._random_crop else None
+    for slot, v in enumerate(views):
+      image = load_image(images[v], f"{name} image {v}")
+      depth = load_depth(depths[v], f"{name} depth {v}", png_scale)
+      out_images[slot], out_depth[slot], out_k[slot] = resize_and_crop(
+          image, depth, sample["intrinsics"][v], self._size, crop_rng)
+      out_pose[slot] = np.asarray(sample["cam_to_world"][v], np.float32)
+    out_k[n:], out_pose[n:] = out_k[n - 1], out_pose[n - 1]
+
+    satellite, mpp = resize_satellite(load_image(sample["satellite"], f"{name} satellite"),
+                                      sample["meters_per_pixel"], self._sat_size)
+    half = 0.5 * self._sat_size * mpp
+    xy = out_pose[:n, :2, 3]
+    outside = np.nonzero(np.any(np.abs(xy) >= half, axis=-1))[0]
+    if outside.size:
+      v = int(outside[0])
+      raise BadSampleError(
+          f"ground-truth camera {start + v} at (x, y) = ({xy[v, 0]:.2f}, {xy[v, 1]:.2f}) m lies "
+          f"outside the satellite patch (half-width {half:.2f} m)")
+
+    out = dict(
+        images=out_images, depth=out_depth, intrinsics=out_k, cam_to_world=out_pose,
+        view_mask=np.arange(self._num_views) < n,
+        satellite=satellite, meters_per_pixel=np.float32(mpp),
+        gps_noisy=np.asarray(sample["gps_noisy"], np.float32),
+        lat_lon=np.asarray(sample["lat_lon"], np.float64),
+        source_id=np.int32(sample["source_id"]), index=np.int64(sample["index"]))
+    for key in self._extra_keys:
+      out[key] = np.asarray(sample[key])
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Skip-and-batch: a checkpointable IterDataset with static batch shapes
+
+
+def _collate(samples: list[dict[str, Any]], batch_size: int, num_skipped: int) -> dict[str, Any]:
+  valid = len(samples)
+  samples = samples + [samples[-1]] * (batch_size - valid)
+  batch = {key: np.stack([s[key] for s in samples]) for key in samples[0]}
+  batch["sample_mask"] = np.arange(batch_size) < valid
+  batch[STATS_KEY] = {"num_skipped": np.int64(num_skipped)}
+  return batch
+
+
+class _SkipAndBatchIterator(grain.DatasetIterator):
+
+  def __init__(self, parent: grain.DatasetIterator, batch_size: int, drop_remainder: bool):
+    super().__init__(parent)
+    self._batch_size, self._drop_remainder = batch_size, drop_remainder
+    self._last = None  # the last good sample, to pad an all-skipped final batch
+
+  def __next__(self):
+    samples, skipped = [], 0
+    while len(samples) < self._batch_size:
+      try:
+        element = next(self._parent)
+      except StopIteration:
+        if self._drop_remainder:
+          raise
+        if samples:
+          break
+        if skipped and self._last is not None:
+          # Only bad samples were left: an all-padding batch still reports them.
+          batch = _collate([self._last], self._batch_size, skipped)
+          batch["sample_mask"][:] = False
+          return batch
+        raise
+      if isinstance(element, _Skipped):
+        skipped += 1
+        logging.warning("skipping bad sample: %s", element.message)
+        continue
+      samples.append(element)
+    self._last = samples[-1]
+    return _collate(samples, self._batch_size, skipped)
+
+  def get_state(self) -> dict[str, Any]:
+    # Batches are filled within one __next__, so between batches the parent's position is all.
+    return {"parent": self._parent.get_state()}
+
+  def set_state(self, state: dict[str, Any]) -> None:
+    self._parent.set_state(state["parent"])
+
+
+class _SkipAndBatchIterDataset(grain.IterDataset):
+
+  def __init__(self, parent: grain.IterDataset, batch_size: int, drop_remainder: bool):
+    super().__init__(parent)
+    self._batch_size, self._drop_remainder = batch_size, drop_remainder
+
+  def __iter__(self) -> grain.DatasetIterator:
+    return _SkipAndBatchIterator(self._parent.__iter__(), self._batch_size, self._drop_remainder)
+
+  def __str__(self) -> str:
+    return f"SkipAndBatch(batch_size={self._batch_size}, drop_remainder={self._drop_remainder})"
+
+
+# ---------------------------------------------------------------------------------------------
+# The pipeline
+
+
+def _derived_seed(seed: int, *stream: int) -> int:
+  return int(np.random.SeedSequence((int(seed), *stream)).generate_state(1)[0])
+
+
+def build_dataset(sources: Mapping[str, Sequence] | Sequence, config, *,
+                  weights: Mapping[str, float] | None = None,
+                  shard_index: int | None = None, shard_count: int | None = None) -> grain.IterDataset:
+  """The training/eval input pipeline over one source or a weighted mixture.
+
+  Args:
+    sources: a source (len + getitem -> sample dict), or {name: source} to mix.
+    config: a ConfigDict like `default_config()`.
+    weights: {name: weight} mixing proportions (default uniform). Grain interleaves them
+      deterministically, so every window of a few hundred samples holds each source in proportion.
+    shard_index, shard_count: this host's shard; default jax.process_index() / process_count().
+
+  Returns:
+    An IterDataset of host-local batches of `config.batch_size // shard_count` samples: images
+    (B, N, H, W, 3), depth (B, N, H, W), intrinsics (B, N, 3, 3), cam_to_world (B, N, 4, 4),
+    view_mask (B, N), satellite (B, S, S, 3), meters_per_pixel (B,), gps_noisy (B, ...),
+    lat_lon (B, 2) float64, source_id (B,), index (B,), sample_mask (B,), and
+    stats = {"num_skipped": ()} (host-side, not batched).
+  """
+  if not isinstance(sources, Mapping):
+    sources = {"source": sources}
+  names = list(sources)
+  shard_index = jax.process_index() if shard_index is None else int(shard_index)
+  shard_count = jax.process_count() if shard_count is None else int(shard_count)
+  if config.batch_size % shard_count:
+    raise ValueError(f"global batch_size {config.batch_size} is not divisible by the "
+                     f"{shard_count} hosts")
+  if weights is not None and set(weights) != set(names):
+    raise ValueError(f"weights name {sorted(weights)}, the sources are {sorted(names)}")
+  num_epochs = None if config.num_epochs is None or config.num_epochs < 0 else int(config.num_epochs)
+
+  per_source = []
+  for k, name in enumerate(names):
+    length = len(sources[name])
+    if length < shard_count:
+      raise ValueError(f"source {name!r} has {length} samples, fewer than the {shard_count} hosts")
+    ds = grain.MapDataset.range(length)
+    if config.shuffle:
+      ds = ds.shuffle(seed=_derived_seed(config.seed, 0, k))  # the seed is folded with the epoch
+    ds = ds[shard_index::shard_count]  # same permutation on every host -> disjoint shards
+    ds = ds.repeat(num_epochs)
+    per_source.append(ds.map(_Load(sources[name], k, name, bool(config.skip_bad_samples))))
+  if len(per_source) == 1:
+    ds = per_source[0]
+  else:
+    ds = grain.MapDataset.mix(per_source, None if weights is None else [weights[n] for n in names])
+  ds = ds.random_map(_Transform(config), seed=_derived_seed(config.seed, 1))
+  ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=int(config.num_threads),
+                                            prefetch_buffer_size=int(config.prefetch_buffer_size)))
+  ds = _SkipAndBatchIterDataset(ds, config.batch_size // shard_count, bool(config.drop_remainder))
+  if config.num_workers > 0:
+    ds = ds.mp_prefetch(grain.MultiprocessingOptions(
+        num_workers=int(config.num_workers), per_worker_buffer_size=int(config.worker_buffer_size)))
+  return ds
+
+
+# ---------------------------------------------------------------------------------------------
+# Global arrays for a sharded train step
+
+
+def batch_sharding(mesh: jax.sharding.Mesh, axis: str | Sequence[str] = "data"
+                   ) -> jax.sharding.NamedSharding:
+  """Leading (batch) dimension split over `axis` of `mesh`, the rest replicated."""
+  return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(axis))
+
+
+def make_global_batch(batch: dict[str, Any], sharding: jax.sharding.NamedSharding) -> dict[str, Any]:
+  """Host-local batch -> global jax.Arrays with `sharding` (every host passes its own batch).
+
+  float64 / int64 leaves become float32 / int32 unless jax_enable_x64 (keep `lat_lon` from the host
+  batch where degrees need float64). `stats` stays a host-side numpy dict.
+  """
+  x64 = jax.config.jax_enable_x64
+
+  def to_global(x):
+    x = np.asarray(x)
+    if not x64 and x.dtype == np.float64:
+      x = x.astype(np.float32)
+    elif not x64 and x.dtype == np.int64:
+      x = x.astype(np.int32)
+    return jax.make_array_from_process_local_data(sharding, x)
+
+  out = {k: jax.tree.map(to_global, v) for k, v in batch.items() if k != STATS_KEY}
+  if STATS_KEY in batch:
+    out[STATS_KEY] = batch[STATS_KEY]
+  return out
