@@ -1,0 +1,334 @@
+"""Cross-View KITTI loader against kitti_cvl_mini: every value comes from the fixture's files and
+expected.json, so the same tests run on another fixture root of the same layout."""
+
+import json
+import os
+import pathlib
+import re
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from satjax.data import BadSampleError, kitti
+
+SPLITS = {"train_files": "train", "test1_files": "test1", "test2_files": "test2"}
+PX_TOL = 1.0   # the fixture's stated tolerance for marker / pixel locations
+
+
+@pytest.fixture(scope="module")
+def root(dataset_fixtures):
+  return dataset_fixtures / "kitti_cvl_mini"
+
+
+@pytest.fixture(scope="module")
+def expected(root):
+  return json.loads((root / "expected.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def sources(root):
+  return {s: kitti.CrossViewKitti(root, s) for s in ("train", "test1", "test2")}
+
+
+def locate(root, split_file, line):
+  """Index of a test line in its split file."""
+  lines = [l.strip() for l in (root / "splits" / f"{split_file}.txt").read_text().splitlines() if l.strip()]
+  return lines.index(line.strip())
+
+
+def marker(patch, colour):
+  """Continuous (col, row) centroid of a pure-colour marker disk in an RGB float patch."""
+  want = np.asarray(colour, np.float64)
+  mask = np.all(np.abs(patch - want) < 0.3, axis=-1)
+  rows, cols = np.nonzero(mask)
+  assert mask.sum() > 5, f"marker {colour} not found"
+  return np.array([cols.mean() + 0.5, rows.mean() + 0.5])
+
+
+RED, BLUE = (1, 0, 0), (0, 0, 1)
+
+
+def test_split_files_are_read_verbatim(root, expected, sources):
+  for name, split in SPLITS.items():
+    entries = sources[split].entries
+    raw = [l for l in (root / "splits" / f"{name}.txt").read_text().splitlines() if l.strip()]
+    assert [e.name for e in entries] == [l.split()[0] for l in raw]
+    members = {n for n, f in expected["frames"].items() if f["split"] == split}
+    assert {e.name for e in entries} == members
+  for t in expected["test_lines"]:
+    e = sources[SPLITS[t["split"]]].entries[locate(root, t["split"], t["line"])]
+    np.testing.assert_allclose(e.offsets, [t["u"], t["v"], t["theta"]], rtol=0, atol=1e-12)
+  assert all(e.offsets is None for e in sources["train"].entries)
+
+
+def test_oxts_calib_and_intrinsics(root, expected):
+  for name, f in expected["frames"].items():
+    date, drive, png = name.split("/")
+    d = root / "raw_data" / date
+    o = kitti.read_oxts(d / drive / "oxts" / "data" / png.replace(".png", ".txt"))
+    np.testing.assert_allclose([o[0], o[1], o[5]], [f["oxts_lat"], f["oxts_lon"], f["oxts_yaw_rad"]],
+                               atol=1e-9)
+    np.testing.assert_allclose(np.degrees(o[5]), f["oxts_yaw_deg"], atol=1e-9)
+    image = kitti.read_image(d / drive / "image_02" / "data" / png)
+    wh = (image.shape[1], image.shape[0])
+    assert list(wh) == f["image_02_size_wh"]
+    calib = kitti.read_calib(d / "calib_cam_to_cam.txt")
+    np.testing.assert_allclose(kitti.intrinsics(calib, wh, kitti.DEFAULT_IMAGE_HW),
+                               f["K_resized_true_size"], atol=1e-5)
+    np.testing.assert_allclose(kitti.intrinsics(calib, wh, kitti.DEFAULT_IMAGE_HW, True),
+                               f["K_resized_peer_convention"], atol=1e-5)
+
+
+def test_camera_in_raw_tile(root, expected):
+  assert kitti.METERS_PER_PIXEL == pytest.approx(expected["meters_per_pixel_512"], rel=1e-12)
+  for name, f in expected["frames"].items():
+    cam = kitti.camera_px_in_tile(f["oxts_yaw_rad"])
+    np.testing.assert_allclose(cam, f["camera_px_in_raw_satmap_continuous"], atol=1e-5)
+    np.testing.assert_allclose(cam - 0.5, f["camera_px_in_raw_satmap_index"], atol=1e-5)
+    tile = kitti.read_image(root / "satmap" / name) / 255.0
+    np.testing.assert_allclose(marker(tile, RED), cam, atol=PX_TOL)
+    np.testing.assert_allclose(marker(tile, RED), f["red_marker_centroid_in_raw_satmap"], atol=1e-6)
+
+
+def test_test_samples_reproduce_expected_labels_and_pixels(root, expected, sources):
+  for t in expected["test_lines"]:
+    src = sources[SPLITS[t["split"]]]
+    s = src[locate(root, t["split"], t["line"])]
+    f = expected["frames"][t["line"].split()[0]]
+    np.testing.assert_allclose(s["gt_px"], t["gt_px_continuous"], atol=1e-3)
+    np.testing.assert_allclose(s["gt_px"] - 0.5, t["gt_px_index"], atol=1e-3)
+    np.testing.assert_allclose(s["yaw_deg"], t["heading_in_patch_deg_ccw_from_right"], atol=1e-4)
+    np.testing.assert_allclose(s["yaw_deg"], t["yaw_noise_deg"], atol=1e-4)
+    np.testing.assert_allclose(s["meters_per_pixel"], expected["meters_per_pixel_512"], rtol=1e-6)
+    # The red marker (true camera) lands where the labels say, and where the peers' chain puts it.
+    red = marker(s["satellite"], RED)
+    np.testing.assert_allclose(red, t["gt_px_continuous"], atol=PX_TOL)
+    np.testing.assert_allclose(red, t["red_marker_centroid_after_peer_chain"], atol=PX_TOL)
+    blue = marker(s["satellite"], BLUE)
+    heading = np.degrees(np.arctan2(-(blue[1] - red[1]), blue[0] - red[0]))
+    assert abs(heading - t["heading_measured_from_markers_deg"]) < 1.0
+    # The pose: camera ahead / left of the patch centre along its heading, 1.65 m up, facing yaw.
+    pose = s["cam_to_world"][0]
+    fwd = pose[:2, 2]
+    np.testing.assert_allclose(np.degrees(np.arctan2(fwd[1], fwd[0])), t["yaw_noise_deg"], atol=1e-3)
+    left = np.array([-fwd[1], fwd[0]])
+    np.testing.assert_allclose([pose[:2, 3] @ fwd, pose[:2, 3] @ left],
+                               [t["camera_ahead_of_patch_centre_m"], t["camera_left_of_patch_centre_m"]],
+                               atol=1e-4)
+    np.testing.assert_allclose(pose[:2, 3], [t["boosting_gt_delta_right_m"], -t["boosting_gt_delta_down_m"]],
+                               atol=1e-4)
+    np.testing.assert_allclose(s["intrinsics"][0], f["K_resized_true_size"], atol=1e-4)
+    # The peers' training targets from the same labels.
+    assert kitti.ccvpe_heatmap_peak(s["gt_px"]) == (t["ccvpe_heatmap_argmax_col"], t["ccvpe_heatmap_argmax_row"])
+    assert 90 - s["yaw_deg"] == pytest.approx(t["ccvpe_orientation_deg_cw_from_north"], abs=1e-4)
+    for level in t["boosting_triplet_positive"]:
+      got = kitti.boosting_triplet_positive(s["labels"].astype(np.float64), level["feat_side"])
+      assert got["m_per_px"] == pytest.approx(level["m_per_px"], abs=1e-6)
+      assert (got["kernel"], got["corr_side"]) == (level["kernel"], level["corr_side"])
+      assert (got["pos_row"], got["pos_col"]) == (level["pos_row"], level["pos_col"])
+
+
+def test_peer_compatible_intrinsics_switch(root, expected):
+  t = next(t for t in expected["test_lines"]
+           if expected["frames"][t["line"].split()[0]]["K_resized_peer_convention"] !=
+           expected["frames"][t["line"].split()[0]]["K_resized_true_size"])
+  f = expected["frames"][t["line"].split()[0]]
+  i = locate(root, t["split"], t["line"])
+  src = kitti.CrossViewKitti(root, SPLITS[t["split"]], peer_compatible_intrinsics=True, depth="none")
+  np.testing.assert_allclose(src[i]["intrinsics"][0], f["K_resized_peer_convention"], atol=1e-4)
+
+
+def test_processed_patch_matches_the_peer_chain_png(root, expected, sources):
+  pngs = sorted(root.glob("expected_processed_satmap_*.png"))
+  assert pngs, "fixture has no expected_processed_satmap_*.png"
+  for png in pngs:
+    split, drive, frame = re.match(r"expected_processed_satmap_(test\d)_(\d{4})_(\d{4})\.png", png.name).groups()
+    t = next(t for t in expected["test_lines"] if t["split"] == f"{split}_files" and
+             f"drive_{drive}_sync/{int(frame):010d}.png" in t["line"])
+    ours = sources[split][locate(root, t["split"], t["line"])]["satellite"]
+    theirs = kitti.read_image(png) / 255.0
+    ours_black, theirs_black = ours.sum(-1) < 0.02, theirs.sum(-1) == 0
+    # One composed resampling keeps everything the four-step chain keeps (and a bit of the corners).
+    assert (ours_black & ~theirs_black).mean() < 0.01
+    both = ~ours_black & ~theirs_black
+    assert np.abs(ours - theirs)[both].mean() < 0.01
+
+
+def test_training_without_noise_puts_the_camera_at_the_centre(root, expected):
+  src = kitti.CrossViewKitti(root, "train", noise="none", depth="none")
+  for i, e in enumerate(src.entries):
+    s = src[i]
+    want = expected["frames"][e.name]["noise_free_camera_px_after_alignment_continuous"]
+    np.testing.assert_allclose(s["gt_px"], want, atol=1e-9)
+    red, blue = marker(s["satellite"], RED), marker(s["satellite"], BLUE)
+    np.testing.assert_allclose(red, want, atol=PX_TOL)
+    assert abs(np.degrees(np.arctan2(-(blue[1] - red[1]), blue[0] - red[0]))) < 1.0
+
+
+def test_training_noise_protocol(root):
+  src = kitti.CrossViewKitti(root, "train", depth="none", seed=3)
+  a, b = src.offsets(1), src.offsets(1)
+  np.testing.assert_array_equal(a, b)                                  # fixed per (seed, index)
+  assert not np.allclose(src.offsets(1), src.offsets(1 + len(src)))    # fresh next epoch
+  s = src[1 + len(src)]
+  assert s["name"] == src.entries[1].name
+  np.testing.assert_allclose(s["labels"], src.offsets(1 + len(src)), atol=1e-7)
+  draws = np.stack([kitti.draw_noise(0, i) for i in range(4000)])
+  assert np.all(np.abs(draws) <= 1)
+  np.testing.assert_allclose(draws.mean(0), 0, atol=0.03)
+  np.testing.assert_allclose(draws.std(0), 1 / np.sqrt(3), atol=0.02)  # uniform, as the test lists
+  # Shift = a square in the vehicle frame: 20 m per normalised unit, 10 deg yaw.
+  r = kitti.SHIFT_RANGE_M / float(s["meters_per_pixel"])
+  gt = kitti.label_px((1.0, 0.0, 0.0))
+  np.testing.assert_allclose(gt, [256 + r, 256], atol=1e-9)
+
+
+def test_relative_poses_and_multi_view_samples(root, expected):
+  for rp in expected["relative_poses"]:
+    date = rp["drive"][:10]
+    d = root / "raw_data" / date / rp["drive"] / "oxts" / "data"
+    oa, ob = (kitti.read_oxts(d / f"{rp[k]:010d}.txt") for k in ("frame_a", "frame_b"))
+    fwd, left, dyaw = kitti.relative_pose(oa, ob)
+    np.testing.assert_allclose([fwd, left, np.degrees(dyaw)],
+                               [rp["delta_forward_m_in_a"], rp["delta_left_m_in_a"], rp["delta_yaw_deg"]],
+                               atol=1e-5)
+    delta = kitti.camera_position_m(ob) - kitti.camera_position_m(oa)
+    np.testing.assert_allclose(delta, [rp["camera_delta_east_m"], rp["camera_delta_north_m"]], atol=1e-5)
+  # A two-view sample: view 1 = the previous frame; its pose in view 0's camera frame is the oxts motion.
+  for split in ("test1", "test2"):
+    src = kitti.CrossViewKitti(root, split, num_views=2, depth="none")
+    for i, e in enumerate(src.entries):
+      rp = next((r for r in expected["relative_poses"]
+                 if r["drive"] == e.drive and r["frame_b"] == e.frame and r["frame_a"] == e.frame - 1), None)
+      if rp is None:
+        continue
+      s = src[i]
+      assert s["images"].shape[0] == 2
+      rel = np.linalg.inv(s["cam_to_world"][1]) @ s["cam_to_world"][0]   # view 0 in view 1's camera
+      np.testing.assert_allclose([rel[2, 3], -rel[0, 3]], [rp["delta_forward_m_in_a"], rp["delta_left_m_in_a"]],
+                                 atol=1e-4)
+      return
+  pytest.fail("no test line whose previous frame has an expected relative pose")
+
+
+def test_velodyne_projection_and_depth_png(root, expected):
+  for vp in expected["velodyne_projection"]:
+    date, drive, frame = vp["frame"].split("/")
+    d = root / "raw_data" / date
+    pts = kitti.read_velodyne(d / drive / "velodyne_points" / "data" / f"{frame}.bin")
+    np.testing.assert_allclose(pts[vp["point_index"], :3], vp["xyz_velo"], atol=1e-6)
+    proj = kitti.velo_to_image_projection(kitti.read_calib(d / "calib_cam_to_cam.txt"),
+                                          kitti.read_calib(d / "calib_velo_to_cam.txt"))
+    uv, z = kitti.project_points(pts[vp["point_index"]][None, :3], proj)
+    np.testing.assert_allclose([uv[0, 0], uv[0, 1], z[0]], [vp["u"], vp["v"], vp["depth_m"]], atol=1e-4)
+    png = root / "depth" / "data_depth_annotated" / "train" / drive / "proj_depth" / "groundtruth" / "image_02" / f"{frame}.png"
+    raw = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
+    col, row = int(np.floor(vp["u"])), int(np.floor(vp["v"]))
+    stored = raw[row, col] if 0 <= row < raw.shape[0] and 0 <= col < raw.shape[1] else 0
+    assert stored == vp["png_value"]
+    # The whole map: the fixture's PNGs are the projected scans (value = 256 * depth).
+    full = kitti.splat_depth(*kitti.project_points(pts[:, :3], proj), raw.shape)
+    np.testing.assert_array_equal(full > 0, raw > 0)
+    np.testing.assert_allclose(full, kitti.read_depth_png(png), atol=0.5 / 256 + 1e-6)
+
+
+def test_sample_depth_sources(root, sources):
+  src_png = kitti.CrossViewKitti(root, "test1", depth="png")
+  src_velo = kitti.CrossViewKitti(root, "test1", depth="velodyne")
+  for i, e in enumerate(src_png.entries):
+    has_png = any((root / "depth" / "data_depth_annotated" / sub / e.drive / "proj_depth" / "groundtruth" /
+                   "image_02" / f"{e.frame:010d}.png").is_file() for sub in ("train", "val"))
+    s_auto, s_png, s_velo = sources["test1"][i], src_png[i], src_velo[i]
+    assert s_auto["depth_source"] == (("png",) if has_png else ("velodyne",))
+    assert s_velo["depth_source"] == ("velodyne",) and s_velo["depth"].shape == (1, *kitti.DEFAULT_IMAGE_HW)
+    assert (s_velo["depth"] > 0).any()
+    if has_png:
+      # The PNG stores floor(u) at full size, so after resizing a point may sit one pixel over.
+      near = cv2.dilate((s_velo["depth"][0] > 0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+      assert np.all(near[s_png["depth"][0] > 0])
+      both = (s_png["depth"] > 0) & (s_velo["depth"] > 0)
+      assert both.sum() > 0.5 * (s_png["depth"] > 0).sum()
+      np.testing.assert_allclose(s_png["depth"][both], s_velo["depth"][both], rtol=0.02)
+    else:
+      assert s_png["depth_source"] == ("none",) and not s_png["depth"].any()
+
+
+def test_sample_contract(sources):
+  s = sources["test2"][0]
+  n, (h, w), sz = 1, kitti.DEFAULT_IMAGE_HW, kitti.SATMAP_SIZE
+  assert s["images"].shape == (n, h, w, 3) and s["images"].dtype == np.float32
+  assert 0 <= s["images"].min() and s["images"].max() <= 1
+  assert s["depth"].shape == (n, h, w) and s["intrinsics"].shape == (n, 3, 3)
+  assert s["cam_to_world"].shape == (n, 4, 4) and s["satellite"].shape == (sz, sz, 3)
+  np.testing.assert_allclose(s["cam_to_world"][0, 2, 3], kitti.CAMERA_HEIGHT_M)
+  np.testing.assert_allclose(s["lat_lon"], s["oxts_lat_lon_yaw"][:2], atol=2e-5)   # ~1 m lever arm
+  small = kitti.CrossViewKitti(sources["test2"].root, "test2", sat_size=256, image_hw=(112, 448),
+                               depth="none")[0]
+  assert small["satellite"].shape == (256, 256, 3) and small["images"].shape == (1, 112, 448, 3)
+  np.testing.assert_allclose(small["gt_px"], s["gt_px"] / 2, atol=1e-4)
+  np.testing.assert_allclose(small["meters_per_pixel"], 2 * s["meters_per_pixel"], rtol=1e-6)
+  np.testing.assert_allclose(small["cam_to_world"], s["cam_to_world"], atol=1e-4)
+  row_scale = np.array([[448 / 1024], [112 / 256]])                 # K rows scale with W and H
+  np.testing.assert_allclose(small["intrinsics"][0, :2], s["intrinsics"][0, :2] * row_scale, atol=1e-4)
+
+
+# --- bad input ---
+
+@pytest.fixture
+def broken(root, tmp_path):
+  """A writable copy of the fixture root."""
+  dst = tmp_path / "kitti"
+  shutil.copytree(root, dst)
+  for dirpath, _, files in os.walk(dst):
+    os.chmod(dirpath, 0o755)
+    for f in files:
+      os.chmod(pathlib.Path(dirpath) / f, 0o644)
+  return dst
+
+
+def test_missing_root_and_files_name_the_path_and_layout(tmp_path, broken):
+  with pytest.raises(FileNotFoundError, match=r"(?s)nowhere.*raw_data/<date>"):
+    kitti.CrossViewKitti(tmp_path / "nowhere", "train")
+  (broken / "splits" / "test2_files.txt").unlink()
+  with pytest.raises(FileNotFoundError, match=r"(?s)test2_files\.txt.*expected Cross-View KITTI layout"):
+    kitti.CrossViewKitti(broken, "test2")
+  src = kitti.CrossViewKitti(broken, "test1", depth="none")
+  e = src.entries[0]
+  sat = broken / "satmap" / e.date / e.drive / f"{e.frame:010d}.png"
+  sat.unlink()
+  with pytest.raises(BadSampleError, match=re.escape(str(sat))):
+    src[0]
+
+
+def test_corrupt_and_truncated_images(broken):
+  src = kitti.CrossViewKitti(broken, "test1", depth="none")
+  e = src.entries[0]
+  image = broken / "raw_data" / e.date / e.drive / "image_02" / "data" / f"{e.frame:010d}.png"
+  data = image.read_bytes()
+  image.write_bytes(data[: len(data) // 2])
+  with pytest.raises(BadSampleError, match=re.escape(str(image))):
+    src[0]
+  image.write_bytes(b"not a png at all")
+  with pytest.raises(BadSampleError, match=re.escape(str(image))):
+    src[0]
+
+
+def test_split_line_that_does_not_parse(broken):
+  path = broken / "splits" / "test1_files.txt"
+  lines = path.read_text().splitlines()
+  for bad in (lines[0].split()[0] + " 0.1 0.2", "2011_09_26/drive_0001/72.png 0 0 0",
+              lines[0].split()[0] + " 0.1 zero 0.3"):
+    path.write_text("\n".join(lines + [bad]) + "\n")
+    with pytest.raises(ValueError, match=re.escape(f"{path}:{len(lines) + 1}")):
+      kitti.CrossViewKitti(broken, "test1")
+
+
+def test_ground_truth_outside_the_patch(broken):
+  path = broken / "splits" / "test1_files.txt"
+  first = path.read_text().splitlines()[0].split()[0]
+  path.write_text(f"{first} 3.0 0.0 0.0\n")
+  src = kitti.CrossViewKitti(broken, "test1", depth="none")
+  with pytest.raises(BadSampleError, match="outside"):
+    src[0]
