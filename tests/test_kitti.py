@@ -121,7 +121,8 @@ def test_test_samples_reproduce_expected_labels_and_pixels(root, expected, sourc
                                atol=1e-4)
     np.testing.assert_allclose(s["intrinsics"][0], f["K_resized_true_size"], atol=1e-4)
     # The peers' training targets from the same labels.
-    assert kitti.ccvpe_heatmap_peak(s["gt_px"]) == (t["ccvpe_heatmap_argmax_col"], t["ccvpe_heatmap_argmax_row"])
+    peak = (t["ccvpe_heatmap_argmax_col"], t["ccvpe_heatmap_argmax_row"])
+    assert kitti.ccvpe_heatmap_peak(s["gt_px"]) == peak
     assert 90 - s["yaw_deg"] == pytest.approx(t["ccvpe_orientation_deg_cw_from_north"], abs=1e-4)
     for level in t["boosting_triplet_positive"]:
       got = kitti.boosting_triplet_positive(s["labels"].astype(np.float64), level["feat_side"])
@@ -144,7 +145,8 @@ def test_processed_patch_matches_the_peer_chain_png(root, expected, sources):
   pngs = sorted(root.glob("expected_processed_satmap_*.png"))
   assert pngs, "fixture has no expected_processed_satmap_*.png"
   for png in pngs:
-    split, drive, frame = re.match(r"expected_processed_satmap_(test\d)_(\d{4})_(\d{4})\.png", png.name).groups()
+    pattern = r"expected_processed_satmap_(test\d)_(\d{4})_(\d{4})\.png"
+    split, drive, frame = re.match(pattern, png.name).groups()
     t = next(t for t in expected["test_lines"] if t["split"] == f"{split}_files" and
              f"drive_{drive}_sync/{int(frame):010d}.png" in t["line"])
     ours = sources[split][locate(root, t["split"], t["line"])]["satellite"]
@@ -207,7 +209,8 @@ def test_relative_poses_and_multi_view_samples(root, expected):
       s = src[i]
       assert s["images"].shape[0] == 2
       rel = np.linalg.inv(s["cam_to_world"][1]) @ s["cam_to_world"][0]   # view 0 in view 1's camera
-      np.testing.assert_allclose([rel[2, 3], -rel[0, 3]], [rp["delta_forward_m_in_a"], rp["delta_left_m_in_a"]],
+      want = [rp["delta_forward_m_in_a"], rp["delta_left_m_in_a"]]
+      np.testing.assert_allclose([rel[2, 3], -rel[0, 3]], want,
                                  atol=1e-4)
       return
   pytest.fail("no test line whose previous frame has an expected relative pose")
@@ -223,7 +226,8 @@ def test_velodyne_projection_and_depth_png(root, expected):
                                           kitti.read_calib(d / "calib_velo_to_cam.txt"))
     uv, z = kitti.project_points(pts[vp["point_index"]][None, :3], proj)
     np.testing.assert_allclose([uv[0, 0], uv[0, 1], z[0]], [vp["u"], vp["v"], vp["depth_m"]], atol=1e-4)
-    png = root / "depth" / "data_depth_annotated" / "train" / drive / "proj_depth" / "groundtruth" / "image_02" / f"{frame}.png"
+    png = (root / "depth" / "data_depth_annotated" / "train" / drive / "proj_depth" / "groundtruth" /
+           "image_02" / f"{frame}.png")
     raw = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
     col, row = int(np.floor(vp["u"])), int(np.floor(vp["v"]))
     stored = raw[row, col] if 0 <= row < raw.shape[0] and 0 <= col < raw.shape[1] else 0

@@ -102,7 +102,8 @@ def test_eval_grid_crops_and_ground_truth(root, expected, sources):
     np.testing.assert_allclose(up["cam_to_world"][0, :3, 2], [0, 1, 0], atol=1e-6)
     h = np.radians(smp["heading_deg_cw_from_image_up"])
     np.testing.assert_allclose(north["cam_to_world"][0, :3, 2], [np.sin(h), np.cos(h), 0], atol=1e-6)
-    np.testing.assert_allclose(north["gps_noisy"][2] % (2 * np.pi), np.arctan2(np.cos(h), np.sin(h)) % (2 * np.pi),
+    wrap = lambda a: a % (2 * np.pi)
+    np.testing.assert_allclose(wrap(north["gps_noisy"][2]), wrap(np.arctan2(np.cos(h), np.sin(h))),
                                atol=1e-5)
     # Position: metres from the patch centre; both patches hold the same distance.
     d_n, d_u = (np.linalg.norm(s["cam_to_world"][0, :2, 3]) for s in (north, up))
@@ -131,7 +132,8 @@ def test_training_crops_and_noise(root, expected):
   for smp in (s for s in expected["samples"] if s["list"] == "training"):
     i = locate(none, smp["line"])
     s = none[i]
-    np.testing.assert_array_equal(np.concatenate([s["patch_centre_map_px"] - 600, s["patch_centre_map_px"] + 600]),
+    c = s["patch_centre_map_px"]
+    np.testing.assert_array_equal(np.concatenate([c - 600, c + 600]),
                                   smp["noise_free_crop1200_x0y0_x1y1"])
     np.testing.assert_allclose(s["gt_px"], 256, atol=0.5 * 0.64 * np.sqrt(2) + 1e-6)
     r = rand[i]

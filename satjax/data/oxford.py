@@ -211,7 +211,8 @@ class CrossViewOxford:
     # The peers crop 1200 px around the centre before rotating: that window must lie on the map.
     big = self.satellite_map
     half = ROTATION_MARGIN_PX / 2
-    if not (np.all(centre - half >= 0) and centre[0] + half <= big.shape[1] and centre[1] + half <= big.shape[0]):
+    map_wh = np.array([big.shape[1], big.shape[0]])
+    if not (np.all(centre - half >= 0) and np.all(centre + half <= map_wh)):
       raise BadSampleError(f"{where}: the {ROTATION_MARGIN_PX}-px window around map pixel "
                            f"{centre.tolist()} leaves {self.map_path} ({big.shape[1]}x{big.shape[0]})")
     heading_cw = heading_cw_from_north_deg(yaw)
