@@ -199,8 +199,8 @@ def test_relative_poses_and_multi_view_samples(root, expected):
     delta = kitti.camera_position_m(ob) - kitti.camera_position_m(oa)
     np.testing.assert_allclose(delta, [rp["camera_delta_east_m"], rp["camera_delta_north_m"]], atol=1e-5)
   # A two-view sample: view 1 = the previous frame; its pose in view 0's camera frame is the oxts motion.
-  for split in ("test1", "test2"):
-    src = kitti.CrossViewKitti(root, split, num_views=2, depth="none")
+  for split in ("train", "test1", "test2"):
+    src = kitti.CrossViewKitti(root, split, num_views=2, depth="none", noise="none")
     for i, e in enumerate(src.entries):
       rp = next((r for r in expected["relative_poses"]
                  if r["drive"] == e.drive and r["frame_b"] == e.frame and r["frame_a"] == e.frame - 1), None)
