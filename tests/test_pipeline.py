@@ -11,7 +11,7 @@ import pytest
 from satjax.data import BadSampleError, pipeline
 
 H, W, SAT = 48, 64, 32
-K = np.array([[40.0, 0.0, 31.5], [0.0, 40.0, 23.5], [0.0, 0.0, 1.0]])
+K = np.array([[40.0, 0.0, 32.0], [0.0, 40.0, 24.0], [0.0, 0.0, 1.0]])
 
 
 def _pose(x: float, y: float) -> np.ndarray:
@@ -87,8 +87,10 @@ def test_host_shards_disjoint_and_covering(n):
 
 
 def _blob(K_, point, shape, sigma):
+  """A Gaussian blob centred where K projects `point`, in continuous pixel coordinates (pixel (i, j)
+  spans [j, j+1) x [i, i+1), as the synthetic world renders)."""
   u, v, w = K_ @ point
-  ys, xs = np.mgrid[0:shape[0], 0:shape[1]]
+  ys, xs = np.mgrid[0:shape[0], 0:shape[1]] + 0.5
   g = np.exp(-((xs - u / w) ** 2 + (ys - v / w) ** 2) / (2 * sigma ** 2)).astype(np.float32)
   return np.repeat(g[..., None], 3, axis=-1)
 
@@ -96,7 +98,7 @@ def _blob(K_, point, shape, sigma):
 def _centroid(image):
   g = image[..., 0].astype(np.float64)
   g = np.where(g > 0.05 * g.max(), g, 0.0)
-  ys, xs = np.mgrid[0:g.shape[0], 0:g.shape[1]]
+  ys, xs = np.mgrid[0:g.shape[0], 0:g.shape[1]] + 0.5
   return np.array([(g * xs).sum(), (g * ys).sum()]) / g.sum()
 
 
@@ -117,8 +119,8 @@ def test_resize_crop_keeps_projection_on_content(in_hw, out_hw):
     point = np.array([rng.uniform(-0.15, 0.15), rng.uniform(-0.1, 0.1), 1.0]) * rng.uniform(2, 20)
     image = _blob(K_, point, in_hw, sigma)
     depth = np.full(in_hw, 7.0, np.float32)
-    out, out_depth, K_out = pipeline.resize_and_crop(image, depth, K_, out_hw,
-                                                     None if trial == 0 else rng)
+    out, K_out, (out_depth,) = pipeline.resize_and_crop(image, K_, out_hw,
+                                                        None if trial == 0 else rng, [depth])
     assert out.shape == (*out_hw, 3) and out_depth.shape == out_hw
     np.testing.assert_allclose(_centroid(out), _project(K_out, point), atol=0.1)
     np.testing.assert_array_equal(out_depth, 7.0)
@@ -345,3 +347,42 @@ def test_global_batch_is_sharded_over_data_axis():
 def test_batch_size_must_divide_hosts():
   with pytest.raises(ValueError, match="not divisible"):
     pipeline.build_dataset(FakeSource(20), _config(batch_size=5), shard_index=0, shard_count=2)
+
+
+def test_multiprocessing_workers_resume_exactly():
+  """mp_prefetch: two worker processes; the state rewinds them to the same batches (in place, to
+  spawn the workers once: a fresh iterator restores the same way, as the orbax test shows)."""
+  cfg = _config(num_workers=2, worker_buffer_size=1, seed=5, skip_bad_samples=True)
+  it = iter(pipeline.build_dataset(FakeSource(10, bad=[2]), cfg, shard_count=1))
+  try:
+    for _ in range(2):
+      next(it)
+    state = json.loads(json.dumps(it.get_state()))
+    assert len(state["iterators_in_use_states"]) == 2  # one state per worker process
+    expected = [next(it) for _ in range(3)]
+    it.set_state(state)
+    for want in expected:
+      _assert_batches_equal(next(it), want)
+  finally:
+    it.close()
+  seen = sum((b["index"].tolist() for b in expected), [])
+  assert 2 not in seen and len(set(seen)) == 9
+
+
+def test_synthetic_world_through_the_pipeline():
+  synthetic = pytest.importorskip("satjax.data.synthetic")
+  source = synthetic.SyntheticSource("train", seed=0, size=4)
+  raw = source[0]
+  cfg = _config(image_size=(56, 112), satellite_size=64, batch_size=2, shuffle=False,
+                random_views=False, random_crop=True, extra_keys=("noise", "scale"),
+                extra_view_keys=("labels",))
+  batch = next(iter(pipeline.build_dataset(source, cfg, shard_count=1)))
+  assert batch["images"].shape == (2, 3, 56, 112, 3) and batch["labels"].shape == (2, 3, 56, 112)
+  assert batch["view_mask"].all()
+  np.testing.assert_allclose(batch["intrinsics"][0, :, :2, :2], raw["intrinsics"][:, :2, :2] / 2)
+  np.testing.assert_allclose(batch["meters_per_pixel"][0], raw["meters_per_pixel"] * 2)
+  np.testing.assert_array_equal(batch["noise"][0], raw["noise"])
+  np.testing.assert_array_equal(batch["cam_to_world"][0], raw["cam_to_world"])
+  # the depth and the label maps went through the same crop: no depth in the sky
+  assert not (batch["depth"] > 0)[batch["labels"] == synthetic.SKY].any()
+  assert (batch["depth"] > 0).any()

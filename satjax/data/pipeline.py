@@ -64,7 +64,8 @@ def default_config() -> ml_collections.ConfigDict:
       num_epochs=-1,  # -1: repeat forever
       drop_remainder=True,
       skip_bad_samples=False,
-      extra_keys=(),  # further per-sample keys to batch (same shape in every source)
+      extra_keys=(),  # further per-sample keys to batch as they are, e.g. ('noise', 'scale')
+      extra_view_keys=(),  # per-view (N, H, W) maps picked, resized (nearest) and cropped like depth
       num_threads=2,  # thread prefetch of the MapDataset part (grain ReadOptions)
       prefetch_buffer_size=8,
       num_workers=0,  # >0: grain mp_prefetch with that many processes
@@ -144,40 +145,42 @@ def load_depth(item, what: str = "depth", png_scale: float = 256.0) -> Array:
 # Geometry of resize and crop
 
 
-def resize_and_crop(image: Array, depth: Array | None, intrinsics: Array, size: Sequence[int],
-                    rng: np.random.Generator | None = None) -> tuple[Array, Array | None, Array]:
+def resize_and_crop(image: Array, intrinsics: Array, size: Sequence[int],
+                    rng: np.random.Generator | None = None, nearest: Sequence[Array] = ()
+                    ) -> tuple[Array, Array, list[Array]]:
   """Resizes so the image covers `size` = (H', W') keeping its aspect, then crops to it.
 
-  The crop is centred, or uniformly random with `rng`. Pixel convention: OpenCV's, pixel (u, v) is
-  centred at integer (u, v); cv2.resize maps centres, so x' = s (x + 0.5) - 0.5 and the intrinsics
-  become K' = T S K with S that map and T the crop shift. Images use INTER_AREA to shrink and
-  INTER_LINEAR to grow; depth uses INTER_NEAREST_EXACT (no blending across edges or with 0 = invalid).
+  Returns (image, intrinsics, nearest maps), the maps (depth, labels: (H, W) each) resized and
+  cropped alike. The crop is centred, or uniformly random with `rng`. Pixel convention: continuous, as
+  everywhere in satjax (BEV_PROJECTION.md §1, the synthetic world): K maps to coordinates in which
+  pixel (row i, column j) spans [j, j+1) x [i, i+1), so its centre is (j + 0.5, i + 0.5). cv2.resize
+  maps pixel centres onto pixel centres, which in these coordinates is exactly x' = sx x, y' = sy y;
+  the crop subtracts its offset. So K' = T S K with S = diag(sx, sy, 1) (sx, sy from the rounded new
+  size) and T the crop shift. The image uses INTER_AREA to shrink and INTER_LINEAR to grow; the maps
+  use INTER_NEAREST_EXACT (no blending across edges, labels or with depth 0 = invalid).
   """
   out_h, out_w = int(size[0]), int(size[1])
   h, w = image.shape[:2]
-  if depth is not None and depth.shape != (h, w):
-    raise BadSampleError(f"depth shape {depth.shape} differs from image shape {(h, w)}")
+  for m in nearest:
+    if m.shape[:2] != (h, w):
+      raise BadSampleError(f"a depth/label map of shape {m.shape} differs from the image's {(h, w)}")
   scale = max(out_h / h, out_w / w)
   new_h, new_w = max(out_h, round(h * scale)), max(out_w, round(w * scale))
+  nearest = list(nearest)
   if (new_h, new_w) != (h, w):
     interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
     image = cv2.resize(image, (new_w, new_h), interpolation=interp)
-    if depth is not None:
-      depth = cv2.resize(depth, (new_w, new_h), interpolation=cv2.INTER_NEAREST_EXACT)
+    nearest = [cv2.resize(m, (new_w, new_h), interpolation=cv2.INTER_NEAREST_EXACT) for m in nearest]
   sx, sy = new_w / w, new_h / h
   if rng is None:
     y0, x0 = (new_h - out_h) // 2, (new_w - out_w) // 2
   else:
     y0, x0 = int(rng.integers(0, new_h - out_h + 1)), int(rng.integers(0, new_w - out_w + 1))
-  image = image[y0:y0 + out_h, x0:x0 + out_w]
-  if depth is not None:
-    depth = depth[y0:y0 + out_h, x0:x0 + out_w]
-  pixel_map = np.array([[sx, 0.0, 0.5 * sx - 0.5 - x0],
-                        [0.0, sy, 0.5 * sy - 0.5 - y0],
-                        [0.0, 0.0, 1.0]])
+  crop = (slice(y0, y0 + out_h), slice(x0, x0 + out_w))
+  pixel_map = np.array([[sx, 0.0, -x0], [0.0, sy, -y0], [0.0, 0.0, 1.0]])
   intrinsics = (pixel_map @ np.asarray(intrinsics, np.float64)).astype(np.float32)
-  return np.ascontiguousarray(image), (None if depth is None else np.ascontiguousarray(depth)), \
-      intrinsics
+  return (np.ascontiguousarray(image[crop]), intrinsics,
+          [np.ascontiguousarray(m[crop]) for m in nearest])
 
 
 def resize_satellite(satellite: Array, meters_per_pixel: float, size: int) -> tuple[Array, float]:
@@ -237,6 +240,7 @@ class _Transform(grain.transforms.RandomMap):
     self._random_views, self._random_crop = bool(config.random_views), bool(config.random_crop)
     self._skip = bool(config.skip_bad_samples)
     self._extra_keys = tuple(config.extra_keys)
+    self._extra_view_keys = tuple(config.extra_view_keys)
     if not 1 <= self._min_views <= self._num_views:
       raise ValueError(f"need 1 <= min_views <= num_views, got {self._min_views}, {self._num_views}")
 
@@ -273,11 +277,17 @@ class _Transform(grain.transforms.RandomMap):
     out_pose = np.zeros((self._num_views, 4, 4), np.float32)
     png_scale = float(sample.get("depth_png_scale", 256.0))
     crop_rng = rng if self._random_crop else None
+    out_maps = {key: np.zeros((self._num_views, out_h, out_w), np.asarray(sample[key][0]).dtype)
+                for key in self._extra_view_keys}
     for slot, v in enumerate(views):
       image = load_image(images[v], f"{name} image {v}")
-      depth = load_depth(depths[v], f"{name} depth {v}", png_scale)
-      out_images[slot], out_depth[slot], out_k[slot] = resize_and_crop(
-          image, depth, sample["intrinsics"][v], self._size, crop_rng)
+      maps = [load_depth(depths[v], f"{name} depth {v}", png_scale)]
+      maps += [np.asarray(sample[key][v]) for key in self._extra_view_keys]
+      out_images[slot], out_k[slot], maps = resize_and_crop(
+          image, sample["intrinsics"][v], self._size, crop_rng, maps)
+      out_depth[slot] = maps[0]
+      for key, m in zip(self._extra_view_keys, maps[1:]):
+        out_maps[key][slot] = m
       out_pose[slot] = np.asarray(sample["cam_to_world"][v], np.float32)
     out_k[n:], out_pose[n:] = out_k[n - 1], out_pose[n - 1]
 
@@ -301,6 +311,7 @@ class _Transform(grain.transforms.RandomMap):
         source_id=np.int32(sample["source_id"]), index=np.int64(sample["index"]))
     for key in self._extra_keys:
       out[key] = np.asarray(sample[key])
+    out.update(out_maps)
     return out
 
 
