@@ -1,0 +1,733 @@
+"""The synthetic cross-view world of design/SYNTHETIC.md: ground frames that are scale-ambiguous by
+construction, and a satellite patch that is not.
+
+A scene is generated in *canonical* units (the world at global scale s = 1): a road with lane markings
+and pavements through grass, box buildings on a road-aligned grid of lots, trees as ellipsoid canopies
+on thin trunks, and a vehicle driving along the right lane. The metric world is the canonical one
+scaled by s, camera height included, so every ray from the camera hits the same canonical point for
+every s: the ground images do not change with s, the depth is multiplied by s, and only the satellite
+patch, rendered at a fixed metres per pixel, shows how big the world is. Textures are functions of the
+canonical point, never of metric coordinates.
+
+Frames (BEV_PROJECTION.md §1, SYNTHETIC.md):
+  canonical C  origin under camera 0 at s = 1, x east, y north, z up (never returned)
+  world W      the satellite frame: metric, origin at the satellite patch centre, x east, y north, z up;
+               p_W = s * p_C - centre, where centre (metric, in s * C) is the noisy GPS of camera 0
+  camera       OpenCV: x right, y down, z forward; cam_to_world maps camera to W
+  satellite    north-up, continuous pixel (u, v) = (S/2 + x/m, S/2 - y/m), pixel i spans [i, i+1)
+
+Noise (DATASETS.md §5): the patch is cut around the noisy GPS of camera 0: the true position plus
+(u * 20 m forward, v * 20 m left) in the vehicle frame, heading plus theta * 10 deg, u, v, theta ~ U(-1, 1).
+So `gps_noisy` is (0, 0, true heading + yaw noise) in W, and the true camera 0 sits at
+-(forward * u20 + left * v20). Train draws the noise from the stream (seed, split, index, draw), fresh for
+every index and every `draw` (the source's epoch); the eval splits draw it once per (seed, split, index)
+from a separate stream, whatever the draw.
+
+Everything is a pure function of (split, index, seed, settings): no files, no global RNG.
+"""
+
+import dataclasses
+import functools
+import math
+
+import numpy as np
+
+from satjax.data import geo
+
+SPLITS = ("train", "test_same_area", "test_cross_area")
+_SPLIT_IDS = {name: i for i, name in enumerate(SPLITS)}
+_STREAM_SCENE, _STREAM_TRAIN_NOISE, _STREAM_EVAL_NOISE = 0, 1, 2
+
+# Reference origins (lat, lon degrees) of the satellite patch centre of every sample of a split. The
+# same area for train and test_same_area (Karlsruhe, where KITTI was driven), another for cross_area.
+REFERENCE_LAT_LON = {
+    "train": (49.015, 8.43),
+    "test_same_area": (49.015, 8.43),
+    "test_cross_area": (51.752, -1.258),  # Oxford
+}
+
+# Label values of `labels` (ground frames) and `satellite_labels`.
+SKY, GROUND, ROAD, BUILDING, TREE = 0, 1, 2, 3, 4
+
+
+@dataclasses.dataclass(frozen=True)
+class BuildingStyle:
+  """How the buildings of an area look; canonical metres, RGB in [0, 1]."""
+  lot_m: float = 21.0                                  # buildings stand on a road-aligned grid of lots
+  fill: float = 0.75                                   # probability that a lot holds a building
+  setback_m: float = 3.0                               # from the pavement to the first row of lots
+  footprint_m: tuple[float, float] = (5.0, 18.0)
+  height_m: tuple[float, float] = (4.0, 16.0)
+  facades: tuple[tuple[float, float, float], ...] = (
+      (0.80, 0.72, 0.58), (0.70, 0.42, 0.32), (0.85, 0.83, 0.78), (0.62, 0.60, 0.52))
+  roofs: tuple[tuple[float, float, float], ...] = (
+      (0.55, 0.22, 0.16), (0.38, 0.36, 0.36), (0.62, 0.34, 0.22), (0.30, 0.30, 0.34))
+  window_rgb: tuple[float, float, float] = (0.20, 0.26, 0.34)
+  floor_m: float = 3.0
+  window_spacing_m: float = 2.5
+  street_tree_gap_m: float = 11.0                      # mean gap of the trees along the pavements
+
+
+SUBURBAN = BuildingStyle()
+DOWNTOWN = BuildingStyle(
+    lot_m=30.0, fill=0.95, setback_m=0.5, footprint_m=(16.0, 30.0), height_m=(12.0, 40.0),
+    facades=((0.55, 0.62, 0.68), (0.42, 0.45, 0.50), (0.75, 0.76, 0.74), (0.36, 0.44, 0.52)),
+    roofs=((0.45, 0.46, 0.48), (0.24, 0.25, 0.27), (0.58, 0.58, 0.55), (0.35, 0.40, 0.38)),
+    window_rgb=(0.55, 0.70, 0.80), floor_m=3.8, window_spacing_m=1.8, street_tree_gap_m=18.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class SyntheticSettings:
+  """Generator and renderer settings. Defaults: 3 frames of 112x224, a 128 px satellite at 0.8 m/px."""
+  image_hw: tuple[int, int] = (112, 224)
+  num_frames: int = 3
+  hfov_deg: float = 80.0                 # horizontal field of view of the pinhole cameras
+  sat_size: int = 128
+  meters_per_pixel: float = 0.8          # fixed for every s: this is what reveals the scale
+  sat_supersample: int = 2               # satellite samples per pixel and axis, box-filtered
+  scale_range: tuple[float, float] = (0.6, 1.4)        # global s in train and test_same_area
+  cross_scale_range: tuple[float, float] = (1.1, 1.9)  # global s in test_cross_area
+  style: BuildingStyle = SUBURBAN
+  cross_style: BuildingStyle = DOWNTOWN
+  camera_height_m: float = 1.65          # canonical; metric height is s times this
+  frame_gap_m: tuple[float, float] = (1.0, 5.0)        # canonical distance between frames
+  yaw_jitter_deg: float = 3.0            # per-frame heading jitter about the road direction
+  max_shift_m: float = 20.0              # GPS noise: U(-max, max) forward and left, metric
+  max_yaw_noise_deg: float = 10.0
+  max_depth_m: float = 200.0             # canonical; farther hits keep colour (haze) but depth 0
+  haze_m: float = 250.0                  # canonical distance at which haze reaches 1 - 1/e
+
+  def scale_range_for(self, split: str) -> tuple[float, float]:
+    _check_split(split)
+    return self.cross_scale_range if split == "test_cross_area" else self.scale_range
+
+  def style_for(self, split: str) -> BuildingStyle:
+    _check_split(split)
+    return self.cross_style if split == "test_cross_area" else self.style
+
+  def intrinsics(self) -> np.ndarray:
+    """(3, 3) pinhole, square pixels, principal point at the continuous image centre."""
+    H, W = self.image_hw
+    f = (W / 2) / math.tan(math.radians(self.hfov_deg) / 2)
+    return np.array([[f, 0.0, W / 2], [0.0, f, H / 2], [0.0, 0.0, 1.0]])
+
+
+def _check_split(split: str) -> None:
+  if split not in _SPLIT_IDS:
+    raise ValueError(f"unknown synthetic split {split!r}; expected one of {SPLITS}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+  """One scene in canonical units (s = 1, frame C). Boxes include tree trunks (`box_kind` 1)."""
+  road_heading: float          # radians CCW from east
+  road_origin: np.ndarray      # (2,) a point on the main road's centre line
+  road_width: float
+  pavement_width: float
+  cross_at: float              # along-road position of a perpendicular road; nan = none
+  boxes: np.ndarray            # (B, 6) centre x, centre y, half length, half width, height, yaw
+  box_kind: np.ndarray         # (B,) 0 building, 1 trunk
+  facade_rgb: np.ndarray       # (B, 3)
+  roof_rgb: np.ndarray         # (B, 3)
+  trees: np.ndarray            # (T, 5) canopy centre x, y, z, horizontal radius, vertical radius
+  tree_rgb: np.ndarray         # (T, 3)
+  cam_xy: np.ndarray           # (N, 2) camera ground positions
+  cam_yaw: np.ndarray          # (N,) headings, radians CCW from east
+  cam_height: float
+  sun: np.ndarray              # (3,) unit vector towards the sun
+  tex_offset: np.ndarray       # (2,) shifts the noise lattice, so scenes do not share texture
+  style: BuildingStyle
+
+
+# ------------------------------------------------------------------ scene generation
+
+def _place_radius(settings: SyntheticSettings, scale_min: float) -> float:
+  """Canonical radius around camera 0 that the satellite patch can show at the smallest s."""
+  half_diag = settings.sat_size * settings.meters_per_pixel / math.sqrt(2)
+  return (half_diag + settings.max_shift_m * math.sqrt(2)) / scale_min + 10.0
+
+
+def make_scene(rng: np.random.Generator, settings: SyntheticSettings, style: BuildingStyle,
+               place_radius: float) -> Scene:
+  """Draw a canonical scene; nothing here depends on the global scale s."""
+  psi = rng.uniform(-math.pi, math.pi)
+  fwd, left = np.array([math.cos(psi), math.sin(psi)]), np.array([-math.sin(psi), math.cos(psi)])
+  road_w = rng.uniform(7.0, 10.0)
+  pave_w = rng.uniform(2.5, 4.0)
+  cross_at = rng.uniform(-30.0, 60.0) if rng.random() < 0.5 else math.nan
+  lane = -road_w / 4                       # right-hand traffic: the vehicle keeps right of centre
+  road_origin = -lane * left               # camera 0 stands at the origin of C
+
+  # The vehicle: N frames forward along the lane.
+  N = settings.num_frames
+  along = np.concatenate([[0.0], np.cumsum(rng.uniform(*settings.frame_gap_m, N - 1))])  # (N,)
+  lateral = np.concatenate([[0.0], rng.uniform(-0.3, 0.3, N - 1)])
+  cam_xy = along[:, None] * fwd + lateral[:, None] * left                               # (N, 2)
+  cam_yaw = psi + np.radians(rng.uniform(-1, 1, N) * settings.yaw_jitter_deg)
+
+  # Lots: a road-aligned grid on both sides of the corridor, inside the placement disc.
+  R, L = place_radius, style.lot_m
+  corridor = road_w / 2 + pave_w + style.setback_m
+  rows = (np.arange(int(math.ceil(R / L)) + 1) + 0.5) * L           # lot centres from a road's corridor
+  sides = np.concatenate([corridor + rows, -corridor - rows])
+  if math.isnan(cross_at):
+    along_c = (np.arange(-len(rows), len(rows)) + 0.5 + rng.uniform(-0.5, 0.5)) * L
+  else:
+    along_c = cross_at + sides                                       # the blocks start at the junction
+  lot_a, lot_c = (g.ravel() for g in np.meshgrid(along_c, sides))
+  keep = lot_a**2 + lot_c**2 < R**2
+  lot_a, lot_c = lot_a[keep], lot_c[keep]
+  built = rng.random(lot_a.size) < style.fill
+
+  # Buildings: roughly road-aligned, the rotated footprint kept inside its lot.
+  a_b, c_b = lot_a[built], lot_c[built]
+  nb = a_b.size
+  size = rng.uniform(*style.footprint_m, (nb, 2))
+  turn = rng.uniform(-0.12, 0.12, nb)
+  ext = np.abs(np.cos(turn))[:, None] * size + np.abs(np.sin(turn))[:, None] * size[:, ::-1]
+  shrink = np.minimum(1.0, (L - 2.0) / ext.max(axis=1))
+  size, ext = size * shrink[:, None], ext * shrink[:, None]
+  slack = (L - ext) / 2 - 0.5
+  a_b = a_b + rng.uniform(-1, 1, nb) * slack[:, 0]
+  c_b = c_b + rng.uniform(-1, 1, nb) * slack[:, 1]
+  centre = road_origin + a_b[:, None] * fwd + c_b[:, None] * left
+  heights = rng.uniform(*style.height_m, nb)
+  buildings = np.column_stack([centre, size / 2, heights, psi + turn])          # (nb, 6)
+  facades = np.asarray(style.facades)[rng.integers(len(style.facades), size=nb)]
+  roofs = np.asarray(style.roofs)[rng.integers(len(style.roofs), size=nb)]
+  facades = np.clip(facades * rng.uniform(0.85, 1.15, (nb, 1)), 0, 1)
+  roofs = np.clip(roofs * rng.uniform(0.85, 1.15, (nb, 1)), 0, 1)
+
+  # Trees: along both pavements, and a few in every empty lot.
+  n_st = int(2 * R / style.street_tree_gap_m) + 2
+  st_a = -R + np.cumsum(rng.uniform(0.6, 1.4, (2, n_st)) * style.street_tree_gap_m, axis=1)
+  st_c = np.array([[1.0], [-1.0]]) * (road_w / 2 + pave_w - 0.8) + 0 * st_a
+  st_a, st_c = st_a.ravel(), st_c.ravel()
+  ok = np.abs(st_a) < R
+  if not math.isnan(cross_at):
+    ok &= np.abs(st_a - cross_at) > road_w / 2 + pave_w + 3.0
+  st_a, st_c = st_a[ok], st_c[ok]
+  empty_a, empty_c = np.repeat(lot_a[~built], 2), np.repeat(lot_c[~built], 2)
+  empty_a = empty_a + rng.uniform(-0.35, 0.35, empty_a.size) * L
+  empty_c = empty_c + rng.uniform(-0.35, 0.35, empty_c.size) * L
+  t_a, t_c = np.concatenate([st_a, empty_a]), np.concatenate([st_c, empty_c])
+  nt = t_a.size
+  t_xy = road_origin + t_a[:, None] * fwd + t_c[:, None] * left
+  radius = np.concatenate([rng.uniform(1.5, 2.6, st_a.size), rng.uniform(2.0, 4.0, empty_a.size)])
+  rz = radius * rng.uniform(0.9, 1.4, nt)
+  cz = 2.3 + rz                              # canopies start above the camera
+  trees = np.column_stack([t_xy, cz, radius, rz])                                # (nt, 5)
+  tree_rgb = np.array([0.20, 0.38, 0.14]) * rng.uniform(0.75, 1.25, (nt, 1))
+  trunks = np.column_stack([t_xy, np.full((nt, 2), 0.18), cz, np.zeros(nt)])    # (nt, 6)
+
+  sun_az, sun_el = rng.uniform(-math.pi, math.pi), math.radians(rng.uniform(40, 65))
+  sun = np.array([math.cos(sun_el) * math.cos(sun_az), math.cos(sun_el) * math.sin(sun_az),
+                  math.sin(sun_el)])
+  trunk_rgb = np.tile([0.33, 0.24, 0.16], (nt, 1))
+  return Scene(
+      road_heading=psi, road_origin=road_origin, road_width=road_w, pavement_width=pave_w,
+      cross_at=cross_at, boxes=np.concatenate([buildings, trunks]),
+      box_kind=np.concatenate([np.zeros(nb, np.int8), np.ones(nt, np.int8)]),
+      facade_rgb=np.concatenate([facades, trunk_rgb]).astype(np.float32),
+      roof_rgb=np.concatenate([roofs, trunk_rgb]).astype(np.float32),
+      trees=trees, tree_rgb=tree_rgb.astype(np.float32), cam_xy=cam_xy, cam_yaw=cam_yaw,
+      cam_height=settings.camera_height_m, sun=sun.astype(np.float32),
+      tex_offset=rng.uniform(0, 256, 2), style=style)
+
+
+def draw_noise(rng: np.random.Generator, settings: SyntheticSettings) -> np.ndarray:
+  """(3,) GPS noise: metres forward, metres left (vehicle frame), yaw radians (CCW)."""
+  u, v, theta = rng.uniform(-1.0, 1.0, 3)
+  return np.array([u * settings.max_shift_m, v * settings.max_shift_m,
+                   math.radians(theta * settings.max_yaw_noise_deg)])
+
+
+# ------------------------------------------------------------------ textures (canonical coordinates)
+
+_LATTICE = np.random.default_rng(20240917).random((256, 256), np.float32)  # value noise, shared
+
+
+def _value_noise(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+  """Smooth noise in [0, 1] at lattice coordinates (x, y); period 256 cells."""
+  ix, iy = np.floor(x), np.floor(y)
+  fx, fy = x - ix, y - iy
+  fx, fy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
+  i00 = (iy.astype(np.int64) & 255) * 257 + (ix.astype(np.int64) & 255)   # lattice padded to 257
+  top = _LATTICE_PAD.take(i00) * (1 - fx) + _LATTICE_PAD.take(i00 + 1) * fx
+  bottom = _LATTICE_PAD.take(i00 + 257) * (1 - fx) + _LATTICE_PAD.take(i00 + 258) * fx
+  return top * (1 - fy) + bottom * fy
+
+
+# The lattice with its first row and column repeated, so the +1 neighbours need no wrap-around.
+_LATTICE_PAD = np.pad(_LATTICE, ((0, 1), (0, 1)), mode="wrap").ravel()
+
+
+def _road_profile(along, lateral, road_w, pave_w):
+  """Category (0 grass, 1 pavement, 2 asphalt, 3 marking) across one straight road."""
+  d = np.abs(lateral)
+  cat = (d < road_w / 2).astype(np.int8) + (d < road_w / 2 + pave_w)
+  mark = ((d < 0.08) & (np.mod(along, 6.0) < 3.0)) | (np.abs(d - (road_w / 2 - 0.35)) < 0.08)
+  cat[mark & (cat == 2)] = 3
+  return cat
+
+
+# Per ground category (grass, pavement, asphalt, marking): base colour, gain = a + b * coarse noise,
+# and the amplitude of the fine noise.
+_GROUND_RGB = np.array([[0.30, 0.47, 0.19], [0.63, 0.61, 0.57], [0.24, 0.24, 0.26],
+                        [0.92, 0.92, 0.86]], np.float32).T                    # (3, 4)
+_GROUND_A = np.array([0.7, 0.9, 0.85, 1.0], np.float32)
+_GROUND_B = np.array([0.6, 0.2, 0.3, 0.0], np.float32)
+_GROUND_FINE = np.array([0.12, 0.05, 0.04, 0.0], np.float32)
+
+
+def ground_albedo(scene: Scene, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """Ground colour (3, P) and label (P,) at canonical points (P,): roads, markings, pavement, grass."""
+  c, s = math.cos(scene.road_heading), math.sin(scene.road_heading)
+  px, py = x - float(scene.road_origin[0]), y - float(scene.road_origin[1])
+  a, l = px * c + py * s, py * c - px * s                   # along / left of the main road
+  cat = _road_profile(a, l, scene.road_width, scene.pavement_width)
+  if not math.isnan(scene.cross_at):
+    cat2 = _road_profile(l, a - scene.cross_at, scene.road_width, scene.pavement_width)
+    # Asphalt of either road wins over pavement and grass; no markings inside the junction.
+    cat = np.where((cat >= 2) & (cat2 >= 2), 2, np.maximum(cat, cat2))
+  ox, oy = map(float, scene.tex_offset)
+  coarse = _value_noise(x / 4.0 + ox, y / 4.0 + oy)
+  fine = _value_noise(x / 0.6 + oy, y / 0.6 + ox) - 0.5
+  gain = _GROUND_A[cat] + _GROUND_B[cat] * coarse
+  tiles = (cat == 1) & ((np.mod(a, 1.5) < 0.1) | (np.mod(l, 1.5) < 0.1))
+  gain[tiles] *= np.float32(0.8)
+  rgb = _GROUND_RGB[:, cat] * gain + _GROUND_FINE[cat] * fine                  # (3, P)
+  return rgb, np.where(cat >= 2, ROAD, GROUND).astype(np.uint8)
+
+
+def _box_local(boxes: np.ndarray, ids: np.ndarray, x: np.ndarray, y: np.ndarray):
+  """Canonical points (P,) in the local frames of boxes[ids]: along-length, along-width; and the
+  (6, P) parameters of those boxes."""
+  b = boxes[ids].T.astype(x.dtype)
+  c, s = np.cos(b[5]), np.sin(b[5])
+  dx, dy = x - b[0], y - b[1]
+  return dx * c + dy * s, dy * c - dx * s, b
+
+
+def roof_albedo(scene: Scene, ids, x, y) -> np.ndarray:
+  """Roof colour (3, P) of boxes[ids] at canonical points: noisy, with a darker parapet rim."""
+  lx, ly, b = _box_local(scene.boxes, ids, x, y)
+  rim = np.minimum(b[2] - np.abs(lx), b[3] - np.abs(ly)) < 0.6
+  ox, oy = map(float, scene.tex_offset)
+  n = _value_noise(x / 2.0 + oy + 31.0, y / 2.0 + ox)
+  return scene.roof_rgb.T[:, ids] * ((0.85 + 0.3 * n) * np.where(rim, 0.7, 1.0))
+
+
+def facade_albedo(scene: Scene, ids, x, y, z, x_face) -> np.ndarray:
+  """Facade colour (3, P) of boxes[ids] at canonical points; `x_face` marks the faces normal to the
+  box's length axis. Windows on a floor grid; trunks are plain."""
+  lx, ly, b = _box_local(scene.boxes, ids, x, y)
+  h = np.where(x_face, ly + b[3], lx + b[2])                  # along the face, from its corner
+  face_len = np.where(x_face, 2 * b[3], 2 * b[2])
+  st = scene.style
+  u = np.mod(h - face_len / 2, st.window_spacing_m) / st.window_spacing_m
+  w = np.mod(z, st.floor_m) / st.floor_m
+  window = ((u > 0.28) & (u < 0.72) & (w > 0.3) & (w < 0.8) & (z > 1.5) & (z < b[4] - 0.8)
+            & (h > 0.8) & (h < face_len - 0.8) & (scene.box_kind[ids] == 0))
+  return np.where(window, np.asarray(st.window_rgb)[:, None], scene.facade_rgb.T[:, ids])
+
+
+def tree_albedo(scene: Scene, ids, x, y, z) -> np.ndarray:
+  """Canopy colour (3, P) of trees[ids] at canonical points."""
+  ox, oy = map(float, scene.tex_offset)
+  n = _value_noise(x / 0.8 + 17.0 * ids + ox, y / 0.8 + 0.6 * z / 0.8 + oy)
+  return scene.tree_rgb.T[:, ids] * (0.7 + 0.6 * n)
+
+
+def _shade(normal: np.ndarray, sun: np.ndarray) -> np.ndarray:
+  """Lambert with ambient light; normal (3, ...) unit."""
+  return 0.45 + 0.55 * np.maximum(np.tensordot(sun, normal, 1), 0.0)
+
+
+def _tree_normal(scene: Scene, ids, x, y, z) -> np.ndarray:
+  """(3, P) unit outward normals of the canopies trees[ids] at canonical points."""
+  tr = scene.trees[ids].T.astype(x.dtype)
+  n = np.stack([(x - tr[0]) / tr[3]**2, (y - tr[1]) / tr[3]**2, (z - tr[2]) / tr[4]**2])
+  return n / np.maximum(np.sqrt((n * n).sum(axis=0)), 1e-12)
+
+
+_UP = np.array([0.0, 0.0, 1.0])
+
+
+# ------------------------------------------------------------------ rendering
+# Internally channel-first, (3, H, W) and (3, P): numpy is slow on a trailing axis of length 3.
+
+@dataclasses.dataclass(frozen=True)
+class _Metric:
+  """A scene placed in W at scale s: boxes (B, 6), trees (T, 5) metric; canonical = (p + origin) / s."""
+  boxes: np.ndarray
+  trees: np.ndarray
+  scale: float
+  origin: np.ndarray           # (3,) the patch centre in s * C, z = 0
+
+
+def _to_metric(scene: Scene, scale: float, centre_xy: np.ndarray) -> _Metric:
+  boxes = scene.boxes.copy()
+  boxes[:, :5] *= scale
+  boxes[:, :2] -= centre_xy
+  trees = scene.trees * scale
+  trees[:, :2] -= centre_xy
+  return _Metric(boxes, trees, scale, np.array([centre_xy[0], centre_xy[1], 0.0]))
+
+
+@functools.lru_cache(maxsize=8)
+def _pixel_rays(H: int, W: int, f: float, cx: float, cy: float) -> tuple[np.ndarray, np.ndarray]:
+  """(3, H, W) camera-frame rays through pixel centres with z = 1 (so ray length t is depth), and
+  their (H, W) Euclidean lengths."""
+  u = (np.arange(W) + 0.5 - cx) / f
+  v = (np.arange(H) + 0.5 - cy) / f
+  rays = np.stack(np.broadcast_arrays(u[None, :], v[:, None], np.ones((H, W))))
+  norm = np.sqrt((rays * rays).sum(axis=0))
+  rays.setflags(write=False)
+  norm.setflags(write=False)
+  return rays, norm
+
+
+# Corners of a unit box [-1, 1]^2 x [0, 1] and its 12 edges, for the screen rectangles.
+_CORNERS = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0],
+                     [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]], np.float64)
+_EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4],
+                   [0, 4], [1, 5], [2, 6], [3, 7]])
+
+
+def _object_corners(world: _Metric) -> np.ndarray:
+  """(B + T, 8, 3) corners of the boxes, then of the trees' bounding boxes, in W."""
+  sx, sy, sz = _CORNERS.T
+  b = world.boxes
+  c, s = np.cos(b[:, 5:6]), np.sin(b[:, 5:6])
+  lx, ly = sx * b[:, 2:3], sy * b[:, 3:4]
+  box = np.stack([b[:, 0:1] + lx * c - ly * s, b[:, 1:2] + lx * s + ly * c, sz * b[:, 4:5]], -1)
+  t = world.trees
+  tree = np.stack([t[:, 0:1] + sx * t[:, 3:4], t[:, 1:2] + sy * t[:, 3:4],
+                   t[:, 2:3] + (2 * sz - 1) * t[:, 4:5]], -1)
+  return np.concatenate([box, tree])
+
+
+_NEAR = 1e-2  # metres; nothing in the world comes this close to a camera
+
+
+def _screen_rects(cam: np.ndarray, f: float, c: np.ndarray, H: int, W: int) -> np.ndarray:
+  """(M, 4) pixel rectangles u0, v0, u1, v1 covering the parts with depth > _NEAR of M convex
+  objects given by their (M, 8, 3) camera-frame corners; empty rectangles (u0 >= u1) = not visible.
+
+  The visible part of a convex hull is the hull of its corners in front of the near plane and of
+  the points where its edges cross that plane."""
+  a, b = cam[:, _EDGES[:, 0]], cam[:, _EDGES[:, 1]]                  # (M, 12, 3)
+  za, zb = a[..., 2:], b[..., 2:]
+  crossing = (za > _NEAR) != (zb > _NEAR)
+  w = (_NEAR - za) / np.where(crossing, zb - za, 1.0)
+  cut = np.where(crossing, a + w * (b - a), np.nan)                  # (M, 12, 3)
+  pts = np.concatenate([np.where(cam[..., 2:] > _NEAR, cam, np.nan), cut], axis=1)  # (M, 20, 3)
+  with np.errstate(invalid="ignore"):
+    uv = pts[..., :2] / np.maximum(pts[..., 2:], _NEAR) * f + c      # (M, 20, 2), nan = unused
+  rect = np.zeros((len(cam), 4), np.int64)
+  ok = ~np.all(np.isnan(uv[..., 0]), axis=1)
+  lo, hi = np.nanmin(uv[ok], axis=1), np.nanmax(uv[ok], axis=1)      # (M', 2)
+  rect[ok, :2] = np.clip(np.floor(lo), 0, (W, H))
+  rect[ok, 2:] = np.clip(np.ceil(hi), 0, (W, H))
+  return rect
+
+
+def _render_view(scene: Scene, world: _Metric, K: np.ndarray, cam_to_world: np.ndarray,
+                 H: int, W: int, corners: np.ndarray, settings: SyntheticSettings):
+  """Ray-cast one frame. Returns rgb (3, H, W), depth (H, W), label (H, W)."""
+  R, o = cam_to_world[:3, :3], cam_to_world[:3, 3]
+  rays, ray_len = _pixel_rays(H, W, K[0, 0], K[0, 2], K[1, 2])     # (3, H, W) camera frame
+  d = (R @ rays.reshape(3, -1)).reshape(3, H, W)                     # (3, H, W) world frame
+  t = np.full((H, W), np.inf)
+  kind = np.zeros((H, W), np.int8)                                   # 0 sky, 1 ground, 2 box, 3 tree
+  obj = np.zeros((H, W), np.int64)                                   # box or tree index
+  axis = np.zeros((H, W), np.int8)                                   # box entry slab: 0 x, 1 y, 2 z
+
+  ground = d[2] < 0
+  np.divide(-o[2], d[2], out=t, where=ground)
+  kind[ground] = 1
+
+  # Objects front to back, each tested only inside its screen rectangle, and skipped when what was
+  # found there already is nearer than its nearest depth.
+  nb = len(world.boxes)
+  cam = (corners - o) @ R                                            # (B+T, 8, 3) camera frame
+  rects = _screen_rects(cam, K[0, 0], K[:2, 2], H, W)
+  zmin = cam[..., 2].min(axis=1)
+  vis = np.flatnonzero((rects[:, 0] < rects[:, 2]) & (rects[:, 1] < rects[:, 3]))
+  for i in vis[np.argsort(zmin[vis])]:
+    u0, v0, u1, v1 = rects[i]
+    win = (slice(v0, v1), slice(u0, u1))
+    tw = t[win]
+    if zmin[i] > 0 and np.all(tw < zmin[i]):
+      continue
+    dw = d[:, v0:v1, u0:u1]
+    if i < nb:
+      th, ax = _hit_box(world.boxes[i], o, dw)
+    else:
+      th = _hit_ellipsoid(world.trees[i - nb], o, dw)
+    hit = th < tw
+    np.copyto(tw, th, where=hit)
+    np.copyto(kind[win], 2 if i < nb else 3, where=hit)
+    np.copyto(obj[win], i if i < nb else i - nb, where=hit)
+    if i < nb:
+      np.copyto(axis[win], ax, where=hit)
+
+  # Colours from the canonical hit points, per kind on flat pixel lists.
+  rgb = np.empty((3, H * W))
+  label = np.zeros(H * W, np.uint8)
+  t, kind, obj, axis, d = t.ravel(), kind.ravel(), obj.ravel(), axis.ravel(), d.reshape(3, -1)
+  origin = (o + world.origin)[:, None]
+
+  def canonical(idx):
+    """(3, P) canonical hit points of the flat pixels idx (float32: textures need no more, and the
+    rounding happens after the float64 geometry, so it is the same for every s), their rays (3, P)."""
+    dm = d[:, idx]
+    return ((origin + t[idx] * dm) / world.scale).astype(np.float32), dm
+
+  idx = np.flatnonzero(kind == 1)
+  pc, _ = canonical(idx)
+  albedo, label[idx] = ground_albedo(scene, pc[0], pc[1])
+  rgb[:, idx] = albedo * _shade(_UP, scene.sun)
+  idx = np.flatnonzero(kind == 2)
+  if idx.size:
+    ids, ax = obj[idx], axis[idx]
+    pc, dm = canonical(idx)
+    yaw = scene.boxes[ids, 5]
+    c, s = np.cos(yaw), np.sin(yaw)
+    # Outward normal of the entry face: along the slab's local axis, against the ray.
+    d_slab = np.choose(ax, [dm[0] * c + dm[1] * s, dm[1] * c - dm[0] * s, dm[2]])
+    nl = -np.sign(d_slab)
+    nx, ny = nl * (ax == 0), nl * (ax == 1)
+    nrm = np.stack([nx * c - ny * s, nx * s + ny * c, nl * (ax == 2)])
+    albedo = np.where(ax == 2, roof_albedo(scene, ids, pc[0], pc[1]),
+                      facade_albedo(scene, ids, pc[0], pc[1], pc[2], ax == 0))
+    rgb[:, idx] = albedo * _shade(nrm, scene.sun)
+    label[idx] = np.where(scene.box_kind[ids] == 0, BUILDING, TREE)
+  idx = np.flatnonzero(kind == 3)
+  if idx.size:
+    ids = obj[idx]
+    pc, _ = canonical(idx)
+    nrm = _tree_normal(scene, ids, pc[0], pc[1], pc[2])
+    rgb[:, idx] = tree_albedo(scene, ids, pc[0], pc[1], pc[2]) * _shade(nrm, scene.sun)
+    label[idx] = TREE
+  idx = np.flatnonzero(kind == 0)
+  horizon, zenith = np.array([0.78, 0.84, 0.92])[:, None], np.array([0.36, 0.56, 0.86])[:, None]
+  elev = np.clip(d[2, idx] / ray_len.ravel()[idx], 0.0, 1.0) ** 0.6
+  rgb[:, idx] = horizon * (1 - elev) + zenith * elev
+
+  # Haze by canonical distance, so it is the same for every s.
+  hit = kind > 0
+  dist = np.where(hit, t * ray_len.ravel(), 0.0) / world.scale                    # (H*W,)
+  fog = 1.0 - np.exp(-dist / settings.haze_m)
+  rgb += (horizon - rgb) * fog
+  depth = np.where(hit & (dist < settings.max_depth_m), t, 0.0)
+  return rgb.reshape(3, H, W), depth.reshape(H, W), label.reshape(H, W)
+
+
+def _hit_box(box: np.ndarray, o: np.ndarray, d: np.ndarray):
+  """Slab test of rays o + t d (d (3, h, w)) against one rotated box: t (h, w) (inf = miss) and the
+  entry slab (h, w) int8, 0 = x, 1 = y, 2 = z (the roof, seen from above the ground)."""
+  cx, cy, hx, hy, hz, yaw = box
+  c, s = math.cos(yaw), math.sin(yaw)
+  ox, oy = (o[0] - cx) * c + (o[1] - cy) * s, (o[1] - cy) * c - (o[0] - cx) * s
+  dx = d[0] * c + d[1] * s
+  dy = d[1] * c - d[0] * s
+  with np.errstate(divide="ignore", invalid="ignore"):
+    ax, bx = (-hx - ox) / dx, (hx - ox) / dx
+    ay, by = (-hy - oy) / dy, (hy - oy) / dy
+    az, bz = -o[2] / d[2], (hz - o[2]) / d[2]
+  nx, ny, nz = np.minimum(ax, bx), np.minimum(ay, by), np.minimum(az, bz)
+  near = np.maximum(np.maximum(nx, ny), nz)
+  far = np.minimum(np.minimum(np.maximum(ax, bx), np.maximum(ay, by)), np.maximum(az, bz))
+  t = np.where((near <= far) & (near > 1e-6), near, np.inf)
+  slab = np.where(near == nx, 0, np.where(near == ny, 1, 2)).astype(np.int8)
+  return t, slab
+
+
+def _hit_ellipsoid(tree: np.ndarray, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+  """Rays o + t d (d (3, h, w)) against one canopy ellipsoid: t (h, w), inf = miss."""
+  inv = 1.0 / np.array([tree[3], tree[3], tree[4]])
+  q = (o - tree[:3]) * inv                                           # (3,)
+  ex, ey, ez = d[0] * inv[0], d[1] * inv[1], d[2] * inv[2]
+  a = ex * ex + ey * ey + ez * ez
+  b = ex * q[0] + ey * q[1] + ez * q[2]
+  disc = b * b - a * (q @ q - 1.0)
+  with np.errstate(invalid="ignore"):
+    th = (-b - np.sqrt(disc)) / a
+  return np.where((disc > 0) & (th > 1e-6), th, np.inf)
+
+
+def _render_satellite(scene: Scene, world: _Metric, settings: SyntheticSettings):
+  """Top-down orthographic render at fixed metres per pixel. rgb (3, S, S), label (S, S)."""
+  S, k, m = settings.sat_size, settings.sat_supersample, settings.meters_per_pixel
+  n = S * k
+  c = (np.arange(n) + 0.5) / k                                       # continuous pixel coordinates
+  xs, ys = (c - S / 2) * m, (S / 2 - c) * m                          # (n,) east, (n,) north in W
+  top = np.zeros((n, n))                                             # height of the visible surface
+  kind = np.ones((n, n), np.int8)                                    # 1 ground, 2 roof, 3 canopy
+  obj = np.zeros((n, n), np.int64)
+
+  def window(x, y, r):
+    """Sample index ranges r0, r1, c0, c1 covering the square of half-size r around (x, y)."""
+    c0 = max(int(math.floor(((x - r) / m + S / 2) * k)), 0)
+    c1 = min(int(math.ceil(((x + r) / m + S / 2) * k)) + 1, n)
+    r0 = max(int(math.floor((S / 2 - (y + r) / m) * k)), 0)
+    r1 = min(int(math.ceil((S / 2 - (y - r) / m) * k)) + 1, n)
+    return r0, r1, c0, c1
+
+  for i in np.flatnonzero(scene.box_kind == 0):
+    cx, cy, hx, hy, hz, yaw = world.boxes[i]
+    r0, r1, c0, c1 = window(cx, cy, math.hypot(hx, hy))
+    if r0 >= r1 or c0 >= c1:
+      continue
+    co, si = math.cos(yaw), math.sin(yaw)
+    dx, dy = xs[None, c0:c1] - cx, ys[r0:r1, None] - cy
+    win = (slice(r0, r1), slice(c0, c1))
+    up = (np.abs(dx * co + dy * si) <= hx) & (np.abs(dy * co - dx * si) <= hy) & (hz > top[win])
+    np.copyto(top[win], hz, where=up)
+    np.copyto(kind[win], 2, where=up)
+    np.copyto(obj[win], i, where=up)
+  for i, (cx, cy, cz, r, rz) in enumerate(world.trees):
+    r0, r1, c0, c1 = window(cx, cy, r)
+    if r0 >= r1 or c0 >= c1:
+      continue
+    rho2 = ((xs[None, c0:c1] - cx)**2 + (ys[r0:r1, None] - cy)**2) / r**2
+    h = cz + rz * np.sqrt(np.maximum(1.0 - rho2, 0.0))
+    win = (slice(r0, r1), slice(c0, c1))
+    up = (rho2 < 1.0) & (h > top[win])
+    np.copyto(top[win], h, where=up)
+    np.copyto(kind[win], 3, where=up)
+    np.copyto(obj[win], i, where=up)
+
+  # Colours at the canonical points of the visible surfaces, per kind on flat sample lists.
+  kind, obj, top = kind.ravel(), obj.ravel(), top.ravel()
+  gx = np.tile((xs + world.origin[0]) / world.scale, n).astype(np.float32)    # (n*n,) canonical east
+  gy = np.repeat((ys + world.origin[1]) / world.scale, n).astype(np.float32)  # (n*n,) canonical north
+  rgb = np.empty((3, n * n))
+  label = np.empty(n * n, np.uint8)
+  idx = np.flatnonzero(kind == 1)
+  albedo, label[idx] = ground_albedo(scene, gx[idx], gy[idx])
+  rgb[:, idx] = albedo * _shade(_UP, scene.sun)
+  idx = np.flatnonzero(kind == 2)
+  if idx.size:
+    rgb[:, idx] = roof_albedo(scene, obj[idx], gx[idx], gy[idx]) * _shade(_UP, scene.sun)
+    label[idx] = BUILDING
+  idx = np.flatnonzero(kind == 3)
+  if idx.size:
+    ids, x, y, z = obj[idx], gx[idx], gy[idx], (top[idx] / world.scale).astype(np.float32)
+    nrm = _tree_normal(scene, ids, x, y, z)
+    rgb[:, idx] = tree_albedo(scene, ids, x, y, z) * _shade(nrm, scene.sun)
+    label[idx] = TREE
+  rgb = rgb.reshape(3, S, k, S, k).mean(axis=(2, 4))                # box filter over the sub-samples
+  # The label of a pixel is the label of its first (top-left) sub-sample.
+  return rgb, label.reshape(n, n)[::k, ::k]
+
+
+def _wrap(angle: float) -> float:
+  """An angle in [-pi, pi)."""
+  return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def camera_to_world(xy: np.ndarray, height: float, yaw: float) -> np.ndarray:
+  """(4, 4) OpenCV camera (x right, y down, z forward) to W for a level camera heading `yaw`."""
+  c, s = math.cos(yaw), math.sin(yaw)
+  T = np.eye(4)
+  T[:3, 0] = (s, -c, 0.0)      # right
+  T[:3, 1] = (0.0, 0.0, -1.0)  # down
+  T[:3, 2] = (c, s, 0.0)       # forward
+  T[:3, 3] = (xy[0], xy[1], height)
+  return T
+
+
+def render(scene: Scene, scale: float, noise: np.ndarray, settings: SyntheticSettings,
+           reference_lat_lon: tuple[float, float] = REFERENCE_LAT_LON["train"]) -> dict:
+  """The sample dict of `scene` at global scale `scale` with GPS `noise` (3,) (see `draw_noise`)."""
+  N, (H, W), S = settings.num_frames, settings.image_hw, settings.sat_size
+  psi0 = scene.cam_yaw[0]
+  fwd, left = np.array([math.cos(psi0), math.sin(psi0)]), np.array([-math.sin(psi0), math.cos(psi0)])
+  true0 = scale * scene.cam_xy[0]
+  centre = true0 + noise[0] * fwd + noise[1] * left                 # noisy GPS = patch centre
+  world = _to_metric(scene, scale, centre)
+  K = settings.intrinsics()
+  corners = _object_corners(world)                                   # (B+T, 8, 3)
+
+  images = np.empty((N, H, W, 3), np.float32)
+  depth = np.empty((N, H, W), np.float32)
+  labels = np.empty((N, H, W), np.uint8)
+  c2w = np.empty((N, 4, 4))
+  for j in range(N):
+    c2w[j] = camera_to_world(scale * scene.cam_xy[j] - centre, scale * scene.cam_height,
+                             scene.cam_yaw[j])
+    rgb, depth[j], labels[j] = _render_view(scene, world, K, c2w[j], H, W, corners, settings)
+    images[j] = np.clip(rgb, 0.0, 1.0).transpose(1, 2, 0)
+  sat, sat_labels = _render_satellite(scene, world, settings)
+  sat = np.clip(sat, 0.0, 1.0).transpose(1, 2, 0)
+
+  # lat/lon of camera 0: W metres -> Mercator metres (stretched by 1/cos lat_ref) around the reference.
+  mx, my = geo.latlon_to_mercator(*reference_lat_lon)
+  k = geo.mercator_scale(reference_lat_lon[0])
+  lat, lon = geo.mercator_to_latlon(mx + c2w[0, 0, 3] / k, my + c2w[0, 1, 3] / k)
+  return {
+      "images": images,
+      "depth": depth,
+      "intrinsics": np.broadcast_to(K, (N, 3, 3)).astype(np.float32),
+      "cam_to_world": c2w.astype(np.float32),
+      "satellite": sat.astype(np.float32),
+      "meters_per_pixel": np.float32(settings.meters_per_pixel),
+      "gps_noisy": np.array([0.0, 0.0, _wrap(psi0 + noise[2])], np.float32),  # x, y m; heading rad
+      "lat_lon": np.array([lat, lon], np.float64),
+      # Only the synthetic world has these.
+      "scale": np.float32(scale),
+      "noise": noise.astype(np.float32),          # forward m, left m, yaw rad: the localisation label
+      "labels": labels,                           # (N, H, W) SKY/GROUND/ROAD/BUILDING/TREE
+      "satellite_labels": sat_labels,             # (S, S)
+  }
+
+
+def sample(split: str, index: int, seed: int = 0, settings: SyntheticSettings = SyntheticSettings(),
+           *, draw: int = 0, scale: float | None = None) -> dict:
+  """Sample `index` of `split`: a pure function of its arguments.
+
+  The scene and s come from the stream (seed, split, index). The noise: in train from (seed, split,
+  index, draw), so every `draw` (epoch) is fresh; in the eval splits from (seed, split, index) alone.
+  `scale` overrides the drawn s (same scene, same noise), which is how the scale ambiguity is shown.
+  """
+  _check_split(split)
+  if index < 0 or seed < 0 or draw < 0:
+    raise ValueError(f"index, seed and draw must be >= 0, got {index}, {seed}, {draw}")
+  sid = _SPLIT_IDS[split]
+  rng = np.random.default_rng([seed, sid, index, _STREAM_SCENE])
+  s_range = settings.scale_range_for(split)
+  s = rng.uniform(*s_range)
+  scene = make_scene(rng, settings, settings.style_for(split), _place_radius(settings, s_range[0]))
+  if split == "train":
+    noise_rng = np.random.default_rng([seed, sid, index, _STREAM_TRAIN_NOISE, draw])
+  else:
+    noise_rng = np.random.default_rng([seed, sid, index, _STREAM_EVAL_NOISE])
+  noise = draw_noise(noise_rng, settings)
+  return render(scene, s if scale is None else scale, noise, settings, REFERENCE_LAT_LON[split])
+
+
+class SyntheticSource:
+  """Random-access source for grain: item i is scene i % size, noise draw i // size (train only)."""
+
+  def __init__(self, split: str, seed: int = 0, size: int = 1000,
+               settings: SyntheticSettings = SyntheticSettings(), epochs: int = 1):
+    _check_split(split)
+    if split != "train" and epochs != 1:
+      raise ValueError(f"the {split} noise is fixed per sample; epochs must be 1, got {epochs}")
+    self.split, self.seed, self.size, self.settings, self.epochs = split, seed, size, settings, epochs
+
+  def __len__(self) -> int:
+    return self.size * self.epochs
+
+  def __getitem__(self, index: int) -> dict:
+    index = int(index)
+    if not 0 <= index < len(self):
+      raise IndexError(f"index {index} out of range for a source of length {len(self)}")
+    return sample(self.split, index % self.size, self.seed, self.settings, draw=index // self.size)
+
+  def __repr__(self) -> str:
+    return (f"SyntheticSource(split={self.split!r}, seed={self.seed}, size={self.size}, "
+            f"epochs={self.epochs})")
