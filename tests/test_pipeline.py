@@ -190,6 +190,7 @@ def test_mixture_follows_weights(weights):
   for _ in range(50):
     batch = next(it)
     ids.extend(batch["source_id"].tolist())
+    assert abs(batch["source_id"].sum() - 8 * weights[1] / sum(weights)) <= 1  # stratified
     for s, i, y in zip(batch["source_id"], batch["index"], batch["cam_to_world"][:, 0, 1, 3]):
       idx[int(s)].append(int(i))
       assert y == (1.0 if s == 0 else 2.0)  # the sample really comes from that source

@@ -18,7 +18,9 @@ epochs, `drop_remainder=False`) is padded with copies of its last sample and `sa
 Bad samples. A `BadSampleError` from a source, from decoding (missing, corrupt or truncated image) or
 from the pipeline's own checks (fewer views than `min_views`, ground-truth camera outside the satellite
 patch) is, with `skip_bad_samples`, skipped and counted: `batch["stats"]["num_skipped"]` is the number
-of samples dropped while filling that batch (sum it on the host; with mp workers it is still exact).
+of samples dropped while filling that batch (sum it on the host; with mp workers it is still exact;
+if only bad samples are left at the end of a finite stream, a batch of padding, `sample_mask` all
+False, still reports them).
 Without `skip_bad_samples` the error propagates, its message naming the source, index and file.
 
 State. Everything is a pure function of (seed, position), so `iterator.get_state()` (a small JSON dict)
@@ -397,7 +399,9 @@ def build_dataset(sources: Mapping[str, Sequence] | Sequence, config, *,
     sources: a source (len + getitem -> sample dict), or {name: source} to mix.
     config: a ConfigDict like `default_config()`.
     weights: {name: weight} mixing proportions (default uniform). Grain interleaves them
-      deterministically, so every window of a few hundred samples holds each source in proportion.
+      deterministically and evenly (stratified, not drawn), so every batch holds each source in
+      proportion up to rounding; within a source the order is the seeded per-epoch shuffle.
+      With finite `num_epochs` the mixture ends when the first source runs out (in weight terms).
     shard_index, shard_count: this host's shard; default jax.process_index() / process_count().
 
   Returns:
