@@ -41,7 +41,7 @@ def _expected():
 
 def pytest_generate_tests(metafunc):
   # Parametrise from the fixture's own files, so another root brings its own scenes and samples.
-  if not {"scene_name", "sample_token", "sample_cam"} & set(metafunc.fixturenames):
+  if not {"scene_name", "sample_token", "sample_cam", "scene_chain"} & set(metafunc.fixturenames):
     return
   exp = _expected()
   if "scene_name" in metafunc.fixturenames:
@@ -51,6 +51,10 @@ def pytest_generate_tests(metafunc):
   if "sample_cam" in metafunc.fixturenames:
     pairs = [(t, c) for t, s in sorted(exp["samples"].items()) for c in CAMERA_KEYS if c in s]
     metafunc.parametrize("sample_cam", pairs, ids=[f"{t[:8]}-{c}" for t, c in pairs])
+  if "scene_chain" in metafunc.fixturenames:
+    chains = [(n, k[:-len("_chain")]) for n, s in sorted(exp["scenes"].items()) for k in sorted(s)
+              if k.endswith("_chain")]
+    metafunc.parametrize("scene_chain", chains, ids=[f"{n}-{c}" for n, c in chains])
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +91,8 @@ def cameras(expected):
 
 @pytest.fixture(scope="module")
 def source(root, version, nusc, cameras):
-  return nus.NuScenesSource(root, version, cameras=cameras, nusc=nusc)
+  # The tile as stored (world origin at the tile centre), so pixels compare with expected.json.
+  return nus.NuScenesSource(root, version, cameras=cameras, nusc=nusc, centre_on_prior=False)
 
 
 def _close(actual, want, atol, what=""):
@@ -126,11 +131,9 @@ def test_scene(nusc, expected, scene_name, tol):
   assert nus.scene_sample_tokens(nusc, scene["token"]) == exp["sample_tokens"]
 
 
-@pytest.mark.parametrize("channel", ["CAM_FRONT", "CAM_FRONT_LEFT", "LIDAR_TOP"])
-def test_sensor_chain(nusc, expected, scene_name, channel, tol):
-  exp = expected["scenes"][scene_name].get(f"{channel}_chain")
-  if exp is None:
-    pytest.skip(f"the fixture has no {channel} chain")
+def test_sensor_chain(nusc, expected, scene_chain, tol):
+  scene_name, channel = scene_chain
+  exp = expected["scenes"][scene_name][f"{channel}_chain"]
   first = nusc.get("sample", expected["scenes"][scene_name]["sample_tokens"][0])
   sd = nusc.get("sample_data", first["data"][channel])
   while sd["prev"]:
@@ -474,7 +477,7 @@ def test_source_len_and_splits(root, version, nusc, expected):
 
 def test_noise_protocol(root, version, nusc, expected):
   tokens = [t for s in expected["scenes"].values() for t in s["sample_tokens"]]
-  ev = nus.NuScenesSource(root, version, nusc=nusc, seed=7)
+  ev = nus.NuScenesSource(root, version, nusc=nusc, seed=7, centre_on_prior=False)
   # Fixed per sample, keyed by token: the same in any split, on every access.
   for i, (_, toks) in enumerate(ev.samples):
     _close(ev[i]["noise_uvt"], nus.eval_noise(toks[0], 7), 1e-7)
@@ -483,9 +486,20 @@ def test_noise_protocol(root, version, nusc, expected):
   one = nus.NuScenesSource(root, version, split=[name], nusc=nusc, seed=7)
   _close(one[0]["noise_uvt"], nus.eval_noise(one.samples[0][1][0], 7), 1e-7)
   assert not np.allclose(nus.eval_noise(tokens[0], 7), nus.eval_noise(tokens[0], 8))
-  # Fresh in training.
-  tr = nus.NuScenesSource(root, version, nusc=nusc, training=True, seed=7)
-  assert not np.allclose(tr[0]["noise_uvt"], tr[0]["noise_uvt"])
+  # Fresh in training: per sample and per epoch (item i = sample i % n, draw i // n), reproducibly.
+  tr = nus.NuScenesSource(root, version, nusc=nusc, training=True, seed=7, epochs=2,
+                          centre_on_prior=False)
+  n = len(tr.samples)
+  assert len(tr) == 2 * n
+  first, again = tr[0]["noise_uvt"], tr[n]["noise_uvt"]
+  assert not np.allclose(first, again) and not np.allclose(first, ev[0]["noise_uvt"])
+  _close(first, nus.train_noise(tr.samples[0][1][0], 7, 0), 1e-7)
+  _close(again, nus.train_noise(tr.samples[0][1][0], 7, 1), 1e-7)
+  _close(tr[0]["noise_uvt"], first, 0)
+  with pytest.raises(IndexError):
+    tr[len(tr)]
+  with pytest.raises(ValueError, match="epochs"):
+    nus.NuScenesSource(root, version, nusc=nusc, epochs=2)
   # Spread: uniform on [-1, 1) per component, over many tokens.
   draws = np.stack([nus.eval_noise(f"{k:032x}", 0) for k in range(2000)])
   assert np.all(np.abs(draws) <= 1) and np.all(np.abs(draws.mean(0)) < 0.05)
@@ -497,8 +511,8 @@ def test_noise_protocol(root, version, nusc, expected):
 
 def test_centre_on_prior_and_resize(root, version, nusc, expected):
   token = sorted(expected["samples"])[0]
-  base = nus.NuScenesSource(root, version, nusc=nusc)
-  cut = nus.NuScenesSource(root, version, nusc=nusc, centre_on_prior=True)
+  base = nus.NuScenesSource(root, version, nusc=nusc, centre_on_prior=False)
+  cut = nus.NuScenesSource(root, version, nusc=nusc)   # the default: patch centred on the prior
   i = _index_of(base, token)
   a, b = base[i], cut[i]
   _close(b["gps_noisy"][:2], [0, 0], 0)
@@ -521,7 +535,10 @@ def test_centre_on_prior_and_resize(root, version, nusc, expected):
   assert ok.mean() > 0.5
   _close(b["satellite"][ok], want[ok], 8 / 255)
   _close(b["satellite"][~ok & (np.abs(su - S / 2) > S / 2 + 1)], 0, 0)    # black outside the tile
-  big = nus.NuScenesSource(root, version, nusc=nusc, satellite_size=2 * a["satellite"].shape[0])[i]
+  _close(b["gps_noisy"][2], a["gps_noisy"][2], 0)
+  _close(b["cam_to_world"][:, :2, 3], a["cam_to_world"][:, :2, 3] - a["gps_noisy"][:2], 1e-4)
+  big = nus.NuScenesSource(root, version, nusc=nusc, centre_on_prior=False,
+                           satellite_size=2 * a["satellite"].shape[0])[i]
   assert big["satellite"].shape[0] == 2 * a["satellite"].shape[0]
   _close(big["meters_per_pixel"], a["meters_per_pixel"] / 2, 1e-7)
 

@@ -351,6 +351,17 @@ def eval_noise(sample_token: str, seed: int = 0) -> np.ndarray:
   return np.random.default_rng(ss).uniform(-1.0, 1.0, 3)
 
 
+def train_noise(sample_token: str, seed: int = 0, draw: int = 0) -> np.ndarray:
+  """(3,) float64 (u, v, theta) for training: fresh for every sample and every `draw` (epoch), yet a
+  pure function of (seed, token, draw), so grain workers and resumed runs draw the same numbers.
+
+  Stream: `default_rng(SeedSequence([seed, int(sample_token, 16), 1, draw])).uniform(-1, 1, 3)`
+  (four words, so it never meets the two-word evaluation stream).
+  """
+  ss = np.random.SeedSequence([int(seed), int(sample_token, 16), 1, int(draw)])
+  return np.random.default_rng(ss).uniform(-1.0, 1.0, 3)
+
+
 def noisy_pose(x: float, y: float, yaw: float, noise_uvt: Sequence[float],
                shift_m: float = NOISE_SHIFT_M, yaw_deg: float = NOISE_YAW_DEG) -> np.ndarray:
   """(3,) float64 coarse pose (x, y, yaw rad): u*shift along the heading, v*shift to its left, yaw +
@@ -382,16 +393,19 @@ class NuScenesSource:
     split: a devkit split name (create_splits_scenes: "train", "val", "mini_train", ...), a list of
       scene names, or None for every scene of the version.
     satmap_dir: tile folder; default <dataroot>/satmap.
-    training: fresh noise per access (from `seed`, or OS entropy if None); else `eval_noise(token, seed)`.
+    training: noise `train_noise(token, seed, draw)`, fresh per sample and epoch; else the fixed
+      `eval_noise(token, seed)`. Item i is sample i % n with draw i // n, for `epochs` (train only).
     nsweeps: lidar sweeps accumulated for the depth maps (1 = the keyframe only).
     satellite_size: resize the tile to this many pixels (INTER_AREA), None = as stored.
-    centre_on_prior: cut a tile-sized, north-up patch centred on the noisy prior (black outside the
-      tile, as the KITTI peers' translated tiles); the world origin moves with it.
+    centre_on_prior: (default) cut a tile-sized, north-up patch centred on the noisy prior (black
+      outside the tile, as the KITTI peers' translated tiles); the world origin moves with it, so
+      `gps_noisy` = (0, 0, noisy yaw) as in the synthetic world. False: the tile as stored, world
+      origin at the tile centre, `gps_noisy` = the prior in that frame.
   """
 
   def __init__(self, dataroot, version="v1.0-trainval", split=None, satmap_dir=None,
-               cameras=("CAM_FRONT",), history=0, training=False, seed=0, nsweeps=1,
-               min_dist=1.0, satellite_size=None, centre_on_prior=False,
+               cameras=("CAM_FRONT",), history=0, training=False, seed=0, epochs=1, nsweeps=1,
+               min_dist=1.0, satellite_size=None, centre_on_prior=True,
                earth_radius_m=EARTH_RADIUS_M, nusc=None):
     self.nusc = nusc if nusc is not None else open_nuscenes(dataroot, version)
     self.satmap_dir = pathlib.Path(satmap_dir or pathlib.Path(self.nusc.dataroot) / "satmap")
@@ -401,11 +415,13 @@ class NuScenesSource:
     bad = [c for c in self.cameras if c not in CAMERAS]
     if bad:
       raise ValueError(f"nuScenes: unknown cameras {bad}; choose from {CAMERAS}")
-    self.history, self.training, self.seed = int(history), bool(training), seed
+    self.history, self.training, self.seed = int(history), bool(training), int(seed)
+    if not self.training and epochs != 1:
+      raise ValueError(f"nuScenes: evaluation noise is fixed per sample; epochs must be 1, got {epochs}")
+    self.epochs = int(epochs)
     self.nsweeps, self.min_dist = int(nsweeps), float(min_dist)
     self.satellite_size, self.centre_on_prior = satellite_size, bool(centre_on_prior)
     self.earth_radius_m = float(earth_radius_m)
-    self._rng = np.random.default_rng(seed)
     self.scenes = self._select_scenes(split)
     self.samples = []            # [(scene_name, [sample tokens, query first, then older])]
     for scene in self.scenes:
@@ -428,16 +444,20 @@ class NuScenesSource:
     return [s for s in scenes if s["name"] in names]
 
   def __len__(self) -> int:
-    return len(self.samples)
+    return len(self.samples) * self.epochs
 
   def noise(self, index: int) -> np.ndarray:
-    """(3,) (u, v, theta) for sample `index`: fresh in training, `eval_noise` otherwise."""
+    """(3,) (u, v, theta) of item `index`: `train_noise` in training, `eval_noise` otherwise."""
+    token = self.samples[index % len(self.samples)][1][0]
     if self.training:
-      return self._rng.uniform(-1.0, 1.0, 3)
-    return eval_noise(self.samples[index][1][0], self.seed)
+      return train_noise(token, self.seed, index // len(self.samples))
+    return eval_noise(token, self.seed)
 
   def __getitem__(self, index: int) -> dict[str, Any]:
-    return self.load(index, self.noise(index))
+    index = int(index)
+    if not 0 <= index < len(self):
+      raise IndexError(f"index {index} out of range for a nuScenes source of length {len(self)}")
+    return self.load(index % len(self.samples), self.noise(index))
 
   def load(self, index: int, noise_uvt: Sequence[float]) -> dict[str, Any]:
     """The sample dict of `index` with a given noise (u, v, theta) in [-1, 1]."""
@@ -455,6 +475,20 @@ class NuScenesSource:
     gps_true = np.array([*(ego_xy - origin), yaw])
     gps_noisy = noisy_pose(*gps_true, noise_uvt)
     mpp = tile.metres_per_pixel
+    # Ground truth must lie on the stored tile (before any re-cut, which would only show black there).
+    views = []
+    for tok in tokens:
+      data = nusc.get("sample", tok)["data"]
+      missing = [c for c in self.cameras if c not in data]
+      if missing:
+        raise BadSampleError(f"nuScenes: sample {tok} has no {missing} keyframe")
+      views += [(tok, data["LIDAR_TOP"], data[c], c) for c in self.cameras]
+    xy = np.array([gps_true[:2]] + [sensor_to_global(nusc, v[2])[:2, 3] - origin for v in views])
+    px = np.stack(tile.metres_to_pixel(xy[:, 0], xy[:, 1]), -1)        # (1 + N, 2)
+    if not np.all(geo.inside(px, tile.width_px)):
+      raise BadSampleError(f"nuScenes: ground truth of sample {token} falls outside its satellite "
+                           f"patch {tile.image} (ego and camera pixels {px.round(1).tolist()}, "
+                           f"tile {tile.width_px} px)")
     if self.centre_on_prior:
       # A north-up patch of the tile's size centred on the prior: the world origin moves there.
       centre = np.array(tile.metres_to_pixel(gps_noisy[0], gps_noisy[1]))
@@ -472,31 +506,25 @@ class NuScenesSource:
     to_world[:2, 3] = -origin    # global -> world
 
     images, depths, Ks, poses, stamps, names = [], [], [], [], [], []
-    for tok in tokens:
-      s = nusc.get("sample", tok)
-      lidar_sd = s["data"]["LIDAR_TOP"]
-      points = None
-      for cam in self.cameras:
-        if cam not in s["data"]:
-          raise BadSampleError(f"nuScenes: sample {tok} has no {cam} keyframe")
-        cam_sd = s["data"][cam]
-        rec = nusc.get("sample_data", cam_sd)
-        image = read_image(pathlib.Path(nusc.dataroot) / rec["filename"])
-        H, W = image.shape[:2]
-        if (W, H) != (rec["width"], rec["height"]):
-          raise BadSampleError(f"nuScenes: image {rec['filename']} is {W}x{H} px, the table says "
-                               f"{rec['width']}x{rec['height']}")
-        if points is None:
-          points = lidar_points(nusc, lidar_sd, self.nsweeps, self.min_dist)   # (P, 4)
-        K = camera_intrinsics(nusc, cam_sd)
-        uv, z, _ = project_points(points, lidar_to_camera(nusc, lidar_sd, cam_sd), K, W, H,
-                                  self.min_dist)
-        images.append(image.astype(np.float32) / 255.0)
-        depths.append(depth_image(uv, z, H, W))
-        Ks.append(K)
-        poses.append(to_world @ sensor_to_global(nusc, cam_sd))
-        stamps.append(rec["timestamp"])
-        names.append(cam)
+    points, points_sd = None, None
+    for _, lidar_sd, cam_sd, cam in views:
+      if points_sd != lidar_sd:
+        points, points_sd = lidar_points(nusc, lidar_sd, self.nsweeps, self.min_dist), lidar_sd
+      rec = nusc.get("sample_data", cam_sd)
+      image = read_image(pathlib.Path(nusc.dataroot) / rec["filename"])
+      H, W = image.shape[:2]
+      if (W, H) != (rec["width"], rec["height"]):
+        raise BadSampleError(f"nuScenes: image {rec['filename']} is {W}x{H} px, the table says "
+                             f"{rec['width']}x{rec['height']}")
+      K = camera_intrinsics(nusc, cam_sd)
+      uv, z, _ = project_points(points, lidar_to_camera(nusc, lidar_sd, cam_sd), K, W, H,
+                                self.min_dist)
+      images.append(image.astype(np.float32) / 255.0)
+      depths.append(depth_image(uv, z, H, W))
+      Ks.append(K)
+      poses.append(to_world @ sensor_to_global(nusc, cam_sd))
+      stamps.append(rec["timestamp"])
+      names.append(cam)
 
     cam_xy = np.stack(poses)[:, :2, 3]                                   # (N, 2) world metres
     px = np.stack([size / 2 + cam_xy[:, 0] / mpp, size / 2 - cam_xy[:, 1] / mpp], -1)
