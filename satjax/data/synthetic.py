@@ -640,14 +640,19 @@ def camera_to_world(xy: np.ndarray, height: float, yaw: float) -> np.ndarray:
   return T
 
 
+def patch_centre(scene: Scene, scale: float, noise: np.ndarray) -> np.ndarray:
+  """(2,) the noisy GPS of camera 0 in s * C metres: where the satellite patch is centred, W's origin."""
+  psi0 = scene.cam_yaw[0]
+  fwd, left = np.array([math.cos(psi0), math.sin(psi0)]), np.array([-math.sin(psi0), math.cos(psi0)])
+  return scale * scene.cam_xy[0] + noise[0] * fwd + noise[1] * left
+
+
 def render(scene: Scene, scale: float, noise: np.ndarray, settings: SyntheticSettings,
            reference_lat_lon: tuple[float, float] = REFERENCE_LAT_LON["train"]) -> dict:
   """The sample dict of `scene` at global scale `scale` with GPS `noise` (3,) (see `draw_noise`)."""
-  N, (H, W), S = settings.num_frames, settings.image_hw, settings.sat_size
+  N, (H, W) = settings.num_frames, settings.image_hw
   psi0 = scene.cam_yaw[0]
-  fwd, left = np.array([math.cos(psi0), math.sin(psi0)]), np.array([-math.sin(psi0), math.cos(psi0)])
-  true0 = scale * scene.cam_xy[0]
-  centre = true0 + noise[0] * fwd + noise[1] * left                 # noisy GPS = patch centre
+  centre = patch_centre(scene, scale, noise)
   world = _to_metric(scene, scale, centre)
   K = settings.intrinsics()
   corners = _object_corners(world)                                   # (B+T, 8, 3)
@@ -685,13 +690,13 @@ def render(scene: Scene, scale: float, noise: np.ndarray, settings: SyntheticSet
   }
 
 
-def sample(split: str, index: int, seed: int = 0, settings: SyntheticSettings = SyntheticSettings(),
-           *, draw: int = 0, scale: float | None = None) -> dict:
-  """Sample `index` of `split`: a pure function of its arguments.
+def draw_scene(split: str, index: int, seed: int = 0,
+               settings: SyntheticSettings = SyntheticSettings(), *,
+               draw: int = 0) -> tuple[Scene, float, np.ndarray]:
+  """The canonical scene, global scale s and GPS noise (3,) of sample `index`, without rendering.
 
   The scene and s come from the stream (seed, split, index). The noise: in train from (seed, split,
   index, draw), so every `draw` (epoch) is fresh; in the eval splits from (seed, split, index) alone.
-  `scale` overrides the drawn s (same scene, same noise), which is how the scale ambiguity is shown.
   """
   _check_split(split)
   if index < 0 or seed < 0 or draw < 0:
@@ -705,7 +710,16 @@ def sample(split: str, index: int, seed: int = 0, settings: SyntheticSettings = 
     noise_rng = np.random.default_rng([seed, sid, index, _STREAM_TRAIN_NOISE, draw])
   else:
     noise_rng = np.random.default_rng([seed, sid, index, _STREAM_EVAL_NOISE])
-  noise = draw_noise(noise_rng, settings)
+  return scene, s, draw_noise(noise_rng, settings)
+
+
+def sample(split: str, index: int, seed: int = 0, settings: SyntheticSettings = SyntheticSettings(),
+           *, draw: int = 0, scale: float | None = None) -> dict:
+  """Sample `index` of `split`, a pure function of its arguments (see `draw_scene` for the streams).
+
+  `scale` overrides the drawn s (same scene, same noise): how the scale ambiguity is shown.
+  """
+  scene, s, noise = draw_scene(split, index, seed, settings, draw=draw)
   return render(scene, s if scale is None else scale, noise, settings, REFERENCE_LAT_LON[split])
 
 

@@ -1,0 +1,241 @@
+"""The synthetic world: determinism, the scale ambiguity, geometry, the satellite frame, the noise."""
+
+import math
+
+import numpy as np
+import pytest
+
+from satjax.data import geo
+from satjax.data import synthetic as syn
+
+DEFAULT = syn.SyntheticSettings()
+# Small frames for the tests that need many samples; same world, same satellite resolution.
+SMALL = syn.SyntheticSettings(image_hw=(28, 56), num_frames=2, sat_size=64)
+CONTRACT = ("images", "depth", "intrinsics", "cam_to_world", "satellite", "meters_per_pixel",
+            "gps_noisy", "lat_lon")
+
+
+def _unproject(s, j):
+  """(H, W, 3) W-frame points of frame j's pixels from depth, intrinsics and cam_to_world."""
+  H, W = s["depth"].shape[1:]
+  K, T = s["intrinsics"][j].astype(np.float64), s["cam_to_world"][j].astype(np.float64)
+  u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)    # continuous pixel centres
+  rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T
+  cam = rays * s["depth"][j, ..., None]
+  return cam @ T[:3, :3].T + T[:3, 3]
+
+
+def _heading(T):
+  """Heading (radians CCW from east) of an OpenCV camera-to-world pose: its optical axis."""
+  return math.atan2(T[1, 2], T[0, 2])
+
+
+def _wrap(a):
+  return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+@pytest.fixture(scope="module")
+def train0():
+  return syn.sample("train", 0, seed=0)
+
+
+def test_shapes_dtypes_and_ranges(train0):
+  s, (H, W), N, S = train0, DEFAULT.image_hw, DEFAULT.num_frames, DEFAULT.sat_size
+  assert all(k in s for k in CONTRACT)
+  assert s["images"].shape == (N, H, W, 3) and s["images"].dtype == np.float32
+  assert s["depth"].shape == (N, H, W) and s["depth"].dtype == np.float32
+  assert s["intrinsics"].shape == (N, 3, 3) and s["cam_to_world"].shape == (N, 4, 4)
+  assert s["satellite"].shape == (S, S, 3) and s["satellite"].dtype == np.float32
+  assert s["labels"].shape == (N, H, W) and s["satellite_labels"].shape == (S, S)
+  assert s["gps_noisy"].shape == (3,) and s["lat_lon"].shape == (2,) and s["noise"].shape == (3,)
+  for key in ("images", "satellite"):
+    assert 0.0 <= s[key].min() and s[key].max() <= 1.0 and s[key].std() > 0.05
+  assert float(s["meters_per_pixel"]) == pytest.approx(DEFAULT.meters_per_pixel)
+  np.testing.assert_allclose(s["intrinsics"], np.broadcast_to(DEFAULT.intrinsics(), (N, 3, 3)),
+                             rtol=1e-6)
+  R = s["cam_to_world"][:, :3, :3].astype(np.float64)
+  np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), (N, 3, 3)), atol=1e-6)
+  np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-6)
+  np.testing.assert_array_equal(s["cam_to_world"][:, 3], np.broadcast_to([0, 0, 0, 1], (N, 4)))
+  # Depth: none in the sky, metric and positive on the ground and on buildings.
+  sky = s["labels"] == syn.SKY
+  assert sky.any() and not (s["depth"][sky] > 0).any()
+  ground = np.isin(s["labels"], (syn.GROUND, syn.ROAD))
+  assert (s["depth"][ground] > 0).mean() > 0.9 and (s["depth"] >= 0).all()
+  assert set(np.unique(s["labels"])) >= {syn.SKY, syn.GROUND, syn.ROAD}
+  # Frames move forward along the road, 1-5 canonical metres (times s) apart, at s * 1.65 m.
+  scale = float(s["scale"])
+  gaps = np.linalg.norm(np.diff(s["cam_to_world"][:, :2, 3], axis=0), axis=-1) / scale
+  assert ((gaps > 0.9) & (gaps < 5.1)).all()
+  np.testing.assert_allclose(s["cam_to_world"][:, 2, 3], 1.65 * scale, rtol=1e-5)
+
+
+def test_deterministic_and_indexed():
+  a, b = syn.sample("train", 3, seed=7, settings=SMALL), syn.sample("train", 3, seed=7, settings=SMALL)
+  assert a.keys() == b.keys()
+  for k in a:
+    np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+  others = [syn.sample("train", 4, seed=7, settings=SMALL), syn.sample("train", 3, seed=8, settings=SMALL),
+            syn.sample("test_same_area", 3, seed=7, settings=SMALL)]
+  for o in others:
+    assert np.abs(o["images"] - a["images"]).mean() > 0.01
+    assert np.abs(o["satellite"] - a["satellite"]).mean() > 0.01
+    assert not np.array_equal(o["noise"], a["noise"])
+
+
+@pytest.mark.parametrize("index", [0, 5])
+def test_scale_ambiguity(index):
+  """Two scales: the same ground images, depth times the ratio, another satellite patch."""
+  lo, hi = syn.sample("train", index, settings=DEFAULT, scale=0.7), \
+      syn.sample("train", index, settings=DEFAULT, scale=1.3)
+  ratio = 1.3 / 0.7
+  # Rendered independently in metric coordinates; float64 geometry, so only rounding differs.
+  np.testing.assert_allclose(lo["images"], hi["images"], atol=1e-5)
+  np.testing.assert_array_equal(lo["labels"], hi["labels"])
+  valid = lo["depth"] > 0
+  np.testing.assert_array_equal(valid, hi["depth"] > 0)
+  np.testing.assert_allclose(hi["depth"][valid], lo["depth"][valid] * ratio, rtol=1e-5)
+  np.testing.assert_allclose(hi["cam_to_world"][:, 2, 3], lo["cam_to_world"][:, 2, 3] * ratio, rtol=1e-5)
+  # The satellite, at fixed metres per pixel, is where the two scenes differ.
+  assert np.abs(hi["satellite"] - lo["satellite"]).mean() > 0.03
+  # Bigger world -> a larger share of the patch under one roof: footprints scale with s.
+  assert not np.array_equal(lo["satellite_labels"], hi["satellite_labels"])
+
+
+def test_camera_height_matters():
+  """The ambiguity holds only because the camera height scales too: a control that can fail."""
+  scene, s, noise = syn.draw_scene("train", 0, settings=SMALL)
+  a = syn.render(scene, 1.0, noise, SMALL)
+  b = syn.render(scene.__class__(**{**scene.__dict__, "cam_height": 1.3 * scene.cam_height}),
+                 1.0, noise, SMALL)
+  assert np.abs(a["images"] - b["images"]).max() > 0.1
+
+
+@pytest.mark.parametrize("split,index", [("train", 0), ("test_cross_area", 2)])
+def test_depth_lands_on_the_geometry(split, index):
+  s = syn.sample(split, index, settings=DEFAULT)
+  scene, scale, noise = syn.draw_scene(split, index, settings=DEFAULT)
+  centre = syn.patch_centre(scene, scale, noise)
+  labels, depth = s["labels"], s["depth"]
+  for j in range(DEFAULT.num_frames):
+    p = _unproject(s, j)
+    ground = np.isin(labels[j], (syn.GROUND, syn.ROAD)) & (depth[j] > 0)
+    np.testing.assert_allclose(p[ground, 2], 0.0, atol=2e-3 + 1e-4 * depth[j][ground].max())
+    # Building pixels lie on the surface of one of the scene's boxes (canonical signed distance).
+    bld = (labels[j] == syn.BUILDING) & (depth[j] > 0)
+    assert bld.sum() > 50
+    q = (p[bld] + np.append(centre, 0.0)) / scale                  # (P, 3) canonical
+    boxes = scene.boxes[scene.box_kind == 0]
+    c, sn = np.cos(boxes[:, 5]), np.sin(boxes[:, 5])
+    dx, dy = q[:, None, 0] - boxes[:, 0], q[:, None, 1] - boxes[:, 1]   # (P, B)
+    lx, ly = np.abs(dx * c + dy * sn) - boxes[:, 2], np.abs(dy * c - dx * sn) - boxes[:, 3]
+    lz = np.abs(q[:, None, 2] - boxes[:, 4] / 2) - boxes[:, 4] / 2
+    sdf = np.maximum(np.maximum(lx, ly), lz)                          # exact on and inside a box
+    assert np.abs(sdf).min(axis=1).max() < 1e-3 + 1e-5 * depth[j].max()
+    # The roofs are above the camera, the sky is above the horizon.
+    assert (p[bld, 2] > -1e-3).all()
+
+
+def test_satellite_frame_matches_the_ground_views():
+  """Camera 0 at satellite pixel (S/2 + x/m, S/2 - y/m) is on the road, and nearby ground pixels
+  have the satellite's colour there; mirrored north-south they do not."""
+  S, m = DEFAULT.sat_size, DEFAULT.meters_per_pixel
+  err, err_flip = [], []
+  for index in range(3):
+    s = syn.sample("train", index, settings=DEFAULT)
+    x, y = s["cam_to_world"][0, :2, 3]
+    u, v = S / 2 + x / m, S / 2 - y / m
+    assert s["satellite_labels"][int(v), int(u)] == syn.ROAD
+    for j in range(DEFAULT.num_frames):
+      p = _unproject(s, j)
+      near = np.isin(s["labels"][j], (syn.GROUND, syn.ROAD)) & (s["depth"][j] > 0) & \
+          (s["depth"][j] < 12 * float(s["scale"]))
+      cu, cv, cvf = (S / 2 + p[near, 0] / m, S / 2 - p[near, 1] / m, S / 2 + p[near, 1] / m)
+      ok = (cu >= 0) & (cu < S) & (cv >= 0) & (cv < S) & (cvf >= 0) & (cvf < S)
+      iu, iv, ivf = cu[ok].astype(int), cv[ok].astype(int), cvf[ok].astype(int)
+      seen = s["images"][j][near][ok]
+      open_sky = np.isin(s["satellite_labels"][iv, iu], (syn.GROUND, syn.ROAD))  # not under a canopy
+      err.append(np.abs(seen - s["satellite"][iv, iu]).mean(-1)[open_sky])
+      err_flip.append(np.abs(seen - s["satellite"][ivf, iu]).mean(-1))
+  err, err_flip = np.concatenate(err), np.concatenate(err_flip)
+  assert err.size > 1000
+  assert err.mean() < 0.06 and err.mean() < 0.5 * err_flip.mean()
+
+
+def test_gps_noise_bounds_and_labels():
+  us, vs, yaws = [], [], []
+  for index in range(40):
+    s = syn.sample("train", index, settings=syn.SyntheticSettings(image_hw=(14, 28), num_frames=1,
+                                                                   sat_size=16))
+    T = s["cam_to_world"][0].astype(np.float64)
+    psi = _heading(T)
+    fwd, left = np.array([math.cos(psi), math.sin(psi)]), np.array([-math.sin(psi), math.cos(psi)])
+    offset = s["gps_noisy"][:2] - T[:2, 3]                   # the prior minus the truth, in W
+    u, v = offset @ fwd, offset @ left
+    dyaw = _wrap(float(s["gps_noisy"][2]) - psi)
+    np.testing.assert_allclose([u, v, dyaw], s["noise"], atol=1e-4)
+    us.append(u), vs.append(v), yaws.append(math.degrees(dyaw))
+  us, vs, yaws = np.array(us), np.array(vs), np.array(yaws)
+  assert (np.abs(us) <= 20 + 1e-4).all() and (np.abs(vs) <= 20 + 1e-4).all()
+  assert (np.abs(yaws) <= 10 + 1e-4).all()
+  # Uniform over the whole square, not a fraction of it.
+  assert np.abs(us).max() > 15 and np.abs(vs).max() > 15 and np.abs(yaws).max() > 7.5
+  assert (us > 0).any() and (us < 0).any() and (vs > 0).any() and (vs < 0).any()
+
+
+def test_noise_fresh_in_train_fixed_in_eval():
+  a, b = syn.sample("train", 1, settings=SMALL, draw=0), syn.sample("train", 1, settings=SMALL, draw=1)
+  np.testing.assert_array_equal(a["images"], b["images"])  # the same scene...
+  assert not np.allclose(a["noise"], b["noise"])            # ...under a fresh prior
+  assert np.abs(a["satellite"] - b["satellite"]).mean() > 0.01
+  for split in ("test_same_area", "test_cross_area"):
+    a, b = syn.sample(split, 1, settings=SMALL, draw=0), syn.sample(split, 1, settings=SMALL, draw=3)
+    for k in a:
+      np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+  # The source: item i is scene i % size, with noise draw i // size.
+  src = syn.SyntheticSource("train", seed=0, size=3, settings=SMALL, epochs=2)
+  assert len(src) == 6
+  x, y = src[1], src[4]
+  np.testing.assert_array_equal(x["images"], y["images"])
+  assert not np.allclose(x["noise"], y["noise"])
+  np.testing.assert_array_equal(x["noise"], syn.sample("train", 1, settings=SMALL)["noise"])
+  with pytest.raises(ValueError, match="epochs"):
+    syn.SyntheticSource("test_same_area", size=3, epochs=2)
+
+
+def test_cross_area_has_other_scales_and_buildings():
+  train = syn.SyntheticSettings()
+  assert train.scale_range_for("train") == train.scale_range_for("test_same_area")
+  assert train.scale_range_for("test_cross_area") != train.scale_range_for("train")
+  assert train.style_for("test_cross_area") != train.style_for("train")
+  draws = {split: [syn.draw_scene(split, i, settings=SMALL) for i in range(20)] for split in syn.SPLITS}
+  for split, items in draws.items():
+    lo, hi = SMALL.scale_range_for(split)
+    assert all(lo <= s <= hi for _, s, _ in items)
+  mean_s = {split: np.mean([s for _, s, _ in items]) for split, items in draws.items()}
+  assert mean_s["test_cross_area"] > mean_s["train"] + 0.3
+  height = {split: np.median(np.concatenate([sc.boxes[sc.box_kind == 0, 4] for sc, _, _ in items]))
+            for split, items in draws.items()}
+  assert height["test_cross_area"] > 2 * height["train"]
+
+
+def test_lat_lon_through_web_mercator(train0):
+  ref_lat, ref_lon = syn.REFERENCE_LAT_LON["train"]
+  mx, my = geo.latlon_to_mercator(*train0["lat_lon"])
+  rx, ry = geo.latlon_to_mercator(ref_lat, ref_lon)
+  k = math.cos(math.radians(ref_lat))                       # local metres per Mercator metre
+  np.testing.assert_allclose([(mx - rx) * k, (my - ry) * k], train0["cam_to_world"][0, :2, 3], atol=1e-3)
+  assert abs(train0["lat_lon"][0] - ref_lat) < 1e-3 and abs(train0["lat_lon"][1] - ref_lon) < 1e-3
+
+
+def test_source_protocol_and_errors():
+  src = syn.SyntheticSource("test_cross_area", seed=2, size=5, settings=SMALL)
+  assert len(src) == 5 and "test_cross_area" in repr(src)
+  np.testing.assert_array_equal(src[4]["satellite"],
+                                syn.sample("test_cross_area", 4, seed=2, settings=SMALL)["satellite"])
+  with pytest.raises(IndexError):
+    src[5]
+  with pytest.raises(ValueError, match="split"):
+    syn.sample("val", 0)
+  with pytest.raises(ValueError, match="split"):
+    syn.SyntheticSource("testing")
