@@ -366,11 +366,12 @@ def test_annotations(nusc, expected, sample_token):
 
 # --- satellite tiles ---
 
-def _blocks(tile_rgb, colour):
-  """Continuous (u, v) centroid of the pixels of one exact marker colour."""
-  mask = np.all(np.abs(tile_rgb.astype(int) - colour) <= 2, axis=-1)
+def _blocks(tile_rgb, yellow):
+  """Continuous (u, v) centroid of the README's marker pixels: pure red (ego) or yellow (20 m ahead)."""
+  r, g, b = np.moveaxis(tile_rgb.astype(int), -1, 0)
+  mask = (r >= 240) & (b <= 20) & ((g >= 200) if yellow else (g <= 20))
   rows, cols = np.nonzero(mask)
-  assert len(rows), f"no pixel of colour {colour}"
+  assert len(rows), "no " + ("yellow" if yellow else "red") + " marker pixel"
   return np.array([cols.mean() + 0.5, rows.mean() + 0.5])
 
 
@@ -402,7 +403,7 @@ def test_satellite_tile(nusc, root, expected, sample_token, tol):
   head_uv = np.array(tile.latlon_to_pixel(*nus.global_to_latlon(location, *ahead)))
   _close(head_uv, s["heading_marker_20m_pixel_uv"], px)
 
-  red, yellow = _blocks(image, (255, 0, 0)), _blocks(image, (255, 230, 0))
+  red, yellow = _blocks(image, yellow=False), _blocks(image, yellow=True)
   _close(red, s["red_pixels_centroid_uv"], 1e-9)
   _close(red, s["ego_marker_block_centre"], 1e-9)
   _close(yellow, s["heading_marker_20m_block_centre"], 1e-9)
@@ -519,7 +520,6 @@ def test_centre_on_prior_and_resize(root, version, nusc, expected):
   _close(b["gps_true"][:2], a["gps_true"][:2] - a["gps_noisy"][:2], 1e-4)
   _close(b["world_origin_global"], a["world_origin_global"] + a["gps_noisy"][:2], 1e-4)
   S, mpp = b["satellite"].shape[0], float(b["meters_per_pixel"])
-  ego_px = np.array([S / 2 + b["gps_true"][0] / mpp, S / 2 - b["gps_true"][1] / mpp])
   # The patch is the tile translated: each patch pixel centre samples the tile (bilinearly) at the
   # same world point. OpenCV quantises coordinates to 1/32 px, hence a few levels of tolerance.
   tile = a["satellite"]
