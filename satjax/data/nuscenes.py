@@ -23,8 +23,10 @@ The satellite folder may live elsewhere (`satmap_dir`).
 Install beside jax (the devkit pins numpy<2, which jax 0.10 cannot use; the code paths used here run
 under numpy 2):
   pip install --no-deps nuscenes-devkit==1.2.0
-  pip install matplotlib scikit-learn Pillow pyquaternion tqdm cachetools scipy \
-      "shapely~=2.0.3" descartes fire parameterized pycocotools
+  pip install matplotlib scikit-learn Pillow pyquaternion tqdm cachetools scipy
+The second line is what NuScenes(), the lidar classes, export_poses and the splits import; add
+"shapely~=2.0.3" descartes fire parameterized pycocotools for the rest of the devkit (map API, nuImages).
+`pip check` then reports only the numpy<2 pin.
 """
 
 import dataclasses
