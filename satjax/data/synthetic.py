@@ -262,11 +262,16 @@ def _value_noise(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 _LATTICE_PAD = np.pad(_LATTICE, ((0, 1), (0, 1)), mode="wrap").ravel()
 
 
+def _fmod(x: np.ndarray, period: float) -> np.ndarray:
+  """x mod period in [0, period), as np.mod but many times faster on floats."""
+  return x - period * np.floor(x * (1.0 / period))
+
+
 def _road_profile(along, lateral, road_w, pave_w):
   """Category (0 grass, 1 pavement, 2 asphalt, 3 marking) across one straight road."""
   d = np.abs(lateral)
   cat = (d < road_w / 2).astype(np.int8) + (d < road_w / 2 + pave_w)
-  mark = ((d < 0.08) & (np.mod(along, 6.0) < 3.0)) | (np.abs(d - (road_w / 2 - 0.35)) < 0.08)
+  mark = ((d < 0.08) & (_fmod(along, 6.0) < 3.0)) | (np.abs(d - (road_w / 2 - 0.35)) < 0.08)
   cat[mark & (cat == 2)] = 3
   return cat
 
@@ -293,10 +298,10 @@ def ground_albedo(scene: Scene, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarra
   ox, oy = map(float, scene.tex_offset)
   coarse = _value_noise(x / 4.0 + ox, y / 4.0 + oy)
   fine = _value_noise(x / 0.6 + oy, y / 0.6 + ox) - 0.5
-  gain = _GROUND_A[cat] + _GROUND_B[cat] * coarse
-  tiles = (cat == 1) & ((np.mod(a, 1.5) < 0.1) | (np.mod(l, 1.5) < 0.1))
+  gain = _GROUND_A.take(cat) + _GROUND_B.take(cat) * coarse
+  tiles = (cat == 1) & ((_fmod(a, 1.5) < 0.1) | (_fmod(l, 1.5) < 0.1))
   gain[tiles] *= np.float32(0.8)
-  rgb = _GROUND_RGB[:, cat] * gain + _GROUND_FINE[cat] * fine                  # (3, P)
+  rgb = _GROUND_RGB.take(cat, axis=1) * gain + _GROUND_FINE.take(cat) * fine    # (3, P)
   return rgb, np.where(cat >= 2, ROAD, GROUND).astype(np.uint8)
 
 
@@ -325,8 +330,8 @@ def facade_albedo(scene: Scene, ids, x, y, z, x_face) -> np.ndarray:
   h = np.where(x_face, ly + b[3], lx + b[2])                  # along the face, from its corner
   face_len = np.where(x_face, 2 * b[3], 2 * b[2])
   st = scene.style
-  u = np.mod(h - face_len / 2, st.window_spacing_m) / st.window_spacing_m
-  w = np.mod(z, st.floor_m) / st.floor_m
+  u = _fmod(h - face_len / 2, st.window_spacing_m) / st.window_spacing_m
+  w = _fmod(z, st.floor_m) / st.floor_m
   window = ((u > 0.28) & (u < 0.72) & (w > 0.3) & (w < 0.8) & (z > 1.5) & (z < b[4] - 0.8)
             & (h > 0.8) & (h < face_len - 0.8) & (scene.box_kind[ids] == 0))
   return np.where(window, np.asarray(st.window_rgb)[:, None], scene.facade_rgb.T[:, ids])
@@ -474,7 +479,7 @@ def _render_view(scene: Scene, world: _Metric, K: np.ndarray, cam_to_world: np.n
       np.copyto(axis[win], ax, where=hit)
 
   # Colours from the canonical hit points, per kind on flat pixel lists.
-  rgb = np.empty((3, H * W))
+  rgb = np.empty((3, H * W), np.float32)
   label = np.zeros(H * W, np.uint8)
   t, kind, obj, axis, d = t.ravel(), kind.ravel(), obj.ravel(), axis.ravel(), d.reshape(3, -1)
   origin = (o + world.origin)[:, None]
@@ -604,7 +609,7 @@ def _render_satellite(scene: Scene, world: _Metric, settings: SyntheticSettings)
   kind, obj, top = kind.ravel(), obj.ravel(), top.ravel()
   gx = np.tile((xs + world.origin[0]) / world.scale, n).astype(np.float32)    # (n*n,) canonical east
   gy = np.repeat((ys + world.origin[1]) / world.scale, n).astype(np.float32)  # (n*n,) canonical north
-  rgb = np.empty((3, n * n))
+  rgb = np.empty((3, n * n), np.float32)
   label = np.empty(n * n, np.uint8)
   idx = np.flatnonzero(kind == 1)
   albedo, label[idx] = ground_albedo(scene, gx[idx], gy[idx])
@@ -619,7 +624,8 @@ def _render_satellite(scene: Scene, world: _Metric, settings: SyntheticSettings)
     nrm = _tree_normal(scene, ids, x, y, z)
     rgb[:, idx] = tree_albedo(scene, ids, x, y, z) * _shade(nrm, scene.sun)
     label[idx] = TREE
-  rgb = rgb.reshape(3, S, k, S, k).mean(axis=(2, 4))                # box filter over the sub-samples
+  rgb = rgb.reshape(3, S, k, S, k)
+  rgb = sum(rgb[:, :, i, :, j] for i in range(k) for j in range(k)) / (k * k)  # box filter
   # The label of a pixel is the label of its first (top-left) sub-sample.
   return rgb, label.reshape(n, n)[::k, ::k]
 
