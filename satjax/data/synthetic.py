@@ -438,50 +438,55 @@ def _screen_rects(cam: np.ndarray, f: float, c: np.ndarray, H: int, W: int) -> n
   return rect
 
 
+def _rect_pixels(rects: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """Every pixel of M rectangles (M, 4) u0, v0, u1, v1 (half-open; empty ones have none): (P,)
+  rectangle index, (P,) row, (P,) column, rectangle after rectangle."""
+  w = np.maximum(rects[:, 2] - rects[:, 0], 0)
+  area = w * np.maximum(rects[:, 3] - rects[:, 1], 0)
+  which = np.repeat(np.arange(len(rects)), area)
+  k = np.arange(which.size) - np.repeat(np.cumsum(area) - area, area)   # index inside its rectangle
+  wi = w[which]
+  return which, rects[which, 1] + k // wi, rects[which, 0] + k % wi
+
+
 def _render_view(scene: Scene, world: _Metric, K: np.ndarray, cam_to_world: np.ndarray,
                  H: int, W: int, corners: np.ndarray, settings: SyntheticSettings):
   """Ray-cast one frame. Returns rgb (3, H, W), depth (H, W), label (H, W)."""
   R, o = cam_to_world[:3, :3], cam_to_world[:3, 3]
   rays, ray_len = _pixel_rays(H, W, K[0, 0], K[0, 2], K[1, 2])     # (3, H, W) camera frame
-  d = (R @ rays.reshape(3, -1)).reshape(3, H, W)                     # (3, H, W) world frame
-  t = np.full((H, W), np.inf)
-  kind = np.zeros((H, W), np.int8)                                   # 0 sky, 1 ground, 2 box, 3 tree
-  obj = np.zeros((H, W), np.int64)                                   # box or tree index
-  axis = np.zeros((H, W), np.int8)                                   # box entry slab: 0 x, 1 y, 2 z
+  d = R @ rays.reshape(3, -1)                                        # (3, H*W) world frame
+  ray_len = ray_len.ravel()
+  t = np.full(H * W, np.inf)                                         # depth of the nearest hit
+  kind = np.zeros(H * W, np.int8)                                    # 0 sky, 1 ground, 2 box, 3 tree
+  obj = np.zeros(H * W, np.int64)                                    # box or tree index
+  axis = np.zeros(H * W, np.int8)                                    # box entry slab: 0 x, 1 y, 2 z
 
   ground = d[2] < 0
   np.divide(-o[2], d[2], out=t, where=ground)
   kind[ground] = 1
 
-  # Objects front to back, each tested only inside its screen rectangle, and skipped when what was
-  # found there already is nearer than its nearest depth.
+  # Every object against the rays of its screen rectangle, all at once as (pixel, object) pairs,
+  # then the nearest hit per pixel wins.
   nb = len(world.boxes)
   cam = (corners - o) @ R                                            # (B+T, 8, 3) camera frame
-  rects = _screen_rects(cam, K[0, 0], K[:2, 2], H, W)
-  zmin = cam[..., 2].min(axis=1)
-  vis = np.flatnonzero((rects[:, 0] < rects[:, 2]) & (rects[:, 1] < rects[:, 3]))
-  for i in vis[np.argsort(zmin[vis])]:
-    u0, v0, u1, v1 = rects[i]
-    win = (slice(v0, v1), slice(u0, u1))
-    tw = t[win]
-    if zmin[i] > 0 and np.all(tw < zmin[i]):
-      continue
-    dw = d[:, v0:v1, u0:u1]
-    if i < nb:
-      th, ax = _hit_box(world.boxes[i], o, dw)
-    else:
-      th = _hit_ellipsoid(world.trees[i - nb], o, dw)
-    hit = th < tw
-    np.copyto(tw, th, where=hit)
-    np.copyto(kind[win], 2 if i < nb else 3, where=hit)
-    np.copyto(obj[win], i if i < nb else i - nb, where=hit)
-    if i < nb:
-      np.copyto(axis[win], ax, where=hit)
+  which, row, col = _rect_pixels(_screen_rects(cam, K[0, 0], K[:2, 2], H, W))
+  pix = row * W + col                                                # (P,)
+  is_box = which < nb
+  box_pix, tree_pix = pix[is_box], pix[~is_box]
+  box_ids, tree_ids = which[is_box], which[~is_box] - nb
+  tb, slab = _hit_boxes(world.boxes, box_ids, o, d[:, box_pix])
+  tt = _hit_ellipsoids(world.trees, tree_ids, o, d[:, tree_pix])
+  np.minimum.at(t, box_pix, tb)
+  np.minimum.at(t, tree_pix, tt)
+  for code, p, ids, th in ((2, box_pix, box_ids, tb), (3, tree_pix, tree_ids, tt)):
+    win = np.isfinite(th) & (th == t[p])
+    kind[p[win]], obj[p[win]] = code, ids[win]
+    if code == 2:
+      axis[p[win]] = slab[win]
 
   # Colours from the canonical hit points, per kind on flat pixel lists.
   rgb = np.empty((3, H * W), np.float32)
   label = np.zeros(H * W, np.uint8)
-  t, kind, obj, axis, d = t.ravel(), kind.ravel(), obj.ravel(), axis.ravel(), d.reshape(3, -1)
   origin = (o + world.origin)[:, None]
 
   def canonical(idx):
@@ -518,24 +523,25 @@ def _render_view(scene: Scene, world: _Metric, K: np.ndarray, cam_to_world: np.n
     label[idx] = TREE
   idx = np.flatnonzero(kind == 0)
   horizon, zenith = np.array([0.78, 0.84, 0.92])[:, None], np.array([0.36, 0.56, 0.86])[:, None]
-  elev = np.clip(d[2, idx] / ray_len.ravel()[idx], 0.0, 1.0) ** 0.6
+  elev = np.clip(d[2, idx] / ray_len[idx], 0.0, 1.0) ** 0.6
   rgb[:, idx] = horizon * (1 - elev) + zenith * elev
 
   # Haze by canonical distance, so it is the same for every s.
   hit = kind > 0
-  dist = np.where(hit, t * ray_len.ravel(), 0.0) / world.scale                    # (H*W,)
+  dist = np.where(hit, t * ray_len, 0.0) / world.scale                            # (H*W,)
   fog = 1.0 - np.exp(-dist / settings.haze_m)
   rgb += (horizon - rgb) * fog
   depth = np.where(hit & (dist < settings.max_depth_m), t, 0.0)
   return rgb.reshape(3, H, W), depth.reshape(H, W), label.reshape(H, W)
 
 
-def _hit_box(box: np.ndarray, o: np.ndarray, d: np.ndarray):
-  """Slab test of rays o + t d (d (3, h, w)) against one rotated box: t (h, w) (inf = miss) and the
-  entry slab (h, w) int8, 0 = x, 1 = y, 2 = z (the roof, seen from above the ground)."""
-  cx, cy, hx, hy, hz, yaw = box
-  c, s = math.cos(yaw), math.sin(yaw)
-  ox, oy = (o[0] - cx) * c + (o[1] - cy) * s, (o[1] - cy) * c - (o[0] - cx) * s
+def _hit_boxes(boxes: np.ndarray, ids: np.ndarray, o: np.ndarray, d: np.ndarray):
+  """Slab test of rays o + t d (d (3, P)) against the rotated boxes[ids] (P,): t (P,) (inf = miss)
+  and the entry slab (P,) int8, 0 = x, 1 = y, 2 = z (the roof, seen from above the ground)."""
+  cx, cy, hx, hy, hz, yaw = boxes.T                                  # (B,) each
+  c, s = np.cos(yaw), np.sin(yaw)
+  ox, oy = (o[0] - cx) * c + (o[1] - cy) * s, (o[1] - cy) * c - (o[0] - cx) * s   # camera, local
+  c, s, ox, oy, hx, hy, hz = (v.take(ids) for v in (c, s, ox, oy, hx, hy, hz))    # (P,) each
   dx = d[0] * c + d[1] * s
   dy = d[1] * c - d[0] * s
   with np.errstate(divide="ignore", invalid="ignore"):
@@ -550,14 +556,16 @@ def _hit_box(box: np.ndarray, o: np.ndarray, d: np.ndarray):
   return t, slab
 
 
-def _hit_ellipsoid(tree: np.ndarray, o: np.ndarray, d: np.ndarray) -> np.ndarray:
-  """Rays o + t d (d (3, h, w)) against one canopy ellipsoid: t (h, w), inf = miss."""
-  inv = 1.0 / np.array([tree[3], tree[3], tree[4]])
-  q = (o - tree[:3]) * inv                                           # (3,)
-  ex, ey, ez = d[0] * inv[0], d[1] * inv[1], d[2] * inv[2]
+def _hit_ellipsoids(trees: np.ndarray, ids: np.ndarray, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+  """Rays o + t d (d (3, P)) against the canopy ellipsoids trees[ids] (P,): t (P,), inf = miss."""
+  cx, cy, cz, r, rz = trees.T                                        # (T,) each
+  qx, qy, qz = (o[0] - cx) / r, (o[1] - cy) / r, (o[2] - cz) / rz   # camera in unit-sphere frames
+  qq = qx * qx + qy * qy + qz * qz - 1.0
+  qx, qy, qz, qq, ir, irz = (v.take(ids) for v in (qx, qy, qz, qq, 1.0 / r, 1.0 / rz))
+  ex, ey, ez = d[0] * ir, d[1] * ir, d[2] * irz
   a = ex * ex + ey * ey + ez * ez
-  b = ex * q[0] + ey * q[1] + ez * q[2]
-  disc = b * b - a * (q @ q - 1.0)
+  b = ex * qx + ey * qy + ez * qz
+  disc = b * b - a * qq
   with np.errstate(invalid="ignore"):
     th = (-b - np.sqrt(disc)) / a
   return np.where((disc > 0) & (th > 1e-6), th, np.inf)
@@ -569,44 +577,41 @@ def _render_satellite(scene: Scene, world: _Metric, settings: SyntheticSettings)
   n = S * k
   c = (np.arange(n) + 0.5) / k                                       # continuous pixel coordinates
   xs, ys = (c - S / 2) * m, (S / 2 - c) * m                          # (n,) east, (n,) north in W
-  top = np.zeros((n, n))                                             # height of the visible surface
-  kind = np.ones((n, n), np.int8)                                    # 1 ground, 2 roof, 3 canopy
-  obj = np.zeros((n, n), np.int64)
+  top = np.zeros(n * n)                                              # height of the visible surface
+  kind = np.ones(n * n, np.int8)                                     # 1 ground, 2 roof, 3 canopy
+  obj = np.zeros(n * n, np.int64)
 
-  def window(x, y, r):
-    """Sample index ranges r0, r1, c0, c1 covering the square of half-size r around (x, y)."""
-    c0 = max(int(math.floor(((x - r) / m + S / 2) * k)), 0)
-    c1 = min(int(math.ceil(((x + r) / m + S / 2) * k)) + 1, n)
-    r0 = max(int(math.floor((S / 2 - (y + r) / m) * k)), 0)
-    r1 = min(int(math.ceil((S / 2 - (y - r) / m) * k)) + 1, n)
-    return r0, r1, c0, c1
+  def rects(x, y, ex, ey):
+    """(M, 4) sample rectangles u0, v0, u1, v1 covering [x - ex, x + ex] x [y - ey, y + ey]."""
+    r = np.stack([np.floor(((x - ex) / m + S / 2) * k), np.floor((S / 2 - (y + ey) / m) * k),
+                  np.ceil(((x + ex) / m + S / 2) * k), np.ceil((S / 2 - (y - ey) / m) * k)], -1)
+    return np.clip(r, 0, n).astype(np.int64)
 
-  for i in np.flatnonzero(scene.box_kind == 0):
-    cx, cy, hx, hy, hz, yaw = world.boxes[i]
-    r0, r1, c0, c1 = window(cx, cy, math.hypot(hx, hy))
-    if r0 >= r1 or c0 >= c1:
-      continue
-    co, si = math.cos(yaw), math.sin(yaw)
-    dx, dy = xs[None, c0:c1] - cx, ys[r0:r1, None] - cy
-    win = (slice(r0, r1), slice(c0, c1))
-    up = (np.abs(dx * co + dy * si) <= hx) & (np.abs(dy * co - dx * si) <= hy) & (hz > top[win])
-    np.copyto(top[win], hz, where=up)
-    np.copyto(kind[win], 2, where=up)
-    np.copyto(obj[win], i, where=up)
-  for i, (cx, cy, cz, r, rz) in enumerate(world.trees):
-    r0, r1, c0, c1 = window(cx, cy, r)
-    if r0 >= r1 or c0 >= c1:
-      continue
-    rho2 = ((xs[None, c0:c1] - cx)**2 + (ys[r0:r1, None] - cy)**2) / r**2
-    h = cz + rz * np.sqrt(np.maximum(1.0 - rho2, 0.0))
-    win = (slice(r0, r1), slice(c0, c1))
-    up = (rho2 < 1.0) & (h > top[win])
-    np.copyto(top[win], h, where=up)
-    np.copyto(kind[win], 3, where=up)
-    np.copyto(obj[win], i, where=up)
+  # Roofs and canopies against the samples under their bounding squares, as (sample, object) pairs;
+  # the highest surface wins.
+  bi = np.flatnonzero(scene.box_kind == 0)
+  cx, cy, hx, hy, hz, yaw = world.boxes[bi].T
+  co, si = np.cos(yaw), np.sin(yaw)
+  ex, ey = np.abs(hx * co) + np.abs(hy * si), np.abs(hx * si) + np.abs(hy * co)
+  which, row, col = _rect_pixels(rects(cx, cy, ex, ey))
+  dx, dy = xs[col] - cx[which], ys[row] - cy[which]
+  cw, sw = co[which], si[which]
+  inside = (np.abs(dx * cw + dy * sw) <= hx[which]) & (np.abs(dy * cw - dx * sw) <= hy[which])
+  roof_pix, roof_obj, roof_h = (row * n + col)[inside], bi[which[inside]], hz[which[inside]]
+  np.maximum.at(top, roof_pix, roof_h)
+
+  cx, cy, cz, r, rz = world.trees.T
+  which, row, col = _rect_pixels(rects(cx, cy, r, r))
+  rho2 = ((xs[col] - cx[which])**2 + (ys[row] - cy[which])**2) / r[which]**2
+  inside = rho2 < 1.0
+  canopy_pix, canopy_obj = (row * n + col)[inside], which[inside]
+  canopy_h = (cz[which] + rz[which] * np.sqrt(np.maximum(1.0 - rho2, 0.0)))[inside]
+  np.maximum.at(top, canopy_pix, canopy_h)
+  for code, p, ids, h in ((2, roof_pix, roof_obj, roof_h), (3, canopy_pix, canopy_obj, canopy_h)):
+    win = h == top[p]
+    kind[p[win]], obj[p[win]] = code, ids[win]
 
   # Colours at the canonical points of the visible surfaces, per kind on flat sample lists.
-  kind, obj, top = kind.ravel(), obj.ravel(), top.ravel()
   gx = np.tile((xs + world.origin[0]) / world.scale, n).astype(np.float32)    # (n*n,) canonical east
   gy = np.repeat((ys + world.origin[1]) / world.scale, n).astype(np.float32)  # (n*n,) canonical north
   rgb = np.empty((3, n * n), np.float32)
