@@ -1,16 +1,17 @@
 """The synthetic world: determinism, the scale ambiguity, geometry, the satellite frame, the noise."""
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
-from satjax.data import geo
+from satjax.data import BadSampleError, geo
 from satjax.data import synthetic as syn
 
 DEFAULT = syn.SyntheticSettings()
 # Small frames for the tests that need many samples; same world, same satellite resolution.
-SMALL = syn.SyntheticSettings(image_hw=(28, 56), num_frames=2, sat_size=64)
+SMALL = syn.SyntheticSettings(image_hw=(28, 56), num_frames=2, sat_size=72)  # 72 * 0.8 / 2 > 20 * sqrt 2
 CONTRACT = ("images", "depth", "intrinsics", "cam_to_world", "satellite", "meters_per_pixel",
             "gps_noisy", "lat_lon")
 
@@ -106,8 +107,7 @@ def test_camera_height_matters():
   """The ambiguity holds only because the camera height scales too: a control that can fail."""
   scene, s, noise = syn.draw_scene("train", 0, settings=SMALL)
   a = syn.render(scene, 1.0, noise, SMALL)
-  b = syn.render(scene.__class__(**{**scene.__dict__, "cam_height": 1.3 * scene.cam_height}),
-                 1.0, noise, SMALL)
+  b = syn.render(dataclasses.replace(scene, cam_height=1.3 * scene.cam_height), 1.0, noise, SMALL)
   assert np.abs(a["images"] - b["images"]).max() > 0.1
 
 
@@ -166,7 +166,7 @@ def test_gps_noise_bounds_and_labels():
   us, vs, yaws = [], [], []
   for index in range(40):
     s = syn.sample("train", index, settings=syn.SyntheticSettings(image_hw=(14, 28), num_frames=1,
-                                                                   sat_size=16))
+                                                                   sat_size=72))
     T = s["cam_to_world"][0].astype(np.float64)
     psi = _heading(T)
     fwd, left = np.array([math.cos(psi), math.sin(psi)]), np.array([-math.sin(psi), math.cos(psi)])
@@ -239,3 +239,8 @@ def test_source_protocol_and_errors():
     syn.sample("val", 0)
   with pytest.raises(ValueError, match="split"):
     syn.SyntheticSource("testing")
+  # A patch smaller than the noise square cannot hold every camera: named, never silently wrong.
+  tiny = syn.SyntheticSettings(image_hw=(14, 28), num_frames=1, sat_size=8)
+  with pytest.raises(BadSampleError, match="outside"):
+    for index in range(20):
+      syn.sample("train", index, settings=tiny)

@@ -32,7 +32,7 @@ import math
 
 import numpy as np
 
-from satjax.data import geo
+from satjax.data import BadSampleError, geo
 
 SPLITS = ("train", "test_same_area", "test_cross_area")
 _SPLIT_IDS = {name: i for i, name in enumerate(SPLITS)}
@@ -677,6 +677,11 @@ def render(scene: Scene, scale: float, noise: np.ndarray, settings: SyntheticSet
                              scene.cam_yaw[j])
     rgb, depth[j], labels[j] = _render_view(scene, world, K, c2w[j], H, W, corners, settings)
     images[j] = np.clip(rgb, 0.0, 1.0).transpose(1, 2, 0)
+  half = settings.sat_size * settings.meters_per_pixel / 2
+  if np.abs(c2w[0, :2, 3]).max() >= half:
+    # Only with a patch smaller than the noise square (half-size < max_shift * sqrt 2).
+    raise BadSampleError(f"satellite: camera 0 at {c2w[0, :2, 3].round(2).tolist()} m lies outside the "
+                         f"{settings.sat_size} px patch of +-{half:.1f} m")
   sat, sat_labels = _render_satellite(scene, world, settings)
   sat = np.clip(sat, 0.0, 1.0).transpose(1, 2, 0)
 
