@@ -168,8 +168,8 @@ def make_scene(rng: np.random.Generator, settings: SyntheticSettings, style: Bui
   # Lots: a road-aligned grid on both sides of the corridor, inside the placement disc.
   R, L = place_radius, style.lot_m
   corridor = road_w / 2 + pave_w + style.setback_m
-  rows = (np.arange(int(math.ceil(R / L)) + 1) + 0.5) * L           # lot centres from a road's corridor
-  sides = np.concatenate([corridor + rows, -corridor - rows])
+  rows = (np.arange(int(math.ceil((R + 60.0) / L)) + 1) + 0.5) * L  # lot centres from a corridor
+  sides = np.concatenate([corridor + rows, -corridor - rows])        # (2 * rows,) across the road
   if math.isnan(cross_at):
     along_c = (np.arange(-len(rows), len(rows)) + 0.5 + rng.uniform(-0.5, 0.5)) * L
   else:
