@@ -664,6 +664,11 @@ def render(scene: Scene, scale: float, noise: np.ndarray, settings: SyntheticSet
   N, (H, W) = settings.num_frames, settings.image_hw
   psi0 = scene.cam_yaw[0]
   centre = patch_centre(scene, scale, noise)
+  half, true0 = settings.sat_size * settings.meters_per_pixel / 2, scale * scene.cam_xy[0] - centre
+  if np.abs(true0).max() >= half:
+    # Only with a patch smaller than the noise square (half-size < max_shift * sqrt 2).
+    raise BadSampleError(f"satellite: camera 0 at {true0.round(2).tolist()} m lies outside the "
+                         f"{settings.sat_size} px patch of +-{half:.1f} m")
   world = _to_metric(scene, scale, centre)
   K = settings.intrinsics()
   corners = _object_corners(world)                                   # (B+T, 8, 3)
@@ -677,11 +682,6 @@ def render(scene: Scene, scale: float, noise: np.ndarray, settings: SyntheticSet
                              scene.cam_yaw[j])
     rgb, depth[j], labels[j] = _render_view(scene, world, K, c2w[j], H, W, corners, settings)
     images[j] = np.clip(rgb, 0.0, 1.0).transpose(1, 2, 0)
-  half = settings.sat_size * settings.meters_per_pixel / 2
-  if np.abs(c2w[0, :2, 3]).max() >= half:
-    # Only with a patch smaller than the noise square (half-size < max_shift * sqrt 2).
-    raise BadSampleError(f"satellite: camera 0 at {c2w[0, :2, 3].round(2).tolist()} m lies outside the "
-                         f"{settings.sat_size} px patch of +-{half:.1f} m")
   sat, sat_labels = _render_satellite(scene, world, settings)
   sat = np.clip(sat, 0.0, 1.0).transpose(1, 2, 0)
 
