@@ -422,19 +422,20 @@ def _screen_rects(cam: np.ndarray, f: float, c: np.ndarray, H: int, W: int) -> n
 
   The visible part of a convex hull is the hull of its corners in front of the near plane and of
   the points where its edges cross that plane."""
-  a, b = cam[:, _EDGES[:, 0]], cam[:, _EDGES[:, 1]]                  # (M, 12, 3)
+  rect = np.zeros((len(cam), 4), np.int64)
+  front = np.flatnonzero(cam[..., 2].max(axis=1) > _NEAR)          # the others are all behind
+  cam = cam[front]
+  a, b = cam[:, _EDGES[:, 0]], cam[:, _EDGES[:, 1]]                  # (M', 12, 3)
   za, zb = a[..., 2:], b[..., 2:]
   crossing = (za > _NEAR) != (zb > _NEAR)
   w = (_NEAR - za) / np.where(crossing, zb - za, 1.0)
-  cut = np.where(crossing, a + w * (b - a), np.nan)                  # (M, 12, 3)
-  pts = np.concatenate([np.where(cam[..., 2:] > _NEAR, cam, np.nan), cut], axis=1)  # (M, 20, 3)
+  cut = np.where(crossing, a + w * (b - a), np.nan)                  # (M', 12, 3)
+  pts = np.concatenate([np.where(cam[..., 2:] > _NEAR, cam, np.nan), cut], axis=1)  # (M', 20, 3)
   with np.errstate(invalid="ignore"):
-    uv = pts[..., :2] / np.maximum(pts[..., 2:], _NEAR) * f + c      # (M, 20, 2), nan = unused
-  rect = np.zeros((len(cam), 4), np.int64)
-  ok = ~np.all(np.isnan(uv[..., 0]), axis=1)
-  lo, hi = np.nanmin(uv[ok], axis=1), np.nanmax(uv[ok], axis=1)      # (M', 2)
-  rect[ok, :2] = np.clip(np.floor(lo), 0, (W, H))
-  rect[ok, 2:] = np.clip(np.ceil(hi), 0, (W, H))
+    uv = pts[..., :2] / np.maximum(pts[..., 2:], _NEAR) * f + c      # (M', 20, 2), nan = unused
+  lo, hi = np.nanmin(uv, axis=1), np.nanmax(uv, axis=1)            # (M', 2)
+  rect[front, :2] = np.clip(np.floor(lo), 0, (W, H))
+  rect[front, 2:] = np.clip(np.ceil(hi), 0, (W, H))
   return rect
 
 
@@ -445,8 +446,8 @@ def _rect_pixels(rects: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
   area = w * np.maximum(rects[:, 3] - rects[:, 1], 0)
   which = np.repeat(np.arange(len(rects)), area)
   k = np.arange(which.size) - np.repeat(np.cumsum(area) - area, area)   # index inside its rectangle
-  wi = w[which]
-  return which, rects[which, 1] + k // wi, rects[which, 0] + k % wi
+  dv, du = np.divmod(k, w[which])
+  return which, rects[which, 1] + dv, rects[which, 0] + du
 
 
 def _render_view(scene: Scene, world: _Metric, K: np.ndarray, cam_to_world: np.ndarray,
