@@ -149,7 +149,7 @@ def test_satellite_frame_matches_the_ground_views():
     for j in range(DEFAULT.num_frames):
       p = _unproject(s, j)
       near = np.isin(s["labels"][j], (syn.GROUND, syn.ROAD)) & (s["depth"][j] > 0) & \
-          (s["depth"][j] < 12 * float(s["scale"]))
+          (s["depth"][j] < 8 * float(s["scale"]))
       cu, cv, cvf = (S / 2 + p[near, 0] / m, S / 2 - p[near, 1] / m, S / 2 + p[near, 1] / m)
       ok = (cu >= 0) & (cu < S) & (cv >= 0) & (cv < S) & (cvf >= 0) & (cvf < S)
       iu, iv, ivf = cu[ok].astype(int), cv[ok].astype(int), cvf[ok].astype(int)
@@ -159,7 +159,30 @@ def test_satellite_frame_matches_the_ground_views():
       err_flip.append(np.abs(seen - s["satellite"][ivf, iu]).mean(-1))
   err, err_flip = np.concatenate(err), np.concatenate(err_flip)
   assert err.size > 1000
-  assert err.mean() < 0.06 and err.mean() < 0.5 * err_flip.mean()
+  # Typical pixel within 0.03 (measured 0.017: fine texture and lane markings are box-filtered in the
+  # satellite, haze brightens the views a little); mirrored, the colours belong elsewhere (0.13).
+  assert np.median(err) < 0.03 and err.mean() < 0.5 * err_flip.mean()
+
+
+@pytest.mark.parametrize("split,index", [("train", 0), ("train", 1), ("test_cross_area", 2)])
+def test_satellite_roofs_are_the_scene_footprints(split, index):
+  """The satellite's building mask, rasterised independently from the scene's boxes through
+  (u, v) = (S/2 + x/m, S/2 - y/m): a shift by half a pixel already fails it."""
+  S, m, k = DEFAULT.sat_size, DEFAULT.meters_per_pixel, DEFAULT.sat_supersample
+  s = syn.sample(split, index, settings=DEFAULT)
+  scene, scale, noise = syn.draw_scene(split, index, settings=DEFAULT)
+  centre = syn.patch_centre(scene, scale, noise)
+  c = np.arange(S) + 0.5 / k                       # a pixel's label is its first (top-left) sub-sample
+  x, y = np.meshgrid((c - S / 2) * m, (S / 2 - c) * m)               # (S, S) W metres
+  qx, qy = (x[..., None] + centre[0]) / scale, (y[..., None] + centre[1]) / scale   # canonical
+  b = scene.boxes[scene.box_kind == 0]
+  dx, dy = qx - b[:, 0], qy - b[:, 1]                                 # (S, S, B)
+  cs, sn = np.cos(b[:, 5]), np.sin(b[:, 5])
+  inside = ((np.abs(dx * cs + dy * sn) <= b[:, 2]) & (np.abs(dy * cs - dx * sn) <= b[:, 3])).any(-1)
+  labels = s["satellite_labels"]
+  open_ = labels != syn.TREE                                          # canopies may hide roofs
+  assert inside.sum() > 200
+  assert ((labels == syn.BUILDING) == inside)[open_].mean() > 0.998
 
 
 def test_gps_noise_bounds_and_labels():
