@@ -52,8 +52,8 @@ def synthetic_rows(samples: int) -> list[tuple[str, dict]]:
       ("synthetic train 3x224x448 + sat 256", "train",
        synthetic.SyntheticSettings(image_hw=(224, 448), sat_size=256)),
   ]
-  return [(name, time_source(synthetic.SyntheticSource(split, seed=0, size=10_000, settings=s), samples))
-          for name, split, s in cases]
+  return [(name, time_source(synthetic.SyntheticSource(split, 0, 10_000, settings), samples))
+          for name, split, settings in cases]
 
 
 def real_loader_rows(samples: int) -> list[tuple[str, dict]]:
@@ -85,7 +85,8 @@ def main() -> None:
   print(f"{'source':50s} {'median ms':>10s} {'p90 ms':>8s} {'cpu ms':>8s} {'samples/s':>10s}")
   rows = synthetic_rows(args.samples) + real_loader_rows(args.samples) + pipeline_rows(args.samples)
   for name, r in rows:
-    print(f"{name:50s} {r['median_ms']:10.1f} {r['p90_ms']:8.1f} {r['cpu_ms']:8.1f} {r['per_s']:10.1f}")
+    print(f"{name:50s} {r['median_ms']:10.1f} {r['p90_ms']:8.1f} {r['cpu_ms']:8.1f} "
+          f"{r['per_s']:10.1f}")
   default = rows[0][1]
   verdict = "within" if default["median_ms"] < BUDGET_MS else "OVER"
   print(f"\nbudget: 3-frame 112x224 + 128 px satellite = {default['median_ms']:.1f} ms wall "

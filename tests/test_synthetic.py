@@ -1,4 +1,4 @@
-"""The synthetic world: determinism, the scale ambiguity, geometry, the satellite frame, the noise."""
+"""The synthetic world: determinism, scale ambiguity, geometry, the satellite frame, the noise."""
 
 import dataclasses
 import math
@@ -11,7 +11,8 @@ from satjax.data import synthetic as syn
 
 DEFAULT = syn.SyntheticSettings()
 # Small frames for the tests that need many samples; same world, same satellite resolution.
-SMALL = syn.SyntheticSettings(image_hw=(28, 56), num_frames=2, sat_size=72)  # 72 * 0.8 / 2 > 20 * sqrt 2
+# 72 px * 0.8 m / 2 = 28.8 m > 20 m * sqrt 2: every camera inside the patch.
+SMALL = syn.SyntheticSettings(image_hw=(28, 56), num_frames=2, sat_size=72)
 CONTRACT = ("images", "depth", "intrinsics", "cam_to_world", "satellite", "meters_per_pixel",
             "gps_noisy", "lat_lon")
 
@@ -55,7 +56,8 @@ def test_shapes_dtypes_and_ranges(train0):
   np.testing.assert_allclose(s["intrinsics"], np.broadcast_to(DEFAULT.intrinsics(), (N, 3, 3)),
                              rtol=1e-6)
   R = s["cam_to_world"][:, :3, :3].astype(np.float64)
-  np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), (N, 3, 3)), atol=1e-6)
+  np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), (N, 3, 3)),
+                             atol=1e-6)
   np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-6)
   np.testing.assert_array_equal(s["cam_to_world"][:, 3], np.broadcast_to([0, 0, 0, 1], (N, 4)))
   # Depth: none in the sky, metric and positive on the ground and on buildings.
@@ -72,11 +74,13 @@ def test_shapes_dtypes_and_ranges(train0):
 
 
 def test_deterministic_and_indexed():
-  a, b = syn.sample("train", 3, seed=7, settings=SMALL), syn.sample("train", 3, seed=7, settings=SMALL)
+  a = syn.sample("train", 3, seed=7, settings=SMALL)
+  b = syn.sample("train", 3, seed=7, settings=SMALL)
   assert a.keys() == b.keys()
   for k in a:
     np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-  others = [syn.sample("train", 4, seed=7, settings=SMALL), syn.sample("train", 3, seed=8, settings=SMALL),
+  others = [syn.sample("train", 4, seed=7, settings=SMALL),
+            syn.sample("train", 3, seed=8, settings=SMALL),
             syn.sample("test_same_area", 3, seed=7, settings=SMALL)]
   for o in others:
     assert np.abs(o["images"] - a["images"]).mean() > 0.01
@@ -96,7 +100,8 @@ def test_scale_ambiguity(index):
   valid = lo["depth"] > 0
   np.testing.assert_array_equal(valid, hi["depth"] > 0)
   np.testing.assert_allclose(hi["depth"][valid], lo["depth"][valid] * ratio, rtol=1e-5)
-  np.testing.assert_allclose(hi["cam_to_world"][:, 2, 3], lo["cam_to_world"][:, 2, 3] * ratio, rtol=1e-5)
+  np.testing.assert_allclose(hi["cam_to_world"][:, 2, 3], lo["cam_to_world"][:, 2, 3] * ratio,
+                             rtol=1e-5)
   # The satellite, at fixed metres per pixel, is where the two scenes differ.
   assert np.abs(hi["satellite"] - lo["satellite"]).mean() > 0.03
   # Bigger world -> a larger share of the patch under one roof: footprints scale with s.
@@ -154,13 +159,13 @@ def test_satellite_frame_matches_the_ground_views():
       ok = (cu >= 0) & (cu < S) & (cv >= 0) & (cv < S) & (cvf >= 0) & (cvf < S)
       iu, iv, ivf = cu[ok].astype(int), cv[ok].astype(int), cvf[ok].astype(int)
       seen = s["images"][j][near][ok]
-      open_sky = np.isin(s["satellite_labels"][iv, iu], (syn.GROUND, syn.ROAD))  # not under a canopy
+      open_sky = np.isin(s["satellite_labels"][iv, iu], (syn.GROUND, syn.ROAD))  # no canopy
       err.append(np.abs(seen - s["satellite"][iv, iu]).mean(-1)[open_sky])
       err_flip.append(np.abs(seen - s["satellite"][ivf, iu]).mean(-1))
   err, err_flip = np.concatenate(err), np.concatenate(err_flip)
   assert err.size > 1000
-  # Typical pixel within 0.03 (measured 0.017: fine texture and lane markings are box-filtered in the
-  # satellite, haze brightens the views a little); mirrored, the colours belong elsewhere (0.13).
+  # Typical pixel within 0.03 (measured 0.017: fine texture and lane markings are box-filtered in
+  # the satellite, haze brightens the views a little); mirrored, colours belong elsewhere (0.13).
   assert np.median(err) < 0.03 and err.mean() < 0.5 * err_flip.mean()
 
 
@@ -172,7 +177,7 @@ def test_satellite_roofs_are_the_scene_footprints(split, index):
   s = syn.sample(split, index, settings=DEFAULT)
   scene, scale, noise = syn.draw_scene(split, index, settings=DEFAULT)
   centre = syn.patch_centre(scene, scale, noise)
-  c = np.arange(S) + 0.5 / k                       # a pixel's label is its first (top-left) sub-sample
+  c = np.arange(S) + 0.5 / k                       # a label is its pixel's top-left sub-sample
   x, y = np.meshgrid((c - S / 2) * m, (S / 2 - c) * m)               # (S, S) W metres
   qx, qy = (x[..., None] + centre[0]) / scale, (y[..., None] + centre[1]) / scale   # canonical
   b = scene.boxes[scene.box_kind == 0]
@@ -207,12 +212,14 @@ def test_gps_noise_bounds_and_labels():
 
 
 def test_noise_fresh_in_train_fixed_in_eval():
-  a, b = syn.sample("train", 1, settings=SMALL, draw=0), syn.sample("train", 1, settings=SMALL, draw=1)
+  a = syn.sample("train", 1, settings=SMALL, draw=0)
+  b = syn.sample("train", 1, settings=SMALL, draw=1)
   np.testing.assert_array_equal(a["images"], b["images"])  # the same scene...
   assert not np.allclose(a["noise"], b["noise"])            # ...under a fresh prior
   assert np.abs(a["satellite"] - b["satellite"]).mean() > 0.01
   for split in ("test_same_area", "test_cross_area"):
-    a, b = syn.sample(split, 1, settings=SMALL, draw=0), syn.sample(split, 1, settings=SMALL, draw=3)
+    a = syn.sample(split, 1, settings=SMALL, draw=0)
+    b = syn.sample(split, 1, settings=SMALL, draw=3)
     for k in a:
       np.testing.assert_array_equal(a[k], b[k], err_msg=k)
   # The source: item i is scene i % size, with noise draw i // size.
@@ -231,7 +238,8 @@ def test_cross_area_has_other_scales_and_buildings():
   assert train.scale_range_for("train") == train.scale_range_for("test_same_area")
   assert train.scale_range_for("test_cross_area") != train.scale_range_for("train")
   assert train.style_for("test_cross_area") != train.style_for("train")
-  draws = {split: [syn.draw_scene(split, i, settings=SMALL) for i in range(20)] for split in syn.SPLITS}
+  draws = {split: [syn.draw_scene(split, i, settings=SMALL) for i in range(20)]
+           for split in syn.SPLITS}
   for split, items in draws.items():
     lo, hi = SMALL.scale_range_for(split)
     assert all(lo <= s <= hi for _, s, _ in items)
@@ -247,15 +255,16 @@ def test_lat_lon_through_web_mercator(train0):
   mx, my = geo.latlon_to_mercator(*train0["lat_lon"])
   rx, ry = geo.latlon_to_mercator(ref_lat, ref_lon)
   k = math.cos(math.radians(ref_lat))                       # local metres per Mercator metre
-  np.testing.assert_allclose([(mx - rx) * k, (my - ry) * k], train0["cam_to_world"][0, :2, 3], atol=1e-3)
+  np.testing.assert_allclose([(mx - rx) * k, (my - ry) * k], train0["cam_to_world"][0, :2, 3],
+                             atol=1e-3)
   assert abs(train0["lat_lon"][0] - ref_lat) < 1e-3 and abs(train0["lat_lon"][1] - ref_lon) < 1e-3
 
 
 def test_source_protocol_and_errors():
   src = syn.SyntheticSource("test_cross_area", seed=2, size=5, settings=SMALL)
   assert len(src) == 5 and "test_cross_area" in repr(src)
-  np.testing.assert_array_equal(src[4]["satellite"],
-                                syn.sample("test_cross_area", 4, seed=2, settings=SMALL)["satellite"])
+  want = syn.sample("test_cross_area", 4, seed=2, settings=SMALL)
+  np.testing.assert_array_equal(src[4]["satellite"], want["satellite"])
   with pytest.raises(IndexError):
     src[5]
   with pytest.raises(ValueError, match="split"):

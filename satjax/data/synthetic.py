@@ -1,27 +1,27 @@
 """The synthetic cross-view world of design/SYNTHETIC.md: ground frames that are scale-ambiguous by
 construction, and a satellite patch that is not.
 
-A scene is generated in *canonical* units (the world at global scale s = 1): a road with lane markings
-and pavements through grass, box buildings on a road-aligned grid of lots, trees as ellipsoid canopies
-on thin trunks, and a vehicle driving along the right lane. The metric world is the canonical one
-scaled by s, camera height included, so every ray from the camera hits the same canonical point for
-every s: the ground images do not change with s, the depth is multiplied by s, and only the satellite
-patch, rendered at a fixed metres per pixel, shows how big the world is. Textures are functions of the
-canonical point, never of metric coordinates.
+A scene is generated in *canonical* units (the world at global scale s = 1): a road with lane
+markings and pavements through grass, box buildings on a road-aligned grid of lots, trees as
+ellipsoid canopies on thin trunks, and a vehicle driving along the right lane. The metric world is
+the canonical one scaled by s, camera height included, so every ray from the camera hits the same
+canonical point for every s: the ground images do not change with s, the depth is multiplied by s,
+and only the satellite patch, rendered at a fixed metres per pixel, shows how big the world is.
+Textures are functions of the canonical point, never of metric coordinates.
 
 Frames (BEV_PROJECTION.md §1, SYNTHETIC.md):
   canonical C  origin under camera 0 at s = 1, x east, y north, z up (never returned)
-  world W      the satellite frame: metric, origin at the satellite patch centre, x east, y north, z up;
+  world W      the satellite frame: metric, origin at the patch centre, x east, y north, z up;
                p_W = s * p_C - centre, where centre (metric, in s * C) is the noisy GPS of camera 0
   camera       OpenCV: x right, y down, z forward; cam_to_world maps camera to W
   satellite    north-up, continuous pixel (u, v) = (S/2 + x/m, S/2 - y/m), pixel i spans [i, i+1)
 
 Noise (DATASETS.md §5): the patch is cut around the noisy GPS of camera 0: the true position plus
-(u * 20 m forward, v * 20 m left) in the vehicle frame, heading plus theta * 10 deg, u, v, theta ~ U(-1, 1).
-So `gps_noisy` is (0, 0, true heading + yaw noise) in W, and the true camera 0 sits at
--(forward * u20 + left * v20). Train draws the noise from the stream (seed, split, index, draw), fresh for
-every index and every `draw` (the source's epoch); the eval splits draw it once per (seed, split, index)
-from a separate stream, whatever the draw.
+(u * 20 m forward, v * 20 m left) in the vehicle frame, heading plus theta * 10 deg, with
+u, v, theta ~ U(-1, 1). So `gps_noisy` is (0, 0, true heading + yaw noise) in W, and the true
+camera 0 sits at -(forward * 20u + left * 20v). Train draws the noise from the stream
+(seed, split, index, draw), fresh for every index and every `draw` (the source's epoch); the eval
+splits draw it once per (seed, split, index) from a separate stream, whatever the draw.
 
 Everything is a pure function of (split, index, seed, settings): no files, no global RNG.
 """
@@ -39,7 +39,8 @@ _SPLIT_IDS = {name: i for i, name in enumerate(SPLITS)}
 _STREAM_SCENE, _STREAM_TRAIN_NOISE, _STREAM_EVAL_NOISE = 0, 1, 2
 
 # Reference origins (lat, lon degrees) of the satellite patch centre of every sample of a split. The
-# same area for train and test_same_area (Karlsruhe, where KITTI was driven), another for cross_area.
+# same area for train and test_same_area (Karlsruhe, where KITTI was driven), another for
+# test_cross_area.
 REFERENCE_LAT_LON = {
     "train": (49.015, 8.43),
     "test_same_area": (49.015, 8.43),
@@ -53,7 +54,7 @@ SKY, GROUND, ROAD, BUILDING, TREE = 0, 1, 2, 3, 4
 @dataclasses.dataclass(frozen=True)
 class BuildingStyle:
   """How the buildings of an area look; canonical metres, RGB in [0, 1]."""
-  lot_m: float = 21.0                                  # buildings stand on a road-aligned grid of lots
+  lot_m: float = 21.0                                  # side of the road-aligned lots
   fill: float = 0.75                                   # probability that a lot holds a building
   setback_m: float = 3.0                               # from the pavement to the first row of lots
   footprint_m: tuple[float, float] = (5.0, 18.0)
@@ -78,7 +79,7 @@ DOWNTOWN = BuildingStyle(
 
 @dataclasses.dataclass(frozen=True)
 class SyntheticSettings:
-  """Generator and renderer settings. Defaults: 3 frames of 112x224, a 128 px satellite at 0.8 m/px."""
+  """Generator and renderer settings. Defaults: 3 frames of 112x224, satellite 128 px, 0.8 m/px."""
   image_hw: tuple[int, int] = (112, 224)
   num_frames: int = 3
   hfov_deg: float = 80.0                 # horizontal field of view of the pinhole cameras
@@ -173,7 +174,7 @@ def make_scene(rng: np.random.Generator, settings: SyntheticSettings, style: Bui
   if math.isnan(cross_at):
     along_c = (np.arange(-len(rows), len(rows)) + 0.5 + rng.uniform(-0.5, 0.5)) * L
   else:
-    along_c = cross_at + sides                                       # the blocks start at the junction
+    along_c = cross_at + sides                                       # blocks start at the junction
   lot_a, lot_c = (g.ravel() for g in np.meshgrid(along_c, sides))
   keep = lot_a**2 + lot_c**2 < R**2
   lot_a, lot_c = lot_a[keep], lot_c[keep]
@@ -242,7 +243,7 @@ def draw_noise(rng: np.random.Generator, settings: SyntheticSettings) -> np.ndar
                    math.radians(theta * settings.max_yaw_noise_deg)])
 
 
-# ------------------------------------------------------------------ textures (canonical coordinates)
+# ------------------------------------------------------------------ textures (canonical points)
 
 _LATTICE = np.random.default_rng(20240917).random((256, 256), np.float32)  # value noise, shared
 
@@ -286,7 +287,8 @@ _GROUND_FINE = np.array([0.12, 0.05, 0.04, 0.0], np.float32)
 
 
 def ground_albedo(scene: Scene, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-  """Ground colour (3, P) and label (P,) at canonical points (P,): roads, markings, pavement, grass."""
+  """Ground colour (3, P) and label (P,) at canonical points (P,): roads, markings, pavement,
+  grass."""
   c, s = math.cos(scene.road_heading), math.sin(scene.road_heading)
   px, py = x - float(scene.road_origin[0]), y - float(scene.road_origin[1])
   a, l = px * c + py * s, py * c - px * s                   # along / left of the main road
@@ -364,7 +366,7 @@ _UP = np.array([0.0, 0.0, 1.0])
 
 @dataclasses.dataclass(frozen=True)
 class _Metric:
-  """A scene placed in W at scale s: boxes (B, 6), trees (T, 5) metric; canonical = (p + origin) / s."""
+  """A scene placed in W at scale s: metric boxes (B, 6), trees (T, 5); canonical = (p + origin)/s."""
   boxes: np.ndarray
   trees: np.ndarray
   scale: float
@@ -458,7 +460,7 @@ def _render_view(scene: Scene, world: _Metric, K: np.ndarray, cam_to_world: np.n
   d = R @ rays.reshape(3, -1)                                        # (3, H*W) world frame
   ray_len = ray_len.ravel()
   t = np.full(H * W, np.inf)                                         # depth of the nearest hit
-  kind = np.zeros(H * W, np.int8)                                    # 0 sky, 1 ground, 2 box, 3 tree
+  kind = np.zeros(H * W, np.int8)                                    # 0 sky 1 ground 2 box 3 tree
   obj = np.zeros(H * W, np.int64)                                    # box or tree index
   axis = np.zeros(H * W, np.int8)                                    # box entry slab: 0 x, 1 y, 2 z
 
@@ -491,8 +493,8 @@ def _render_view(scene: Scene, world: _Metric, K: np.ndarray, cam_to_world: np.n
   origin = (o + world.origin)[:, None]
 
   def canonical(idx):
-    """(3, P) canonical hit points of the flat pixels idx (float32: textures need no more, and the
-    rounding happens after the float64 geometry, so it is the same for every s), their rays (3, P)."""
+    """(3, P) canonical hit points of the flat pixels idx, and their rays (3, P). Float32: textures
+    need no more, and rounding after the float64 geometry gives the same points for every s."""
     dm = d[:, idx]
     return ((origin + t[idx] * dm) / world.scale).astype(np.float32), dm
 
@@ -613,8 +615,8 @@ def _render_satellite(scene: Scene, world: _Metric, settings: SyntheticSettings)
     kind[p[win]], obj[p[win]] = code, ids[win]
 
   # Colours at the canonical points of the visible surfaces, per kind on flat sample lists.
-  gx = np.tile((xs + world.origin[0]) / world.scale, n).astype(np.float32)    # (n*n,) canonical east
-  gy = np.repeat((ys + world.origin[1]) / world.scale, n).astype(np.float32)  # (n*n,) canonical north
+  gx = np.tile((xs + world.origin[0]) / world.scale, n).astype(np.float32)    # (n*n,) canonical x
+  gy = np.repeat((ys + world.origin[1]) / world.scale, n).astype(np.float32)  # (n*n,) canonical y
   rgb = np.empty((3, n * n), np.float32)
   label = np.empty(n * n, np.uint8)
   idx = np.flatnonzero(kind == 1)
@@ -653,9 +655,10 @@ def camera_to_world(xy: np.ndarray, height: float, yaw: float) -> np.ndarray:
 
 
 def patch_centre(scene: Scene, scale: float, noise: np.ndarray) -> np.ndarray:
-  """(2,) the noisy GPS of camera 0 in s * C metres: where the satellite patch is centred, W's origin."""
+  """(2,) the noisy GPS of camera 0 in s * C metres: the satellite patch centre, W's origin."""
   psi0 = scene.cam_yaw[0]
-  fwd, left = np.array([math.cos(psi0), math.sin(psi0)]), np.array([-math.sin(psi0), math.cos(psi0)])
+  fwd = np.array([math.cos(psi0), math.sin(psi0)])
+  left = np.array([-math.sin(psi0), math.cos(psi0)])
   return scale * scene.cam_xy[0] + noise[0] * fwd + noise[1] * left
 
 
@@ -686,7 +689,8 @@ def render(scene: Scene, scale: float, noise: np.ndarray, settings: SyntheticSet
   sat, sat_labels = _render_satellite(scene, world, settings)
   sat = np.clip(sat, 0.0, 1.0).transpose(1, 2, 0)
 
-  # lat/lon of camera 0: W metres -> Mercator metres (stretched by 1/cos lat_ref) around the reference.
+  # lat/lon of camera 0: W metres -> Mercator metres (stretched by 1 / cos lat_ref) around the
+  # reference origin.
   mx, my = geo.latlon_to_mercator(*reference_lat_lon)
   k = geo.mercator_scale(reference_lat_lon[0])
   lat, lon = geo.mercator_to_latlon(mx + c2w[0, 0, 3] / k, my + c2w[0, 1, 3] / k)
@@ -701,7 +705,7 @@ def render(scene: Scene, scale: float, noise: np.ndarray, settings: SyntheticSet
       "lat_lon": np.array([lat, lon], np.float64),
       # Only the synthetic world has these.
       "scale": np.float32(scale),
-      "noise": noise.astype(np.float32),          # forward m, left m, yaw rad: the localisation label
+      "noise": noise.astype(np.float32),          # forward m, left m, yaw rad: localisation label
       "labels": labels,                           # (N, H, W) SKY/GROUND/ROAD/BUILDING/TREE
       "satellite_labels": sat_labels,             # (S, S)
   }
@@ -712,8 +716,9 @@ def draw_scene(split: str, index: int, seed: int = 0,
                draw: int = 0) -> tuple[Scene, float, np.ndarray]:
   """The canonical scene, global scale s and GPS noise (3,) of sample `index`, without rendering.
 
-  The scene and s come from the stream (seed, split, index). The noise: in train from (seed, split,
-  index, draw), so every `draw` (epoch) is fresh; in the eval splits from (seed, split, index) alone.
+  The scene and s come from the stream (seed, split, index). The noise: in train from
+  (seed, split, index, draw), so every `draw` (epoch) is fresh; in the eval splits from
+  (seed, split, index) alone.
   """
   _check_split(split)
   if index < 0 or seed < 0 or draw < 0:
@@ -748,7 +753,8 @@ class SyntheticSource:
     _check_split(split)
     if split != "train" and epochs != 1:
       raise ValueError(f"the {split} noise is fixed per sample; epochs must be 1, got {epochs}")
-    self.split, self.seed, self.size, self.settings, self.epochs = split, seed, size, settings, epochs
+    self.split, self.seed, self.size = split, seed, size
+    self.settings, self.epochs = settings, epochs
 
   def __len__(self) -> int:
     return self.size * self.epochs
