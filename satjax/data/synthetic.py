@@ -366,11 +366,11 @@ _UP = np.array([0.0, 0.0, 1.0])
 
 @dataclasses.dataclass(frozen=True)
 class _Metric:
-  """A scene placed in W at scale s: metric boxes (B, 6), trees (T, 5); canonical = (p + origin)/s."""
+  """A scene placed in W at scale s: metric boxes (B, 6) and trees (T, 5); canonical (p + o) / s."""
   boxes: np.ndarray
   trees: np.ndarray
   scale: float
-  origin: np.ndarray           # (3,) the patch centre in s * C, z = 0
+  origin: np.ndarray           # (3,) o: the patch centre in s * C, z = 0
 
 
 def _to_metric(scene: Scene, scale: float, centre_xy: np.ndarray) -> _Metric:
