@@ -513,8 +513,12 @@ def _render_view(scene: Scene, world: _Metric, K: np.ndarray, cam_to_world: np.n
     nl = -np.sign(d_slab)
     nx, ny = nl * (ax == 0), nl * (ax == 1)
     nrm = np.stack([nx * c - ny * s, nx * s + ny * c, nl * (ax == 2)])
-    albedo = np.where(ax == 2, roof_albedo(scene, ids, pc[0], pc[1]),
-                      facade_albedo(scene, ids, pc[0], pc[1], pc[2], ax == 0))
+    albedo = np.empty((3, idx.size), np.float32)
+    roof = ax == 2                                  # only seen from above the roof: rare here
+    albedo[:, roof] = roof_albedo(scene, ids[roof], pc[0, roof], pc[1, roof])
+    wall = ~roof
+    albedo[:, wall] = facade_albedo(scene, ids[wall], pc[0, wall], pc[1, wall], pc[2, wall],
+                                    ax[wall] == 0)
     rgb[:, idx] = albedo * _shade(nrm, scene.sun)
     label[idx] = np.where(scene.box_kind[ids] == 0, BUILDING, TREE)
   idx = np.flatnonzero(kind == 3)
