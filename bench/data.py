@@ -82,6 +82,8 @@ def main() -> None:
     pass
   load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
   print(f"machine: {cpu}, {os.cpu_count()} cores, load average {load:.2f}; numpy {np.__version__}")
+  if load > (os.cpu_count() or 1) - 0.5:
+    print("warning: the machine is busy; wall times are inflated, rerun when it is idle")
   print(f"{'source':50s} {'median ms':>10s} {'p90 ms':>8s} {'cpu ms':>8s} {'samples/s':>10s}")
   rows = synthetic_rows(args.samples) + real_loader_rows(args.samples) + pipeline_rows(args.samples)
   for name, r in rows:
