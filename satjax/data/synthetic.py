@@ -706,7 +706,7 @@ def render(scene: Scene, scale: float, noise: np.ndarray, settings: SyntheticSet
       "satellite": sat.astype(np.float32),
       "meters_per_pixel": np.float32(settings.meters_per_pixel),
       "gps_noisy": np.array([0.0, 0.0, _wrap(psi0 + noise[2])], np.float32),  # x, y m; heading rad
-      "lat_lon": np.array([lat, lon], np.float64),
+      "lat_lon": np.array([lat, lon], np.float64),  # float64: a float32 degree step is ~0.4 m
       # Only the synthetic world has these.
       "scale": np.float32(scale),
       "noise": noise.astype(np.float32),          # forward m, left m, yaw rad: localisation label
