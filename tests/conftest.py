@@ -24,6 +24,11 @@ def pi3_fixtures() -> pathlib.Path:
   return fixture_dir("SATJAX_PI3_FIXTURES", "pi3")
 
 
+@pytest.fixture(scope="session")
+def dataset_fixtures() -> pathlib.Path:
+  return fixture_dir("SATJAX_DATASET_FIXTURES", "datasets")
+
+
 def pytest_generate_tests(metafunc):
   # One test per upstream case file, so another fixture folder brings its own cases.
   if "pi3_case" in metafunc.fixturenames:
