@@ -31,3 +31,8 @@ def pytest_generate_tests(metafunc):
     if not cases:
       raise pytest.UsageError("no io_*.npz cases in the Pi3 fixture folder")
     metafunc.parametrize("pi3_case", cases)
+
+
+@pytest.fixture(scope="session")
+def metric_fixtures() -> pathlib.Path:
+  return fixture_dir("SATJAX_METRIC_FIXTURES", "metrics")

@@ -1,0 +1,298 @@
+"""Training losses of the satellite-guided metric model (paper, "Training Objectives and Supervision").
+
+Pure jnp functions, jit-able, no parameters:
+
+* `beta_hat`: the exact L1-optimal scale argmin_b sum w |y - b x| (a lower weighted median).
+* `scale_loss`: (beta - beta_hat)^2 / (beta_hat^2 + sigma).
+* `geodesic_angle` / `rotation_loss`: the rotation angle of R1^T R2, with finite gradients at 0 and pi.
+* `huber` / `translation_loss`: torch `huber_loss` semantics on beta_hat * T_t + C_t - P_t.
+* `triplet_loss`: Boosting's soft-margin triplet over a correlation map, distance or similarity form.
+* `total_loss`: the weighted sum, with every term returned for logging.
+
+Conventions follow `../shared/fixtures/metrics/README.md` section 6, which holds the reference values.
+"""
+
+from typing import Any, Mapping, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+
+
+# --------------------------------------------------------------------------------------------------
+# Scale
+
+
+def beta_hat(pred: jnp.ndarray, gt: jnp.ndarray, weights: Optional[jnp.ndarray] = None,
+             mask: Optional[jnp.ndarray] = None) -> jnp.ndarray:
+  """The exact L1-optimal scale b* = argmin_b sum_i w_i sum_c |gt_ic - b pred_ic| of one scene.
+
+  The objective is convex and piecewise linear in b with breakpoints gt/pred, so the optimum is the
+  *lower* weighted median of the per-coordinate ratios gt_ic / pred_ic with weights w_i |pred_ic|
+  (the first sorted ratio whose cumulative weight reaches half the total). Coordinates with
+  pred = 0 add a constant to the objective and are ignored. This is the convention of Pi3's
+  `align_points_scale` and of the fixture's brute force.
+
+  Pass points in the camera frame (Pi3's local points or the reference camera's frame), so that
+  the result does not depend on the predicted satellite offset C. Batch with `jax.vmap`.
+
+  Args:
+    pred: (..., 3) predicted (scale-free) points X.
+    gt: (..., 3) ground-truth metric points in the same frame.
+    weights: optional (...) non-negative per-point weights (default 1).
+    mask: optional (...) boolean validity per point (default all valid).
+
+  Returns:
+    A scalar; 0 when no coordinate has positive weight.
+  """
+  if pred.shape != gt.shape or pred.shape[-1:] != (3,):
+    raise ValueError(f"beta_hat needs pred and gt of the same shape (..., 3), got {pred.shape} "
+                     f"and {gt.shape}")
+  lead = pred.shape[:-1]
+  for name, a in (("weights", weights), ("mask", mask)):
+    if a is not None and a.shape != lead:
+      raise ValueError(f"beta_hat: {name} must have shape {lead}, got {a.shape}")
+  w = jnp.ones(lead, pred.dtype) if weights is None else weights.astype(pred.dtype)
+  if mask is not None:
+    w = jnp.where(mask, w, 0)
+  x, y = pred.reshape(-1), gt.reshape(-1)  # (P*3,)
+  w = jnp.broadcast_to(w[..., None], pred.shape).reshape(-1) * jnp.abs(x)  # (P*3,)
+  valid = w > 0  # also drops x == 0
+  # y/x directly: multiplying both by sign(x) as Pi3 does gives the same ratio.
+  ratio = jnp.where(valid, y / jnp.where(valid, x, 1), jnp.inf)  # invalid ones sort last
+  order = jnp.argsort(ratio)
+  ratio, w = ratio[order], jnp.where(valid, w, 0)[order]
+  cum = jnp.cumsum(w)  # (P*3,)
+  total = cum[-1]
+  idx = jnp.argmax(cum >= 0.5 * total)  # first index reaching half: the lower median
+  return jnp.where(total > 0, ratio[idx], jnp.zeros((), ratio.dtype))
+
+
+def scale_loss(beta: jnp.ndarray, beta_hat: jnp.ndarray, sigma: float = 1e-6) -> jnp.ndarray:
+  """(beta - beta_hat)^2 / (beta_hat^2 + sigma), elementwise.
+
+  sigma > 0 keeps the loss and its gradient finite at beta_hat = 0 (then it is beta^2 / sigma).
+  """
+  if sigma <= 0:
+    raise ValueError(f"scale_loss needs sigma > 0 to guard beta_hat = 0, got {sigma}")
+  return (beta - beta_hat) ** 2 / (beta_hat ** 2 + sigma)
+
+
+# --------------------------------------------------------------------------------------------------
+# Rotation
+
+
+def _check_rot(name: str, r1: jnp.ndarray, r2: jnp.ndarray):
+  if r1.shape[-2:] != (3, 3) or r2.shape[-2:] != (3, 3):
+    raise ValueError(f"{name} needs (..., 3, 3) rotations, got {r1.shape} and {r2.shape}")
+
+
+def _relative_cos_sin(r1: jnp.ndarray, r2: jnp.ndarray):
+  """cos and sin of the angle of R1^T R2; sin from its skew part, with a gradient of 0 at 0."""
+  m = jnp.swapaxes(r1, -1, -2) @ r2  # (..., 3, 3)
+  cos = (jnp.trace(m, axis1=-2, axis2=-1) - 1) / 2  # (...,)
+  skew = jnp.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0],
+                    m[..., 1, 0] - m[..., 0, 1]], axis=-1)  # (..., 3) = 2 sin(theta) axis
+  sq = jnp.sum(skew ** 2, axis=-1)
+  # Double where: the gradient of sqrt at 0 would be inf and turn into nan.
+  sin = jnp.where(sq > 0, 0.5 * jnp.sqrt(jnp.where(sq > 0, sq, 1)), 0)
+  return cos, sin
+
+
+def geodesic_angle(r1: jnp.ndarray, r2: jnp.ndarray) -> jnp.ndarray:
+  """The geodesic angle arccos((tr(R1^T R2) - 1) / 2) in radians, (..., 3, 3) x2 -> (...).
+
+  Computed as atan2(sin, cos) with sin from the skew part of R1^T R2: the same value as the
+  clipped arccos for rotation matrices, but accurate near 0 and pi (arccos loses half the digits
+  there) and with finite gradients at both ends, where d arccos / d cos is infinite. At exactly
+  0 and pi the gradient is 0 (the angle has a kink at 0 and a maximum at pi).
+  """
+  _check_rot("geodesic_angle", r1, r2)
+  cos, sin = _relative_cos_sin(r1, r2)
+  return jnp.arctan2(sin, cos)
+
+
+def geodesic_angle_clamped(r1: jnp.ndarray, r2: jnp.ndarray, eps: float = 1e-6) -> jnp.ndarray:
+  """Pi3's training form arccos(clip(cos, -1 + eps, 1 - eps)), (..., 3, 3) x2 -> (...).
+
+  Kept for parity with Pi3's camera loss: it is biased (sqrt(2 eps) rad at identity, capped
+  below pi), and its gradient is 0 wherever the clamp is active.
+  """
+  _check_rot("geodesic_angle_clamped", r1, r2)
+  m = jnp.swapaxes(r1, -1, -2) @ r2
+  cos = (jnp.trace(m, axis1=-2, axis2=-1) - 1) / 2
+  return jnp.arccos(jnp.clip(cos, -1 + eps, 1 - eps))
+
+
+def rotation_loss(c_r: jnp.ndarray, t_r: jnp.ndarray, p_r: jnp.ndarray) -> jnp.ndarray:
+  """L_rot = angle((C_r T_r)^T P_r) per view.
+
+  Args:
+    c_r: (B, 3, 3) predicted rotation of the offset C into the satellite frame.
+    t_r: (B, N, 3, 3) Pi3 camera-to-world rotations T_r.
+    p_r: (B, N, 3, 3) ground-truth camera-to-satellite rotations.
+
+  Returns:
+    (B, N) angles in radians.
+  """
+  return geodesic_angle(c_r[:, None] @ t_r, p_r)
+
+
+# --------------------------------------------------------------------------------------------------
+# Translation
+
+
+def huber(residual: jnp.ndarray, delta: float = 1.0, reduction: str = "mean") -> jnp.ndarray:
+  """torch.nn.functional.huber_loss of a residual (pred - target).
+
+  Per element 0.5 r^2 if |r| < delta, else delta (|r| - delta / 2); `reduction` is 'mean',
+  'sum' or 'none'. (smooth_l1 with beta = delta is this divided by delta.)
+  """
+  a = jnp.abs(residual)
+  per = jnp.where(a < delta, 0.5 * residual ** 2, delta * (a - 0.5 * delta))
+  if reduction == "mean":
+    return per.mean()
+  if reduction == "sum":
+    return per.sum()
+  if reduction == "none":
+    return per
+  raise ValueError(f"huber: reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
+
+
+def translation_loss(t_t: jnp.ndarray, c_t: jnp.ndarray, beta_hat: jnp.ndarray, p_t: jnp.ndarray,
+                     delta: float = 1.0, c_r: Optional[jnp.ndarray] = None) -> jnp.ndarray:
+  """L_trans = Huber(beta_hat T_t + C_t - P_t), the mean over coordinates, per view.
+
+  The ground-truth scale beta_hat replaces the predicted beta, as in the paper, so the pose is
+  learned apart from the scale. With `c_r` the scaled translation is rotated first,
+  C_r (beta_hat T_t) + C_t, which is the rigid composition of C with the camera pose; the
+  paper's eq. (1) leaves C_r out, which only agrees when T_t = 0 or C_r = I.
+
+  Args:
+    t_t: (B, N, 3) Pi3 camera-to-world translations T_t (scale-free).
+    c_t: (B, 3) predicted offset translation in satellite-frame metres.
+    beta_hat: (B,) the L1-optimal scale.
+    p_t: (B, N, 3) ground-truth camera positions in the satellite frame.
+    delta: the Huber threshold in metres.
+    c_r: optional (B, 3, 3) offset rotation.
+
+  Returns:
+    (B, N) losses.
+  """
+  scaled = beta_hat[:, None, None] * t_t  # (B, N, 3)
+  if c_r is not None:
+    scaled = jnp.einsum("bij,bnj->bni", c_r, scaled)
+  return huber(scaled + c_t[:, None] - p_t, delta, reduction="none").mean(-1)
+
+
+# --------------------------------------------------------------------------------------------------
+# Correlation map
+
+
+def triplet_loss(corr: jnp.ndarray, pos_hw: jnp.ndarray, alpha: float = 10.0,
+                 kind: str = "distance", include_positive: bool = False) -> jnp.ndarray:
+  """Soft-margin triplet loss over a correlation map, one value per sample.
+
+  kind='distance' (lower is better, Boosting's d = 2 - 2 NCC, prediction = argmin):
+    sum_{(u,v)} log(1 + exp(alpha (d(pos) - d(u, v)))) / (H W - 1).
+  kind='similarity' (higher is better, prediction = argmax):
+    sum_{(u,v)} log(1 + exp(alpha (s(u, v) - s(pos)))) / (H W - 1).
+  The paper's sign is the distance form; on a similarity it would reward the wrong cell.
+  `include_positive=False` sums over (u, v) != pos as the paper writes; True adds the positive's
+  constant log 2, as Boosting's code does (its normaliser is still H W - 1).
+
+  Args:
+    corr: (B, H, W) map.
+    pos_hw: (B, 2) integer (row, col) of the ground-truth cell; it must lie inside the map.
+
+  Returns:
+    (B,) losses; average over the batch and sum over pyramid levels outside.
+  """
+  if corr.ndim != 3 or pos_hw.shape != (corr.shape[0], 2):
+    raise ValueError(f"triplet_loss needs corr (B, H, W) and pos_hw (B, 2), got {corr.shape} and "
+                     f"{pos_hw.shape}")
+  if kind not in ("distance", "similarity"):
+    raise ValueError(f"triplet_loss: kind must be 'distance' or 'similarity', got {kind!r}")
+  b, h, w = corr.shape
+  if h * w < 2:
+    raise ValueError(f"triplet_loss needs at least two cells, got a {h}x{w} map")
+  flat = corr.reshape(b, h * w)  # (B, HW)
+  pos = (pos_hw[:, 0] * w + pos_hw[:, 1]).astype(jnp.int32)  # (B,)
+  at_pos = jnp.take_along_axis(flat, pos[:, None], axis=1)  # (B, 1)
+  margin = at_pos - flat if kind == "distance" else flat - at_pos  # > 0: a negative beats pos
+  per = jax.nn.softplus(alpha * margin)  # (B, HW), log(1 + exp(.)) without overflow
+  if not include_positive:
+    per = jnp.where(jnp.arange(h * w)[None] == pos[:, None], 0, per)
+  return per.sum(-1) / (h * w - 1)
+
+
+# --------------------------------------------------------------------------------------------------
+# Total
+
+
+DEFAULT_LOSS_CONFIG = {
+    # weights of the terms in the total
+    "scale": 1.0, "rot": 1.0, "trans": 1.0, "triplet": 1.0,
+    # term settings
+    "sigma": 1e-6,  # scale-loss guard
+    "huber_delta": 1.0,  # metres
+    "alpha": 10.0,  # triplet sharpness (Boosting's value)
+    "corr_kind": "distance",  # what `corr` maps are: 'distance' (2 - 2 NCC) or 'similarity'
+    "triplet_include_positive": False,  # True = Boosting's code, False = the paper
+    "rotate_translation": False,  # True: C_r (beta_hat T_t) + C_t; False: the paper's eq. (1)
+}
+
+
+def _settings(config: Optional[Mapping[str, Any]]) -> dict:
+  """DEFAULT_LOSS_CONFIG overridden by `config` (a dict or ConfigDict); unknown keys fail."""
+  out = dict(DEFAULT_LOSS_CONFIG)
+  if config is not None:
+    items = config.items() if hasattr(config, "items") else dict(config).items()
+    for key, value in items:
+      if key not in out:
+        raise KeyError(f"unknown loss config key {key!r}; known: {sorted(out)}")
+      out[key] = value
+  return out
+
+
+def total_loss(outputs: Mapping[str, Any], targets: Mapping[str, Any],
+               config: Optional[Mapping[str, Any]] = None):
+  """The weighted training loss and its terms.
+
+  Args:
+    outputs: the model's predictions:
+      'beta' (B,) predicted metric scale; 'points' (B, N, H, W, 3) Pi3 points X in the camera
+      frame that `targets['points']` uses (before beta and dX); 't_r' (B, N, 3, 3) and
+      't_t' (B, N, 3) Pi3 camera-to-world poses; 'c_r' (B, 3, 3) and 'c_t' (B, 3) the offset C;
+      optionally 'corr', a sequence of (B, h, w) correlation maps (one per pyramid level).
+    targets: 'points' (B, N, H, W, 3) metric ground truth in the camera frame of `points`;
+      optionally 'point_mask' (B, N, H, W) and 'point_weights' (B, N, H, W) for beta_hat;
+      'rot' (B, N, 3, 3) and 'trans' (B, N, 3) the ground-truth camera-to-satellite poses;
+      with 'corr', 'pos_hw', a sequence of (B, 2) ground-truth cells, one per level.
+    config: weights and settings, keys of DEFAULT_LOSS_CONFIG.
+
+  Returns:
+    (total, terms): a scalar and a dict of scalars 'scale', 'rot', 'trans', ['triplet'] (the
+    unweighted batch means) and 'beta_hat' (its batch mean), for logging.
+  """
+  cfg = _settings(config)
+  mask, weights = targets.get("point_mask"), targets.get("point_weights")
+  # beta_hat is a target: no gradient into the (frozen) points through the median.
+  bh = jax.vmap(beta_hat)(outputs["points"], targets["points"], weights, mask)
+  bh = jax.lax.stop_gradient(bh)  # (B,)
+  terms = {
+      "scale": scale_loss(outputs["beta"], bh, cfg["sigma"]).mean(),
+      "rot": rotation_loss(outputs["c_r"], outputs["t_r"], targets["rot"]).mean(),
+      "trans": translation_loss(outputs["t_t"], outputs["c_t"], bh, targets["trans"],
+                                cfg["huber_delta"],
+                                outputs["c_r"] if cfg["rotate_translation"] else None).mean(),
+  }
+  if "corr" in outputs:
+    if len(outputs["corr"]) != len(targets["pos_hw"]):
+      raise ValueError(f"total_loss: {len(outputs['corr'])} correlation levels but "
+                       f"{len(targets['pos_hw'])} positives")
+    terms["triplet"] = sum(
+        triplet_loss(c, p, cfg["alpha"], cfg["corr_kind"], cfg["triplet_include_positive"]).mean()
+        for c, p in zip(outputs["corr"], targets["pos_hw"]))
+  total = sum(cfg[k] * v for k, v in terms.items())
+  terms["beta_hat"] = bh.mean()
+  return total, terms

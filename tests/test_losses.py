@@ -1,0 +1,398 @@
+"""satjax.losses against the peers' reference values in the metric fixture folder (losses.{json,npz}).
+
+Every case and expected value comes from the fixture files, so the tests run unchanged on another
+folder of the same format (env SATJAX_METRIC_FIXTURES). The `*_float64` entries are the reference;
+the float32 runs get tolerances from how far the peers' own `*_float32` entries are from it
+(`_f32_rtol`), never tighter than a few float32 ulps. The float64 runs (jax.enable_x64) use the
+README's tolerances for exact formulas. Everything runs un-jitted on small arrays except one jit
+of the total loss, to keep compilations few.
+"""
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import pytest
+
+from satjax import losses
+
+EPS32 = float(np.finfo(np.float32).eps)
+EPS64 = float(np.finfo(np.float64).eps)
+RTOL64 = 1e-10  # README section 7: triplet, Huber, scale loss and geodesic in float64
+RTOL32_FLOOR = 1e-6  # README section 7, float32 column (about 8 float32 ulps)
+
+
+def _f32_rtol(ref64, peer32, floor: float = RTOL32_FLOOR, k: float = 4.0) -> float:
+  """k times the relative error of the peer's own float32 run, at least `floor`."""
+  ref64, peer32 = np.asarray(ref64, np.float64), np.asarray(peer32, np.float64)
+  err = np.abs(peer32 - ref64) / np.maximum(np.abs(ref64), np.finfo(np.float64).tiny)
+  return max(floor, k * float(err.max()))
+
+
+@pytest.fixture(scope="module")
+def fx(metric_fixtures):
+  expected = json.loads((metric_fixtures / "losses.json").read_text())["expected"]
+  with np.load(metric_fixtures / "losses.npz") as z:
+    arrays = {k: z[k] for k in z.files}
+  return expected, arrays
+
+
+def _l1_cases(fx):
+  expected, arrays = fx
+  cases = expected["l1_optimal_scale"]
+  assert cases, "no l1_optimal_scale cases in losses.json"
+  for i, case in enumerate(cases):
+    x, y, w = (arrays[f"l1_case{i}_{k}"] for k in "xyw")
+    assert x.shape == y.shape == (case["n_points"], 3) and w.shape == (case["n_points"],)
+    # 'unweighted' is w = 1, 'weighted_w' uses the stored w (README section 6).
+    yield case["name"], x, y, None, case["unweighted"]
+    yield case["name"] + "/w", x, y, w, case["weighted_w"]
+
+
+def _l1_objective(x, y, w, b):
+  w = np.ones(len(x)) if w is None else np.asarray(w, np.float64)
+  return float(np.sum(w[:, None] * np.abs(np.asarray(y, np.float64) - b * np.asarray(x, np.float64))))
+
+
+# --------------------------------------------------------------------------------------------------
+# beta_hat
+
+
+def test_beta_hat_float32_vs_reference(fx):
+  for name, x, y, w, ref in _l1_cases(fx):
+    got = float(losses.beta_hat(jnp.asarray(x), jnp.asarray(y), None if w is None else jnp.asarray(w)))
+    rtol = _f32_rtol(ref["beta_hat"], ref["pi3_align_points_scale"]["float32"])
+    np.testing.assert_allclose(got, ref["beta_hat"], rtol=rtol, err_msg=name)
+    # The float32 breakpoint is (to rounding) as good as the reference one.
+    np.testing.assert_allclose(_l1_objective(x, y, w, got), ref["objective_at_beta_hat"],
+                               rtol=rtol, err_msg=name)
+
+
+def test_beta_hat_float64_exact(fx):
+  with jax.enable_x64(True):
+    for name, x, y, w, ref in _l1_cases(fx):
+      x64, y64 = jnp.asarray(x, jnp.float64), jnp.asarray(y, jnp.float64)
+      w64 = None if w is None else jnp.asarray(w, jnp.float64)
+      got = float(losses.beta_hat(x64, y64, w64))
+      # An exact breakpoint: README's rtol 1e-12 (the peer agrees with brute force to 0.0).
+      np.testing.assert_allclose(got, ref["beta_hat"], rtol=1e-12, err_msg=name)
+      np.testing.assert_allclose(got, ref["weighted_median_formula"], rtol=1e-12, err_msg=name)
+      np.testing.assert_allclose(_l1_objective(x, y, w, got), ref["objective_at_beta_hat"],
+                                 rtol=1e-12, err_msg=name)
+
+
+def test_beta_hat_is_a_minimum(fx):
+  # Not just the reference number: no nearby scale has a lower L1 objective.
+  for name, x, y, w, _ in _l1_cases(fx):
+    b = float(losses.beta_hat(jnp.asarray(x), jnp.asarray(y), None if w is None else jnp.asarray(w)))
+    f = _l1_objective(x, y, w, b)
+    for step in (1e-3, 1e-5):
+      assert f <= _l1_objective(x, y, w, b * (1 + step)) * (1 + 1e-7), name
+      assert f <= _l1_objective(x, y, w, b * (1 - step)) * (1 + 1e-7), name
+
+
+def test_beta_hat_scales_with_the_scene(fx):
+  # Scaling the GT scene by s scales beta_hat by s; scaling the prediction divides it.
+  for name, x, y, w, _ in _l1_cases(fx):
+    x, y = jnp.asarray(x), jnp.asarray(y)
+    w = None if w is None else jnp.asarray(w)
+    b = float(losses.beta_hat(x, y, w))
+    for s in (0.37, 3.0, 125.0):
+      np.testing.assert_allclose(float(losses.beta_hat(x, s * y, w)), s * b, rtol=4 * EPS32, err_msg=name)
+      np.testing.assert_allclose(float(losses.beta_hat(s * x, y, w)), b / s, rtol=4 * EPS32, err_msg=name)
+
+
+def test_beta_hat_mask_equals_dropping_points(fx):
+  name, x, y, w, _ = list(_l1_cases(fx))[-1]
+  keep = np.arange(len(x)) % 3 != 1
+  w = np.ones(len(x), np.float32) if w is None else w
+  masked = losses.beta_hat(jnp.asarray(x), jnp.asarray(y), jnp.asarray(w), jnp.asarray(keep))
+  dropped = losses.beta_hat(jnp.asarray(x[keep]), jnp.asarray(y[keep]), jnp.asarray(w[keep]))
+  assert float(masked) == float(dropped), name
+  # Nothing valid: 0, which the scale loss's sigma guards.
+  assert float(losses.beta_hat(jnp.asarray(x), jnp.asarray(y), mask=jnp.zeros(len(x), bool))) == 0.0
+
+
+def test_beta_hat_bad_shapes():
+  with pytest.raises(ValueError, match="same shape"):
+    losses.beta_hat(jnp.ones((4, 3)), jnp.ones((5, 3)))
+  with pytest.raises(ValueError, match="same shape"):
+    losses.beta_hat(jnp.ones((4, 2)), jnp.ones((4, 2)))
+  with pytest.raises(ValueError, match="weights must have shape"):
+    losses.beta_hat(jnp.ones((4, 3)), jnp.ones((4, 3)), weights=jnp.ones((4, 3)))
+
+
+# --------------------------------------------------------------------------------------------------
+# Scale loss
+
+
+def test_scale_loss_vs_reference(fx):
+  ref = fx[0]["scale_loss"]
+  assert ref["cases"]
+  beta = np.array([c["beta"] for c in ref["cases"]])
+  bhat = np.array([c["beta_hat"] for c in ref["cases"]])
+  want = np.array([c["loss"] for c in ref["cases"]])
+  got32 = losses.scale_loss(jnp.asarray(beta, jnp.float32), jnp.asarray(bhat, jnp.float32), ref["sigma"])
+  # No float32 peer entry here: the README's float32 rtol; 0 is exact.
+  np.testing.assert_allclose(np.asarray(got32), want, rtol=RTOL32_FLOOR, atol=0)
+  with jax.enable_x64(True):
+    got64 = losses.scale_loss(jnp.asarray(beta), jnp.asarray(bhat), ref["sigma"])
+    np.testing.assert_allclose(np.asarray(got64), want, rtol=RTOL64, atol=0)
+
+
+def test_scale_loss_guard_and_gradients():
+  g = jax.grad(lambda b, bh: losses.scale_loss(b, bh), argnums=(0, 1))
+  for b, bh in ((3.0, 0.0), (0.0, 0.0), (1.0, 1.0)):
+    assert all(np.isfinite(float(v)) for v in g(b, bh)), (b, bh)
+  with pytest.raises(ValueError, match="sigma"):
+    losses.scale_loss(1.0, 0.0, sigma=0.0)
+
+
+# --------------------------------------------------------------------------------------------------
+# Rotation
+
+
+def test_geodesic_vs_reference(fx):
+  ref, arrays = fx[0]["geodesic_rotation"], fx[1]
+  r1, r2 = arrays["geo_R1"], arrays["geo_R2"]
+  want = np.asarray(ref["exact_arccos_clip_float64"])
+  assert len(ref["names"]) == len(want) == len(r1) == len(r2)
+  with jax.enable_x64(True):
+    got = np.asarray(losses.geodesic_angle(jnp.asarray(r1, jnp.float64), jnp.asarray(r2, jnp.float64)))
+  # The reference is an arccos, whose result carries its cosine's half-ulp rounding times
+  # 1 / sin(theta) (e.g. 2.6e-9 relative at 1e-4 rad); atan2 does not, so allow that much.
+  arccos_err = 4 * EPS64 / np.maximum(np.sin(want), 1e-300)
+  np.testing.assert_array_less(np.abs(got - want), RTOL64 * np.abs(want) + np.minimum(arccos_err, 1e-6))
+  np.testing.assert_array_equal(got[want == 0], 0.0)
+  # float32: the matrices themselves are rounded, which moves any angle by ~eps32 rad.
+  got32 = np.asarray(losses.geodesic_angle(jnp.asarray(r1, jnp.float32), jnp.asarray(r2, jnp.float32)))
+  np.testing.assert_allclose(got32, want, rtol=RTOL32_FLOOR, atol=8 * EPS32, err_msg=str(ref["names"]))
+
+
+def test_geodesic_clamped_matches_pi3(fx):
+  ref, arrays = fx[0]["geodesic_rotation"], fx[1]
+  r1, r2 = arrays["geo_R1"], arrays["geo_R2"]
+  want = np.asarray(ref["pi3_rot_ang_loss_clamped_float64"])
+  with jax.enable_x64(True):
+    got = np.asarray(losses.geodesic_angle_clamped(jnp.asarray(r1, jnp.float64), jnp.asarray(r2, jnp.float64)))
+  np.testing.assert_allclose(got, want, rtol=RTOL64)
+  np.testing.assert_allclose(got.mean(), ref["pi3_rot_ang_loss_batch_mean_float64"], rtol=RTOL64)
+  got32 = np.asarray(losses.geodesic_angle_clamped(jnp.asarray(r1, jnp.float32), jnp.asarray(r2, jnp.float32)))
+  # The clamp at 1 - 1e-6 is itself rounded in float32: per-case tolerance from the peer's float32.
+  for i, name in enumerate(ref["names"]):
+    rtol = _f32_rtol(want[i], ref["pi3_rot_ang_loss_clamped_float32"][i])
+    np.testing.assert_allclose(got32[i], want[i], rtol=rtol, err_msg=name)
+
+
+def _rot(axis, angle):
+  axis = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+  k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+  return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * k @ k
+
+
+def test_geodesic_gradients_finite_at_0_and_pi():
+  grad = jax.grad(lambda a, b: losses.geodesic_angle(a, b), argnums=(0, 1))
+  r = jnp.asarray(_rot([0.3, -1.0, 0.5], 0.7), jnp.float32)
+  for other, angle in ((r, 0.0),
+                       (r @ jnp.asarray(_rot([1, 0, 0], math.pi), jnp.float32), math.pi),
+                       (r @ jnp.asarray(_rot([0.2, 0.9, -0.4], math.pi), jnp.float32), math.pi),
+                       (r @ jnp.asarray(_rot([0.2, 0.9, -0.4], math.pi - 1e-4), jnp.float32), math.pi - 1e-4),
+                       (r @ jnp.asarray(_rot([0.2, 0.9, -0.4], 1e-5), jnp.float32), 1e-5)):
+    np.testing.assert_allclose(float(losses.geodesic_angle(r, other)), angle, atol=8 * EPS32 * 4)
+    for g in grad(r, other):
+      assert np.all(np.isfinite(np.asarray(g))), angle
+  # The clamped Pi3 form is also finite there (its gradient is 0 under the clamp).
+  for g in jax.grad(lambda a: losses.geodesic_angle_clamped(a, r))(r):
+    assert np.all(np.isfinite(np.asarray(g)))
+  # Away from the ends the gradient is the true one: d/dt angle(R, R Rz(0.5 + t)) = 1.
+  def rz(a):
+    c, s = jnp.cos(a), jnp.sin(a)
+    return jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+  d = jax.grad(lambda t: losses.geodesic_angle(r, r @ rz(0.5 + t)))(0.0)
+  np.testing.assert_allclose(float(d), 1.0, rtol=1e-3)
+
+
+def test_rotation_loss_composes_c_r():
+  c = jnp.asarray(_rot([0, 0, 1], 0.3), jnp.float32)[None]  # (1, 3, 3)
+  t = jnp.stack([jnp.asarray(_rot([1, 2, 3], a), jnp.float32) for a in (0.1, 1.0)])[None]  # (1, 2, 3, 3)
+  np.testing.assert_allclose(np.asarray(losses.rotation_loss(c, t, c[:, None] @ t)), 0.0, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(losses.rotation_loss(c, t, t)), 0.3, atol=1e-5)
+  with pytest.raises(ValueError, match=r"\(\.\.\., 3, 3\)"):
+    losses.geodesic_angle(jnp.ones((2, 3, 4)), jnp.ones((2, 3, 3)))
+
+
+# --------------------------------------------------------------------------------------------------
+# Huber and translation
+
+
+def test_huber_vs_reference(fx):
+  expected, arrays = fx
+  pred, target = arrays["huber_pred"], arrays["huber_target"]
+  keys = [k for k in expected["huber"] if k.startswith("delta_")]
+  assert keys
+  for key in keys:
+    ref, delta = expected["huber"][key], float(key[len("delta_"):])
+    r32 = jnp.asarray(pred) - jnp.asarray(target)
+    per = np.asarray(losses.huber(r32, delta, "none"))
+    # No float32 peer entry: README's float32 rtol, plus an absolute float32 ulp of the residual.
+    np.testing.assert_allclose(per, ref["per_element"], rtol=RTOL32_FLOOR, atol=EPS32 * delta, err_msg=key)
+    np.testing.assert_allclose(float(losses.huber(r32, delta)), ref["mean"], rtol=RTOL32_FLOOR, err_msg=key)
+    np.testing.assert_allclose(float(losses.huber(r32, delta, "sum")), ref["sum"], rtol=RTOL32_FLOOR, err_msg=key)
+    with jax.enable_x64(True):
+      r64 = jnp.asarray(pred, jnp.float64) - jnp.asarray(target, jnp.float64)
+      np.testing.assert_allclose(np.asarray(losses.huber(r64, delta, "none")), ref["per_element"],
+                                 rtol=RTOL64, atol=1e-300, err_msg=key)
+      np.testing.assert_allclose(float(losses.huber(r64, delta)), ref["mean"], rtol=RTOL64, err_msg=key)
+  with pytest.raises(ValueError, match="reduction"):
+    losses.huber(jnp.ones(3), 1.0, "max")
+
+
+def test_huber_gradients_at_the_seams():
+  g = jax.vmap(jax.grad(lambda r: losses.huber(r, 0.1, "sum")))(jnp.array([0.0, 0.1, -0.1, 5.0, -5.0]))
+  # torch's huber: r inside |r| < delta, else delta sign(r) (continuous at |r| = delta).
+  np.testing.assert_allclose(np.asarray(g), [0.0, 0.1, -0.1, 0.1, -0.1], rtol=1e-6)
+
+
+def test_translation_loss_uses_beta_hat_and_optional_c_r():
+  t_t = jnp.array([[[0.0, 0.0, 0.0], [1.0, 2.0, -0.5]]])  # (1, 2, 3)
+  c_t = jnp.array([[3.0, -1.0, 0.2]])
+  c_r = jnp.asarray(_rot([0, 0, 1], 0.4), jnp.float32)[None]
+  bh = jnp.array([2.5])
+  p_lit = bh[:, None, None] * t_t + c_t[:, None]  # the paper's eq. (1)
+  p_rig = jnp.einsum("bij,bnj->bni", c_r, bh[:, None, None] * t_t) + c_t[:, None]
+  np.testing.assert_allclose(np.asarray(losses.translation_loss(t_t, c_t, bh, p_lit)), 0.0, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(losses.translation_loss(t_t, c_t, bh, p_rig, c_r=c_r)), 0.0, atol=1e-6)
+  # They differ only where T_t != 0.
+  lit = np.asarray(losses.translation_loss(t_t, c_t, bh, p_rig))
+  assert lit[0, 0] < 1e-6 < lit[0, 1]
+  r = bh[:, None, None] * t_t + c_t[:, None] - p_rig
+  np.testing.assert_allclose(lit, np.asarray(losses.huber(r, 1.0, "none")).mean(-1), rtol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------------
+# Triplet
+
+
+def test_triplet_vs_reference(fx):
+  expected, arrays = fx
+  ref = expected["soft_margin_triplet"]
+  dist, sim, pos = arrays["trip_distance"], arrays["trip_similarity"], arrays["trip_pos_hw"]
+  assert dist.shape == sim.shape == (ref["B"], ref["H"], ref["W"])
+  np.testing.assert_array_equal(pos, ref["pos_hw"])
+  alpha, hw = ref["alpha"], ref["H"] * ref["W"]
+
+  def run(corr, kind, a=alpha, incl=False):
+    # float64 inside jax.enable_x64 (the stored maps are float32 numbers), else float32.
+    c = jnp.asarray(corr, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+    return np.asarray(losses.triplet_loss(c, jnp.asarray(pos), a, kind, incl))
+
+  rtol32 = _f32_rtol(ref["shi_peer_exact_on_distance"], ref["shi_peer_exact_on_distance_float32"])
+  cases = [  # (how to compute it, its key in the JSON)
+      (lambda: run(dist, "distance", incl=True).mean(), "shi_peer_exact_on_distance"),
+      (lambda: run(dist, "distance").mean(), "paper_formula_on_distance_excluding_pos"),
+      (lambda: run(dist, "distance"), "paper_formula_on_distance_excluding_pos_per_batch"),
+      (lambda: run(sim, "similarity").mean(), "similarity_standard_form_alpha10"),
+      (lambda: run(sim, "similarity"), "similarity_standard_form_alpha10_per_batch"),
+      (lambda: run(dist, "distance", incl=True).mean() - run(dist, "distance").mean(),
+       "identity_check_peer_minus_paper"),
+      (lambda: run(sim, "distance").mean(), "paper_sign_literally_on_similarity_alpha10_WRONG"),
+  ]
+  for fn, key in cases:
+    got32 = fn()
+    # Differences of two near-equal sums lose relative precision: absolute tolerance there.
+    atol = 4 * EPS32 * ref["shi_peer_exact_on_distance"] if key.startswith("identity") else 0
+    np.testing.assert_allclose(got32, ref[key], rtol=rtol32, atol=atol, err_msg=key)
+    with jax.enable_x64(True):
+      np.testing.assert_allclose(fn(), ref[key], rtol=RTOL64, err_msg=key)
+  np.testing.assert_allclose(ref["identity_check_peer_minus_paper"], math.log(2) / (hw - 1), rtol=RTOL64)
+  # alpha on a distance 2 - 2 s is 2 alpha on s; the stored D is float32-rounded, so float32 rtol.
+  got = run(sim, "similarity", a=2 * alpha).mean()
+  np.testing.assert_allclose(got, ref["similarity_standard_form_alpha20_equals_distance_alpha10"], rtol=rtol32)
+  np.testing.assert_allclose(got, ref["paper_formula_on_distance_excluding_pos"], rtol=rtol32)
+  # The right sign is small at the ground-truth cell; the literal paper sign on a similarity is not.
+  assert run(sim, "similarity").mean() < run(sim, "distance").mean()
+
+
+def test_triplet_gradients_and_errors(fx):
+  dist, pos = fx[1]["trip_distance"], fx[1]["trip_pos_hw"]
+  g = jax.grad(lambda c: losses.triplet_loss(c, jnp.asarray(pos)).sum())(jnp.asarray(dist))
+  assert np.all(np.isfinite(np.asarray(g)))
+  # Lowering the positive's distance lowers the loss; lowering a negative's raises it.
+  b, r, c = 0, *pos[0]
+  assert float(g[b, r, c]) > 0 and float(np.asarray(g).sum() - g[b, r, c]) < 0
+  with pytest.raises(ValueError, match=r"\(B, H, W\)"):
+    losses.triplet_loss(jnp.ones((4, 4)), jnp.zeros((4, 2), jnp.int32))
+  with pytest.raises(ValueError, match="kind"):
+    losses.triplet_loss(jnp.ones((1, 4, 4)), jnp.zeros((1, 2), jnp.int32), kind="cosine")
+
+
+# --------------------------------------------------------------------------------------------------
+# Total
+
+
+def _toy_batch(fx, b=2, n=2, h=4, w=5):
+  rng = np.random.default_rng(0)
+  x = rng.normal(size=(b, n, h, w, 3)).astype(np.float32) + np.array([0, 0, 3], np.float32)
+  true_scale = np.array([2.0, 0.5], np.float32)[:b]
+  gt = x * true_scale[:, None, None, None, None] + 0.01 * rng.normal(size=x.shape).astype(np.float32)
+  rots = np.stack([[_rot(rng.normal(size=3), rng.uniform(0, 3)) for _ in range(n)] for _ in range(b)])
+  dist, pos = fx[1]["trip_distance"][:b], fx[1]["trip_pos_hw"][:b]
+  outputs = {
+      "beta": jnp.array([1.8, 0.6][:b], jnp.float32),
+      "points": jnp.asarray(x),
+      "t_r": jnp.asarray(rots, jnp.float32),
+      "t_t": jnp.asarray(rng.normal(size=(b, n, 3)), jnp.float32),
+      "c_r": jnp.asarray(np.stack([_rot([0, 0, 1], a) for a in (0.2, -1.0)][:b]), jnp.float32),
+      "c_t": jnp.asarray(rng.normal(size=(b, 3)), jnp.float32),
+      "corr": [jnp.asarray(dist), jnp.asarray(dist[:, ::2, ::2])],
+  }
+  targets = {
+      "points": jnp.asarray(gt),
+      "point_mask": jnp.asarray(rng.uniform(size=(b, n, h, w)) > 0.2),
+      "rot": jnp.asarray(np.stack([[_rot(rng.normal(size=3), 1.0) for _ in range(n)] for _ in range(b)]),
+                         jnp.float32),
+      "trans": jnp.asarray(rng.normal(size=(b, n, 3)) * 5, jnp.float32),
+      "pos_hw": [jnp.asarray(pos), jnp.asarray(pos // 2)],
+  }
+  return outputs, targets
+
+
+def test_total_loss_terms_weights_and_jit(fx):
+  outputs, targets = _toy_batch(fx)
+  cfg = ml_collections.ConfigDict({"scale": 2.0, "rot": 0.5, "trans": 0.0, "triplet": 3.0,
+                                   "huber_delta": 0.1})
+  total, terms = jax.jit(lambda o, t: losses.total_loss(o, t, cfg))(outputs, targets)
+  assert set(terms) == {"scale", "rot", "trans", "triplet", "beta_hat"}
+  bh = jax.vmap(losses.beta_hat)(outputs["points"], targets["points"], None, targets["point_mask"])
+  np.testing.assert_allclose(float(terms["beta_hat"]), float(bh.mean()), rtol=1e-6)
+  np.testing.assert_allclose(float(bh[0]), 2.0, rtol=1e-2)  # the toy scene's true scale
+  np.testing.assert_allclose(float(terms["scale"]), float(losses.scale_loss(outputs["beta"], bh).mean()), rtol=1e-5)
+  np.testing.assert_allclose(
+      float(terms["trans"]),
+      float(losses.translation_loss(outputs["t_t"], outputs["c_t"], bh, targets["trans"], 0.1).mean()), rtol=1e-5)
+  trip = sum(losses.triplet_loss(c, p).mean() for c, p in zip(outputs["corr"], targets["pos_hw"]))
+  np.testing.assert_allclose(float(terms["triplet"]), float(trip), rtol=1e-5)
+  want = 2.0 * terms["scale"] + 0.5 * terms["rot"] + 3.0 * terms["triplet"]
+  np.testing.assert_allclose(float(total), float(want), rtol=1e-5)
+  with pytest.raises(KeyError, match="unknown loss config key"):
+    losses.total_loss(outputs, targets, {"scael": 1.0})
+
+
+def test_total_loss_beta_hat_ignores_c_and_gradients_are_finite(fx):
+  outputs, targets = _toy_batch(fx)
+  _, terms = losses.total_loss(outputs, targets)
+  moved = dict(outputs, c_r=outputs["c_r"][::-1], c_t=outputs["c_t"] + 10.0)
+  _, terms_moved = losses.total_loss(moved, targets)
+  assert float(terms["beta_hat"]) == float(terms_moved["beta_hat"])
+  assert float(terms["scale"]) == float(terms_moved["scale"])
+  # Gradients reach beta, C and the poses, are finite, and none flow through beta_hat.
+  grads = jax.grad(lambda o: losses.total_loss(o, targets)[0])(outputs)
+  for key, g in grads.items():
+    for leaf in jax.tree_util.tree_leaves(g):
+      assert np.all(np.isfinite(np.asarray(leaf))), key
+  for key in ("beta", "c_r", "c_t", "t_t"):
+    assert float(jnp.abs(grads[key]).max()) > 0, key
+  assert float(jnp.abs(grads["points"]).max()) == 0  # beta_hat is a target
