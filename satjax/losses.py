@@ -12,7 +12,8 @@ Pure jnp functions, jit-able, no parameters:
 Conventions follow `../shared/fixtures/metrics/README.md` section 6, which holds the reference values.
 """
 
-from typing import Any, Mapping, Optional, Sequence
+import math
+from typing import Any, Mapping, Optional
 
 import jax
 import jax.numpy as jnp
@@ -223,6 +224,164 @@ def triplet_loss(corr: jnp.ndarray, pos_hw: jnp.ndarray, alpha: float = 10.0,
   if not include_positive:
     per = jnp.where(jnp.arange(h * w)[None] == pos[:, None], 0, per)
   return per.sum(-1) / (h * w - 1)
+
+
+# --------------------------------------------------------------------------------------------------
+# Pi3's own training loss (for fine-tuning the ground branch and as a parity check)
+
+# Pi3's training datasets whose depth is good enough for its normal loss (its high- and
+# middle-quality lists); a sample gets the normal term when its dataset name is here.
+PI3_NORMAL_LOSS_DATASETS = (
+    "BlinkVision", "Game", "GameNew", "DynamicStereo", "FlyingThings3D", "GTA-sfm", "Hypersim",
+    "MatrixCity", "MidAir", "Monkaa", "PointOdyssey", "Sintel", "Spring", "TarTanAir", "Unreal4k",
+    "VirtualKitti", "Habitat", "BlendedMVG", "BlendedMVS", "DTU", "ETH3D", "ScanNet", "Scannetpp",
+    "Taskonomy")
+
+
+def _se3_inv(t: jnp.ndarray) -> jnp.ndarray:
+  r, p = t[..., :3, :3], t[..., :3, 3:]
+  r_inv = jnp.swapaxes(r, -1, -2)
+  top = jnp.concatenate([r_inv, -r_inv @ p], axis=-1)  # (..., 3, 4)
+  bottom = jnp.broadcast_to(jnp.array([0, 0, 0, 1], t.dtype), t.shape[:-2] + (1, 4))
+  return jnp.concatenate([top, bottom], axis=-2)
+
+
+def _apply_se3(t: jnp.ndarray, pts: jnp.ndarray) -> jnp.ndarray:
+  """t (B, [N,] 4, 4) on pts (B, N, H, W, 3)."""
+  if t.ndim == 3:
+    t = t[:, None]
+  return jnp.einsum("bnij,bnhwj->bnhwi", t[..., :3, :3], pts) + t[:, :, None, None, :3, 3]
+
+
+def _mean_valid_norm(pts: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
+  """(B, N, H, W, 3), (B, N, H, W) -> (B,) mean point norm over the valid pixels."""
+  norms = jnp.where(mask, jnp.linalg.norm(pts, axis=-1), 0)
+  return norms.sum((1, 2, 3)) / (mask.sum((1, 2, 3)).astype(pts.dtype) + 1e-8)
+
+
+def _resample_valid(a: jnp.ndarray, mask: jnp.ndarray, size: int) -> jnp.ndarray:
+  """The valid rows of a (P, C), in order, resampled to `size` rows by nearest index floor(i n / size).
+
+  torch's F.interpolate(mode='nearest') on the valid list; exact as long as n < 2^24 / size.
+  With no valid row, ones (as Pi3 does), which makes the scale fit return 1.
+  """
+  n = mask.sum()
+  order = jnp.argsort(~mask, stable=True)  # valid indices first, in order
+  src = (jnp.arange(size) * n) // size  # (size,)
+  out = a[order[src]]
+  return jnp.where(n > 0, out, jnp.ones_like(out))
+
+
+def _depth_edge(depth: jnp.ndarray, rtol: float) -> jnp.ndarray:
+  """(..., H, W) -> bool: (max - min of the 3x3 neighbourhood) / depth > rtol; 0/0 is no edge."""
+  pad = [(0, 0)] * (depth.ndim - 2) + [(1, 1), (1, 1)]
+  win = (1,) * (depth.ndim - 2) + (3, 3)
+  hi = jax.lax.reduce_window(jnp.pad(depth, pad, constant_values=-jnp.inf), -jnp.inf, jax.lax.max,
+                             win, (1,) * depth.ndim, "VALID")
+  lo = jax.lax.reduce_window(jnp.pad(depth, pad, constant_values=jnp.inf), jnp.inf, jax.lax.min,
+                             win, (1,) * depth.ndim, "VALID")
+  ratio = (hi - lo) / depth
+  return jnp.nan_to_num(ratio, nan=0.0) > rtol  # +-inf stay infinite, like torch's nan_to_num
+
+
+def _normal_loss(pts: jnp.ndarray, gt: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
+  """Pi3's per-sample normal loss: (B, N, H, W, 3) x2, (B, N, H, W) -> (B,) sums (not yet averaged).
+
+  Each 2x2 cell gives four triangle normals, one per corner left out; the angle between predicted
+  and GT normals is clamped to [1, 90] deg and smoothed (smooth-L1, beta 3 deg).
+  """
+  mask = mask & ~_depth_edge(gt[..., 2], rtol=0.03)
+  lo, hi = math.radians(1), math.radians(90)
+  beta = math.radians(3)
+  corners = lambda a: (a[:, :, :-1, :-1], a[:, :, :-1, 1:], a[:, :, 1:, :-1], a[:, :, 1:, 1:])
+  p, g, m = corners(pts), corners(gt), corners(mask)  # lu, ru, ld, rd
+  # (apex, first, second) corner indices: normal = (first - apex) x (second - apex).
+  triangles = ((3, 1, 2), (1, 0, 3), (0, 2, 1), (2, 3, 0))
+  total = 0
+  for apex, a, b in triangles:
+    n_p = jnp.cross(p[a] - p[apex], p[b] - p[apex])
+    n_g = jnp.cross(g[a] - g[apex], g[b] - g[apex])
+    ang = jnp.arctan2(jnp.linalg.norm(jnp.cross(n_p, n_g), axis=-1) + 1e-12, (n_p * n_g).sum(-1))
+    ang = jnp.clip(ang, lo, hi)
+    err = jnp.where(ang < beta, 0.5 * ang ** 2 / beta, ang - 0.5 * beta)
+    total = total + jnp.where(m[a] & m[b] & m[apex], err, 0)
+  return total.sum((1, 2, 3))
+
+
+def pi3_loss(pred_local_points: jnp.ndarray, pred_c2w: jnp.ndarray, gt_world_points: jnp.ndarray,
+             gt_valid: jnp.ndarray, gt_c2w: jnp.ndarray, normal_samples: jnp.ndarray,
+             align_res: int = 4096):
+  """Pi3's training loss (local point loss + normal loss + 0.1 camera loss), re-derived in jnp.
+
+  GT is moved into camera 0's frame and divided by the mean norm of its valid points; the
+  prediction is divided by the mean norm of its valid *local* points. A per-sample L1 scale S
+  (`beta_hat` on `align_res` nearest-resampled valid points, weights 1 / max(z, 0.1 mean z)) aligns
+  the prediction; the camera term compares all ordered relative poses inv(P_i) P_j (i != j), with
+  predicted translations times S: 100 Huber_0.1(t) + mean clamped geodesic(R).
+
+  Args:
+    pred_local_points: (B, N, H, W, 3) predicted points in each camera's frame.
+    pred_c2w: (B, N, 4, 4) predicted camera-to-world poses.
+    gt_world_points: (B, N, H, W, 3) GT world points.
+    gt_valid: (B, N, H, W) bool.
+    gt_c2w: (B, N, 4, 4) GT camera-to-world poses.
+    normal_samples: (B,) bool, the samples that get the normal loss (see PI3_NORMAL_LOSS_DATASETS).
+
+  Returns:
+    (total, details): details holds 'point_loss', 'camera_loss', 'local_pts_loss',
+    'normal_loss', 'trans_loss', 'rot_loss' and 'S_opt_local' (B,).
+  """
+  b, n, h, w, _ = pred_local_points.shape
+  dt = pred_local_points.dtype
+  # GT into camera 0, then unit mean norm.
+  w2c0 = _se3_inv(gt_c2w[:, 0])  # (B, 4, 4)
+  gt_pts = _apply_se3(w2c0, gt_world_points)
+  poses = w2c0[:, None] @ gt_c2w  # (B, N, 4, 4)
+  has = gt_valid.any((1, 2, 3))
+  nf = jnp.where(has, _mean_valid_norm(gt_pts, gt_valid), 1)  # (B,)
+  gt_pts = gt_pts / nf[:, None, None, None, None]
+  poses = poses.at[..., :3, 3].divide(nf[:, None, None])
+  gt_local = _apply_se3(_se3_inv(poses), gt_pts)  # (B, N, H, W, 3)
+  # Prediction to unit mean norm of its valid local points.
+  nf_pred = _mean_valid_norm(pred_local_points, gt_valid)
+  pred_pts = pred_local_points / nf_pred[:, None, None, None, None]
+  pred_poses = pred_c2w.at[..., :3, 3].divide(nf_pred[:, None, None])
+
+  z = gt_local[..., 2]  # (B, N, H, W)
+  vm = gt_valid.astype(dt)
+  mean_z = (z * vm).mean((-2, -1), keepdims=True) / (vm.mean((-2, -1), keepdims=True) + 1e-7)
+  weight = 1 / (jnp.maximum(z, 0.1 * mean_z) + 1e-6)
+
+  def scale_of(pp, gg, ww, mm):
+    mm = mm.reshape(-1)
+    pick = lambda a: _resample_valid(a.reshape(mm.shape[0], -1), mm, align_res)
+    return beta_hat(pick(pp), pick(gg), pick(ww)[:, 0])
+
+  s = jax.lax.stop_gradient(jax.vmap(scale_of)(pred_pts, gt_local, weight, gt_valid))
+  s = jnp.where(s <= 0, -s, s)  # (B,)
+  aligned = s[:, None, None, None, None] * pred_pts
+
+  err = jnp.abs(aligned - gt_local) * weight[..., None]  # (B, N, H, W, 3)
+  count = jnp.maximum(gt_valid.sum(), 1).astype(dt)
+  local_pts_loss = jnp.where(gt_valid[..., None], err, 0).sum() / (3 * count)
+  per_sample = _normal_loss(aligned, gt_local, gt_valid)  # (B,)
+  n_norm = normal_samples.sum()
+  normal_loss = jnp.where(
+      n_norm > 0,
+      jnp.where(normal_samples, per_sample, 0).sum()
+      / (jnp.maximum(n_norm, 1) * n * (h - 1) * (w - 1)) / (4 * max(h, w)), 0)
+
+  pred_poses = pred_poses.at[..., :3, 3].multiply(s[:, None, None])
+  rel = lambda p: _se3_inv(p)[:, :, None] @ p[:, None]  # (B, N, N, 4, 4), [i, j] = inv(P_i) P_j
+  off = ~jnp.eye(n, dtype=bool)
+  rp, rg = rel(pred_poses)[:, off], rel(poses)[:, off]  # (B, N(N-1), 4, 4)
+  trans_loss = huber(rp[..., :3, 3] - rg[..., :3, 3], 0.1)
+  rot_loss = geodesic_angle_clamped(rp[..., :3, :3], rg[..., :3, :3]).mean()
+  point_loss = local_pts_loss + normal_loss
+  camera_loss = 100 * trans_loss + rot_loss
+  details = dict(point_loss=point_loss, camera_loss=camera_loss, local_pts_loss=local_pts_loss,
+                 normal_loss=normal_loss, trans_loss=trans_loss, rot_loss=rot_loss, S_opt_local=s)
+  return point_loss + 0.1 * camera_loss, details
 
 
 # --------------------------------------------------------------------------------------------------

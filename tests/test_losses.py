@@ -396,3 +396,37 @@ def test_total_loss_beta_hat_ignores_c_and_gradients_are_finite(fx):
   for key in ("beta", "c_r", "c_t", "t_t"):
     assert float(jnp.abs(grads[key]).max()) > 0, key
   assert float(jnp.abs(grads["points"]).max()) == 0  # beta_hat is a target
+
+
+# --------------------------------------------------------------------------------------------------
+# Pi3's training loss
+
+
+def _pi3_inputs(fx, dtype):
+  a = fx[1]
+  to_bn = lambda k: np.swapaxes(a[k], 0, 1)  # the fixture stores GT per view: (N, B, ...)
+  return (jnp.asarray(a["pi3loss_pred_local_points"], dtype), jnp.asarray(a["pi3loss_pred_c2w"], dtype),
+          jnp.asarray(to_bn("pi3loss_gt_pts3d_world"), dtype), jnp.asarray(to_bn("pi3loss_gt_valid_mask")),
+          jnp.asarray(to_bn("pi3loss_gt_c2w"), dtype))
+
+
+def test_pi3_loss_vs_reference(fx):
+  ref = fx[0]["pi3_loss"]
+  normal = jnp.asarray([name in losses.PI3_NORMAL_LOSS_DATASETS for name in ref["dataset_names"]])
+
+  def flat(r):
+    out = {k: v for k, v in r.items() if k not in ("details", "total_loss_dtype")}
+    return {**out, **r["details"]}
+
+  want, peer32 = flat(ref["float64"]), flat(ref["float32"])
+  total32, d32 = losses.pi3_loss(*_pi3_inputs(fx, jnp.float32), normal)
+  got32 = {**{k: np.asarray(v) for k, v in d32.items()}, "total_loss": np.asarray(total32)}
+  with jax.enable_x64(True):
+    total64, d64 = losses.pi3_loss(*_pi3_inputs(fx, jnp.float64), normal)
+    got64 = {**{k: np.asarray(v) for k, v in d64.items()}, "total_loss": np.asarray(total64)}
+  assert set(want) <= set(got64), set(want) - set(got64)
+  for key in want:
+    # float64: README rtol 1e-6, since the peer casts parts of the loss to float32 internally.
+    np.testing.assert_allclose(got64[key], want[key], rtol=1e-6, err_msg=key)
+    np.testing.assert_allclose(got32[key], want[key], rtol=_f32_rtol(want[key], peer32[key], floor=1e-5),
+                               err_msg=key)
