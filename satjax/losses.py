@@ -1,15 +1,16 @@
-"""Training losses of the satellite-guided metric model (paper, "Training Objectives and Supervision").
+"""Training losses of the metric model (paper: "Training Objectives and Supervision").
 
 Pure jnp functions, jit-able, no parameters:
 
 * `beta_hat`: the exact L1-optimal scale argmin_b sum w |y - b x| (a lower weighted median).
 * `scale_loss`: (beta - beta_hat)^2 / (beta_hat^2 + sigma).
-* `geodesic_angle` / `rotation_loss`: the rotation angle of R1^T R2, with finite gradients at 0 and pi.
+* `geodesic_angle` / `rotation_loss`: the angle of R1^T R2, with finite gradients at 0 and pi.
 * `huber` / `translation_loss`: torch `huber_loss` semantics on beta_hat * T_t + C_t - P_t.
-* `triplet_loss`: Boosting's soft-margin triplet over a correlation map, distance or similarity form.
+* `triplet_loss`: Boosting's soft-margin triplet over a correlation map (distance or similarity).
+* `pi3_loss`: Pi3's own training loss (points, normals, relative cameras).
 * `total_loss`: the weighted sum, with every term returned for logging.
 
-Conventions follow `../shared/fixtures/metrics/README.md` section 6, which holds the reference values.
+Conventions follow `../shared/fixtures/metrics/README.md` section 6 (the reference values).
 """
 
 import math
@@ -260,14 +261,17 @@ def _mean_valid_norm(pts: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
 
 
 def _resample_valid(a: jnp.ndarray, mask: jnp.ndarray, size: int) -> jnp.ndarray:
-  """The valid rows of a (P, C), in order, resampled to `size` rows by nearest index floor(i n / size).
+  """The valid rows of a (P, C), in order, resampled to `size` rows by nearest index i n / size.
 
-  torch's F.interpolate(mode='nearest') on the valid list; exact as long as n < 2^24 / size.
+  torch's F.interpolate(mode='nearest') on the valid list, with its float32 index arithmetic
+  floor(i * (float(n) / size)), which can differ from exact integers by one for large n.
   With no valid row, ones (as Pi3 does), which makes the scale fit return 1.
   """
   n = mask.sum()
   order = jnp.argsort(~mask, stable=True)  # valid indices first, in order
-  src = (jnp.arange(size) * n) // size  # (size,)
+  scale = n.astype(jnp.float32) / jnp.float32(size)
+  src = jnp.floor(jnp.arange(size, dtype=jnp.float32) * scale).astype(jnp.int32)
+  src = jnp.minimum(src, jnp.maximum(n - 1, 0))  # (size,)
   out = a[order[src]]
   return jnp.where(n > 0, out, jnp.ones_like(out))
 

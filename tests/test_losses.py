@@ -1,4 +1,4 @@
-"""satjax.losses against the peers' reference values in the metric fixture folder (losses.{json,npz}).
+"""satjax.losses against the peers' reference values in the metric fixtures (losses.{json,npz}).
 
 Every case and expected value comes from the fixture files, so the tests run unchanged on another
 folder of the same format (env SATJAX_METRIC_FIXTURES). The `*_float64` entries are the reference;
@@ -18,6 +18,8 @@ import numpy as np
 import pytest
 
 from satjax import losses
+
+close = np.testing.assert_allclose
 
 EPS32 = float(np.finfo(np.float32).eps)
 EPS64 = float(np.finfo(np.float64).eps)
@@ -52,9 +54,14 @@ def _l1_cases(fx):
     yield case["name"] + "/w", x, y, w, case["weighted_w"]
 
 
+def _opt(w):
+  return None if w is None else jnp.asarray(w)
+
+
 def _l1_objective(x, y, w, b):
   w = np.ones(len(x)) if w is None else np.asarray(w, np.float64)
-  return float(np.sum(w[:, None] * np.abs(np.asarray(y, np.float64) - b * np.asarray(x, np.float64))))
+  x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+  return float(np.sum(w[:, None] * np.abs(y - b * x)))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -63,11 +70,11 @@ def _l1_objective(x, y, w, b):
 
 def test_beta_hat_float32_vs_reference(fx):
   for name, x, y, w, ref in _l1_cases(fx):
-    got = float(losses.beta_hat(jnp.asarray(x), jnp.asarray(y), None if w is None else jnp.asarray(w)))
+    got = float(losses.beta_hat(jnp.asarray(x), jnp.asarray(y), _opt(w)))
     rtol = _f32_rtol(ref["beta_hat"], ref["pi3_align_points_scale"]["float32"])
-    np.testing.assert_allclose(got, ref["beta_hat"], rtol=rtol, err_msg=name)
+    close(got, ref["beta_hat"], rtol=rtol, err_msg=name)
     # The float32 breakpoint is (to rounding) as good as the reference one.
-    np.testing.assert_allclose(_l1_objective(x, y, w, got), ref["objective_at_beta_hat"],
+    close(_l1_objective(x, y, w, got), ref["objective_at_beta_hat"],
                                rtol=rtol, err_msg=name)
 
 
@@ -78,16 +85,16 @@ def test_beta_hat_float64_exact(fx):
       w64 = None if w is None else jnp.asarray(w, jnp.float64)
       got = float(losses.beta_hat(x64, y64, w64))
       # An exact breakpoint: README's rtol 1e-12 (the peer agrees with brute force to 0.0).
-      np.testing.assert_allclose(got, ref["beta_hat"], rtol=1e-12, err_msg=name)
-      np.testing.assert_allclose(got, ref["weighted_median_formula"], rtol=1e-12, err_msg=name)
-      np.testing.assert_allclose(_l1_objective(x, y, w, got), ref["objective_at_beta_hat"],
+      close(got, ref["beta_hat"], rtol=1e-12, err_msg=name)
+      close(got, ref["weighted_median_formula"], rtol=1e-12, err_msg=name)
+      close(_l1_objective(x, y, w, got), ref["objective_at_beta_hat"],
                                  rtol=1e-12, err_msg=name)
 
 
 def test_beta_hat_is_a_minimum(fx):
   # Not just the reference number: no nearby scale has a lower L1 objective.
   for name, x, y, w, _ in _l1_cases(fx):
-    b = float(losses.beta_hat(jnp.asarray(x), jnp.asarray(y), None if w is None else jnp.asarray(w)))
+    b = float(losses.beta_hat(jnp.asarray(x), jnp.asarray(y), _opt(w)))
     f = _l1_objective(x, y, w, b)
     for step in (1e-3, 1e-5):
       assert f <= _l1_objective(x, y, w, b * (1 + step)) * (1 + 1e-7), name
@@ -101,8 +108,8 @@ def test_beta_hat_scales_with_the_scene(fx):
     w = None if w is None else jnp.asarray(w)
     b = float(losses.beta_hat(x, y, w))
     for s in (0.37, 3.0, 125.0):
-      np.testing.assert_allclose(float(losses.beta_hat(x, s * y, w)), s * b, rtol=4 * EPS32, err_msg=name)
-      np.testing.assert_allclose(float(losses.beta_hat(s * x, y, w)), b / s, rtol=4 * EPS32, err_msg=name)
+      close(float(losses.beta_hat(x, s * y, w)), s * b, rtol=4 * EPS32, err_msg=name)
+      close(float(losses.beta_hat(s * x, y, w)), b / s, rtol=4 * EPS32, err_msg=name)
 
 
 def test_beta_hat_mask_equals_dropping_points(fx):
@@ -135,12 +142,13 @@ def test_scale_loss_vs_reference(fx):
   beta = np.array([c["beta"] for c in ref["cases"]])
   bhat = np.array([c["beta_hat"] for c in ref["cases"]])
   want = np.array([c["loss"] for c in ref["cases"]])
-  got32 = losses.scale_loss(jnp.asarray(beta, jnp.float32), jnp.asarray(bhat, jnp.float32), ref["sigma"])
+  f32 = lambda a: jnp.asarray(a, jnp.float32)
+  got32 = losses.scale_loss(f32(beta), f32(bhat), ref["sigma"])
   # No float32 peer entry here: the README's float32 rtol; 0 is exact.
-  np.testing.assert_allclose(np.asarray(got32), want, rtol=RTOL32_FLOOR, atol=0)
+  close(np.asarray(got32), want, rtol=RTOL32_FLOOR, atol=0)
   with jax.enable_x64(True):
     got64 = losses.scale_loss(jnp.asarray(beta), jnp.asarray(bhat), ref["sigma"])
-    np.testing.assert_allclose(np.asarray(got64), want, rtol=RTOL64, atol=0)
+    close(np.asarray(got64), want, rtol=RTOL64, atol=0)
 
 
 def test_scale_loss_guard_and_gradients():
@@ -161,15 +169,16 @@ def test_geodesic_vs_reference(fx):
   want = np.asarray(ref["exact_arccos_clip_float64"])
   assert len(ref["names"]) == len(want) == len(r1) == len(r2)
   with jax.enable_x64(True):
-    got = np.asarray(losses.geodesic_angle(jnp.asarray(r1, jnp.float64), jnp.asarray(r2, jnp.float64)))
+    got = np.asarray(losses.geodesic_angle(jnp.float64(r1), jnp.float64(r2)))
   # The reference is an arccos, whose result carries its cosine's half-ulp rounding times
   # 1 / sin(theta) (e.g. 2.6e-9 relative at 1e-4 rad); atan2 does not, so allow that much.
   arccos_err = 4 * EPS64 / np.maximum(np.sin(want), 1e-300)
-  np.testing.assert_array_less(np.abs(got - want), RTOL64 * np.abs(want) + np.minimum(arccos_err, 1e-6))
+  allowed = RTOL64 * np.abs(want) + np.minimum(arccos_err, 1e-6)
+  np.testing.assert_array_less(np.abs(got - want), allowed)
   np.testing.assert_array_equal(got[want == 0], 0.0)
   # float32: the matrices themselves are rounded, which moves any angle by ~eps32 rad.
-  got32 = np.asarray(losses.geodesic_angle(jnp.asarray(r1, jnp.float32), jnp.asarray(r2, jnp.float32)))
-  np.testing.assert_allclose(got32, want, rtol=RTOL32_FLOOR, atol=8 * EPS32, err_msg=str(ref["names"]))
+  got32 = np.asarray(losses.geodesic_angle(jnp.float32(r1), jnp.float32(r2)))
+  close(got32, want, rtol=RTOL32_FLOOR, atol=8 * EPS32, err_msg=str(ref["names"]))
 
 
 def test_geodesic_clamped_matches_pi3(fx):
@@ -177,14 +186,14 @@ def test_geodesic_clamped_matches_pi3(fx):
   r1, r2 = arrays["geo_R1"], arrays["geo_R2"]
   want = np.asarray(ref["pi3_rot_ang_loss_clamped_float64"])
   with jax.enable_x64(True):
-    got = np.asarray(losses.geodesic_angle_clamped(jnp.asarray(r1, jnp.float64), jnp.asarray(r2, jnp.float64)))
-  np.testing.assert_allclose(got, want, rtol=RTOL64)
-  np.testing.assert_allclose(got.mean(), ref["pi3_rot_ang_loss_batch_mean_float64"], rtol=RTOL64)
-  got32 = np.asarray(losses.geodesic_angle_clamped(jnp.asarray(r1, jnp.float32), jnp.asarray(r2, jnp.float32)))
+    got = np.asarray(losses.geodesic_angle_clamped(jnp.float64(r1), jnp.float64(r2)))
+  close(got, want, rtol=RTOL64)
+  close(got.mean(), ref["pi3_rot_ang_loss_batch_mean_float64"], rtol=RTOL64)
+  got32 = np.asarray(losses.geodesic_angle_clamped(jnp.float32(r1), jnp.float32(r2)))
   # The clamp at 1 - 1e-6 is itself rounded in float32: per-case tolerance from the peer's float32.
   for i, name in enumerate(ref["names"]):
     rtol = _f32_rtol(want[i], ref["pi3_rot_ang_loss_clamped_float32"][i])
-    np.testing.assert_allclose(got32[i], want[i], rtol=rtol, err_msg=name)
+    close(got32[i], want[i], rtol=rtol, err_msg=name)
 
 
 def _rot(axis, angle):
@@ -195,13 +204,14 @@ def _rot(axis, angle):
 
 def test_geodesic_gradients_finite_at_0_and_pi():
   grad = jax.grad(lambda a, b: losses.geodesic_angle(a, b), argnums=(0, 1))
-  r = jnp.asarray(_rot([0.3, -1.0, 0.5], 0.7), jnp.float32)
+  r = jnp.float32(_rot([0.3, -1.0, 0.5], 0.7))
+  axis = [0.2, 0.9, -0.4]
   for other, angle in ((r, 0.0),
-                       (r @ jnp.asarray(_rot([1, 0, 0], math.pi), jnp.float32), math.pi),
-                       (r @ jnp.asarray(_rot([0.2, 0.9, -0.4], math.pi), jnp.float32), math.pi),
-                       (r @ jnp.asarray(_rot([0.2, 0.9, -0.4], math.pi - 1e-4), jnp.float32), math.pi - 1e-4),
-                       (r @ jnp.asarray(_rot([0.2, 0.9, -0.4], 1e-5), jnp.float32), 1e-5)):
-    np.testing.assert_allclose(float(losses.geodesic_angle(r, other)), angle, atol=8 * EPS32 * 4)
+                       (r @ jnp.float32(_rot([1, 0, 0], math.pi)), math.pi),
+                       (r @ jnp.float32(_rot(axis, math.pi)), math.pi),
+                       (r @ jnp.float32(_rot(axis, math.pi - 1e-4)), math.pi - 1e-4),
+                       (r @ jnp.float32(_rot(axis, 1e-5)), 1e-5)):
+    close(float(losses.geodesic_angle(r, other)), angle, atol=8 * EPS32 * 4)
     for g in grad(r, other):
       assert np.all(np.isfinite(np.asarray(g))), angle
   # The clamped Pi3 form is also finite there (its gradient is 0 under the clamp).
@@ -212,14 +222,14 @@ def test_geodesic_gradients_finite_at_0_and_pi():
     c, s = jnp.cos(a), jnp.sin(a)
     return jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
   d = jax.grad(lambda t: losses.geodesic_angle(r, r @ rz(0.5 + t)))(0.0)
-  np.testing.assert_allclose(float(d), 1.0, rtol=1e-3)
+  close(float(d), 1.0, rtol=1e-3)
 
 
 def test_rotation_loss_composes_c_r():
   c = jnp.asarray(_rot([0, 0, 1], 0.3), jnp.float32)[None]  # (1, 3, 3)
-  t = jnp.stack([jnp.asarray(_rot([1, 2, 3], a), jnp.float32) for a in (0.1, 1.0)])[None]  # (1, 2, 3, 3)
-  np.testing.assert_allclose(np.asarray(losses.rotation_loss(c, t, c[:, None] @ t)), 0.0, atol=1e-6)
-  np.testing.assert_allclose(np.asarray(losses.rotation_loss(c, t, t)), 0.3, atol=1e-5)
+  t = jnp.stack([jnp.float32(_rot([1, 2, 3], a)) for a in (0.1, 1.0)])[None]  # (1, 2, 3, 3)
+  close(np.asarray(losses.rotation_loss(c, t, c[:, None] @ t)), 0.0, atol=1e-6)
+  close(np.asarray(losses.rotation_loss(c, t, t)), 0.3, atol=1e-5)
   with pytest.raises(ValueError, match=r"\(\.\.\., 3, 3\)"):
     losses.geodesic_angle(jnp.ones((2, 3, 4)), jnp.ones((2, 3, 3)))
 
@@ -238,22 +248,24 @@ def test_huber_vs_reference(fx):
     r32 = jnp.asarray(pred) - jnp.asarray(target)
     per = np.asarray(losses.huber(r32, delta, "none"))
     # No float32 peer entry: README's float32 rtol, plus an absolute float32 ulp of the residual.
-    np.testing.assert_allclose(per, ref["per_element"], rtol=RTOL32_FLOOR, atol=EPS32 * delta, err_msg=key)
-    np.testing.assert_allclose(float(losses.huber(r32, delta)), ref["mean"], rtol=RTOL32_FLOOR, err_msg=key)
-    np.testing.assert_allclose(float(losses.huber(r32, delta, "sum")), ref["sum"], rtol=RTOL32_FLOOR, err_msg=key)
+    close(per, ref["per_element"], rtol=RTOL32_FLOOR, atol=EPS32 * delta, err_msg=key)
+    for reduction in ("mean", "sum"):
+      close(float(losses.huber(r32, delta, reduction)), ref[reduction], rtol=RTOL32_FLOOR,
+            err_msg=key)
     with jax.enable_x64(True):
       r64 = jnp.asarray(pred, jnp.float64) - jnp.asarray(target, jnp.float64)
-      np.testing.assert_allclose(np.asarray(losses.huber(r64, delta, "none")), ref["per_element"],
+      close(np.asarray(losses.huber(r64, delta, "none")), ref["per_element"],
                                  rtol=RTOL64, atol=1e-300, err_msg=key)
-      np.testing.assert_allclose(float(losses.huber(r64, delta)), ref["mean"], rtol=RTOL64, err_msg=key)
+      close(float(losses.huber(r64, delta)), ref["mean"], rtol=RTOL64, err_msg=key)
   with pytest.raises(ValueError, match="reduction"):
     losses.huber(jnp.ones(3), 1.0, "max")
 
 
 def test_huber_gradients_at_the_seams():
-  g = jax.vmap(jax.grad(lambda r: losses.huber(r, 0.1, "sum")))(jnp.array([0.0, 0.1, -0.1, 5.0, -5.0]))
+  r = jnp.array([0.0, 0.1, -0.1, 5.0, -5.0])
+  g = jax.vmap(jax.grad(lambda r: losses.huber(r, 0.1, "sum")))(r)
   # torch's huber: r inside |r| < delta, else delta sign(r) (continuous at |r| = delta).
-  np.testing.assert_allclose(np.asarray(g), [0.0, 0.1, -0.1, 0.1, -0.1], rtol=1e-6)
+  close(np.asarray(g), [0.0, 0.1, -0.1, 0.1, -0.1], rtol=1e-6)
 
 
 def test_translation_loss_uses_beta_hat_and_optional_c_r():
@@ -263,13 +275,13 @@ def test_translation_loss_uses_beta_hat_and_optional_c_r():
   bh = jnp.array([2.5])
   p_lit = bh[:, None, None] * t_t + c_t[:, None]  # the paper's eq. (1)
   p_rig = jnp.einsum("bij,bnj->bni", c_r, bh[:, None, None] * t_t) + c_t[:, None]
-  np.testing.assert_allclose(np.asarray(losses.translation_loss(t_t, c_t, bh, p_lit)), 0.0, atol=1e-6)
-  np.testing.assert_allclose(np.asarray(losses.translation_loss(t_t, c_t, bh, p_rig, c_r=c_r)), 0.0, atol=1e-6)
+  close(np.asarray(losses.translation_loss(t_t, c_t, bh, p_lit)), 0.0, atol=1e-6)
+  close(np.asarray(losses.translation_loss(t_t, c_t, bh, p_rig, c_r=c_r)), 0.0, atol=1e-6)
   # They differ only where T_t != 0.
   lit = np.asarray(losses.translation_loss(t_t, c_t, bh, p_rig))
   assert lit[0, 0] < 1e-6 < lit[0, 1]
   r = bh[:, None, None] * t_t + c_t[:, None] - p_rig
-  np.testing.assert_allclose(lit, np.asarray(losses.huber(r, 1.0, "none")).mean(-1), rtol=1e-6)
+  close(lit, np.asarray(losses.huber(r, 1.0, "none")).mean(-1), rtol=1e-6)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -304,14 +316,14 @@ def test_triplet_vs_reference(fx):
     got32 = fn()
     # Differences of two near-equal sums lose relative precision: absolute tolerance there.
     atol = 4 * EPS32 * ref["shi_peer_exact_on_distance"] if key.startswith("identity") else 0
-    np.testing.assert_allclose(got32, ref[key], rtol=rtol32, atol=atol, err_msg=key)
+    close(got32, ref[key], rtol=rtol32, atol=atol, err_msg=key)
     with jax.enable_x64(True):
-      np.testing.assert_allclose(fn(), ref[key], rtol=RTOL64, err_msg=key)
-  np.testing.assert_allclose(ref["identity_check_peer_minus_paper"], math.log(2) / (hw - 1), rtol=RTOL64)
+      close(fn(), ref[key], rtol=RTOL64, err_msg=key)
+  close(ref["identity_check_peer_minus_paper"], math.log(2) / (hw - 1), rtol=RTOL64)
   # alpha on a distance 2 - 2 s is 2 alpha on s; the stored D is float32-rounded, so float32 rtol.
   got = run(sim, "similarity", a=2 * alpha).mean()
-  np.testing.assert_allclose(got, ref["similarity_standard_form_alpha20_equals_distance_alpha10"], rtol=rtol32)
-  np.testing.assert_allclose(got, ref["paper_formula_on_distance_excluding_pos"], rtol=rtol32)
+  close(got, ref["similarity_standard_form_alpha20_equals_distance_alpha10"], rtol=rtol32)
+  close(got, ref["paper_formula_on_distance_excluding_pos"], rtol=rtol32)
   # The right sign is small at the ground-truth cell; the literal paper sign on a similarity is not.
   assert run(sim, "similarity").mean() < run(sim, "distance").mean()
 
@@ -337,9 +349,15 @@ def _toy_batch(fx, b=2, n=2, h=4, w=5):
   rng = np.random.default_rng(0)
   x = rng.normal(size=(b, n, h, w, 3)).astype(np.float32) + np.array([0, 0, 3], np.float32)
   true_scale = np.array([2.0, 0.5], np.float32)[:b]
-  gt = x * true_scale[:, None, None, None, None] + 0.01 * rng.normal(size=x.shape).astype(np.float32)
-  rots = np.stack([[_rot(rng.normal(size=3), rng.uniform(0, 3)) for _ in range(n)] for _ in range(b)])
-  dist, pos = fx[1]["trip_distance"][:b], fx[1]["trip_pos_hw"][:b]
+  noise = 0.01 * rng.normal(size=x.shape).astype(np.float32)
+  gt = x * true_scale[:, None, None, None, None] + noise
+  rand_rots = lambda hi: np.stack([[_rot(rng.normal(size=3), rng.uniform(0, hi)) for _ in range(n)]
+                                   for _ in range(b)])
+  rots = rand_rots(3.0)
+  # Correlation maps at two pyramid levels: noise with a clear minimum at the positive cell.
+  dist = rng.uniform(0.5, 2.0, size=(b, 12, 10)).astype(np.float32)
+  pos = np.stack([rng.integers(0, 12, b), rng.integers(0, 10, b)], -1)
+  dist[np.arange(b), pos[:, 0], pos[:, 1]] = 0.1
   outputs = {
       "beta": jnp.array([1.8, 0.6][:b], jnp.float32),
       "points": jnp.asarray(x),
@@ -352,8 +370,7 @@ def _toy_batch(fx, b=2, n=2, h=4, w=5):
   targets = {
       "points": jnp.asarray(gt),
       "point_mask": jnp.asarray(rng.uniform(size=(b, n, h, w)) > 0.2),
-      "rot": jnp.asarray(np.stack([[_rot(rng.normal(size=3), 1.0) for _ in range(n)] for _ in range(b)]),
-                         jnp.float32),
+      "rot": jnp.asarray(rand_rots(3.0), jnp.float32),
       "trans": jnp.asarray(rng.normal(size=(b, n, 3)) * 5, jnp.float32),
       "pos_hw": [jnp.asarray(pos), jnp.asarray(pos // 2)],
   }
@@ -367,16 +384,15 @@ def test_total_loss_terms_weights_and_jit(fx):
   total, terms = jax.jit(lambda o, t: losses.total_loss(o, t, cfg))(outputs, targets)
   assert set(terms) == {"scale", "rot", "trans", "triplet", "beta_hat"}
   bh = jax.vmap(losses.beta_hat)(outputs["points"], targets["points"], None, targets["point_mask"])
-  np.testing.assert_allclose(float(terms["beta_hat"]), float(bh.mean()), rtol=1e-6)
-  np.testing.assert_allclose(float(bh[0]), 2.0, rtol=1e-2)  # the toy scene's true scale
-  np.testing.assert_allclose(float(terms["scale"]), float(losses.scale_loss(outputs["beta"], bh).mean()), rtol=1e-5)
-  np.testing.assert_allclose(
-      float(terms["trans"]),
-      float(losses.translation_loss(outputs["t_t"], outputs["c_t"], bh, targets["trans"], 0.1).mean()), rtol=1e-5)
+  close(float(terms["beta_hat"]), float(bh.mean()), rtol=1e-6)
+  close(float(bh[0]), 2.0, rtol=1e-2)  # the toy scene's true scale
+  close(float(terms["scale"]), float(losses.scale_loss(outputs["beta"], bh).mean()), rtol=1e-5)
+  trans = losses.translation_loss(outputs["t_t"], outputs["c_t"], bh, targets["trans"], 0.1)
+  close(float(terms["trans"]), float(trans.mean()), rtol=1e-5)
   trip = sum(losses.triplet_loss(c, p).mean() for c, p in zip(outputs["corr"], targets["pos_hw"]))
-  np.testing.assert_allclose(float(terms["triplet"]), float(trip), rtol=1e-5)
+  close(float(terms["triplet"]), float(trip), rtol=1e-5)
   want = 2.0 * terms["scale"] + 0.5 * terms["rot"] + 3.0 * terms["triplet"]
-  np.testing.assert_allclose(float(total), float(want), rtol=1e-5)
+  close(float(total), float(want), rtol=1e-5)
   with pytest.raises(KeyError, match="unknown loss config key"):
     losses.total_loss(outputs, targets, {"scael": 1.0})
 
@@ -405,8 +421,10 @@ def test_total_loss_beta_hat_ignores_c_and_gradients_are_finite(fx):
 def _pi3_inputs(fx, dtype):
   a = fx[1]
   to_bn = lambda k: np.swapaxes(a[k], 0, 1)  # the fixture stores GT per view: (N, B, ...)
-  return (jnp.asarray(a["pi3loss_pred_local_points"], dtype), jnp.asarray(a["pi3loss_pred_c2w"], dtype),
-          jnp.asarray(to_bn("pi3loss_gt_pts3d_world"), dtype), jnp.asarray(to_bn("pi3loss_gt_valid_mask")),
+  return (jnp.asarray(a["pi3loss_pred_local_points"], dtype),
+          jnp.asarray(a["pi3loss_pred_c2w"], dtype),
+          jnp.asarray(to_bn("pi3loss_gt_pts3d_world"), dtype),
+          jnp.asarray(to_bn("pi3loss_gt_valid_mask")),
           jnp.asarray(to_bn("pi3loss_gt_c2w"), dtype))
 
 
@@ -427,6 +445,6 @@ def test_pi3_loss_vs_reference(fx):
   assert set(want) <= set(got64), set(want) - set(got64)
   for key in want:
     # float64: README rtol 1e-6, since the peer casts parts of the loss to float32 internally.
-    np.testing.assert_allclose(got64[key], want[key], rtol=1e-6, err_msg=key)
-    np.testing.assert_allclose(got32[key], want[key], rtol=_f32_rtol(want[key], peer32[key], floor=1e-5),
-                               err_msg=key)
+    close(got64[key], want[key], rtol=1e-6, err_msg=key)
+    rtol32 = _f32_rtol(want[key], peer32[key], floor=1e-5)  # README float32: 1e-5
+    close(got32[key], want[key], rtol=rtol32, err_msg=key)
