@@ -118,6 +118,12 @@ def test_rotation_and_translation_preserve_moments():
   np.testing.assert_allclose(np.einsum("ijc,ijd->cd", num, c), (w[:, None] * f).T @ P[:, :2],
                              rtol=1e-4, atol=1e-3)
   assert occ.sum() == pytest.approx(w.sum(), rel=1e-5)
+  # Per-view image layout (B, N, H, W, .) is the same as the flattened points.
+  out5, occ5 = bev.splat(jnp.asarray(f.reshape(1, 2, 10, 10, 2), jnp.float32),
+                         jnp.asarray(P.reshape(1, 2, 10, 10, 3), jnp.float32),
+                         jnp.asarray(w.reshape(1, 2, 10, 10), jnp.float32), grid)
+  np.testing.assert_allclose(occ5[0], occ, rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(out5[0] * occ5[0, ..., None], num, rtol=1e-4, atol=1e-5)
 
 
 def test_rotated_smooth_scene_lands_where_expected():
