@@ -242,6 +242,17 @@ def test_check_grads_splat_wrt_points_and_features():
               modes=("fwd", "rev"), eps=1e-3, atol=2e-2, rtol=2e-2)
 
 
+def test_check_grads_correlate_wrt_bev_sat_and_mask():
+  # The satellite features are trained too (the aggregation module), so d must differentiate in sat.
+  rng = np.random.default_rng(7)
+  search = bev.make_search(bev.BevGrid(8, 1.0), 10, 2.0)  # template 6, map 5
+  args = (jnp.asarray(rng.normal(size=(2, 8, 8, 3)), jnp.float32),
+          jnp.asarray(rng.normal(size=(2, 10, 10, 3)), jnp.float32),
+          jnp.asarray(rng.uniform(0.2, 1.0, (2, 8, 8)), jnp.float32))
+  check_grads(lambda b_, s_, k_: bev.correlate(b_, s_, k_, search), args, order=1, modes=("rev",),
+              eps=1e-2, atol=2e-2, rtol=2e-2)
+
+
 def test_gradients_flow_to_beta_c_and_dx_through_correlation():
   # X' = R_c beta (X + dX) + t_c is splatted and correlated with the occupancy mask; the scalar loss
   # is a fixed random functional of d. Finite differences in beta (central, float32) and check_grads
