@@ -65,8 +65,9 @@ def test_band_grid_and_invalid_points_contribute_nothing():
       [4.6, 0.0, 1.0],      # east of the grid (half extent 4 m, beyond the last cell centre + 1)
       [0.0, -4.6, 1.0],     # south of it
       [np.nan, 0.0, 1.0],   # invalid depth
+      [3e9, -3e9, 1.0],     # far beyond int32 cells
   ], np.float32)[None]
-  feat = jnp.ones((1, 5, 2))
+  feat = jnp.ones((1, 6, 2))
   out, occ = bev.splat(feat, jnp.asarray(pts), None, grid)
   np.testing.assert_array_equal(occ, 0.0)
   np.testing.assert_array_equal(out, 0.0)
