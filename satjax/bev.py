@@ -114,7 +114,7 @@ def splat(features: jax.Array, points: jax.Array, weights: jax.Array | None, gri
 
   # Index coordinates: continuous pixel minus 0.5, so cell centres sit on integers.
   colrow = metric_to_pixel(pts[..., :2], S, m) - 0.5  # (B, P, 2)
-  # Clipped so far-away points cannot overflow int32 into the grid; their corners all fall outside.
+  # Clipped to keep the int32 index arithmetic in range for far points; their corners fall outside.
   base = jax.lax.stop_gradient(jnp.clip(jnp.floor(colrow), -2, S + 1))
   frac = colrow - base  # (B, P, 2), carries the gradient
   j0, i0 = base[..., 0].astype(jnp.int32), base[..., 1].astype(jnp.int32)
