@@ -161,7 +161,8 @@ def test_composition_is_eq1(mode):
   np.testing.assert_allclose(out["metric_local_points"], Xp, rtol=1e-5, atol=1e-5)
   np.testing.assert_allclose(out["metric_camera_poses"][..., :3, :3], Rp, atol=1e-5)
   np.testing.assert_allclose(out["metric_camera_poses"][..., :3, 3], tp, rtol=1e-5, atol=1e-5)
-  np.testing.assert_array_equal(out["metric_camera_poses"][..., 3, :], np.broadcast_to([0, 0, 0, 1.], (2, 3, 4)))
+  np.testing.assert_array_equal(out["metric_camera_poses"][..., 3, :],
+                                np.broadcast_to([0, 0, 0, 1.], (2, 3, 4)))
   sat = np.einsum("bnij,bnhwj->bnhwi", Rp, Xp) + tp[:, :, None, None]
   np.testing.assert_allclose(out["points_sat"], sat, rtol=1e-4, atol=1e-4)
 
@@ -217,7 +218,8 @@ def test_offset_head_rotations(rotation):
   C_r, _ = head.apply({"params": params}, feats, prior)
   assert geometry.is_rotation(C_r)
   R_head = np.asarray(C_r) @ axes.T  # R_z(prior) R_head
-  about_z = np.abs(R_head[:, 2, :] - [0, 0, 1]).max() < 1e-5 and np.abs(R_head[:, :, 2] - [0, 0, 1]).max() < 1e-5
+  about_z = (np.abs(R_head[:, 2, :] - [0, 0, 1]).max() < 1e-5
+             and np.abs(R_head[:, :, 2] - [0, 0, 1]).max() < 1e-5)
   assert about_z == (rotation == "yaw")
 
 
@@ -291,7 +293,7 @@ def test_gradients_reach_heads_fusion_and_satellite_clone(model, grad_fn):
   weights = jax.random.normal(jax.random.key(6), (B, N, H, W, 3))
   loss, grads = grad_fn(trainable, frozen, images, satellite, weights)
   assert np.isfinite(loss)
-  norm = lambda tree: float(optax.global_norm(tree))
+  norm = lambda tree: float(optax.tree.norm(tree))
   for name in ("beta_head", "offset_head", "correction_head", "fusion"):
     assert norm(grads[name]) > 0, name
   for path in (("beta_head", "proj"), ("offset_head", "out"), ("correction_head", "proj"),

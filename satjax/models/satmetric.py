@@ -155,22 +155,28 @@ def _modules(config: SatMetricConfig) -> dict[str, nn.Module]:
   }
 
 
-def init_params(rng: jax.Array, config: SatMetricConfig, pi3_params: Any) -> dict[str, Any]:
-  """{ground: pi3_params, satellite: an exact copy in its own buffers, fusion, *_head, align}."""
+@functools.partial(jax.jit, static_argnums=1)
+def _init_new_modules(rng: jax.Array, config: SatMetricConfig) -> dict[str, Any]:
   C2, d, C = 2 * config.pi3.dec_width, config.fusion_dim, config.pi3.encoder.width
   mods = _modules(config)
   r = jax.random.split(rng, 5)
-  sat, ground = jnp.zeros((1, 4, C2)), jnp.zeros((1, 4, C2))
-  fused = jnp.zeros((1, 4, d))
-  ground_params = jax.tree.map(jnp.asarray, pi3_params)
+  tokens, fused = jnp.zeros((1, 4, C2)), jnp.zeros((1, 4, d))  # param shapes do not depend on counts
   return {
-      "ground": ground_params,
-      "satellite": jax.tree.map(lambda x: jnp.array(x, copy=True), ground_params),
-      "fusion": mods["fusion"].init(r[0], sat, ground)["params"],
+      "fusion": mods["fusion"].init(r[0], tokens, tokens)["params"],
       "beta_head": mods["beta_head"].init(r[1], fused)["params"],
       "offset_head": mods["offset_head"].init(r[2], fused)["params"],
       "correction_head": mods["correction_head"].init(r[3], fused, 1, 2, 2)["params"],
       "align": mods["align"].init(r[4], [jnp.zeros((1, 2, 2, C))] * len(config.align_blocks))["params"],
+  }
+
+
+def init_params(rng: jax.Array, config: SatMetricConfig, pi3_params: Any) -> dict[str, Any]:
+  """{ground: pi3_params, satellite: an exact copy in its own buffers, fusion, *_head, align}."""
+  ground_params = jax.tree.map(jnp.asarray, pi3_params)
+  return {
+      "ground": ground_params,
+      "satellite": jax.tree.map(lambda x: jnp.array(x, copy=True), ground_params),
+      **_init_new_modules(rng, config),
   }
 
 

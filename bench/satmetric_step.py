@@ -1,0 +1,120 @@
+"""Satellite-augmented model benchmark: forward and forward+backward time, peak RSS, per row.
+
+  python bench/satmetric_step.py                        # the default rows, a fresh process per cell
+  python bench/satmetric_step.py --rows=tiny_n1,large_224_s224_n1 --modes=fwd,fwd_bwd --runs=3
+
+fwd is `satmetric.forward` reduced to a scalar loss; fwd_bwd is `jax.value_and_grad` of that loss
+w.r.t. the trainable subtree (satellite clone, fusion, heads, align; the ground Pi3 frozen), the
+work of one training step without the optimizer update. The loss touches points_sat, f_ground and
+f_sat, so every trainable module is in the backward. Times are the median of --runs calls after one
+warm-up; peak RSS is the whole process (weights of both Pi3 copies included: 2 x 3.6 GiB for large).
+Large rows use random weights: speed does not depend on their values.
+"""
+
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+from absl import app, flags
+
+ROWS = {  # name: (preset, B, N, H, W, satellite px, remat)
+    "tiny_n1": ("tiny", 1, 1, 56, 84, 42, False),
+    "tiny_n2": ("tiny", 1, 2, 56, 84, 42, False),
+    "tiny_n3": ("tiny", 1, 3, 56, 84, 42, False),
+    "tiny_n3_s518": ("tiny", 1, 3, 56, 84, 518, False),
+    "large_224_s224_n1": ("large", 1, 1, 224, 224, 224, False),
+    "large_224_s224_n2": ("large", 1, 2, 224, 224, 224, False),
+    "large_224_s224_n3": ("large", 1, 3, 224, 224, 224, False),
+    "large_224_s518_n1": ("large", 1, 1, 224, 224, 518, False),
+    "large_224_s518_n1_remat": ("large", 1, 1, 224, 224, 518, True),
+}
+DEFAULT_ROWS = ["tiny_n1", "tiny_n2", "tiny_n3", "tiny_n3_s518", "large_224_s224_n1",
+                "large_224_s224_n2", "large_224_s518_n1"]
+_ROWS = flags.DEFINE_list("rows", DEFAULT_ROWS, "rows to run")
+_MODES = flags.DEFINE_list("modes", ["fwd", "fwd_bwd"], "fwd and/or fwd_bwd")
+_RUNS = flags.DEFINE_integer("runs", 3, "timed calls per cell (after one warm-up)")
+_ONE = flags.DEFINE_string("one", None, "internal: run one 'row:mode' in this process")
+
+
+def _median_seconds(fn, runs: int) -> float:
+  fn()  # warm-up
+  times = []
+  for _ in range(runs):
+    t = time.perf_counter()
+    fn()
+    times.append(time.perf_counter() - t)
+  return statistics.median(times)
+
+
+def run_one(row: str, mode: str, runs: int) -> dict:
+  import jax
+  import jax.numpy as jnp
+  from satjax.models import satmetric
+  from satjax.models.pi3 import Pi3
+  from satjax.models.satmetric import SatMetricConfig
+
+  preset, B, N, H, W, S, remat = ROWS[row]
+  config = getattr(SatMetricConfig, preset)(satellite_size=S)
+  config = SatMetricConfig(**{**config.__dict__,
+                              "pi3": config.pi3.__class__(**{**config.pi3.__dict__, "remat": remat})})
+  p = config.pi3.encoder.patch_size
+  t = time.perf_counter()
+  pi3_params = jax.jit(Pi3(config.pi3).init)(jax.random.key(0), jnp.zeros((1, 1, p, p, 3)))["params"]
+  params = satmetric.init_params(jax.random.key(1), config, pi3_params)
+  del pi3_params
+  init_s = time.perf_counter() - t
+  images = jax.random.uniform(jax.random.key(2), (B, N, H, W, 3))
+  satellite = jax.random.uniform(jax.random.key(3), (B, S, S, 3))
+  trainable, frozen = satmetric.split_trainable(params)
+
+  def loss(trainable, frozen, images, satellite):
+    out = satmetric.forward(config, satmetric.merge_params(trainable, frozen), images, satellite)
+    return out["points_sat"].mean() + out["f_ground"].mean() + out["f_sat"].mean()
+
+  fn = jax.jit(loss if mode == "fwd" else jax.value_and_grad(loss))
+  t = time.perf_counter()
+  compiled = fn.lower(trainable, frozen, images, satellite).compile()
+  compile_s = time.perf_counter() - t
+  seconds = _median_seconds(
+      lambda: jax.block_until_ready(compiled(trainable, frozen, images, satellite)), runs)
+  n_params = lambda tree: sum(x.size for x in jax.tree.leaves(tree))
+  return dict(row=row, mode=mode, preset=preset, N=N, HxW=f"{H}x{W}", S=S, remat=remat,
+              init_s=init_s, compile_s=compile_s, seconds=seconds,
+              trainable_m=n_params(trainable) / 1e6, frozen_m=n_params(frozen) / 1e6,
+              peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20,
+              device=str(jax.devices()[0].device_kind))
+
+
+def main(argv):
+  del argv
+  if _ONE.value:
+    row, mode = _ONE.value.split(":")
+    print(json.dumps(run_one(row, mode, _RUNS.value)))
+    return
+  print("| preset | N | ground HxW | satellite px | remat | mode | trainable M | frozen M | init s "
+        "| compile s | median s | peak RSS GiB |")
+  print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+  device = "?"
+  for row in _ROWS.value:
+    for mode in _MODES.value:
+      # A fresh process per cell, so compile caches and peak RSS do not leak between cells.
+      out = subprocess.run([sys.executable, __file__, f"--one={row}:{mode}", f"--runs={_RUNS.value}"],
+                           capture_output=True, text=True)
+      if out.returncode:
+        err = (out.stderr.strip().splitlines() or [f"exit {out.returncode}"])[-1]
+        print(f"| {row} | {mode} | failed (exit {out.returncode}): {err[:200]} |", flush=True)
+        continue
+      r = json.loads(out.stdout.strip().splitlines()[-1])
+      device = r["device"]
+      print(f"| {r['preset']} | {r['N']} | {r['HxW']} | {r['S']} | {r['remat']} | {mode} | "
+            f"{r['trainable_m']:.1f} | {r['frozen_m']:.1f} | {r['init_s']:.1f} | {r['compile_s']:.1f} "
+            f"| {r['seconds']:.3f} | {r['peak_rss_gib']:.2f} |", flush=True)
+  print(f"device: {device}")
+
+
+if __name__ == "__main__":
+  sys.path.insert(0, __file__.rsplit("/bench/", 1)[0])
+  app.run(main)
