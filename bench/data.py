@@ -6,12 +6,14 @@
 Prints one row per source: median and p90 wall ms per sample, CPU ms per sample (what the work costs
 when the machine is shared), and samples/s from the median wall time; then the synthetic world's
 default sample (3 frames of 112x224 + a 128 px satellite) against its 50 ms budget (SYNTHETIC.md).
-Rows for the real loaders and for the full grain pipeline go in `real_loader_rows` and
-`pipeline_rows` below.
+Then the real loaders on the dataset fixtures, the full grain pipeline with and without worker
+processes, and what a tiny SatMetric forward+backward consumes, to say by how much the input outruns
+the train step.
 """
 
 import argparse
 import os
+import pathlib
 import platform
 import sys
 import time
@@ -19,7 +21,8 @@ import time
 os.environ.setdefault("OMP_NUM_THREADS", "1")   # one core: what one grain worker gets
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+REPO = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
 
 import numpy as np  # noqa: E402
 
@@ -57,16 +60,75 @@ def synthetic_rows(samples: int) -> list[tuple[str, dict]]:
 
 
 def real_loader_rows(samples: int) -> list[tuple[str, dict]]:
-  """TODO(loader owners): one row per real loader (KITTI, Oxford, nuScenes) on the fixtures or a
-  dataset root, e.g. `("kitti (fixture)", time_source(kitti.KittiSource(...), samples))`; skip the
-  row with a note when the data is absent."""
-  return []
+  """The real loaders on the dataset fixtures (tiny images: these rows time the parsing, geometry
+  and satellite resampling, not full-size decoding)."""
+  from satjax.data import kitti, oxford
+  root = pathlib.Path(os.environ.get("SATJAX_DATASET_FIXTURES", REPO / ".." / "shared" / "fixtures" /
+                                     "datasets"))
+  rows = []
+  if (root / "kitti_cvl_mini").is_dir():
+    src = kitti.CrossViewKitti(root / "kitti_cvl_mini", "test1")
+    rows.append(("kitti test1 (fixture, 1 view, sat 512)", time_source(src, samples)))
+  if (root / "oxford_cvl_mini").is_dir():
+    src = oxford.CrossViewOxford(root / "oxford_cvl_mini", "test1")
+    rows.append(("oxford test1 (fixture, sat 512)", time_source(src, samples)))
+  try:
+    from satjax.data import nuscenes
+    src = nuscenes.NuScenesSource(root / "nuscenes_mini", "v1.0-mini",
+                                  cameras=("CAM_FRONT", "CAM_FRONT_LEFT"))
+    rows.append(("nuscenes (fixture, 2 cameras 1600x900)", time_source(src, samples)))
+  except ImportError:
+    print("nuscenes row skipped: the devkit is not installed")
+  return rows
 
 
-def pipeline_rows(samples: int) -> list[tuple[str, dict]]:
-  """TODO(pipeline owner): the full grain pipeline (source -> transforms -> batch), with and without
-  multiprocessing, per sample, and the train step's consumption rate for comparison."""
-  return []
+def pipeline_rows(samples: int, batch_size: int = 8) -> list[tuple[str, dict]]:
+  """The full grain pipeline over the synthetic train source, per sample, without and with
+  multiprocessing (grain mp_prefetch workers)."""
+  from satjax.data import pipeline
+  rows = []
+  for workers in (0, 2):
+    config = pipeline.default_config()
+    config.batch_size, config.num_workers = batch_size, workers
+    ds = pipeline.build_dataset(synthetic.SyntheticSource("train", 0, 10_000), config)
+    it = iter(ds)
+    next(it)  # start-up (worker processes, first batches)
+    batches = max(2, samples // batch_size)
+    t0, c0 = time.perf_counter(), time.process_time()
+    for _ in range(batches):
+      next(it)
+    wall = (time.perf_counter() - t0) / (batches * batch_size) * 1e3
+    cpu = (time.process_time() - c0) / (batches * batch_size) * 1e3
+    rows.append((f"pipeline synthetic B={batch_size}, {workers} workers",
+                 {"median_ms": wall, "p90_ms": float("nan"), "cpu_ms": cpu, "per_s": 1e3 / wall}))
+  return rows
+
+
+def train_step_rate(batch_size: int = 8) -> float:
+  """Samples/s that a tiny SatMetric forward+backward consumes at the pipeline's default shapes
+  (B x 3 x 112x224 ground, 128 px satellite): the demand the input pipeline must exceed. The
+  training loop adds an optimizer update on top, so the real demand is lower still."""
+  import jax
+  import jax.numpy as jnp
+  from satjax.models import satmetric
+  from satjax.models.pi3 import Pi3, Pi3Config
+
+  config = satmetric.SatMetricConfig.tiny(satellite_size=126)
+  pi3 = Pi3(Pi3Config.tiny()).init(jax.random.key(0), jnp.zeros((1, 1, 14, 14, 3)))["params"]
+  trainable, frozen = satmetric.split_trainable(satmetric.init_params(jax.random.key(1), config, pi3))
+  images = jax.random.uniform(jax.random.key(2), (batch_size, 3, 112, 224, 3))
+  sat = jax.random.uniform(jax.random.key(3), (batch_size, 128, 128, 3))
+
+  def loss(trainable):
+    out = satmetric.forward(config, satmetric.merge_params(trainable, frozen), images, sat)
+    return jnp.abs(out["points_sat"]).mean() + jnp.abs(out["f_sat"]).mean()
+
+  step = jax.jit(jax.value_and_grad(loss))
+  jax.block_until_ready(step(trainable))
+  t0 = time.perf_counter()
+  for _ in range(3):
+    jax.block_until_ready(step(trainable))
+  return 3 * batch_size / (time.perf_counter() - t0)
 
 
 def main() -> None:
@@ -89,6 +151,10 @@ def main() -> None:
   for name, r in rows:
     print(f"{name:50s} {r['median_ms']:10.1f} {r['p90_ms']:8.1f} {r['cpu_ms']:8.1f} "
           f"{r['per_s']:10.1f}")
+  step = train_step_rate()
+  best = max(r["per_s"] for name, r in rows if name.startswith("pipeline"))
+  print(f"\ntrain step (tiny SatMetric fwd+bwd, B=8, 3x112x224 + sat 128): {step:.1f} samples/s; "
+        f"the pipeline delivers {best:.1f} samples/s = {best / step:.1f}x what it consumes")
   default = rows[0][1]
   verdict = "within" if default["median_ms"] < BUDGET_MS else "OVER"
   print(f"\nbudget: 3-frame 112x224 + 128 px satellite = {default['median_ms']:.1f} ms wall "

@@ -6,10 +6,12 @@
 FLOPs are the matmul/conv FLOPs of the analytic model in shared/fixtures/pi3/TIMINGS.md (2 per
 multiply-add; softmax, norms and elementwise work not counted), so GFLOP/s compares with the
 upstream PyTorch numbers there. The peak is a 2048x2048 float32 matmul timed in the same process.
-Large rows use random weights: speed does not depend on their values.
+Rows use random weights (speed does not depend on their values); peak RSS is the whole process's,
+weights included, as in TIMINGS.md.
 """
 
 import json
+import os
 import resource
 import statistics
 import subprocess
@@ -27,6 +29,8 @@ ROWS = {  # name: (preset, B, N, H, W)
 _ROWS = flags.DEFINE_list("rows", list(ROWS), "rows to run")
 _DTYPES = flags.DEFINE_list("dtypes", ["float32"], "compute dtypes")
 _RUNS = flags.DEFINE_integer("runs", 5, "timed forwards per row (after one warm-up)")
+_XLA_FLAGS = flags.DEFINE_string("xla_flags", "", "XLA_FLAGS for the row processes, e.g. "
+                                  "--xla_cpu_use_xnnpack=true")
 _ONE = flags.DEFINE_string("one", None, "internal: run one 'row:dtype' in this process")
 
 
@@ -65,6 +69,7 @@ def _median_seconds(fn, runs: int) -> float:
 def run_one(row: str, dtype: str, runs: int) -> dict:
   import jax
   import jax.numpy as jnp
+  from satjax.models.convert import param_shapes
   from satjax.models.pi3 import Pi3, Pi3Config
 
   a = jnp.ones((2048, 2048), jnp.float32)
@@ -75,8 +80,11 @@ def run_one(row: str, dtype: str, runs: int) -> dict:
   cfg = getattr(Pi3Config, preset)(compute_dtype=dtype)
   model = Pi3(cfg)
   images = jax.random.uniform(jax.random.key(101), (B, N, H, W, 3))
-  p = cfg.encoder.patch_size
-  params = jax.jit(model.init)(jax.random.key(0), jnp.zeros((1, 1, p, p, 3)))["params"]
+  # Random weights leaf by leaf: `jit(model.init)` of the large model peaks at 2.4x the weights.
+  shapes = param_shapes(cfg)
+  keys = jax.tree.unflatten(jax.tree.structure(shapes),
+                            jax.random.split(jax.random.key(0), len(jax.tree.leaves(shapes))))
+  params = jax.tree.map(lambda s, k: 0.02 * jax.random.normal(k, s.shape, s.dtype), shapes, keys)
   forward = jax.jit(lambda params, x: model.apply({"params": params}, x)["points"])
   t = time.perf_counter()
   compiled = forward.lower(params, images).compile()
@@ -95,14 +103,16 @@ def main(argv):
     row, dtype = _ONE.value.split(":")
     print(json.dumps(run_one(row, dtype, _RUNS.value)))
     return
+  load = os.getloadavg()  # other work on the machine skews every number: say so
   print("| preset | N | HxW | dtype | compile s | median fwd s | GFLOP | GFLOP/s | matmul peak GFLOP/s "
         "| % of peak | peak RSS GiB |")
   print("|---|---|---|---|---|---|---|---|---|---|---|")
   for dtype in _DTYPES.value:
     for row in _ROWS.value:
       # A fresh process per row, so compile caches and peak RSS do not leak between rows.
+      env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} {_XLA_FLAGS.value}".strip())
       out = subprocess.run([sys.executable, __file__, f"--one={row}:{dtype}", f"--runs={_RUNS.value}"],
-                           capture_output=True, text=True)
+                           capture_output=True, text=True, env=env)
       if out.returncode:
         print(f"| {row} | {dtype} | failed: {out.stderr.strip().splitlines()[-1]} |")
         continue
@@ -110,7 +120,8 @@ def main(argv):
       print(f"| {r['preset']} | {r['N']} | {r['HxW']} | {dtype} | {r['compile_s']:.1f} | "
             f"{r['forward_s']:.4f} | {r['gflop']:.1f} | {r['gflops']:.0f} | {r['peak_gflops']:.0f} | "
             f"{100 * r['gflops'] / r['peak_gflops']:.0f}% | {r['peak_rss_gib']:.2f} |", flush=True)
-  print(f"device: {r['device'] if 'r' in locals() else '?'}")
+  print(f"device: {r['device'] if 'r' in locals() else '?'}; XLA_FLAGS: '{_XLA_FLAGS.value}'; "
+        f"load average before: {load[0]:.2f}, after: {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

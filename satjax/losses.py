@@ -19,6 +19,8 @@ from typing import Any, Mapping, Optional
 import jax
 import jax.numpy as jnp
 
+from satjax import geometry
+
 
 # --------------------------------------------------------------------------------------------------
 # Scale
@@ -239,21 +241,6 @@ PI3_NORMAL_LOSS_DATASETS = (
     "Taskonomy")
 
 
-def _se3_inv(t: jnp.ndarray) -> jnp.ndarray:
-  r, p = t[..., :3, :3], t[..., :3, 3:]
-  r_inv = jnp.swapaxes(r, -1, -2)
-  top = jnp.concatenate([r_inv, -r_inv @ p], axis=-1)  # (..., 3, 4)
-  bottom = jnp.broadcast_to(jnp.array([0, 0, 0, 1], t.dtype), t.shape[:-2] + (1, 4))
-  return jnp.concatenate([top, bottom], axis=-2)
-
-
-def _apply_se3(t: jnp.ndarray, pts: jnp.ndarray) -> jnp.ndarray:
-  """t (B, [N,] 4, 4) on pts (B, N, H, W, 3)."""
-  if t.ndim == 3:
-    t = t[:, None]
-  return jnp.einsum("bnij,bnhwj->bnhwi", t[..., :3, :3], pts) + t[:, :, None, None, :3, 3]
-
-
 def _mean_valid_norm(pts: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
   """(B, N, H, W, 3), (B, N, H, W) -> (B,) mean point norm over the valid pixels."""
   norms = jnp.where(mask, jnp.linalg.norm(pts, axis=-1), 0)
@@ -338,14 +325,14 @@ def pi3_loss(pred_local_points: jnp.ndarray, pred_c2w: jnp.ndarray, gt_world_poi
   b, n, h, w, _ = pred_local_points.shape
   dt = pred_local_points.dtype
   # GT into camera 0, then unit mean norm.
-  w2c0 = _se3_inv(gt_c2w[:, 0])  # (B, 4, 4)
-  gt_pts = _apply_se3(w2c0, gt_world_points)
-  poses = w2c0[:, None] @ gt_c2w  # (B, N, 4, 4)
+  w2c0 = geometry.invert_pose(gt_c2w[:, :1])  # (B, 1, 4, 4)
+  gt_pts = geometry.transform_points(w2c0, gt_world_points)
+  poses = w2c0 @ gt_c2w  # (B, N, 4, 4)
   has = gt_valid.any((1, 2, 3))
   nf = jnp.where(has, _mean_valid_norm(gt_pts, gt_valid), 1)  # (B,)
   gt_pts = gt_pts / nf[:, None, None, None, None]
   poses = poses.at[..., :3, 3].divide(nf[:, None, None])
-  gt_local = _apply_se3(_se3_inv(poses), gt_pts)  # (B, N, H, W, 3)
+  gt_local = geometry.transform_points(geometry.invert_pose(poses), gt_pts)  # (B, N, H, W, 3)
   # Prediction to unit mean norm of its valid local points.
   nf_pred = _mean_valid_norm(pred_local_points, gt_valid)
   pred_pts = pred_local_points / nf_pred[:, None, None, None, None]
@@ -376,7 +363,7 @@ def pi3_loss(pred_local_points: jnp.ndarray, pred_c2w: jnp.ndarray, gt_world_poi
       / (jnp.maximum(n_norm, 1) * n * (h - 1) * (w - 1)) / (4 * max(h, w)), 0)
 
   pred_poses = pred_poses.at[..., :3, 3].multiply(s[:, None, None])
-  rel = lambda p: _se3_inv(p)[:, :, None] @ p[:, None]  # (B, N, N, 4, 4), [i, j] = inv(P_i) P_j
+  rel = lambda p: geometry.invert_pose(p)[:, :, None] @ p[:, None]  # (B, N, N, 4, 4), [i, j] = inv(P_i) P_j
   off = ~jnp.eye(n, dtype=bool)
   rp, rg = rel(pred_poses)[:, off], rel(poses)[:, off]  # (B, N(N-1), 4, 4)
   trans_loss = huber(rp[..., :3, 3] - rg[..., :3, 3], 0.1)
@@ -401,7 +388,9 @@ DEFAULT_LOSS_CONFIG = {
     "alpha": 10.0,  # triplet sharpness (Boosting's value)
     "corr_kind": "distance",  # what `corr` maps are: 'distance' (2 - 2 NCC) or 'similarity'
     "triplet_include_positive": False,  # True = Boosting's code, False = the paper
-    "rotate_translation": False,  # True: C_r (beta_hat T_t) + C_t; False: the paper's eq. (1)
+    # True: C_r (beta_hat T_t) + C_t, consistent with SatMetric's default "similarity" composition
+    # (a rigid, scaled move of the whole reconstruction); False: eq. (1) as printed.
+    "rotate_translation": True,
 }
 
 

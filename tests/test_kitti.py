@@ -187,6 +187,19 @@ def test_training_noise_protocol(root):
   np.testing.assert_allclose(gt, [256 + r, 256], atol=1e-9)
 
 
+def test_epochs_give_fresh_training_noise_through_plain_indices(root):
+  # The pipeline indexes 0..len-1 only: `epochs` is how a training source gets fresh noise per pass.
+  one = kitti.CrossViewKitti(root, "train", depth="none", seed=3)
+  two = kitti.CrossViewKitti(root, "train", depth="none", seed=3, epochs=2)
+  n = len(one)
+  assert len(two) == 2 * n
+  first, second = two[0], two[n]
+  assert first["name"] == second["name"]
+  assert not np.allclose(first["labels"], second["labels"])
+  with pytest.raises(ValueError, match="fixed per sample; epochs must be 1"):
+    kitti.CrossViewKitti(root, "test1", epochs=2)
+
+
 def test_relative_poses_and_multi_view_samples(root, expected):
   for rp in expected["relative_poses"]:
     date = rp["drive"][:10]

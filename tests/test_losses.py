@@ -387,7 +387,9 @@ def test_total_loss_terms_weights_and_jit(fx):
   close(float(terms["beta_hat"]), float(bh.mean()), rtol=1e-6)
   close(float(bh[0]), 2.0, rtol=1e-2)  # the toy scene's true scale
   close(float(terms["scale"]), float(losses.scale_loss(outputs["beta"], bh).mean()), rtol=1e-5)
-  trans = losses.translation_loss(outputs["t_t"], outputs["c_t"], bh, targets["trans"], 0.1)
+  # The default is the rigid composition (C_r applied to the baseline), as SatMetric composes.
+  trans = losses.translation_loss(outputs["t_t"], outputs["c_t"], bh, targets["trans"], 0.1,
+                                  c_r=outputs["c_r"])
   close(float(terms["trans"]), float(trans.mean()), rtol=1e-5)
   trip = sum(losses.triplet_loss(c, p).mean() for c, p in zip(outputs["corr"], targets["pos_hw"]))
   close(float(terms["triplet"]), float(trip), rtol=1e-5)

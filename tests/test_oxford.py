@@ -144,6 +144,15 @@ def test_training_crops_and_noise(root, expected):
     # Rotated heading-up: distance of the GT from the centre is 0.64 * |GT - centre| at full res.
     np.testing.assert_allclose(np.linalg.norm(r["gt_px"] - 256),
                                0.64 * np.linalg.norm(r["map_px"] - r["patch_centre_map_px"]), atol=1e-3)
+  # `epochs` makes plain indices 0..len-1 (all the pipeline uses) carry fresh noise per pass.
+  two = oxford.CrossViewOxford(root, split, seed=5, epochs=2)
+  n = len(rand)
+  assert len(two) == 2 * n
+  a, b = two[0], two[n]
+  assert a["name"] == b["name"] and not np.array_equal(a["patch_centre_map_px"],
+                                                        b["patch_centre_map_px"])
+  with pytest.raises(ValueError, match="fixed per sample; epochs must be 1"):
+    oxford.CrossViewOxford(root, "val", epochs=2)
   offs = np.stack([oxford.train_offset(0, i) for i in range(3000)])
   assert np.linalg.norm(offs, axis=1).max() < oxford.TRAIN_MAX_OFFSET_PX
   np.testing.assert_allclose(offs.mean(0), 0, atol=6)

@@ -319,15 +319,18 @@ class CrossViewKitti:
 
   split: 'train', 'test1' (same area) or 'test2' (cross area); split_dir defaults to <root>/splits.
   noise: 'split' = the offsets stored in the test lines (the evaluation protocol; default for tests),
-    'random' = U(-1, 1)^3 from (seed, index) (the training protocol; default for train; pass
-    index + epoch * len(src) for a fresh draw every epoch), 'none' = camera at the patch centre.
+    'random' = U(-1, 1)^3 from (seed, index) (the training protocol; default for train),
+    'none' = camera at the patch centre.
+  epochs: with 'random' noise, item i is entry i % n with noise draw from index i, for `epochs`
+    passes (len = n * epochs), so a pipeline epoch over this source sees fresh noise per pass, as
+    the synthetic and nuScenes sources do.
   num_views / view_stride: the query frame plus previous frames k - stride, k - 2 stride... of the drive.
   depth: 'auto' (annotated PNG where present, else projected velodyne), 'png', 'velodyne', 'none'.
   """
 
   def __init__(self, root, split="train", split_dir=None, image_hw=DEFAULT_IMAGE_HW,
                sat_size=SATMAP_SIZE, num_views=1, view_stride=1, depth="auto",
-               peer_compatible_intrinsics=False, noise=None, seed=0):
+               peer_compatible_intrinsics=False, noise=None, seed=0, epochs=1):
     self.root = pathlib.Path(root)
     if not (self.root / "raw_data").is_dir() or not (self.root / "satmap").is_dir():
       raise FileNotFoundError(f"Cross-View KITTI root {self.root} lacks raw_data/ or satmap/.\n{LAYOUT}")
@@ -342,13 +345,16 @@ class CrossViewKitti:
     if self.noise == "split" and any(e.offsets is None for e in self.entries):
       bad = next(e for e in self.entries if e.offsets is None)
       raise ValueError(f"{bad.where}: noise='split' needs offsets u v theta on every line")
+    if self.noise != "random" and epochs != 1:
+      raise ValueError(f"noise={self.noise!r} is fixed per sample; epochs must be 1, got {epochs}")
+    self.epochs = epochs
     self.image_hw, self.sat_size = tuple(image_hw), sat_size
     self.num_views, self.view_stride = num_views, view_stride
     self.depth, self.peer_compatible_intrinsics, self.seed = depth, peer_compatible_intrinsics, seed
     self._calib = {}
 
   def __len__(self):
-    return len(self.entries)
+    return len(self.entries) * self.epochs
 
   def calib(self, date):
     if date not in self._calib:
@@ -357,7 +363,7 @@ class CrossViewKitti:
     return self._calib[date]
 
   def offsets(self, index) -> np.ndarray:
-    e = self.entries[index % len(self)]
+    e = self.entries[index % len(self.entries)]
     if self.noise == "split":
       return np.asarray(e.offsets, np.float64)
     if self.noise == "random":
@@ -392,7 +398,7 @@ class CrossViewKitti:
 
   def load(self, index, offsets) -> dict:
     """The sample of split entry `index % len` with labels `offsets` = (u, v, theta) in [-1, 1]."""
-    e = self.entries[index % len(self)]
+    e = self.entries[index % len(self.entries)]
     offsets = np.asarray(offsets, np.float64)
     calib_cam, calib_velo = self.calib(e.date)
     drive = self._drive_dir(e)

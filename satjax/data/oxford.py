@@ -152,8 +152,10 @@ class CrossViewOxford:
 
   split: 'train', 'val', 'test1', 'test2', 'test3'; list_dir defaults to the root.
   noise: 'grid' (val/test default: the deterministic 400-px grid), 'random' (train default: the disc
-    offset from (seed, index); pass index + epoch * len(src) for a fresh draw), 'none' (patch centred on
-    the rounded GT pixel, the peers' noise-free crop).
+    offset from (seed, index)), 'none' (patch centred on the rounded GT pixel, the peers' noise-free
+    crop).
+  epochs: with 'random' noise, item i is entry i % n with the offset drawn from index i, for `epochs`
+    passes (len = n * epochs): fresh noise per pass, as the synthetic and nuScenes sources do.
   heading_up: rotate the patch by yaw_deg - 90 (OpenCV, CCW) so the vehicle faces up (known
     orientation, ECCV/Boosting); False keeps it north-up (CCVPE).
   camera_height_m: the Bumblebee's height above the road is not in DATASETS.md; z = this value.
@@ -161,7 +163,7 @@ class CrossViewOxford:
 
   def __init__(self, root, split="train", list_dir=None, image_hw=DEFAULT_IMAGE_HW, sat_size=SAT_SIZE,
                heading_up=True, peer_compatible_intrinsics=False, noise=None, seed=0,
-               camera_height_m=0.0):
+               camera_height_m=0.0, epochs=1):
     self.root = pathlib.Path(root)
     self.map_path = self.root / "satellite_map_new.png"
     if not self.map_path.is_file():
@@ -177,6 +179,9 @@ class CrossViewOxford:
     self.noise = noise or ("random" if split == "train" else "grid")
     if self.noise not in ("grid", "random", "none"):
       raise ValueError(f"noise must be 'grid', 'random' or 'none', got {self.noise!r}")
+    if self.noise != "random" and epochs != 1:
+      raise ValueError(f"noise={self.noise!r} is fixed per sample; epochs must be 1, got {epochs}")
+    self.epochs = epochs
     self.image_hw, self.sat_size, self.heading_up = tuple(image_hw), sat_size, heading_up
     self.peer_compatible_intrinsics, self.seed = peer_compatible_intrinsics, seed
     self.camera_height_m = camera_height_m
@@ -184,7 +189,7 @@ class CrossViewOxford:
     self._map = None
 
   def __len__(self):
-    return len(self.entries)
+    return len(self.entries) * self.epochs
 
   @property
   def satellite_map(self) -> np.ndarray:
@@ -203,8 +208,8 @@ class CrossViewOxford:
     return centre
 
   def __getitem__(self, index):
-    ground, easting, northing, where = self.entries[index % len(self)]
-    yaw = self.yaws[index % len(self)]
+    ground, easting, northing, where = self.entries[index % len(self.entries)]
+    yaw = self.yaws[index % len(self.entries)]
     map_px = utm_to_map_px(easting, northing, self.affine)
     centre = self.patch_centre(index, map_px)
 

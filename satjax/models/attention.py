@@ -14,6 +14,19 @@ def torch_linear_init():
   return nn.initializers.variance_scaling(1 / 3, "fan_in", "uniform")
 
 
+def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+  """softmax(q k^T / sqrt(d)) v for q (..., Tq, heads, d) and k, v (..., Tk, heads, d).
+
+  Heads go in front of the tokens first, so both products are plain batched matmuls: on CPU that is
+  about 2x faster than `jax.nn.dot_product_attention`'s einsum layout (bench/RESULTS.md). Logits
+  and softmax are float32 whatever the compute dtype.
+  """
+  q, k, v = (jnp.swapaxes(x, -2, -3) for x in (q, k, v))  # (..., heads, T, d)
+  logits = jnp.matmul(q, jnp.swapaxes(k, -1, -2), preferred_element_type=jnp.float32)
+  probs = jax.nn.softmax(logits * q.shape[-1] ** -0.5, axis=-1).astype(v.dtype)  # (..., heads, Tq, Tk)
+  return jnp.swapaxes(jnp.matmul(probs, v), -2, -3)  # (..., Tq, heads, d)
+
+
 class Attention(nn.Module):
   """Multi-head self-attention with a fused [q | k | v] projection.
 
@@ -39,7 +52,7 @@ class Attention(nn.Module):
     if self.rope_base is not None:
       q = rope.apply_rope2d(q, pos, self.rope_base)
       k = rope.apply_rope2d(k, pos, self.rope_base)
-    out = jax.nn.dot_product_attention(q, k, v)  # (..., T, heads, hd)
+    out = dot_product_attention(q, k, v)  # (..., T, heads, hd)
     return dense(C, "proj")(out.reshape(*lead, T, C))
 
 
@@ -63,7 +76,7 @@ class CrossAttention(nn.Module):
     q = dense("q")(x).reshape(*lead, Tq, self.num_heads, hd)
     k = dense("k")(context).reshape(*lead, Tk, self.num_heads, hd)
     v = dense("v")(context).reshape(*lead, Tk, self.num_heads, hd)
-    out = jax.nn.dot_product_attention(q, k, v)  # (..., Tq, heads, hd), scale 1/sqrt(hd)
+    out = dot_product_attention(q, k, v)  # (..., Tq, heads, hd)
     return dense("proj")(out.reshape(*lead, Tq, C))
 
 

@@ -12,16 +12,10 @@ import jax
 import jax.numpy as jnp
 
 from satjax import geometry
+from satjax.models.pi3 import unpatchify
 
 gelu = functools.partial(nn.gelu, approximate=False)
 zeros = nn.initializers.zeros
-
-
-def unpatchify(x: jax.Array, N: int, h: int, w: int, channels: int, patch_size: int) -> jax.Array:
-  """(B, N*h*w, channels*p*p) tokens, channel slowest (pixel_shuffle order) -> (B, N, h*p, w*p, c)."""
-  B, p, c = x.shape[0], patch_size, channels
-  x = x.reshape(B, N, h, w, c, p, p).transpose(0, 1, 2, 5, 3, 6, 4)  # (B, N, h, p, w, p, c)
-  return x.reshape(B, N, h * p, w * p, c)
 
 
 class ScaleHead(nn.Module):

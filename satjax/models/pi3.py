@@ -11,6 +11,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from satjax import geometry
 from satjax.models import rope
 from satjax.models.blocks import Block
 from satjax.models.vit import DinoV2, ViTConfig
@@ -91,6 +92,13 @@ class TransformerDecoder(nn.Module):
     return nn.Dense(self.out_dim, dtype=self.dtype, name="linear_out")(x)
 
 
+def unpatchify(x: jax.Array, N: int, h: int, w: int, channels: int, patch_size: int) -> jax.Array:
+  """(B, N*h*w, channels*p*p) tokens, channel slowest (pixel_shuffle order) -> (B, N, h*p, w*p, c)."""
+  B, p, c = x.shape[0], patch_size, channels
+  x = x.reshape(B, N, h, w, c, p, p).transpose(0, 1, 2, 5, 3, 6, 4)  # (B, N, h, p, w, p, c)
+  return x.reshape(B, N, h * p, w * p, c)
+
+
 class LinearPts3d(nn.Module):
   """One Linear per patch token to channels x 14 x 14 pixels, unpacked like pixel_shuffle."""
   channels: int
@@ -100,8 +108,7 @@ class LinearPts3d(nn.Module):
   def __call__(self, tokens: jax.Array, B: int, N: int, h: int, w: int) -> jax.Array:
     p, c = self.patch_size, self.channels
     x = nn.Dense(c * p * p, name="proj")(tokens)  # (BN, h*w, c*p*p), channel slowest
-    x = x.reshape(B, N, h, w, c, p, p).transpose(0, 1, 2, 5, 3, 6, 4)  # (B, N, h, p, w, p, c)
-    return x.reshape(B, N, h * p, w * p, c)
+    return unpatchify(x.reshape(B, N * h * w, c * p * p), N, h, w, c, p)  # (B, N, H, W, c)
 
 
 def orthonormalize(m: jax.Array) -> jax.Array:
@@ -138,10 +145,7 @@ class CameraHead(nn.Module):
     r = nn.Dense(9, name="fc_rot")(f)  # (BN, 9), a row-major 3x3
     self.sow("intermediates", "camera_fc_t", t)
     self.sow("intermediates", "camera_fc_rot", r)
-    R = orthonormalize(r.reshape(-1, 3, 3))
-    top = jnp.concatenate([R, t[:, :, None]], axis=-1)  # (BN, 3, 4)
-    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], top.dtype), (top.shape[0], 1, 4))
-    return jnp.concatenate([top, bottom], axis=1)  # (BN, 4, 4)
+    return geometry.make_pose(orthonormalize(r.reshape(-1, 3, 3)), t)  # (BN, 4, 4)
 
 
 class Pi3(nn.Module):
@@ -216,8 +220,7 @@ class Pi3(nn.Module):
     local_points = jnp.concatenate([xyz[..., :2] * z, z], axis=-1)
     conf = LinearPts3d(1, p, name="conf_head")(conf_tokens, B, N, h, w)  # (B, N, H, W, 1)
     camera_poses = CameraHead(name="camera_head")(camera_tokens).reshape(B, N, 4, 4)
-    points = (jnp.einsum("bnij,bnhwj->bnhwi", camera_poses[..., :3, :3], local_points)
-              + camera_poses[:, :, None, None, :3, 3])
+    points = geometry.transform_points(camera_poses, local_points)
     return {
         "points": points,
         "local_points": local_points,
