@@ -71,7 +71,7 @@ def test_bfloat16_compute_keeps_float32_params_and_heads(fixture_model):
 
 
 def test_remat_changes_nothing_but_memory():
-  config = Pi3Config.tiny()
+  config = Pi3Config.tiny(dec_depth=2, head_depth=1)  # every block kind, half the compile time
   p = config.encoder.patch_size
   images = jax.random.uniform(jax.random.key(2), (1, 2, p, 2 * p, 3))
   params = Pi3(config).init(jax.random.key(3), images)["params"]

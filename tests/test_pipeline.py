@@ -302,7 +302,7 @@ def test_decode_from_files_and_bad_files(tmp_path):
   assert good == [0, 1, 2, 4, 6, 8, 10, 11]
 
   strict = _config(num_epochs=1, shuffle=False, image_size=(H, W))
-  for i, what in [(3, "truncated PNG"), (5, "cannot decode"), (7, "not found"),
+  for i, what in [(3, "truncated PNG"), (5, "cannot be decoded"), (7, "not found"),
                   (9, "truncated JPEG")]:
     with pytest.raises(BadSampleError, match=rf"{i:03d}\.(png|jpg).*{what}"):
       pipeline.load_image(tmp_path / f"{i:03d}.{'jpg' if i == 9 else 'png'}")

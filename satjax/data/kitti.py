@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from satjax.data import BadSampleError
-from satjax.data import geo
+from satjax.data import geo, imageio
 
 KITTI_REF_LAT_DEG = 49.015          # the peers' single latitude for tile resolution and Mercator scale
 SATMAP_ZOOM, SATMAP_SCALE = 18, 2   # Google tiles at zoom 18, fetched at scale 2
@@ -121,10 +121,7 @@ def read_image(path, flags=cv2.IMREAD_COLOR) -> np.ndarray:
   path = pathlib.Path(path)
   if not path.is_file():
     raise BadSampleError(f"image {path} not found.\n{LAYOUT}")
-  image = cv2.imread(str(path), flags)
-  if image is None:
-    raise BadSampleError(f"image {path} is corrupt or truncated (cannot be decoded)")
-  return image[..., ::-1].copy() if image.ndim == 3 else image
+  return imageio.read_image(path, flags)
 
 
 def read_depth_png(path) -> np.ndarray:

@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 
 from satjax.data import BadSampleError
-from satjax.data import geo
+from satjax.data import geo, imageio
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT",
            "CAM_BACK_RIGHT")
@@ -251,17 +251,7 @@ def read_image(path: os.PathLike) -> np.ndarray:
   path = pathlib.Path(path)
   if not path.is_file():
     raise _missing("image", path)
-  data = path.read_bytes()
-  # OpenCV decodes a truncated JPEG/PNG without an error (grey rest), so look for the end marker.
-  tail = data.rstrip(b"\x00")[-12:]
-  if data[:2] == b"\xff\xd8" and not tail.endswith(b"\xff\xd9"):
-    raise BadSampleError(f"nuScenes: image {path} is truncated (no JPEG end marker)")
-  if data[:8] == b"\x89PNG\r\n\x1a\n" and b"IEND" not in tail:
-    raise BadSampleError(f"nuScenes: image {path} is truncated (no PNG IEND chunk)")
-  bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-  if bgr is None:
-    raise BadSampleError(f"nuScenes: image {path} cannot be decoded")
-  return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+  return imageio.read_image(path)
 
 
 # --- satellite tiles ---

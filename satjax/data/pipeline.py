@@ -44,11 +44,10 @@ import ml_collections
 import numpy as np
 
 from satjax.data import BadSampleError
+from satjax.data.imageio import decode_image
 
 Array = np.ndarray
 STATS_KEY = "stats"
-_JPEG_SOI, _JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -77,23 +76,6 @@ def default_config() -> ml_collections.ConfigDict:
 
 # ---------------------------------------------------------------------------------------------
 # Decoding
-
-
-def decode_image(data: bytes, name: str, flags: int = cv2.IMREAD_COLOR) -> Array:
-  """Decodes PNG/JPEG bytes with cv2; a truncated or corrupt file raises BadSampleError naming it.
-
-  cv2 decodes a truncated JPEG into a partly grey image with only a warning, so the end markers are
-  checked first: a JPEG must end with EOI, a PNG with its IEND chunk.
-  """
-  tail = data.rstrip(b"\x00")[-12:]
-  if data[:2] == _JPEG_SOI and not tail.endswith(_JPEG_EOI):
-    raise BadSampleError(f"{name}: truncated JPEG (no end-of-image marker), {len(data)} bytes")
-  if data[:8] == _PNG_SIGNATURE and b"IEND" not in tail:
-    raise BadSampleError(f"{name}: truncated PNG (no IEND chunk), {len(data)} bytes")
-  image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
-  if image is None:
-    raise BadSampleError(f"{name}: cv2 cannot decode this image ({len(data)} bytes)")
-  return image
 
 
 def _read_bytes(item, what: str) -> tuple[bytes, str]:

@@ -46,10 +46,10 @@ class Pi3Config:
   @classmethod
   def tiny(cls, **overrides) -> "Pi3Config":
     """The dims of the tiny upstream parity fixture (0.58M parameters)."""
-    return cls(encoder=ViTConfig(width=64, depth=2, num_heads=2, mlp_dim=256, pos_grid=5),
-               dec_width=64, dec_depth=4, dec_heads=2, dec_mlp_dim=256, head_width=48,
-               head_depth=2, head_heads=3, head_mlp_dim=192, point_dim=40, camera_dim=32,
-               **overrides)
+    return cls(**{"encoder": ViTConfig(width=64, depth=2, num_heads=2, mlp_dim=256, pos_grid=5),
+                  "dec_width": 64, "dec_depth": 4, "dec_heads": 2, "dec_mlp_dim": 256,
+                  "head_width": 48, "head_depth": 2, "head_heads": 3, "head_mlp_dim": 192,
+                  "point_dim": 40, "camera_dim": 32, **overrides})
 
   def to_dict(self) -> dict[str, Any]:
     return dataclasses.asdict(self)
