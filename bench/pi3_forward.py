@@ -13,12 +13,13 @@ weights included, as in TIMINGS.md.
 import json
 import os
 import resource
-import statistics
-import subprocess
 import sys
 import time
 
 from absl import app, flags
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root
+from bench import timing  # noqa: E402
 
 ROWS = {  # name: (preset, B, N, H, W)
     "tiny": ("tiny", 1, 2, 56, 84),
@@ -56,16 +57,6 @@ def pi3_flops(cfg, B: int, N: int, H: int, W: int) -> float:
   return flops
 
 
-def _median_seconds(fn, runs: int) -> float:
-  fn()  # warm-up
-  times = []
-  for _ in range(runs):
-    t = time.perf_counter()
-    fn()
-    times.append(time.perf_counter() - t)
-  return statistics.median(times)
-
-
 def run_one(row: str, dtype: str, runs: int) -> dict:
   import jax
   import jax.numpy as jnp
@@ -74,7 +65,7 @@ def run_one(row: str, dtype: str, runs: int) -> dict:
 
   a = jnp.ones((2048, 2048), jnp.float32)
   matmul = jax.jit(lambda x: x @ x)
-  peak = 2 * 2048 ** 3 / _median_seconds(lambda: matmul(a).block_until_ready(), 10) / 1e9
+  peak = 2 * 2048 ** 3 / timing.median_seconds(lambda: matmul(a).block_until_ready(), 10) / 1e9
 
   preset, B, N, H, W = ROWS[row]
   cfg = getattr(Pi3Config, preset)(compute_dtype=dtype)
@@ -89,7 +80,7 @@ def run_one(row: str, dtype: str, runs: int) -> dict:
   t = time.perf_counter()
   compiled = forward.lower(params, images).compile()
   compile_s = time.perf_counter() - t
-  seconds = _median_seconds(lambda: compiled(params, images).block_until_ready(), runs)
+  seconds = timing.median_seconds(lambda: compiled(params, images).block_until_ready(), runs)
   gflop = pi3_flops(cfg, B, N, H, W) / 1e9
   return dict(row=row, dtype=dtype, preset=preset, N=N, HxW=f"{H}x{W}", compile_s=compile_s,
               forward_s=seconds, gflop=gflop, gflops=gflop / seconds, peak_gflops=peak,
@@ -107,23 +98,21 @@ def main(argv):
   print("| preset | N | HxW | dtype | compile s | median fwd s | GFLOP | GFLOP/s | matmul peak GFLOP/s "
         "| % of peak | peak RSS GiB |")
   print("|---|---|---|---|---|---|---|---|---|---|---|")
+  device = "?"
   for dtype in _DTYPES.value:
     for row in _ROWS.value:
-      # A fresh process per row, so compile caches and peak RSS do not leak between rows.
-      env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} {_XLA_FLAGS.value}".strip())
-      out = subprocess.run([sys.executable, __file__, f"--one={row}:{dtype}", f"--runs={_RUNS.value}"],
-                           capture_output=True, text=True, env=env)
-      if out.returncode:
-        print(f"| {row} | {dtype} | failed: {out.stderr.strip().splitlines()[-1]} |")
+      r = timing.run_isolated(__file__, [f"--one={row}:{dtype}", f"--runs={_RUNS.value}"],
+                              _XLA_FLAGS.value)
+      if isinstance(r, str):
+        print(f"| {row} | {dtype} | failed: {r} |")
         continue
-      r = json.loads(out.stdout.strip().splitlines()[-1])
+      device = r["device"]
       print(f"| {r['preset']} | {r['N']} | {r['HxW']} | {dtype} | {r['compile_s']:.1f} | "
             f"{r['forward_s']:.4f} | {r['gflop']:.1f} | {r['gflops']:.0f} | {r['peak_gflops']:.0f} | "
             f"{100 * r['gflops'] / r['peak_gflops']:.0f}% | {r['peak_rss_gib']:.2f} |", flush=True)
-  print(f"device: {r['device'] if 'r' in locals() else '?'}; XLA_FLAGS: '{_XLA_FLAGS.value}'; "
+  print(f"device: {device}; XLA_FLAGS: '{_XLA_FLAGS.value}'; "
         f"load average before: {load[0]:.2f}, after: {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":
-  sys.path.insert(0, __file__.rsplit("/bench/", 1)[0])
   app.run(main)

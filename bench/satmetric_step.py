@@ -12,13 +12,15 @@ Large rows use random weights: speed does not depend on their values.
 """
 
 import json
+import os
 import resource
-import statistics
-import subprocess
 import sys
 import time
 
 from absl import app, flags
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root
+from bench import timing  # noqa: E402
 
 ROWS = {  # name: (preset, B, N, H, W, satellite px, remat)
     "tiny_n1": ("tiny", 1, 1, 56, 84, 42, False),
@@ -37,16 +39,6 @@ _ROWS = flags.DEFINE_list("rows", DEFAULT_ROWS, "rows to run")
 _MODES = flags.DEFINE_list("modes", ["fwd", "fwd_bwd"], "fwd and/or fwd_bwd")
 _RUNS = flags.DEFINE_integer("runs", 3, "timed calls per cell (after one warm-up)")
 _ONE = flags.DEFINE_string("one", None, "internal: run one 'row:mode' in this process")
-
-
-def _median_seconds(fn, runs: int) -> float:
-  fn()  # warm-up
-  times = []
-  for _ in range(runs):
-    t = time.perf_counter()
-    fn()
-    times.append(time.perf_counter() - t)
-  return statistics.median(times)
 
 
 def run_one(row: str, mode: str, runs: int) -> dict:
@@ -78,7 +70,7 @@ def run_one(row: str, mode: str, runs: int) -> dict:
   t = time.perf_counter()
   compiled = fn.lower(trainable, frozen, images, satellite).compile()
   compile_s = time.perf_counter() - t
-  seconds = _median_seconds(
+  seconds = timing.median_seconds(
       lambda: jax.block_until_ready(compiled(trainable, frozen, images, satellite)), runs)
   n_params = lambda tree: sum(x.size for x in jax.tree.leaves(tree))
   return dict(row=row, mode=mode, preset=preset, N=N, HxW=f"{H}x{W}", S=S, remat=remat,
@@ -100,14 +92,10 @@ def main(argv):
   device = "?"
   for row in _ROWS.value:
     for mode in _MODES.value:
-      # A fresh process per cell, so compile caches and peak RSS do not leak between cells.
-      out = subprocess.run([sys.executable, __file__, f"--one={row}:{mode}", f"--runs={_RUNS.value}"],
-                           capture_output=True, text=True)
-      if out.returncode:
-        err = (out.stderr.strip().splitlines() or [f"exit {out.returncode}"])[-1]
-        print(f"| {row} | {mode} | failed (exit {out.returncode}): {err[:200]} |", flush=True)
+      r = timing.run_isolated(__file__, [f"--one={row}:{mode}", f"--runs={_RUNS.value}"])
+      if isinstance(r, str):
+        print(f"| {row} | {mode} | failed: {r} |", flush=True)
         continue
-      r = json.loads(out.stdout.strip().splitlines()[-1])
       device = r["device"]
       print(f"| {r['preset']} | {r['N']} | {r['HxW']} | {r['S']} | {r['remat']} | {mode} | "
             f"{r['trainable_m']:.1f} | {r['frozen_m']:.1f} | {r['init_s']:.1f} | {r['compile_s']:.1f} "
@@ -116,5 +104,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  sys.path.insert(0, __file__.rsplit("/bench/", 1)[0])
   app.run(main)
