@@ -376,14 +376,14 @@ def test_synthetic_world_through_the_pipeline():
   raw = source[0]
   cfg = _config(image_size=(56, 112), satellite_size=64, batch_size=2, shuffle=False,
                 random_views=False, random_crop=True, extra_keys=("noise", "scale"),
-                extra_view_keys=("labels",))
+                extra_view_keys=("semantic",))
   batch = next(iter(pipeline.build_dataset(source, cfg, shard_count=1)))
-  assert batch["images"].shape == (2, 3, 56, 112, 3) and batch["labels"].shape == (2, 3, 56, 112)
+  assert batch["images"].shape == (2, 3, 56, 112, 3) and batch["semantic"].shape == (2, 3, 56, 112)
   assert batch["view_mask"].all()
   np.testing.assert_allclose(batch["intrinsics"][0, :, :2, :2], raw["intrinsics"][:, :2, :2] / 2)
   np.testing.assert_allclose(batch["meters_per_pixel"][0], raw["meters_per_pixel"] * 2)
   np.testing.assert_array_equal(batch["noise"][0], raw["noise"])
   np.testing.assert_array_equal(batch["cam_to_world"][0], raw["cam_to_world"])
   # the depth and the label maps went through the same crop: no depth in the sky
-  assert not (batch["depth"] > 0)[batch["labels"] == synthetic.SKY].any()
+  assert not (batch["depth"] > 0)[batch["semantic"] == synthetic.SKY].any()
   assert (batch["depth"] > 0).any()

@@ -48,7 +48,7 @@ def test_shapes_dtypes_and_ranges(train0):
   assert s["depth"].shape == (N, H, W) and s["depth"].dtype == np.float32
   assert s["intrinsics"].shape == (N, 3, 3) and s["cam_to_world"].shape == (N, 4, 4)
   assert s["satellite"].shape == (S, S, 3) and s["satellite"].dtype == np.float32
-  assert s["labels"].shape == (N, H, W) and s["satellite_labels"].shape == (S, S)
+  assert s["semantic"].shape == (N, H, W) and s["satellite_semantic"].shape == (S, S)
   assert s["gps_noisy"].shape == (3,) and s["lat_lon"].shape == (2,) and s["noise"].shape == (3,)
   for key in ("images", "satellite"):
     assert 0.0 <= s[key].min() and s[key].max() <= 1.0 and s[key].std() > 0.05
@@ -61,11 +61,11 @@ def test_shapes_dtypes_and_ranges(train0):
   np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-6)
   np.testing.assert_array_equal(s["cam_to_world"][:, 3], np.broadcast_to([0, 0, 0, 1], (N, 4)))
   # Depth: none in the sky, metric and positive on the ground and on buildings.
-  sky = s["labels"] == syn.SKY
+  sky = s["semantic"] == syn.SKY
   assert sky.any() and not (s["depth"][sky] > 0).any()
-  ground = np.isin(s["labels"], (syn.GROUND, syn.ROAD))
+  ground = np.isin(s["semantic"], (syn.GROUND, syn.ROAD))
   assert (s["depth"][ground] > 0).mean() > 0.9 and (s["depth"] >= 0).all()
-  assert set(np.unique(s["labels"])) >= {syn.SKY, syn.GROUND, syn.ROAD}
+  assert set(np.unique(s["semantic"])) >= {syn.SKY, syn.GROUND, syn.ROAD}
   # Frames move forward along the road, 1-5 canonical metres (times s) apart, at s * 1.65 m.
   scale = float(s["scale"])
   gaps = np.linalg.norm(np.diff(s["cam_to_world"][:, :2, 3], axis=0), axis=-1) / scale
@@ -96,7 +96,7 @@ def test_scale_ambiguity(index):
   ratio = 1.3 / 0.7
   # Rendered independently in metric coordinates; float64 geometry, so only rounding differs.
   np.testing.assert_allclose(lo["images"], hi["images"], atol=1e-5)
-  np.testing.assert_array_equal(lo["labels"], hi["labels"])
+  np.testing.assert_array_equal(lo["semantic"], hi["semantic"])
   valid = lo["depth"] > 0
   np.testing.assert_array_equal(valid, hi["depth"] > 0)
   np.testing.assert_allclose(hi["depth"][valid], lo["depth"][valid] * ratio, rtol=1e-5)
@@ -105,7 +105,7 @@ def test_scale_ambiguity(index):
   # The satellite, at fixed metres per pixel, is where the two scenes differ.
   assert np.abs(hi["satellite"] - lo["satellite"]).mean() > 0.03
   # Bigger world -> a larger share of the patch under one roof: footprints scale with s.
-  assert not np.array_equal(lo["satellite_labels"], hi["satellite_labels"])
+  assert not np.array_equal(lo["satellite_semantic"], hi["satellite_semantic"])
 
 
 def test_camera_height_matters():
@@ -121,7 +121,7 @@ def test_depth_lands_on_the_geometry(split, index):
   s = syn.sample(split, index, settings=DEFAULT)
   scene, scale, noise = syn.draw_scene(split, index, settings=DEFAULT)
   centre = syn.patch_centre(scene, scale, noise)
-  labels, depth = s["labels"], s["depth"]
+  labels, depth = s["semantic"], s["depth"]
   for j in range(DEFAULT.num_frames):
     p = _unproject(s, j)
     ground = np.isin(labels[j], (syn.GROUND, syn.ROAD)) & (depth[j] > 0)
@@ -150,16 +150,16 @@ def test_satellite_frame_matches_the_ground_views():
     s = syn.sample("train", index, settings=DEFAULT)
     x, y = s["cam_to_world"][0, :2, 3]
     u, v = S / 2 + x / m, S / 2 - y / m
-    assert s["satellite_labels"][int(v), int(u)] == syn.ROAD
+    assert s["satellite_semantic"][int(v), int(u)] == syn.ROAD
     for j in range(DEFAULT.num_frames):
       p = _unproject(s, j)
-      near = np.isin(s["labels"][j], (syn.GROUND, syn.ROAD)) & (s["depth"][j] > 0) & \
+      near = np.isin(s["semantic"][j], (syn.GROUND, syn.ROAD)) & (s["depth"][j] > 0) & \
           (s["depth"][j] < 8 * float(s["scale"]))
       cu, cv, cvf = (S / 2 + p[near, 0] / m, S / 2 - p[near, 1] / m, S / 2 + p[near, 1] / m)
       ok = (cu >= 0) & (cu < S) & (cv >= 0) & (cv < S) & (cvf >= 0) & (cvf < S)
       iu, iv, ivf = cu[ok].astype(int), cv[ok].astype(int), cvf[ok].astype(int)
       seen = s["images"][j][near][ok]
-      open_sky = np.isin(s["satellite_labels"][iv, iu], (syn.GROUND, syn.ROAD))  # no canopy
+      open_sky = np.isin(s["satellite_semantic"][iv, iu], (syn.GROUND, syn.ROAD))  # no canopy
       err.append(np.abs(seen - s["satellite"][iv, iu]).mean(-1)[open_sky])
       err_flip.append(np.abs(seen - s["satellite"][ivf, iu]).mean(-1))
   err, err_flip = np.concatenate(err), np.concatenate(err_flip)
@@ -184,7 +184,7 @@ def test_satellite_roofs_are_the_scene_footprints(split, index):
   dx, dy = qx - b[:, 0], qy - b[:, 1]                                 # (S, S, B)
   cs, sn = np.cos(b[:, 5]), np.sin(b[:, 5])
   inside = ((np.abs(dx * cs + dy * sn) <= b[:, 2]) & (np.abs(dy * cs - dx * sn) <= b[:, 3])).any(-1)
-  labels = s["satellite_labels"]
+  labels = s["satellite_semantic"]
   open_ = labels != syn.TREE                                          # canopies may hide roofs
   assert inside.sum() > 200
   assert ((labels == syn.BUILDING) == inside)[open_].mean() > 0.998

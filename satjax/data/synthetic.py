@@ -47,7 +47,7 @@ REFERENCE_LAT_LON = {
     "test_cross_area": (51.752, -1.258),  # Oxford
 }
 
-# Label values of `labels` (ground frames) and `satellite_labels`.
+# Label values of `semantic` (ground frames) and `satellite_semantic`.
 SKY, GROUND, ROAD, BUILDING, TREE = 0, 1, 2, 3, 4
 
 
@@ -710,8 +710,8 @@ def render(scene: Scene, scale: float, noise: np.ndarray, settings: SyntheticSet
       # Only the synthetic world has these.
       "scale": np.float32(scale),
       "noise": noise.astype(np.float32),          # forward m, left m, yaw rad: localisation label
-      "labels": labels,                           # (N, H, W) SKY/GROUND/ROAD/BUILDING/TREE
-      "satellite_labels": sat_labels,             # (S, S)
+      "semantic": labels,                         # (N, H, W) SKY/GROUND/ROAD/BUILDING/TREE
+      "satellite_semantic": sat_labels,           # (S, S)
   }
 
 
