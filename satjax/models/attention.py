@@ -78,28 +78,3 @@ class CrossAttention(nn.Module):
     v = dense("v")(context).reshape(*lead, Tk, self.num_heads, hd)
     out = dot_product_attention(q, k, v)  # (..., Tq, heads, hd)
     return dense("proj")(out.reshape(*lead, Tq, C))
-
-
-class BidirectionalBlock(nn.Module):
-  """One layer of satellite <-> ground cross-attention, pre-norm, residual, then an MLP per stream.
-
-    F_S <- F_S + CA_S(LN(F_S), LN(F_G))      satellite queries the ground tokens
-    F_G <- F_G + CA_G(LN(F_G), LN(F_S))      ground queries the satellite tokens
-  both computed from the features before this layer (each direction has its own projections, as
-  W^S_{Q,K,V} and W^G_{Q,K,V} in the paper), then F <- F + MLP(LN(F)) for each stream.
-  """
-  num_heads: int
-  mlp_dim: int
-  dtype: Any = jnp.float32
-
-  @nn.compact
-  def __call__(self, sat: jax.Array, ground: jax.Array) -> tuple[jax.Array, jax.Array]:
-    # sat (B, M, d), ground (B, N*P, d)
-    from satjax.models.blocks import Mlp, layer_norm  # blocks imports this module
-    sat_n, ground_n = layer_norm("sat_norm1", self.dtype)(sat), layer_norm("ground_norm1", self.dtype)(ground)
-    sat = sat + CrossAttention(self.num_heads, self.dtype, name="sat_attn")(sat_n, ground_n)
-    ground = ground + CrossAttention(self.num_heads, self.dtype, name="ground_attn")(ground_n, sat_n)
-    sat = sat + Mlp(self.mlp_dim, self.dtype, name="sat_mlp")(layer_norm("sat_norm2", self.dtype)(sat))
-    ground = ground + Mlp(self.mlp_dim, self.dtype, name="ground_mlp")(
-        layer_norm("ground_norm2", self.dtype)(ground))
-    return sat, ground

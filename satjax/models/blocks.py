@@ -1,4 +1,5 @@
-"""Transformer blocks shared by the DINOv2 encoder, the Pi3 decoder trunk and its head decoders."""
+"""Transformer blocks: the one shared by the DINOv2 encoder, the Pi3 trunk and its head decoders, and
+the bidirectional satellite <-> ground fusion block."""
 
 import functools
 from typing import Any
@@ -7,7 +8,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from satjax.models.attention import Attention, torch_linear_init
+from satjax.models.attention import Attention, CrossAttention, torch_linear_init
 
 # Upstream uses PyTorch's exact (erf) GELU; Flax's default is the tanh approximation.
 gelu = functools.partial(nn.gelu, approximate=False)
@@ -64,3 +65,27 @@ class Block(nn.Module):
     x = x + scale("ls1")(attn(layer_norm("norm1", self.dtype)(x), pos))
     mlp = Mlp(self.mlp_dim, self.dtype, self.kernel_init, name="mlp")
     return x + scale("ls2")(mlp(layer_norm("norm2", self.dtype)(x)))
+
+
+class BidirectionalBlock(nn.Module):
+  """One layer of satellite <-> ground cross-attention, pre-norm, residual, then an MLP per stream.
+
+    F_S <- F_S + CA_S(LN(F_S), LN(F_G))      satellite queries the ground tokens
+    F_G <- F_G + CA_G(LN(F_G), LN(F_S))      ground queries the satellite tokens
+  both computed from the features before this layer (each direction has its own projections, as
+  W^S_{Q,K,V} and W^G_{Q,K,V} in the paper), then F <- F + MLP(LN(F)) for each stream.
+  """
+  num_heads: int
+  mlp_dim: int
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, sat: jax.Array, ground: jax.Array) -> tuple[jax.Array, jax.Array]:
+    # sat (B, M, d), ground (B, N*P, d)
+    sat_n, ground_n = layer_norm("sat_norm1", self.dtype)(sat), layer_norm("ground_norm1", self.dtype)(ground)
+    sat = sat + CrossAttention(self.num_heads, self.dtype, name="sat_attn")(sat_n, ground_n)
+    ground = ground + CrossAttention(self.num_heads, self.dtype, name="ground_attn")(ground_n, sat_n)
+    sat = sat + Mlp(self.mlp_dim, self.dtype, name="sat_mlp")(layer_norm("sat_norm2", self.dtype)(sat))
+    ground = ground + Mlp(self.mlp_dim, self.dtype, name="ground_mlp")(
+        layer_norm("ground_norm2", self.dtype)(ground))
+    return sat, ground

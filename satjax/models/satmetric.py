@@ -34,8 +34,7 @@ import jax
 import jax.numpy as jnp
 
 from satjax import geometry
-from satjax.models.attention import BidirectionalBlock
-from satjax.models.blocks import layer_norm
+from satjax.models.blocks import BidirectionalBlock, layer_norm
 from satjax.models.heads import CorrectionHead, OffsetHead, ScaleHead
 from satjax.models.pi3 import IMAGENET_MEAN, IMAGENET_STD, Pi3, Pi3Config, flat_intermediates
 from satjax.models.vit import DinoV2, ViTConfig
