@@ -2,6 +2,7 @@
 
 import os
 import pathlib
+import shutil
 
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                            " --xla_force_host_platform_device_count=8").strip()
@@ -27,6 +28,20 @@ def pi3_fixtures() -> pathlib.Path:
 @pytest.fixture(scope="session")
 def dataset_fixtures() -> pathlib.Path:
   return fixture_dir("SATJAX_DATASET_FIXTURES", "datasets")
+
+
+@pytest.fixture
+def writable_copy(tmp_path):
+  """copy(src, name) -> a copy of a (read-only) fixture folder under tmp_path that tests may break."""
+  def copy(src: pathlib.Path, name: str) -> pathlib.Path:
+    dst = tmp_path / name
+    shutil.copytree(src, dst)
+    for dirpath, _, files in os.walk(dst):
+      os.chmod(dirpath, 0o755)
+      for f in files:
+        os.chmod(pathlib.Path(dirpath) / f, 0o644)
+    return dst
+  return copy
 
 
 def pytest_generate_tests(metafunc):

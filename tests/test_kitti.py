@@ -2,10 +2,7 @@
 expected.json, so the same tests run on another fixture root of the same layout."""
 
 import json
-import os
-import pathlib
 import re
-import shutil
 
 import cv2
 import numpy as np
@@ -294,15 +291,8 @@ def test_sample_contract(sources):
 # --- bad input ---
 
 @pytest.fixture
-def broken(root, tmp_path):
-  """A writable copy of the fixture root."""
-  dst = tmp_path / "kitti"
-  shutil.copytree(root, dst)
-  for dirpath, _, files in os.walk(dst):
-    os.chmod(dirpath, 0o755)
-    for f in files:
-      os.chmod(pathlib.Path(dirpath) / f, 0o644)
-  return dst
+def broken(root, writable_copy):
+  return writable_copy(root, "kitti")
 
 
 def test_missing_root_and_files_name_the_path_and_layout(tmp_path, broken):

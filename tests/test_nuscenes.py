@@ -8,7 +8,6 @@ nuscenes_mini), so the same tests run on another root of the same layout. Tolera
 import json
 import math
 import os
-import shutil
 
 import numpy as np
 import pytest
@@ -546,10 +545,8 @@ def test_centre_on_prior_and_resize(root, version, nusc, expected):
 # --- bad input ---
 
 @pytest.fixture()
-def copy(root, tmp_path):
-  dst = tmp_path / "nus"
-  shutil.copytree(root, dst)
-  return dst
+def copy(root, writable_copy):
+  return writable_copy(root, "nus")
 
 
 def test_missing_dataroot_names_path_and_layout(tmp_path, version):

@@ -2,10 +2,7 @@
 arrays and expected.json, so the same tests run on another fixture root of the same layout."""
 
 import json
-import os
-import pathlib
 import re
-import shutil
 
 import numpy as np
 import pytest
@@ -169,14 +166,8 @@ def test_lat_lon(sources):
 # --- bad input ---
 
 @pytest.fixture
-def broken(root, tmp_path):
-  dst = tmp_path / "oxford"
-  shutil.copytree(root, dst)
-  for dirpath, _, files in os.walk(dst):
-    os.chmod(dirpath, 0o755)
-    for f in files:
-      os.chmod(pathlib.Path(dirpath) / f, 0o644)
-  return dst
+def broken(root, writable_copy):
+  return writable_copy(root, "oxford")
 
 
 def test_missing_root_and_files(tmp_path, broken):
