@@ -105,3 +105,14 @@ def test_cut_patch_rotation_moves_a_marker_where_the_affine_says():
   # Counter-clockwise as seen: a point right of the centre moves up.
   right = geo.apply_affine(geo.rotation_about((0.0, 0.0), 90.0), [1.0, 0.0])
   np.testing.assert_allclose(right, [0.0, -1.0], atol=1e-12)
+
+
+def test_great_circle_offset_round_trip():
+  x, y = np.array([0.0, 120.0, -850.0, 3.5]), np.array([0.0, -40.0, 2100.0, 1e4])
+  lat, lon = geo.offset_to_latlon(42.336, -71.057, x, y)
+  back = geo.latlon_to_offset(42.336, -71.057, lat, lon)
+  np.testing.assert_allclose(back, [x, y], atol=1e-6)
+  # Due north by d metres moves the latitude by d / R radians.
+  lat_n, lon_n = geo.offset_to_latlon(42.336, -71.057, 0.0, 1000.0)
+  np.testing.assert_allclose(lat_n - 42.336, np.degrees(1000.0 / geo.EARTH_RADIUS_M), rtol=1e-9)
+  np.testing.assert_allclose(lon_n, -71.057, atol=1e-12)

@@ -33,6 +33,30 @@ def mercator_to_latlon(x_m, y_m):
   return lat, lon
 
 
+def offset_to_latlon(lat0_deg, lon0_deg, x_east, y_north, radius_m=EARTH_RADIUS_M):
+  """(lat, lon) degrees of the great-circle destination from (lat0, lon0) by the local offset
+  (x east, y north) in metres: bearing atan2(x, y) clockwise from north, distance hypot(x, y)."""
+  lat0, lon0 = np.radians(lat0_deg), np.radians(lon0_deg)
+  x, y = np.asarray(x_east, np.float64), np.asarray(y_north, np.float64)
+  bearing, d = np.arctan2(x, y), np.hypot(x, y) / radius_m
+  lat = np.arcsin(np.sin(lat0) * np.cos(d) + np.cos(lat0) * np.sin(d) * np.cos(bearing))
+  lon = lon0 + np.arctan2(np.sin(bearing) * np.sin(d) * np.cos(lat0),
+                          np.cos(d) - np.sin(lat0) * np.sin(lat))
+  return np.degrees(lat), np.degrees(lon)
+
+
+def latlon_to_offset(lat0_deg, lon0_deg, lat_deg, lon_deg, radius_m=EARTH_RADIUS_M):
+  """Inverse of `offset_to_latlon`: initial bearing and haversine distance -> (x east, y north) m."""
+  lat0, lon0 = np.radians(lat0_deg), np.radians(lon0_deg)
+  lat, lon = np.radians(np.asarray(lat_deg, np.float64)), np.radians(np.asarray(lon_deg, np.float64))
+  dlon = lon - lon0
+  bearing = np.arctan2(np.sin(dlon) * np.cos(lat),
+                       np.cos(lat0) * np.sin(lat) - np.sin(lat0) * np.cos(lat) * np.cos(dlon))
+  h = np.sin((lat - lat0) / 2) ** 2 + np.cos(lat0) * np.cos(lat) * np.sin(dlon / 2) ** 2
+  d = 2 * radius_m * np.arcsin(np.sqrt(h))
+  return d * np.sin(bearing), d * np.cos(bearing)
+
+
 def mercator_scale(lat_ref_deg):
   """Local metres per Mercator metre at a reference latitude (the KITTI devkit's `scale`)."""
   return np.cos(np.radians(np.asarray(lat_ref_deg, np.float64)))

@@ -44,7 +44,7 @@ from satjax.data import geo, imageio
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT",
            "CAM_BACK_RIGHT")
-EARTH_RADIUS_M = 6378137.0   # devkit export_poses.py (export_gps.py uses 6371000: 0.1% = ~2 m at 2 km)
+EARTH_RADIUS_M = geo.EARTH_RADIUS_M  # as devkit export_poses.py (export_gps.py uses 6371000: ~2 m at 2 km)
 NOISE_SHIFT_M = 20.0         # §5: +-20 m longitudinal / lateral in the vehicle frame
 NOISE_YAW_DEG = 10.0         # §5: +-10 deg
 
@@ -153,31 +153,14 @@ def scene_sample_tokens(nusc, scene_token: str) -> list[str]:
 # --- lat/lon: the devkit's great circle from the map origin ---
 
 def global_to_latlon(location: str, x, y, earth_radius_m: float = EARTH_RADIUS_M):
-  """Global (x, y) metres -> (lat, lon) degrees: great-circle destination from the map origin with
-  bearing clockwise from north and distance sqrt(x^2 + y^2), as export_poses.derive_latlon.
-
-  atan2(x, y) equals the devkit's atan(x / y) wherever it is defined (y > 0, the whole map) and also
-  survives y <= 0.
-  """
-  lat0, lon0 = np.radians(map_origin_latlon(location))
-  x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-  bearing, d = np.arctan2(x, y), np.hypot(x, y) / earth_radius_m
-  lat = np.arcsin(np.sin(lat0) * np.cos(d) + np.cos(lat0) * np.sin(d) * np.cos(bearing))
-  lon = lon0 + np.arctan2(np.sin(bearing) * np.sin(d) * np.cos(lat0),
-                          np.cos(d) - np.sin(lat0) * np.sin(lat))
-  return np.degrees(lat), np.degrees(lon)
+  """Global (x, y) metres -> (lat, lon) degrees: the great-circle destination from the city's map
+  origin, as the devkit's export_poses.derive_latlon."""
+  return geo.offset_to_latlon(*map_origin_latlon(location), x, y, earth_radius_m)
 
 
 def latlon_to_global(location: str, lat_deg, lon_deg, earth_radius_m: float = EARTH_RADIUS_M):
-  """Inverse of `global_to_latlon`: initial bearing and haversine distance from the map origin."""
-  lat0, lon0 = np.radians(map_origin_latlon(location))
-  lat, lon = np.radians(np.asarray(lat_deg, np.float64)), np.radians(np.asarray(lon_deg, np.float64))
-  dlon = lon - lon0
-  bearing = np.arctan2(np.sin(dlon) * np.cos(lat),
-                       np.cos(lat0) * np.sin(lat) - np.sin(lat0) * np.cos(lat) * np.cos(dlon))
-  h = np.sin((lat - lat0) / 2) ** 2 + np.cos(lat0) * np.cos(lat) * np.sin(dlon / 2) ** 2
-  d = 2 * earth_radius_m * np.arcsin(np.sqrt(h))
-  return d * np.sin(bearing), d * np.cos(bearing)
+  """Inverse of `global_to_latlon`."""
+  return geo.latlon_to_offset(*map_origin_latlon(location), lat_deg, lon_deg, earth_radius_m)
 
 
 # --- lidar ---
