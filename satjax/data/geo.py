@@ -57,6 +57,18 @@ def latlon_to_offset(lat0_deg, lon0_deg, lat_deg, lon_deg, radius_m=EARTH_RADIUS
   return d * np.sin(bearing), d * np.cos(bearing)
 
 
+def level_camera_to_world(xy, height, yaw):
+  """(4, 4) OpenCV camera (x right, y down, z forward) -> a z-up world for a level camera at ground
+  position `xy`, `height` above z = 0, heading `yaw` (rad, counter-clockwise from world x)."""
+  c, s = np.cos(yaw), np.sin(yaw)
+  m = np.eye(4)
+  m[:3, 0] = (s, -c, 0.0)      # right
+  m[:3, 1] = (0.0, 0.0, -1.0)  # down
+  m[:3, 2] = (c, s, 0.0)       # forward
+  m[:3, 3] = (xy[0], xy[1], height)
+  return m
+
+
 def mercator_scale(lat_ref_deg):
   """Local metres per Mercator metre at a reference latitude (the KITTI devkit's `scale`)."""
   return np.cos(np.radians(np.asarray(lat_ref_deg, np.float64)))

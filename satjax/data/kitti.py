@@ -262,18 +262,6 @@ def satellite_affine(yaw, offsets, tile_size=SATMAP_SIZE, out_size=SATMAP_SIZE) 
   return geo.compose(np.array([[k, 0.0, 0.0], [0.0, k, 0.0]]), geo.compose(shift, rot))
 
 
-def cam_to_world(position_xy, yaw, height=CAMERA_HEIGHT_M) -> np.ndarray:
-  """(4, 4) OpenCV camera (x right, y down, z forward) -> world (x, y ground, z up) for a level camera
-  at `position_xy` heading `yaw` (rad CCW from world x). Roll and pitch are ignored, as the peers do."""
-  c, s = np.cos(yaw), np.sin(yaw)
-  m = np.eye(4)
-  m[:3, 0] = (s, -c, 0.0)
-  m[:3, 1] = (0.0, 0.0, -1.0)
-  m[:3, 2] = (c, s, 0.0)
-  m[:3, 3] = (position_xy[0], position_xy[1], height)
-  return m
-
-
 def draw_noise(seed: int, index: int) -> np.ndarray:
   """(3,) training offsets (u, v, theta) ~ U(-1, 1), a pure function of (seed, index) so every
   worker draws the same numbers (DATASETS.md §5: explicit per-sample keys)."""
@@ -434,7 +422,9 @@ class CrossViewKitti:
       d, src = self._depth(e, f, wh, calib_cam, calib_velo)
       depths.append(d)
       sources.append(src)
-      poses.append(cam_to_world(q0 + rot @ (camera_position_m(o) - c0), heading + o[5] - oxts[0][5]))
+      # Level camera: roll and pitch are ignored, as the peers do.
+      poses.append(geo.level_camera_to_world(q0 + rot @ (camera_position_m(o) - c0), CAMERA_HEIGHT_M,
+                                             heading + o[5] - oxts[0][5]))
 
     cam_lat, cam_lon = geo.mercator_to_latlon(*(c0 / geo.mercator_scale(KITTI_REF_LAT_DEG)))
     return {

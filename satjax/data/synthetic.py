@@ -647,17 +647,6 @@ def _wrap(angle: float) -> float:
   return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
-def camera_to_world(xy: np.ndarray, height: float, yaw: float) -> np.ndarray:
-  """(4, 4) OpenCV camera (x right, y down, z forward) to W for a level camera heading `yaw`."""
-  c, s = math.cos(yaw), math.sin(yaw)
-  T = np.eye(4)
-  T[:3, 0] = (s, -c, 0.0)      # right
-  T[:3, 1] = (0.0, 0.0, -1.0)  # down
-  T[:3, 2] = (c, s, 0.0)       # forward
-  T[:3, 3] = (xy[0], xy[1], height)
-  return T
-
-
 def patch_centre(scene: Scene, scale: float, noise: np.ndarray) -> np.ndarray:
   """(2,) the noisy GPS of camera 0 in s * C metres: the satellite patch centre, W's origin."""
   psi0 = scene.cam_yaw[0]
@@ -686,8 +675,8 @@ def render(scene: Scene, scale: float, noise: np.ndarray, settings: SyntheticSet
   labels = np.empty((N, H, W), np.uint8)
   c2w = np.empty((N, 4, 4))
   for j in range(N):
-    c2w[j] = camera_to_world(scale * scene.cam_xy[j] - centre, scale * scene.cam_height,
-                             scene.cam_yaw[j])
+    c2w[j] = geo.level_camera_to_world(scale * scene.cam_xy[j] - centre, scale * scene.cam_height,
+                                       scene.cam_yaw[j])
     rgb, depth[j], labels[j] = _render_view(scene, world, K, c2w[j], H, W, corners, settings)
     images[j] = np.clip(rgb, 0.0, 1.0).transpose(1, 2, 0)
   sat, sat_labels = _render_satellite(scene, world, settings)
