@@ -4,7 +4,6 @@ Every head's last layer is zero-initialised, so a fresh model predicts beta = be
 prior pose and dX = 0: training starts from the scale-free Pi3 reconstruction placed at the prior.
 """
 
-import functools
 from typing import Any
 
 import flax.linen as nn
@@ -12,9 +11,9 @@ import jax
 import jax.numpy as jnp
 
 from satjax import geometry
+from satjax.models.blocks import gelu
 from satjax.models.pi3 import unpatchify
 
-gelu = functools.partial(nn.gelu, approximate=False)
 zeros = nn.initializers.zeros
 
 

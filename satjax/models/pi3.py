@@ -59,6 +59,11 @@ class Pi3Config:
     return cls(**{**d, "encoder": ViTConfig(**d["encoder"])})
 
 
+def normalize_images(images: jax.Array) -> jax.Array:
+  """[0, 1] RGB -> ImageNet-normalised float32, the input of the DINOv2 encoder."""
+  return (images.astype(jnp.float32) - jnp.array(IMAGENET_MEAN)) / jnp.array(IMAGENET_STD)
+
+
 def check_image_shape(shape: tuple[int, ...], patch_size: int = 14) -> None:
   """Pi3 takes (B, N, H, W, 3) images with H and W multiples of the patch size."""
   if len(shape) != 5 or shape[-1] != 3:
@@ -174,7 +179,7 @@ class Pi3(nn.Module):
     h, w, R, C = H // p, W // p, cfg.dec_registers, cfg.dec_width
     dtype = jnp.dtype(cfg.compute_dtype)
 
-    x = (images.astype(jnp.float32) - jnp.array(IMAGENET_MEAN)) / jnp.array(IMAGENET_STD)
+    x = normalize_images(images)
     enc = DinoV2(cfg.encoder, dtype, cfg.remat, name="encoder")(x.reshape(B * N, H, W, 3))
     tokens = enc["x_norm_patchtokens"]  # (BN, P, C)
     for name, value in enc.items():

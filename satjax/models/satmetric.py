@@ -34,12 +34,11 @@ import jax
 import jax.numpy as jnp
 
 from satjax import geometry
-from satjax.models.blocks import BidirectionalBlock, layer_norm
+from satjax.models.blocks import BidirectionalBlock, gelu, layer_norm
 from satjax.models.heads import CorrectionHead, OffsetHead, ScaleHead
-from satjax.models.pi3 import IMAGENET_MEAN, IMAGENET_STD, Pi3, Pi3Config, flat_intermediates
+from satjax.models.pi3 import Pi3, Pi3Config, flat_intermediates, normalize_images
 from satjax.models.vit import DinoV2, ViTConfig
 
-gelu = functools.partial(nn.gelu, approximate=False)
 
 FROZEN_KEYS = ("ground",)  # top-level param keys that never train (the frozen Pi3)
 
@@ -211,10 +210,6 @@ def compose_metric(local_points: jax.Array, relative_poses: jax.Array, delta_poi
           "points_sat": geometry.transform_points(poses, metric_points)}
 
 
-def _normalise(images: jax.Array) -> jax.Array:
-  return (images.astype(jnp.float32) - jnp.array(IMAGENET_MEAN)) / jnp.array(IMAGENET_STD)
-
-
 def _encoder_levels(inter: dict[str, jax.Array], blocks: tuple[int, ...], enc: ViTConfig,
                     h: int, w: int) -> list[jax.Array]:
   """The patch tokens of the chosen encoder blocks as (B', h, w, C) maps."""
@@ -275,7 +270,7 @@ def forward(config: SatMetricConfig, params: dict[str, Any], images: jax.Array, 
   # Alignment features: the frozen ground encoder (params["ground"]["encoder"], no third copy) on
   # both views, merged by the shared trainable FPN.
   _, sat_state = DinoV2(enc, jnp.dtype(cfg.pi3.compute_dtype)).apply(
-      {"params": ground_params["encoder"]}, _normalise(sat_image), mutable="intermediates")
+      {"params": ground_params["encoder"]}, normalize_images(sat_image), mutable="intermediates")
   sat_levels = _encoder_levels(flat_intermediates(sat_state), cfg.align_blocks, enc, s, s)
   align = lambda levels: mods["align"].apply({"params": params["align"]}, levels)
   f_ground = align(ground_levels)  # (B*N, h', w', a)
