@@ -1,15 +1,36 @@
-"""Checkpoints on disk. The only module that imports orbax."""
+"""Checkpoints on disk. The only module that imports orbax.
 
+Two kinds:
+* a params folder (`save_params` / `restore_params`): one pytree, e.g. a converted Pi3 or a trained
+  base, what `convert.py` writes and what a config's `init.pi3_checkpoint` names;
+* a training run (`Checkpointer`): one Orbax `CheckpointManager` step per save, holding the trainable
+  `params`, the optimiser state `opt_state`, the small `train` state (step, rng, ...), the grain
+  iterator state of this host's input pipeline under `data`, and a JSON `meta` item (config, stage,
+  the frozen base's path and hash). Frozen parameters are not written: `meta` says where they come
+  from. Saves are asynchronous; Orbax writes into a temporary folder and renames it when complete, so
+  a process killed mid-save leaves the previous step as the latest usable one.
+"""
+
+import hashlib
 import os
+import pathlib
+from collections.abc import Sequence
+from typing import Any
 
+import grain
 import jax
 import orbax.checkpoint as ocp
+from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
 
 
-def save_params(directory: str | os.PathLike, params) -> None:
-  """Writes a params pytree as an Orbax checkpoint at `directory` (which must not exist)."""
+def save_params(directory: str | os.PathLike, params, overwrite: bool = False) -> None:
+  """Writes a params pytree as an Orbax checkpoint at `directory` (which must not exist, unless
+  `overwrite`)."""
+  directory = os.path.abspath(directory)
+  if os.path.exists(directory) and not overwrite:
+    raise FileExistsError(f"{directory} already exists; pass overwrite=True to replace it")
   checkpointer = ocp.StandardCheckpointer()
-  checkpointer.save(os.path.abspath(directory), params)
+  checkpointer.save(directory, params, force=overwrite)
   checkpointer.wait_until_finished()
 
 
@@ -23,3 +44,74 @@ def restore_params(directory: str | os.PathLike, target=None):
   if target is None:
     return checkpointer.restore(directory)
   return checkpointer.restore(directory, jax.tree.map(ocp.utils.to_shape_dtype_struct, target))
+
+
+def directory_hash(directory: str | os.PathLike) -> str:
+  """sha256 over the relative paths and bytes of every file under `directory`, in sorted order."""
+  root = pathlib.Path(directory)
+  h = hashlib.sha256()
+  for path in sorted(p for p in root.rglob("*") if p.is_file()):
+    h.update(str(path.relative_to(root)).encode())
+    with open(path, "rb") as f:
+      for chunk in iter(lambda: f.read(1 << 20), b""):
+        h.update(chunk)
+  return h.hexdigest()
+
+
+class Checkpointer:
+  """A training run's checkpoints under `directory`; every process calls every method.
+
+  keep: the last `keep` steps are kept, and every step in `keep_steps` (e.g. the end of stage 1,
+  which stage-2 ablations start from).
+  """
+
+  def __init__(self, directory: str | os.PathLike, keep: int = 2, keep_steps: Sequence[int] = (),
+               async_save: bool = True):
+    policy = pp.AnyPreservationPolicy([pp.LatestN(max(int(keep), 1)),
+                                       pp.CustomSteps([int(s) for s in keep_steps])])
+    options = ocp.CheckpointManagerOptions(preservation_policy=policy,
+                                           enable_async_checkpointing=async_save,
+                                           cleanup_tmp_directories=True)
+    self.directory = os.path.abspath(directory)
+    self._manager = ocp.CheckpointManager(self.directory, options=options)
+
+  def latest_step(self) -> int | None:
+    return self._manager.latest_step()
+
+  def all_steps(self) -> list[int]:
+    return list(self._manager.all_steps())
+
+  def save(self, step: int, params, opt_state, train_state, data_iterator, meta: dict) -> None:
+    """Starts an asynchronous save; device buffers are copied before it returns, so the next
+    (donating) train step may run at once."""
+    items = dict(params=ocp.args.StandardSave(params), opt_state=ocp.args.StandardSave(opt_state),
+                 train=ocp.args.StandardSave(train_state), meta=ocp.args.JsonSave(meta))
+    if data_iterator is not None:
+      items["data"] = grain.checkpoint.CheckpointSave(data_iterator)
+    self._manager.save(int(step), args=ocp.args.Composite(**items), force=True)
+
+  def restore(self, step: int, params, opt_state, train_state, data_iterator=None
+              ) -> tuple[Any, Any, Any, dict]:
+    """(params, opt_state, train_state, meta) of `step`; targets are arrays or ShapeDtypeStructs
+    with shardings. With `data_iterator` its position is restored in place."""
+    abstract = lambda t: jax.tree.map(ocp.utils.to_shape_dtype_struct, t)
+    items = dict(params=ocp.args.StandardRestore(abstract(params)),
+                 opt_state=ocp.args.StandardRestore(abstract(opt_state)),
+                 train=ocp.args.StandardRestore(abstract(train_state)), meta=ocp.args.JsonRestore())
+    if data_iterator is not None:
+      items["data"] = grain.checkpoint.CheckpointRestore(data_iterator)
+    out = self._manager.restore(int(step), args=ocp.args.Composite(**items))
+    return out["params"], out["opt_state"], out["train"], out["meta"]
+
+  def restore_params(self, step: int, params=None) -> tuple[Any, dict]:
+    """(trainable params, meta) of `step` alone: what evaluation needs."""
+    target = None if params is None else jax.tree.map(ocp.utils.to_shape_dtype_struct, params)
+    out = self._manager.restore(int(step), args=ocp.args.Composite(
+        params=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()))
+    return out["params"], out["meta"]
+
+  def wait(self) -> None:
+    self._manager.wait_until_finished()
+
+  def close(self) -> None:
+    self._manager.close()

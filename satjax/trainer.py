@@ -1,0 +1,318 @@
+"""Training: `train_and_evaluate(config, workdir)`, what `python train.py` runs.
+
+    sources -> pipeline -> global batches (every host its shard) -> train_step -> checkpoints, logs
+
+Two tasks share this loop:
+  "metric"  the satellite-guided metric model (paper): the ground Pi3 frozen, stage 1 trains the
+            satellite clone, fusion, beta and C heads and the alignment FPN, stage 2 the correction
+  "base"    the Pi3 base alone, with Pi3's own scale-invariant loss (the embedded synthetic world has
+            no pretrained Pi3, so its demo trains one first: stage 0)
+Which parameters train when is data (`config.optim`, see satjax.optim).
+
+The train step is pure: `train_step(state, frozen, batch) -> (state, metrics)`, jitted with explicit
+shardings over a (data, fsdp) mesh, the state donated, the frozen params an undonated argument. One
+executable per stage (the stage's live groups are static: idle groups are not differentiated), all
+compiled before the first step. A non-finite loss or gradient leaves the state as it was and is
+recorded in it; the loop stops with the step and the terms at the next check (log or checkpoint).
+"""
+
+import dataclasses
+import functools
+import logging
+import math
+import os
+import time
+from typing import Any, Callable
+
+import flax
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+
+from satjax import checkpoint, objective, optim, sharding, static_config, writer
+from satjax import losses, geometry
+from satjax.data import pipeline, sources as data_sources
+from satjax.models import satmetric
+from satjax.models.pi3 import Pi3
+
+TASKS = ("metric", "base")
+
+
+@flax.struct.dataclass
+class TrainState:
+  step: jax.Array        # () int32: the next step to run
+  params: Any            # the trainable parameters (every group but "frozen")
+  opt_state: Any
+  rng: jax.Array         # () uint32 key data; each step uses fold_in(rng, step)
+  bad_step: jax.Array    # () int32: first step whose loss or gradient was not finite, -1 if none
+  bad_terms: jax.Array   # (T,) bool: which loss terms were not finite at bad_step
+
+
+# --------------------------------------------------------------------------------------------------
+# Tasks: the loss and the initial parameters
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+  """What is trained: its loss over the full params and the names of the terms it returns."""
+  kind: str
+  model: satmetric.SatMetricConfig
+  objective: objective.ObjectiveConfig
+  terms: tuple[str, ...]
+
+  def loss(self, params: Any, batch: dict[str, jax.Array], rng: jax.Array):
+    del rng  # no stochastic layers yet; the step still derives one per step
+    if self.kind == "metric":
+      pred = objective.predict(self.model, self.objective, params, batch)
+      return objective.loss(self.model, self.objective, pred, objective.targets(batch))
+    return base_loss(self.model.pi3, params, batch)
+
+
+def base_loss(pi3_config, params: Any, batch: dict[str, jax.Array]):
+  """Pi3's own training loss on the ground Pi3 (`params["ground"]`), terms as (value, 1) pairs."""
+  tgt = objective.targets(batch)
+  out = Pi3(pi3_config).apply({"params": params["ground"]}, batch["images"], tgt["view_mask"][:, :])
+  world = geometry.transform_points(tgt["gt_poses"], tgt["gt_local_points"])
+  normal = jnp.ones(world.shape[0], bool)  # the synthetic world's depth is exact everywhere
+  total, d = losses.pi3_loss(out["local_points"], out["camera_poses"], world, tgt["point_mask"],
+                             tgt["gt_poses"], normal, view_mask=tgt["view_mask"])
+  one = jnp.ones((), jnp.float32)
+  return total, {k: (d[k] * one, one) for k in BASE_TERMS}
+
+
+BASE_TERMS = ("local_pts_loss", "normal_loss", "trans_loss", "rot_loss")
+
+
+def make_task(config: ml_collections.ConfigDict) -> Task:
+  if config.task not in TASKS:
+    raise ValueError(f"config.task must be one of {TASKS}, got {config.task!r}")
+  model = static_config.to_dataclass(satmetric.SatMetricConfig, config.model)
+  obj = static_config.to_dataclass(objective.ObjectiveConfig, config.objective)
+  if not math.isclose(obj.meters_per_pixel, config.data.meters_per_pixel):
+    raise ValueError(f"config.objective.meters_per_pixel ({obj.meters_per_pixel}) must equal "
+                     f"config.data.meters_per_pixel ({config.data.meters_per_pixel}): the BEV grid "
+                     "is the satellite patch's")
+  if config.task == "base":
+    terms = BASE_TERMS
+  else:
+    terms = objective.TERMS[:3] + (("triplet",) if model.use_satellite else ()) + ("points",)
+    terms += objective.BASELINE_TERMS if model.ground_only_baseline else ()
+  return Task(config.task, model, obj, terms)
+
+
+def init_params(task: Task, config: ml_collections.ConfigDict, rng: jax.Array, mesh, rules):
+  """The full params, created already sharded: (params, shardings)."""
+  pi3_dir = config.init.pi3_checkpoint
+  pi3_model = Pi3(task.model.pi3)
+  p = task.model.pi3.encoder.patch_size
+  init_pi3 = lambda r: pi3_model.init(r, jnp.zeros((1, 1, p, p, 3)))["params"]
+  if task.kind == "base":
+    build = lambda r, pi3: {"ground": pi3}
+  else:
+    build = lambda r, pi3: satmetric.init_params(r, task.model, pi3)
+  pi3_shapes = jax.eval_shape(init_pi3, rng)
+  shapes = jax.eval_shape(build, rng, pi3_shapes)
+  shardings = sharding.param_shardings(mesh, shapes, rules)
+  if pi3_dir:
+    target = jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh),
+                          pi3_shapes, shardings["ground"])
+    pi3 = checkpoint.restore_params(pi3_dir, target)
+  else:
+    pi3 = jax.jit(init_pi3, out_shardings=shardings["ground"])(rng)
+  params = jax.jit(build, out_shardings=shardings)(rng, pi3)
+  return params, shardings
+
+
+# --------------------------------------------------------------------------------------------------
+# The train step
+
+
+def train_step(state: TrainState, frozen: Any, batch: dict[str, jax.Array], *, task: Task,
+               tx: optax.GradientTransformation, labels: dict[str, str], live: tuple[str, ...],
+               optim_config: optim.OptimConfig, total_steps: int):
+  """One update of the live groups; everything else in `state` passes through."""
+  live_params, idle_params = optim.split(state.params, labels, live)
+  rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
+
+  def loss_fn(lp):
+    return task.loss(optim.merge(lp, idle_params, frozen), batch, rng)
+
+  (total, terms), live_grads = jax.value_and_grad(loss_fn, has_aux=True)(live_params)
+  grads = optim.merge(live_grads, jax.tree.map(jnp.zeros_like, idle_params))
+  grad_norm = optax.global_norm(grads)
+  updates, opt_state = tx.update(grads, state.opt_state, state.params)
+  params = optax.apply_updates(state.params, updates)
+
+  term_ok = jnp.stack([jnp.isfinite(terms[k][0]) for k in task.terms])
+  ok = jnp.isfinite(total) & jnp.isfinite(grad_norm) & term_ok.all()
+  keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
+  first_bad = (state.bad_step < 0) & ~ok
+  state = state.replace(
+      step=state.step + 1, params=keep(params, state.params),
+      opt_state=keep(opt_state, state.opt_state),
+      bad_step=jnp.where(first_bad, state.step, state.bad_step),
+      bad_terms=jnp.where(first_bad, ~term_ok, state.bad_terms))
+  metrics = {"loss": total, "grad_norm": grad_norm,
+             **{k: s / jnp.maximum(c, 1.0) for k, (s, c) in terms.items()},
+             **{f"lr/{g}": lr for g, lr in
+                optim.learning_rates(optim_config, total_steps, state.step - 1).items()}}
+  return state, metrics
+
+
+# --------------------------------------------------------------------------------------------------
+# The loop
+
+
+def initialize_distributed(coordinator_address: str | None = None, num_processes: int | None = None,
+                           process_id: int | None = None) -> None:
+  """jax.distributed.initialize, with CPU collectives over gloo (so CPU hosts can train together).
+
+  Without arguments JAX finds the cluster itself (SLURM, TPU pods, ...)."""
+  if jax.config.jax_platforms in (None, "", "cpu"):
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+  jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes,
+                             process_id=process_id)
+
+
+def _log_row(metrics: dict, stage: str, rate: float, eta_s: float) -> dict:
+  return {"stage": stage, **{k: float(v) for k, v in metrics.items()}, "steps_per_s": rate,
+          "eta_s": eta_s}
+
+
+def _progress(step: int, total: int, row: dict, terms: tuple[str, ...]) -> str:
+  eta = row["eta_s"]
+  eta_s = f"{int(eta // 3600)}:{int(eta % 3600 // 60):02d}:{int(eta % 60):02d}" if math.isfinite(
+      eta) else "?"
+  parts = " ".join(f"{k}={row[k]:.4g}" for k in terms if k in row)
+  return (f"step {step}/{total} [{row['stage']}] {row['steps_per_s']:.2f} steps/s ETA {eta_s} "
+          f"loss={row['loss']:.4g} {parts} |g|={row['grad_norm']:.3g}")
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
+  """Trains `config` in `workdir`, resuming from its latest checkpoint; returns the final metrics."""
+  workdir = os.path.abspath(workdir)
+  data_sources.check_paths(config)  # missing data or checkpoints stop here, before compiling
+  task = make_task(config)
+  optim_config = optim.from_config(config.optim)
+  total_steps = int(config.total_steps)
+  mesh = sharding.make_mesh(tuple(config.mesh_shape))
+  rules = tuple(tuple(r) for r in config.sharding_rules)
+  log = writer.MetricWriter(workdir)
+  log.write_config(config)
+
+  rng = jax.random.key(config.seed)
+  params, param_sh = init_params(task, config, rng, mesh, rules)
+  labels = optim.group_labels(optim_config, params)
+  logging.info("parameter groups:\n%s", optim.describe(params, labels))
+  trainable_groups = [g for g, _ in optim_config.groups]
+  trainable, frozen = optim.split(params, labels, trainable_groups)
+  trainable_sh, frozen_sh = optim.split(param_sh, labels, trainable_groups)
+  del params
+  tx = optim.make_optimizer(optim_config, labels, total_steps)
+  opt_shapes = jax.eval_shape(tx.init, trainable)
+  opt_sh = sharding.opt_state_shardings(mesh, tx, opt_shapes, trainable_sh)
+  opt_state = jax.jit(tx.init, out_shardings=opt_sh)(trainable)
+  rep = sharding.replicated(mesh)
+  state = TrainState(step=jnp.zeros((), jnp.int32), params=trainable, opt_state=opt_state,
+                     rng=jax.random.key_data(rng), bad_step=jnp.full((), -1, jnp.int32),
+                     bad_terms=jnp.zeros((len(task.terms),), bool))
+  state_sh = TrainState(step=rep, params=trainable_sh, opt_state=opt_sh, rng=rep, bad_step=rep,
+                        bad_terms=rep)
+  state = jax.device_put(state, state_sh)
+
+  train_ds = pipeline.build_dataset(*data_sources.train_sources(config), config.data)
+  data_it = iter(train_ds)
+  bounds = optim.stage_bounds(optim_config, total_steps)
+  ckpt = checkpoint.Checkpointer(os.path.join(workdir, "checkpoints"), config.checkpoint.keep,
+                                 keep_steps=[end for _, end in bounds.values()][:-1])
+  meta = {"config": config.to_json_best_effort(), "task": task.kind,
+          "pi3_checkpoint": config.init.pi3_checkpoint or None,
+          "pi3_hash": checkpoint.directory_hash(config.init.pi3_checkpoint)
+          if config.init.pi3_checkpoint else None}
+  start = ckpt.latest_step()
+  if start is not None:
+    params_r, opt_r, train_r, _ = ckpt.restore(start, state.params, state.opt_state,
+                                               _train_item(state), data_it)
+    state = state.replace(params=params_r, opt_state=opt_r, **train_r)
+    _truncate_log(os.path.join(workdir, "metrics.jsonl"), start)
+    logging.info("resumed from step %d", start)
+  start = int(start or 0)
+
+  batch_sh = sharding.batch_sharding(mesh)
+  host_batch = next(data_it)
+  batch = pipeline.make_global_batch(host_batch, batch_sh)
+  stats = batch.pop(pipeline.STATS_KEY)
+  batch_shapes = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding),
+                              batch)
+  steps = {}
+  for stage in bounds:
+    fn = functools.partial(train_step, task=task, tx=tx, labels=labels,
+                           live=optim.live_groups(optim_config, stage), optim_config=optim_config,
+                           total_steps=total_steps)
+    jitted = jax.jit(fn, in_shardings=(state_sh, frozen_sh, jax.tree.map(lambda s: s.sharding,
+                                                                           batch_shapes)),
+                     out_shardings=(state_sh, rep), donate_argnums=(0,))
+    steps[stage] = jitted.lower(state, frozen, batch_shapes).compile()
+
+  skipped, t_log, step_log = 0, time.perf_counter(), start
+  metrics = None
+  for step in range(start, total_steps):
+    stage = optim.stage_at(optim_config, total_steps, step)
+    state, metrics = steps[stage](state, frozen, batch)
+    skipped += int(stats["num_skipped"])
+    done = step + 1
+    last = done == total_steps
+    if done % config.log_every_steps == 0 or last:
+      _check_finite(state, task, ckpt)
+      now = time.perf_counter()
+      rate = (done - step_log) / max(now - t_log, 1e-9)
+      row = _log_row(jax.device_get(metrics), stage, rate, (total_steps - done) / rate)
+      row["num_skipped"] = data_sources.sum_over_hosts(skipped)
+      log.write(done, row)
+      logging.info(_progress(done, total_steps, row, task.terms))
+      t_log, step_log = now, done
+    if done % config.checkpoint.every_steps == 0 or last or done in [e for _, e in bounds.values()]:
+      _check_finite(state, task, ckpt)
+      ckpt.save(done, state.params, state.opt_state, _train_item(state), data_it,
+                {**meta, "step": done, "stage": stage})
+    if not last:
+      host_batch = next(data_it)
+      batch = pipeline.make_global_batch(host_batch, batch_sh)
+      stats = batch.pop(pipeline.STATS_KEY)
+  ckpt.wait()
+  ckpt.close()
+  log.close()
+  return {} if metrics is None else {k: float(v) for k, v in jax.device_get(metrics).items()}
+
+
+def _train_item(state: TrainState) -> dict[str, jax.Array]:
+  return {"step": state.step, "rng": state.rng, "bad_step": state.bad_step,
+          "bad_terms": state.bad_terms}
+
+
+def _check_finite(state: TrainState, task: Task, ckpt: checkpoint.Checkpointer) -> None:
+  bad = int(state.bad_step)
+  if bad < 0:
+    return
+  terms = [t for t, b in zip(task.terms, np.asarray(state.bad_terms)) if b] or ["the gradient"]
+  ckpt.wait()
+  last = ckpt.latest_step()
+  raise FloatingPointError(
+      f"non-finite loss at step {bad}: {', '.join(terms)}. Training stopped; the parameters were "
+      f"not updated from that step on, and the last checkpoint (step {last}) is intact.")
+
+
+def _truncate_log(path: str, step: int) -> None:
+  """Drops the metrics.jsonl rows written after `step` by a run that died before its next save."""
+  if jax.process_index() != 0 or not os.path.exists(path):
+    return
+  rows = [r for r in writer.read_metrics(path) if r["step"] <= step]
+  with open(path, "w") as f:
+    f.writelines(json_line(r) for r in rows)
+
+
+def json_line(row: dict) -> str:
+  import json
+  return json.dumps(row) + "\n"

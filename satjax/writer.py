@@ -1,0 +1,73 @@
+"""What a run writes beside its checkpoints: metrics.jsonl, TensorBoard events, config.json.
+
+Only process 0 writes; on the others every method is a no-op, so callers need no `if`. TensorBoard
+event files come from tensorboardX, which needs no TensorFlow.
+"""
+
+import json
+import math
+import os
+from typing import Any
+
+import jax
+import numpy as np
+
+
+def _plain(value: Any) -> Any:
+  """JSON-ready numbers: numpy/jax scalars -> Python floats/ints, non-finite floats -> None."""
+  if isinstance(value, dict):
+    return {k: _plain(v) for k, v in value.items()}
+  value = np.asarray(value)
+  if value.ndim:
+    return value.tolist()
+  if np.issubdtype(value.dtype, np.integer) or value.dtype == bool:
+    return value.item()
+  v = float(value)
+  return v if math.isfinite(v) else None
+
+
+class MetricWriter:
+
+  def __init__(self, workdir: str | os.PathLike, tensorboard: bool = True):
+    self.active = jax.process_index() == 0
+    self.workdir = os.fspath(workdir)
+    self._tb = None
+    if self.active:
+      os.makedirs(self.workdir, exist_ok=True)
+      if tensorboard:
+        from tensorboardX import SummaryWriter
+        self._tb = SummaryWriter(os.path.join(self.workdir, "tensorboard"))
+
+  def write_config(self, config) -> None:
+    """The resolved config as config.json (what was run, overrides included)."""
+    if self.active:
+      with open(os.path.join(self.workdir, "config.json"), "w") as f:
+        f.write(config.to_json_best_effort(indent=2, sort_keys=True))
+
+  def write(self, step: int, row: dict[str, Any], filename: str = "metrics.jsonl") -> None:
+    """Appends {"step": step, **row} to workdir/filename and logs the numbers to TensorBoard."""
+    if not self.active:
+      return
+    row = {"step": int(step), **_plain(row)}
+    with open(os.path.join(self.workdir, filename), "a") as f:
+      f.write(json.dumps(row) + "\n")
+    if self._tb is not None:
+      prefix = "" if filename == "metrics.jsonl" else os.path.splitext(filename)[0] + "/"
+      for key, value in row.items():
+        if key != "step" and isinstance(value, (int, float)) and not isinstance(value, bool):
+          self._tb.add_scalar(prefix + key, value, int(step))
+
+  def flush(self) -> None:
+    if self._tb is not None:
+      self._tb.flush()
+
+  def close(self) -> None:
+    if self._tb is not None:
+      self._tb.close()
+      self._tb = None
+
+
+def read_metrics(path: str | os.PathLike) -> list[dict[str, Any]]:
+  """The rows of a metrics.jsonl."""
+  with open(path) as f:
+    return [json.loads(line) for line in f if line.strip()]
