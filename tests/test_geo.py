@@ -116,3 +116,32 @@ def test_great_circle_offset_round_trip():
   lat_n, lon_n = geo.offset_to_latlon(42.336, -71.057, 0.0, 1000.0)
   np.testing.assert_allclose(lat_n - 42.336, np.degrees(1000.0 / geo.EARTH_RADIUS_M), rtol=1e-9)
   np.testing.assert_allclose(lon_n, -71.057, atol=1e-12)
+
+
+def test_wrap_angle_is_half_open_at_minus_pi():
+  a = np.array([np.pi, -np.pi, 3 * np.pi, -3 * np.pi, 0.0, 2 * np.pi, -1e-12, np.pi + 1e-9,
+                -np.pi + 1e-9, 100.0, -100.0])
+  w = geo.wrap_angle(a)
+  np.testing.assert_allclose(w[:6], [np.pi, np.pi, np.pi, np.pi, 0.0, 0.0], atol=1e-12)
+  np.testing.assert_allclose(w[6:9], [-1e-12, -np.pi + 1e-9, -np.pi + 1e-9], atol=1e-12)
+  assert np.all((w > -np.pi) & (w <= np.pi))
+  np.testing.assert_allclose(np.exp(1j * w), np.exp(1j * a), atol=1e-12)   # the same directions
+  # Heading differences across +-180 deg: 179.88 deg -> -179.88 deg is a 0.24 deg turn.
+  np.testing.assert_allclose(np.degrees(geo.wrap_angle(np.radians(-179.88 - 179.88))), 0.24,
+                             atol=1e-9)
+
+
+@pytest.mark.parametrize("yaw", [0.3, np.pi, -np.pi, -2.9, 7.0])
+def test_ground_pose_reads_the_level_camera_back(yaw):
+  T = geo.level_camera_to_world((3.0, -4.0), 1.65, yaw)
+  x, y, got = geo.ground_pose(T)
+  assert (x, y) == (3.0, -4.0)
+  np.testing.assert_allclose(got, geo.wrap_angle(yaw), atol=1e-12)
+  assert -np.pi < got <= np.pi
+  # Pitched down by 20 deg: the heading is the optical axis projected on the ground, unchanged.
+  c, s = np.cos(np.radians(20)), np.sin(np.radians(20))
+  pitch = np.eye(4)
+  pitch[1:3, 1:3] = [[c, -s], [s, c]]                        # about the camera x axis (right)
+  np.testing.assert_allclose(geo.ground_pose(T @ pitch)[2], geo.wrap_angle(yaw), atol=1e-12)
+  np.testing.assert_allclose(geo.ground_pose(np.stack([T, T @ pitch]))[:, 2], geo.wrap_angle(yaw),
+                             atol=1e-12)

@@ -57,6 +57,19 @@ def latlon_to_offset(lat0_deg, lon0_deg, lat_deg, lon_deg, radius_m=EARTH_RADIUS
   return d * np.sin(bearing), d * np.cos(bearing)
 
 
+def wrap_angle(angle):
+  """Angles (radians, numpy-vectorised) wrapped to (-pi, pi], the convention of every yaw in satjax."""
+  return np.pi - np.mod(np.pi - np.asarray(angle, np.float64), 2 * np.pi)
+
+
+def ground_pose(cam_to_world) -> np.ndarray:
+  """(..., 3) (x, y, yaw) of OpenCV cameras (..., 4, 4) in a z-up world: the ground position and the
+  heading of the optical axis projected on the ground (radians CCW from world x, in (-pi, pi])."""
+  T = np.asarray(cam_to_world, np.float64)
+  yaw = wrap_angle(np.arctan2(T[..., 1, 2], T[..., 0, 2]))
+  return np.stack([T[..., 0, 3], T[..., 1, 3], yaw], -1)
+
+
 def level_camera_to_world(xy, height, yaw):
   """(4, 4) OpenCV camera (x right, y down, z forward) -> a z-up world for a level camera at ground
   position `xy`, `height` above z = 0, heading `yaw` (rad, counter-clockwise from world x)."""
