@@ -55,7 +55,7 @@ def synthetic_rows(samples: int) -> list[tuple[str, dict]]:
       ("synthetic train 3x224x448 + sat 256", "train",
        synthetic.SyntheticSettings(image_hw=(224, 448), sat_size=256)),
   ]
-  return [(name, time_source(synthetic.SyntheticSource(split, 0, 10_000, settings), samples))
+  return [(name, time_source(synthetic.SyntheticSource(split, 10_000, settings=settings), samples))
           for name, split, settings in cases]
 
 
@@ -90,7 +90,7 @@ def pipeline_rows(samples: int, batch_size: int = 8) -> list[tuple[str, dict]]:
   for workers in (0, 2):
     config = pipeline.default_config()
     config.batch_size, config.num_workers = batch_size, workers
-    ds = pipeline.build_dataset(synthetic.SyntheticSource("train", 0, 10_000), config)
+    ds = pipeline.build_dataset(synthetic.SyntheticSource("train", 10_000), config)
     it = iter(ds)
     next(it)  # start-up (worker processes, first batches)
     batches = max(2, samples // batch_size)

@@ -372,7 +372,7 @@ def test_multiprocessing_workers_resume_exactly():
 
 def test_synthetic_world_through_the_pipeline():
   synthetic = pytest.importorskip("satjax.data.synthetic")
-  source = synthetic.SyntheticSource("train", seed=0, size=4)
+  source = synthetic.SyntheticSource("train", num_samples=4, seed=0)
   raw = source[0]
   cfg = _config(image_size=(56, 112), satellite_size=64, batch_size=2, shuffle=False,
                 random_views=False, random_crop=True, extra_keys=("noise", "scale"),

@@ -14,7 +14,7 @@ DEFAULT = syn.SyntheticSettings()
 # 72 px * 0.8 m / 2 = 28.8 m > 20 m * sqrt 2: every camera inside the patch.
 SMALL = syn.SyntheticSettings(image_hw=(28, 56), num_frames=2, sat_size=72)
 CONTRACT = ("images", "depth", "intrinsics", "cam_to_world", "satellite", "meters_per_pixel",
-            "gps_noisy", "lat_lon")
+            "gps_noisy", "gps_true", "lat_lon")
 
 
 def _unproject(s, j):
@@ -50,6 +50,7 @@ def test_shapes_dtypes_and_ranges(train0):
   assert s["satellite"].shape == (S, S, 3) and s["satellite"].dtype == np.float32
   assert s["semantic"].shape == (N, H, W) and s["satellite_semantic"].shape == (S, S)
   assert s["gps_noisy"].shape == (3,) and s["lat_lon"].shape == (2,) and s["noise"].shape == (3,)
+  assert s["gps_true"].shape == (3,) and s["gps_true"].dtype == np.float32
   for key in ("images", "satellite"):
     assert 0.0 <= s[key].min() and s[key].max() <= 1.0 and s[key].std() > 0.05
   assert float(s["meters_per_pixel"]) == pytest.approx(DEFAULT.meters_per_pixel)
@@ -202,6 +203,9 @@ def test_gps_noise_bounds_and_labels():
     u, v = offset @ fwd, offset @ left
     dyaw = _wrap(float(s["gps_noisy"][2]) - psi)
     np.testing.assert_allclose([u, v, dyaw], s["noise"], atol=1e-4)
+    # gps_true is camera 0; every yaw in (-pi, pi].
+    np.testing.assert_allclose(s["gps_true"], [T[0, 3], T[1, 3], psi], atol=1e-5)
+    assert all(-np.pi < s[k][2] <= np.pi for k in ("gps_true", "gps_noisy"))
     us.append(u), vs.append(v), yaws.append(math.degrees(dyaw))
   us, vs, yaws = np.array(us), np.array(vs), np.array(yaws)
   assert (np.abs(us) <= 20 + 1e-4).all() and (np.abs(vs) <= 20 + 1e-4).all()
@@ -222,15 +226,37 @@ def test_noise_fresh_in_train_fixed_in_eval():
     b = syn.sample(split, 1, settings=SMALL, draw=3)
     for k in a:
       np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-  # The source: item i is scene i % size, with noise draw i // size.
-  src = syn.SyntheticSource("train", seed=0, size=3, settings=SMALL, epochs=2)
+  # The source: item i is scene i % num_samples, with noise draw i // num_samples.
+  src = syn.SyntheticSource("train", num_samples=3, seed=0, settings=SMALL, epochs=2)
   assert len(src) == 6
   x, y = src[1], src[4]
   np.testing.assert_array_equal(x["images"], y["images"])
   assert not np.allclose(x["noise"], y["noise"])
   np.testing.assert_array_equal(x["noise"], syn.sample("train", 1, settings=SMALL)["noise"])
   with pytest.raises(ValueError, match="epochs"):
-    syn.SyntheticSource("test_same_area", size=3, epochs=2)
+    syn.SyntheticSource("test_same_area", num_samples=3, epochs=2)
+  with pytest.raises(ValueError, match="epochs"):
+    syn.SyntheticSource("train", num_samples=3, noise="eval", epochs=2)
+
+
+def test_noise_modes():
+  """"train" and "eval" are the two streams whatever the split; "none" puts the prior on the truth."""
+  for split in ("train", "test_cross_area"):
+    none = syn.sample(split, 2, settings=SMALL, noise="none")
+    np.testing.assert_array_equal(none["noise"], 0)
+    np.testing.assert_allclose(none["gps_noisy"], none["gps_true"], atol=1e-5)
+    np.testing.assert_allclose(none["gps_true"][:2], 0, atol=1e-5)
+    ev = [syn.sample(split, 2, settings=SMALL, noise="eval", draw=d)["noise"] for d in (0, 1)]
+    tr = [syn.sample(split, 2, settings=SMALL, noise="train", draw=d)["noise"] for d in (0, 1)]
+    np.testing.assert_array_equal(ev[0], ev[1])
+    assert not np.allclose(tr[0], tr[1]) and not np.allclose(tr[0], ev[0])
+    # Same scene under every mode: the ground images do not depend on the prior.
+    np.testing.assert_array_equal(none["images"],
+                                  syn.sample(split, 2, settings=SMALL, noise="train")["images"])
+  default = syn.SyntheticSource("test_same_area", num_samples=3, settings=SMALL)
+  assert default.noise == "eval" and syn.SyntheticSource("train").noise == "train"
+  with pytest.raises(ValueError, match="noise"):
+    syn.SyntheticSource("train", noise="random")
 
 
 def test_cross_area_has_other_scales_and_buildings():
@@ -261,7 +287,7 @@ def test_lat_lon_through_web_mercator(train0):
 
 
 def test_source_protocol_and_errors():
-  src = syn.SyntheticSource("test_cross_area", seed=2, size=5, settings=SMALL)
+  src = syn.SyntheticSource("test_cross_area", num_samples=5, seed=2, settings=SMALL)
   assert len(src) == 5 and "test_cross_area" in repr(src)
   want = syn.sample("test_cross_area", 4, seed=2, settings=SMALL)
   np.testing.assert_array_equal(src[4]["satellite"], want["satellite"])

@@ -16,12 +16,16 @@ Frames (BEV_PROJECTION.md §1, SYNTHETIC.md):
   camera       OpenCV: x right, y down, z forward; cam_to_world maps camera to W
   satellite    north-up, continuous pixel (u, v) = (S/2 + x/m, S/2 - y/m), pixel i spans [i, i+1)
 
-Noise (DATASETS.md §5): the patch is cut around the noisy GPS of camera 0: the true position plus
-(u * 20 m forward, v * 20 m left) in the vehicle frame, heading plus theta * 10 deg, with
-u, v, theta ~ U(-1, 1). So `gps_noisy` is (0, 0, true heading + yaw noise) in W, and the true
-camera 0 sits at -(forward * 20u + left * 20v). Train draws the noise from the stream
-(seed, split, index, draw), fresh for every index and every `draw` (the source's epoch); the eval
-splits draw it once per (seed, split, index) from a separate stream, whatever the draw.
+Noise (docs/conventions.md): the patch is cut around the noisy GPS of camera 0 (the query camera):
+the true position plus (u * 20 m forward, v * 20 m left) in the vehicle frame, heading plus
+theta * 10 deg, with u, v, theta ~ U(-1, 1). So `gps_noisy` is (0, 0, true heading + yaw noise) in
+W, and `gps_true`, camera 0, sits at -(forward * 20u + left * 20v). `noise="train"` draws it from
+the stream (seed, split, index, draw), fresh for every index and every `draw` (the source's epoch);
+`"eval"` once per (seed, split, index) from a separate stream, whatever the draw (the default of the
+test splits); `"none"` is no noise (the prior is the truth).
+
+Intrinsics are in the continuous pixel convention by construction: rays leave through the pixel
+centres (j + 0.5, i + 0.5).
 
 Everything is a pure function of (split, index, seed, settings): no files, no global RNG.
 """
@@ -642,11 +646,6 @@ def _render_satellite(scene: Scene, world: _Metric, settings: SyntheticSettings)
   return rgb, label.reshape(n, n)[::k, ::k]
 
 
-def _wrap(angle: float) -> float:
-  """An angle in [-pi, pi)."""
-  return (angle + math.pi) % (2 * math.pi) - math.pi
-
-
 def patch_centre(scene: Scene, scale: float, noise: np.ndarray) -> np.ndarray:
   """(2,) the noisy GPS of camera 0 in s * C metres: the satellite patch centre, W's origin."""
   psi0 = scene.cam_yaw[0]
@@ -694,7 +693,8 @@ def render(scene: Scene, scale: float, noise: np.ndarray, settings: SyntheticSet
       "cam_to_world": c2w.astype(np.float32),
       "satellite": sat.astype(np.float32),
       "meters_per_pixel": np.float32(settings.meters_per_pixel),
-      "gps_noisy": np.array([0.0, 0.0, _wrap(psi0 + noise[2])], np.float32),  # x, y m; heading rad
+      "gps_noisy": np.array([0.0, 0.0, geo.wrap_angle(psi0 + noise[2])], np.float32),  # x, y m, rad
+      "gps_true": geo.ground_pose(c2w[0]).astype(np.float32),
       "lat_lon": np.array([lat, lon], np.float64),  # float64: a float32 degree step is ~0.4 m
       # Only the synthetic world has these.
       "scale": np.float32(scale),
@@ -704,16 +704,28 @@ def render(scene: Scene, scale: float, noise: np.ndarray, settings: SyntheticSet
   }
 
 
+NOISE_MODES = ("train", "eval", "none")
+
+
+def default_noise(split: str) -> str:
+  """"train" for the train split, "eval" (the fixed draw per sample) for the test splits."""
+  _check_split(split)
+  return "train" if split == "train" else "eval"
+
+
 def draw_scene(split: str, index: int, seed: int = 0,
-               settings: SyntheticSettings = SyntheticSettings(), *,
+               settings: SyntheticSettings = SyntheticSettings(), *, noise: str | None = None,
                draw: int = 0) -> tuple[Scene, float, np.ndarray]:
   """The canonical scene, global scale s and GPS noise (3,) of sample `index`, without rendering.
 
-  The scene and s come from the stream (seed, split, index). The noise: in train from
-  (seed, split, index, draw), so every `draw` (epoch) is fresh; in the eval splits from
-  (seed, split, index) alone.
+  The scene and s come from the stream (seed, split, index). The noise (default: `default_noise`):
+  "train" from (seed, split, index, draw), so every `draw` (epoch) is fresh; "eval" from
+  (seed, split, index) alone; "none" zero.
   """
   _check_split(split)
+  noise = default_noise(split) if noise is None else noise
+  if noise not in NOISE_MODES:
+    raise ValueError(f"noise must be one of {NOISE_MODES}, got {noise!r}")
   if index < 0 or seed < 0 or draw < 0:
     raise ValueError(f"index, seed and draw must be >= 0, got {index}, {seed}, {draw}")
   sid = _SPLIT_IDS[split]
@@ -721,7 +733,9 @@ def draw_scene(split: str, index: int, seed: int = 0,
   s_range = settings.scale_range_for(split)
   s = rng.uniform(*s_range)
   scene = make_scene(rng, settings, settings.style_for(split), _place_radius(settings, s_range[0]))
-  if split == "train":
+  if noise == "none":
+    return scene, s, np.zeros(3)
+  if noise == "train":
     noise_rng = np.random.default_rng([seed, sid, index, _STREAM_TRAIN_NOISE, draw])
   else:
     noise_rng = np.random.default_rng([seed, sid, index, _STREAM_EVAL_NOISE])
@@ -729,35 +743,43 @@ def draw_scene(split: str, index: int, seed: int = 0,
 
 
 def sample(split: str, index: int, seed: int = 0, settings: SyntheticSettings = SyntheticSettings(),
-           *, draw: int = 0, scale: float | None = None) -> dict:
+           *, noise: str | None = None, draw: int = 0, scale: float | None = None) -> dict:
   """Sample `index` of `split`, a pure function of its arguments (see `draw_scene` for the streams).
 
   `scale` overrides the drawn s (same scene, same noise): how the scale ambiguity is shown.
   """
-  scene, s, noise = draw_scene(split, index, seed, settings, draw=draw)
-  return render(scene, s if scale is None else scale, noise, settings, REFERENCE_LAT_LON[split])
+  scene, s, gps_noise = draw_scene(split, index, seed, settings, noise=noise, draw=draw)
+  return render(scene, s if scale is None else scale, gps_noise, settings, REFERENCE_LAT_LON[split])
 
 
 class SyntheticSource:
-  """Random-access source for grain: item i is scene i % size, noise draw i // size (train only)."""
+  """Random-access source for grain: item i is scene i % num_samples with noise draw
+  i // num_samples, for `epochs` passes (train noise only; the other modes are fixed per sample).
 
-  def __init__(self, split: str, seed: int = 0, size: int = 1000,
-               settings: SyntheticSettings = SyntheticSettings(), epochs: int = 1):
-    _check_split(split)
-    if split != "train" and epochs != 1:
-      raise ValueError(f"the {split} noise is fixed per sample; epochs must be 1, got {epochs}")
-    self.split, self.seed, self.size = split, seed, size
+  `settings.num_frames` is its number of views and `settings.sat_size` its satellite size.
+  """
+
+  def __init__(self, split: str, num_samples: int = 1000, seed: int = 0,
+               settings: SyntheticSettings = SyntheticSettings(), noise: str | None = None,
+               epochs: int = 1):
+    self.noise = default_noise(split) if noise is None else noise
+    if self.noise not in NOISE_MODES:
+      raise ValueError(f"noise must be one of {NOISE_MODES}, got {self.noise!r}")
+    if self.noise != "train" and epochs != 1:
+      raise ValueError(f"noise={self.noise!r} is fixed per sample; epochs must be 1, got {epochs}")
+    self.split, self.num_samples, self.seed = split, num_samples, seed
     self.settings, self.epochs = settings, epochs
 
   def __len__(self) -> int:
-    return self.size * self.epochs
+    return self.num_samples * self.epochs
 
   def __getitem__(self, index: int) -> dict:
     index = int(index)
     if not 0 <= index < len(self):
       raise IndexError(f"index {index} out of range for a source of length {len(self)}")
-    return sample(self.split, index % self.size, self.seed, self.settings, draw=index // self.size)
+    return sample(self.split, index % self.num_samples, self.seed, self.settings, noise=self.noise,
+                  draw=index // self.num_samples)
 
   def __repr__(self) -> str:
-    return (f"SyntheticSource(split={self.split!r}, seed={self.seed}, size={self.size}, "
-            f"epochs={self.epochs})")
+    return (f"SyntheticSource(split={self.split!r}, num_samples={self.num_samples}, "
+            f"seed={self.seed}, noise={self.noise!r}, epochs={self.epochs})")
