@@ -278,7 +278,7 @@ def test_sample_contract(sources):
   assert s["cam_to_world"].shape == (n, 4, 4) and s["satellite"].shape == (sz, sz, 3)
   np.testing.assert_allclose(s["cam_to_world"][0, 2, 3], kitti.CAMERA_HEIGHT_M)
   np.testing.assert_allclose(s["lat_lon"], s["oxts_lat_lon_yaw"][:2], atol=2e-5)   # ~1 m lever arm
-  small = kitti.CrossViewKitti(sources["test2"].root, "test2", sat_size=256, image_hw=(112, 448),
+  small = kitti.CrossViewKitti(sources["test2"].root, "test2", satellite_size=256, image_hw=(112, 448),
                                depth="none")[0]
   assert small["satellite"].shape == (256, 256, 3) and small["images"].shape == (1, 112, 448, 3)
   np.testing.assert_allclose(small["gt_px"], s["gt_px"] / 2, atol=1e-4)
@@ -286,6 +286,64 @@ def test_sample_contract(sources):
   np.testing.assert_allclose(small["cam_to_world"], s["cam_to_world"], atol=1e-4)
   row_scale = np.array([[448 / 1024], [112 / 256]])                 # K rows scale with W and H
   np.testing.assert_allclose(small["intrinsics"][0, :2], s["intrinsics"][0, :2] * row_scale, atol=1e-4)
+
+
+def test_gps_true_is_the_query_camera(sources):
+  for split, src in sources.items():
+    for i in range(len(src)):
+      s = src[i]
+      pose = s["cam_to_world"][0].astype(np.float64)
+      x, y = pose[:2, 3]
+      yaw = np.arctan2(pose[1, 2], pose[0, 2])
+      np.testing.assert_allclose(s["gps_true"], [x, y, yaw], atol=1e-5, err_msg=f"{split}[{i}]")
+      np.testing.assert_allclose(np.radians(s["yaw_deg"]), yaw, atol=1e-6)
+      mpp, size = float(s["meters_per_pixel"]), s["satellite"].shape[0]
+      np.testing.assert_allclose([size / 2 + x / mpp, size / 2 - y / mpp], s["gt_px"], atol=1e-3)
+      np.testing.assert_array_equal(s["gps_noisy"], 0)       # the heading-aligned prior patch
+      assert -np.pi < s["gps_true"][2] <= np.pi
+
+
+def test_relative_yaw_wraps_across_180_degrees(root, expected):
+  name = next(iter(expected["frames"]))
+  date, drive, png = name.split("/")
+  base = kitti.read_oxts(root / "raw_data" / date / drive / "oxts" / "data" / png.replace("png", "txt"))
+  for ya, yb, want in ((179.88, -179.88, 0.24), (-179.88, 179.88, -0.24), (-5.0, 175.0, 180.0)):
+    a, b = base.copy(), base.copy()
+    a[5], b[5] = np.radians(ya), np.radians(yb)
+    fwd, left, dyaw = kitti.relative_pose(a, b)
+    np.testing.assert_allclose(np.degrees(dyaw), want, atol=1e-9)
+    # The lever arms of the two headings: only the turn, no drive.
+    np.testing.assert_allclose(np.hypot(fwd, left), np.linalg.norm(
+        kitti.camera_offset_en(b[5]) - kitti.camera_offset_en(a[5])), atol=1e-9)
+
+
+def test_multi_view_returns_the_frames_the_drive_has(root):
+  """Views k, k - stride, ... as far back as the drive's files go: fewer views near a drive's start,
+  never an error; the poses of the views that exist are those of the full request."""
+  for stride in (1, 2):
+    for split in ("train", "test1", "test2"):
+      src = kitti.CrossViewKitti(root, split, num_views=3, view_stride=stride, depth="none",
+                                 noise="none")
+      for i, e in enumerate(src.entries):
+        drive = root / "raw_data" / e.date / e.drive
+        want = [e.frame]
+        for f in (e.frame - stride, e.frame - 2 * stride):
+          if f < 0 or not (drive / "image_02" / "data" / f"{f:010d}.png").is_file() or \
+              not (drive / "oxts" / "data" / f"{f:010d}.txt").is_file():
+            break
+          want.append(f)
+        s = src[i]
+        n = len(want)
+        assert s["images"].shape[0] == s["depth"].shape[0] == n, (split, e.name, stride)
+        assert s["intrinsics"].shape[0] == s["cam_to_world"].shape[0] == n
+        one = kitti.CrossViewKitti(root, split, depth="none", noise="none")[i]
+        np.testing.assert_array_equal(s["cam_to_world"][0], one["cam_to_world"][0])
+        np.testing.assert_array_equal(s["images"][0], one["images"][0])
+  # A stride past the drive's first frame: negative frame numbers do not exist.
+  src = kitti.CrossViewKitti(root, "test1", num_views=3, depth="none",
+                             view_stride=max(e.frame for e in kitti.read_split(
+                                 root / "splits" / "test1_files.txt")) + 1)
+  assert all(src[i]["images"].shape[0] == 1 for i in range(len(src)))
 
 
 # --- bad input ---

@@ -10,7 +10,14 @@ neighbour jitter of the peers' chain (their chain agrees with the formula to < 1
 
 World frame of a sample (the satellite frame of satjax.data): origin on the ground under the patch
 centre, x = patch right, y = patch up, z up, metres. The patch is heading-aligned as in the peers, so
-x is the noisy prior's heading, not east. The prior (`gps_noisy`) is therefore (0, 0, 0) by construction.
+x is the noisy prior's heading, not east. The prior (`gps_noisy`) is therefore (0, 0, 0) by
+construction, and `gps_true` is image_02 of the query frame at (20u m ahead, 20v m left) along its
+heading theta * 10 deg: the peers' labels (u, v, theta), whose sign is the opposite of the prior's
+offset in docs/conventions.md (the same uniform distribution; the test offsets are theirs).
+
+Intrinsics: P_rect_02 as stored, scaled with the image. KITTI's own depth maps store a point at
+(floor u, floor v), so its coordinates already are the continuous pixel convention of
+docs/conventions.md; no half-pixel term.
 """
 
 import dataclasses
@@ -220,12 +227,13 @@ def camera_position_m(oxts) -> np.ndarray:
 
 
 def relative_pose(oxts_a, oxts_b) -> tuple[float, float, float]:
-  """Camera b relative to camera a: (forward m, left m, yaw rad CCW), in a's heading frame."""
+  """Camera b relative to camera a: (forward m, left m, yaw rad CCW in (-pi, pi]), in a's heading
+  frame."""
   d = camera_position_m(oxts_b) - camera_position_m(oxts_a)
   ya = oxts_a[5]
   fwd = d @ np.array([np.cos(ya), np.sin(ya)])
   left = d @ np.array([-np.sin(ya), np.cos(ya)])
-  return float(fwd), float(left), float(oxts_b[5] - ya)
+  return float(fwd), float(left), float(geo.wrap_angle(oxts_b[5] - ya))
 
 
 def camera_px_in_tile(yaw, mpp=METERS_PER_PIXEL, size=SATMAP_SIZE) -> np.ndarray:
@@ -303,19 +311,22 @@ class CrossViewKitti:
   """Random-access Cross-View KITTI source: `len(src)`, `src[i]` -> sample dict (satjax.data).
 
   split: 'train', 'test1' (same area) or 'test2' (cross area); split_dir defaults to <root>/splits.
-  noise: 'split' = the offsets stored in the test lines (the evaluation protocol; default for tests),
-    'random' = U(-1, 1)^3 from (seed, index) (the training protocol; default for train),
+  num_views / view_stride: the query frame k plus up to num_views - 1 previous frames k - stride,
+    k - 2 stride... of the drive, as far back as its image_02 and oxts files go (so the first frames
+    of a drive have fewer views).
+  satellite_size: the patch side in pixels (default: the tile's, 512); the patch always spans the
+    tile's 100.26 m.
+  noise: 'eval' = the offsets stored in the test lines (the evaluation protocol; default for tests),
+    'train' = U(-1, 1)^3 from (seed, index) (the training protocol; default for train),
     'none' = camera at the patch centre.
-  epochs: with 'random' noise, item i is entry i % n with noise draw from index i, for `epochs`
-    passes (len = n * epochs), so a pipeline epoch over this source sees fresh noise per pass, as
-    the synthetic and nuScenes sources do.
-  num_views / view_stride: the query frame plus previous frames k - stride, k - 2 stride... of the drive.
+  epochs: with 'train' noise, item i is entry i % n with noise draw from index i, for `epochs`
+    passes (len = n * epochs), so a pipeline epoch over this source sees fresh noise per pass.
   depth: 'auto' (annotated PNG where present, else projected velodyne), 'png', 'velodyne', 'none'.
   """
 
-  def __init__(self, root, split="train", split_dir=None, image_hw=DEFAULT_IMAGE_HW,
-               sat_size=SATMAP_SIZE, num_views=1, view_stride=1, depth="auto",
-               peer_compatible_intrinsics=False, noise=None, seed=0, epochs=1):
+  def __init__(self, root, split="train", num_views=1, satellite_size=None, noise=None, seed=0,
+               epochs=1, *, split_dir=None, image_hw=DEFAULT_IMAGE_HW, view_stride=1, depth="auto",
+               peer_compatible_intrinsics=False):
     self.root = pathlib.Path(root)
     if not (self.root / "raw_data").is_dir() or not (self.root / "satmap").is_dir():
       raise FileNotFoundError(f"Cross-View KITTI root {self.root} lacks raw_data/ or satmap/.\n{LAYOUT}")
@@ -326,14 +337,16 @@ class CrossViewKitti:
     split_dir = self.root / "splits" if split_dir is None else pathlib.Path(split_dir)
     self.entries = read_split(split_dir / SPLIT_FILES[split])
     self.split = split
-    self.noise = noise or ("random" if split == "train" else "split")
-    if self.noise == "split" and any(e.offsets is None for e in self.entries):
+    self.noise = noise or ("train" if split == "train" else "eval")
+    if self.noise not in ("train", "eval", "none"):
+      raise ValueError(f"noise must be 'train', 'eval' or 'none', got {self.noise!r}")
+    if self.noise == "eval" and any(e.offsets is None for e in self.entries):
       bad = next(e for e in self.entries if e.offsets is None)
-      raise ValueError(f"{bad.where}: noise='split' needs offsets u v theta on every line")
-    if self.noise != "random" and epochs != 1:
+      raise ValueError(f"{bad.where}: noise='eval' needs offsets u v theta on every line")
+    if self.noise != "train" and epochs != 1:
       raise ValueError(f"noise={self.noise!r} is fixed per sample; epochs must be 1, got {epochs}")
     self.epochs = epochs
-    self.image_hw, self.sat_size = tuple(image_hw), sat_size
+    self.image_hw, self.satellite_size = tuple(image_hw), satellite_size
     self.num_views, self.view_stride = num_views, view_stride
     self.depth, self.peer_compatible_intrinsics, self.seed = depth, peer_compatible_intrinsics, seed
     self._calib = {}
@@ -349,19 +362,27 @@ class CrossViewKitti:
 
   def offsets(self, index) -> np.ndarray:
     e = self.entries[index % len(self.entries)]
-    if self.noise == "split":
+    if self.noise == "eval":
       return np.asarray(e.offsets, np.float64)
-    if self.noise == "random":
+    if self.noise == "train":
       return draw_noise(self.seed, index)
-    if self.noise == "none":
-      return np.zeros(3)
-    raise ValueError(f"noise must be 'split', 'random' or 'none', got {self.noise!r}")
+    return np.zeros(3)
 
   def __getitem__(self, index):
     return self.load(index, self.offsets(index))
 
   def _drive_dir(self, e):
     return self.root / "raw_data" / e.date / e.drive
+
+  def frames(self, e) -> list[int]:
+    """The query frame, then the previous frames at the stride that the drive has files for."""
+    drive, frames = self._drive_dir(e), [e.frame]
+    for f in range(e.frame - self.view_stride, -1, -self.view_stride)[:self.num_views - 1]:
+      if not ((drive / "image_02" / "data" / f"{f:010d}.png").is_file()
+              and (drive / "oxts" / "data" / f"{f:010d}.txt").is_file()):
+        break
+      frames.append(f)
+    return frames
 
   def _depth(self, e, frame, image_wh, calib_cam, calib_velo):
     """(H, W) depth at self.image_hw and where it came from."""
@@ -387,7 +408,7 @@ class CrossViewKitti:
     offsets = np.asarray(offsets, np.float64)
     calib_cam, calib_velo = self.calib(e.date)
     drive = self._drive_dir(e)
-    frames = [e.frame - i * self.view_stride for i in range(self.num_views)]
+    frames = self.frames(e)
     oxts = [read_oxts(drive / "oxts" / "data" / f"{f:010d}.txt") for f in frames]
 
     # Satellite: the composed peer chain, one bilinear resampling (then INTER_AREA if downsizing).
@@ -396,19 +417,20 @@ class CrossViewKitti:
     if tile.shape[0] != tile.shape[1]:
       raise BadSampleError(f"satellite tile {sat_path} is {tile.shape[:2]}, expected square")
     tile_size = tile.shape[0]
-    warp_size = max(tile_size, self.sat_size)
+    size = self.satellite_size or tile_size
+    warp_size = max(tile_size, size)
     sat = geo.warp_patch(tile, satellite_affine(oxts[0][5], offsets, tile_size, warp_size), warp_size)
-    if warp_size != self.sat_size:
-      sat = cv2.resize(sat, (self.sat_size, self.sat_size), interpolation=cv2.INTER_AREA)
-    mpp = METERS_PER_PIXEL * SATMAP_SIZE / self.sat_size   # the tile always spans 512 * 0.1958 m
-    gt_px = label_px(offsets, mpp, self.sat_size)
-    if not geo.inside(gt_px, self.sat_size):
+    if warp_size != size:
+      sat = cv2.resize(sat, (size, size), interpolation=cv2.INTER_AREA)
+    mpp = METERS_PER_PIXEL * SATMAP_SIZE / size   # the tile always spans 512 * 0.1958 m
+    gt_px = label_px(offsets, mpp, size)
+    if not geo.inside(gt_px, size):
       raise BadSampleError(f"{e.where}: ground-truth camera {gt_px.round(2).tolist()} px falls outside "
-                           f"the {self.sat_size}-px satellite patch of {sat_path} (offsets {offsets})")
+                           f"the {size}-px satellite patch of {sat_path} (offsets {offsets})")
 
     # Query camera in the patch frame (x right, y up); other views through the oxts poses.
     heading = np.radians(offsets[2] * ROTATION_RANGE_DEG)
-    q0 = np.array([(gt_px[0] - self.sat_size / 2) * mpp, -(gt_px[1] - self.sat_size / 2) * mpp])
+    q0 = np.array([(gt_px[0] - size / 2) * mpp, -(gt_px[1] - size / 2) * mpp])
     a = heading - oxts[0][5]          # east-north -> patch frame rotation
     rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
     c0 = camera_position_m(oxts[0])
@@ -424,17 +446,19 @@ class CrossViewKitti:
       sources.append(src)
       # Level camera: roll and pitch are ignored, as the peers do.
       poses.append(geo.level_camera_to_world(q0 + rot @ (camera_position_m(o) - c0), CAMERA_HEIGHT_M,
-                                             heading + o[5] - oxts[0][5]))
+                                             heading + geo.wrap_angle(o[5] - oxts[0][5])))
 
     cam_lat, cam_lon = geo.mercator_to_latlon(*(c0 / geo.mercator_scale(KITTI_REF_LAT_DEG)))
+    poses = np.stack(poses)
     return {
         "images": np.stack(images).astype(np.float32) / 255.0,         # (N, H, W, 3)
         "depth": np.stack(depths),                                      # (N, H, W)
         "intrinsics": np.stack(ks).astype(np.float32),                  # (N, 3, 3)
-        "cam_to_world": np.stack(poses).astype(np.float32),             # (N, 4, 4)
+        "cam_to_world": poses.astype(np.float32),                       # (N, 4, 4)
         "satellite": sat.astype(np.float32) / 255.0,                    # (S, S, 3)
         "meters_per_pixel": np.float32(mpp),
         "gps_noisy": np.zeros(3, np.float32),     # prior (x, y, yaw) = patch centre, heading +x
+        "gps_true": geo.ground_pose(poses[0]).astype(np.float32),   # image_02 of the query frame
         "lat_lon": np.array([cam_lat, cam_lon]),  # true image_02 position, WGS84 degrees
         # KITTI only:
         "labels": offsets.astype(np.float32),     # (u, v, theta) in [-1, 1], the peers' labels
