@@ -113,7 +113,8 @@ def test_patch_content_is_the_map_around_the_camera(root, expected, sources):
   smp = eval_samples(expected)[0]
   split = LISTS[smp["list"]]
   i = locate(sources[split], smp["line"])
-  full = oxford.CrossViewOxford(root, split, heading_up=False, sat_size=oxford.PATCH_SIZE_MAP_PX)[i]
+  full = oxford.CrossViewOxford(root, split, heading_up=False,
+                               satellite_size=oxford.PATCH_SIZE_MAP_PX)[i]
   np.testing.assert_array_equal(np.round(full["satellite"][0, 0] * 255),
                                 smp["eccv_ccvpe_float"]["code_texture_at_crop_origin_rgb"])
   for s in (full, sources[split][i]):                     # north-up 800 px and heading-up 512 px
@@ -161,6 +162,35 @@ def test_lat_lon(sources):
   back = oxford.geo.latlon_to_utm(*s["lat_lon"], zone=oxford.UTM_ZONE)
   np.testing.assert_allclose(back, [e, n], atol=1e-3)
   assert 51.7 < s["lat_lon"][0] < 51.8 and -1.3 < s["lat_lon"][1] < -1.2   # Oxford
+
+
+def test_gps_true_is_the_camera_and_the_prior_has_its_heading(root, sources):
+  for split, src in sorted(sources.items()):
+    north = oxford.CrossViewOxford(root, split, heading_up=False)
+    for i in range(len(src)):
+      for s in (src[i], north[i]):
+        pose = s["cam_to_world"][0].astype(np.float64)
+        yaw = np.arctan2(pose[1, 2], pose[0, 2])
+        np.testing.assert_allclose(s["gps_true"], [pose[0, 3], pose[1, 3], yaw], atol=1e-5)
+        np.testing.assert_allclose(s["gps_noisy"], [0.0, 0.0, s["gps_true"][2]], atol=0)
+        assert -np.pi < s["gps_true"][2] <= np.pi
+      np.testing.assert_allclose(src[i]["gps_true"][2], np.pi / 2, atol=1e-6)    # heading up
+
+
+@pytest.mark.parametrize("yaw_deg,want_deg", [(4.7, 175.3), (-4.7, -175.3), (0.0, 180.0)])
+def test_north_up_heading_wraps_across_180_degrees(root, yaw_deg, want_deg):
+  """The lists' yaw is clockwise from west: 4.7 deg is 274.7 deg clockwise from north, i.e. 175.3 deg
+  counter-clockwise from east (not -184.7)."""
+  src = oxford.CrossViewOxford(root, "val", heading_up=False)
+  src.yaws = src.yaws.copy()
+  src.yaws[0] = np.radians(yaw_deg)
+  s = src[0]
+  np.testing.assert_allclose(np.degrees(s["gps_true"][2]), want_deg, atol=1e-5)
+  np.testing.assert_allclose(s["gps_noisy"][2], s["gps_true"][2], atol=0)
+  np.testing.assert_allclose(s["cam_to_world"][0, :2, 2], [np.cos(np.radians(want_deg)),
+                                                            np.sin(np.radians(want_deg))], atol=1e-6)
+  np.testing.assert_allclose(oxford.heading_ccw_from_east(np.radians(yaw_deg)), np.radians(want_deg),
+                             atol=1e-12)
 
 
 # --- bad input ---

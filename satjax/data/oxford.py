@@ -10,7 +10,12 @@ random disc offset (r < 200 sqrt 2 px). The ground truth is kept at its float po
 it to the full-res pixel first: at most 0.46 px at 512).
 
 World frame of a sample: origin on the ground under the patch centre, x = patch right, y = patch up,
-z up; with `heading_up` the camera faces +y.
+z up; with `heading_up` the camera faces +y. The prior is the patch centre with the true heading (the
+orientation is known in this protocol): `gps_noisy` = (0, 0, yaw), `gps_true` = (x, y, yaw) of the
+camera, yaw in (-pi, pi].
+
+Intrinsics: Boosting's Bumblebee K as published, scaled with the image and shifted by the 40-px crop;
+taken to be in the continuous pixel convention (no half-pixel term; the RobotCar SDK does not say).
 """
 
 import functools
@@ -74,6 +79,12 @@ def utm_to_map_px(easting, northing, affine=None) -> np.ndarray:
 def heading_cw_from_north_deg(yaw_rad):
   """The lists' yaw -> heading clockwise from map-up (true north), in [0, 360) (§2.2: yaw_deg - 90)."""
   return np.mod(np.degrees(yaw_rad) - 90.0, 360.0)
+
+
+def heading_ccw_from_east(yaw_rad):
+  """The lists' yaw -> heading of the camera in the north-up map frame, radians counter-clockwise from
+  east (x), in (-pi, pi]: 90 deg - heading_cw_from_north_deg."""
+  return geo.wrap_angle(np.radians(90.0 - heading_cw_from_north_deg(yaw_rad)))
 
 
 def read_list(path) -> list[tuple[str, float, float, str]]:
@@ -151,19 +162,21 @@ class CrossViewOxford:
   """Random-access Cross-View Oxford source: `len(src)`, `src[i]` -> sample dict (satjax.data).
 
   split: 'train', 'val', 'test1', 'test2', 'test3'; list_dir defaults to the root.
-  noise: 'grid' (val/test default: the deterministic 400-px grid), 'random' (train default: the disc
+  satellite_size: the patch side in pixels; it always spans 800 map pixels (73.9 m); default 512, the
+    peers' size.
+  noise: 'eval' (val/test default: the deterministic 400-px grid), 'train' (train default: the disc
     offset from (seed, index)), 'none' (patch centred on the rounded GT pixel, the peers' noise-free
     crop).
-  epochs: with 'random' noise, item i is entry i % n with the offset drawn from index i, for `epochs`
-    passes (len = n * epochs): fresh noise per pass, as the synthetic and nuScenes sources do.
+  epochs: with 'train' noise, item i is entry i % n with the offset drawn from index i, for `epochs`
+    passes (len = n * epochs): fresh noise per pass.
   heading_up: rotate the patch by yaw_deg - 90 (OpenCV, CCW) so the vehicle faces up (known
     orientation, ECCV/Boosting); False keeps it north-up (CCVPE).
   camera_height_m: the Bumblebee's height above the road is not in DATASETS.md; z = this value.
   """
 
-  def __init__(self, root, split="train", list_dir=None, image_hw=DEFAULT_IMAGE_HW, sat_size=SAT_SIZE,
-               heading_up=True, peer_compatible_intrinsics=False, noise=None, seed=0,
-               camera_height_m=0.0, epochs=1):
+  def __init__(self, root, split="train", satellite_size=SAT_SIZE, noise=None, seed=0, epochs=1, *,
+               list_dir=None, image_hw=DEFAULT_IMAGE_HW, heading_up=True,
+               peer_compatible_intrinsics=False, camera_height_m=0.0):
     self.root = pathlib.Path(root)
     self.map_path = self.root / "satellite_map_new.png"
     if not self.map_path.is_file():
@@ -176,13 +189,13 @@ class CrossViewOxford:
     self.entries = lists[split]
     self.yaws = read_yaws(list_dir, split, {s: len(v) for s, v in lists.items()})
     self.split = split
-    self.noise = noise or ("random" if split == "train" else "grid")
-    if self.noise not in ("grid", "random", "none"):
-      raise ValueError(f"noise must be 'grid', 'random' or 'none', got {self.noise!r}")
-    if self.noise != "random" and epochs != 1:
+    self.noise = noise or ("train" if split == "train" else "eval")
+    if self.noise not in ("train", "eval", "none"):
+      raise ValueError(f"noise must be 'train', 'eval' or 'none', got {self.noise!r}")
+    if self.noise != "train" and epochs != 1:
       raise ValueError(f"noise={self.noise!r} is fixed per sample; epochs must be 1, got {epochs}")
     self.epochs = epochs
-    self.image_hw, self.sat_size, self.heading_up = tuple(image_hw), sat_size, heading_up
+    self.image_hw, self.satellite_size, self.heading_up = tuple(image_hw), satellite_size, heading_up
     self.peer_compatible_intrinsics, self.seed = peer_compatible_intrinsics, seed
     self.camera_height_m = camera_height_m
     self.affine = utm_to_map_affine()
@@ -200,10 +213,10 @@ class CrossViewOxford:
 
   def patch_centre(self, index, map_px) -> np.ndarray:
     """(2,) continuous map (col, row) of the patch centre under the noise protocol."""
-    if self.noise == "grid":
+    if self.noise == "eval":
       return grid_crop_origin(map_px) + PATCH_SIZE_MAP_PX / 2
     centre = np.round(map_px)
-    if self.noise == "random":
+    if self.noise == "train":
       centre = centre + train_offset(self.seed, index)
     return centre
 
@@ -222,12 +235,13 @@ class CrossViewOxford:
                            f"{centre.tolist()} leaves {self.map_path} ({big.shape[1]}x{big.shape[0]})")
     heading_cw = heading_cw_from_north_deg(yaw)
     angle = (np.degrees(yaw) - 90.0) if self.heading_up else 0.0
-    sat, m = geo.cut_patch(big, centre, PATCH_SIZE_MAP_PX, self.sat_size, angle)
+    size = self.satellite_size
+    sat, m = geo.cut_patch(big, centre, PATCH_SIZE_MAP_PX, size, angle)
     gt_px = geo.apply_affine(m, map_px)
-    if not geo.inside(gt_px, self.sat_size):
+    if not geo.inside(gt_px, size):
       raise BadSampleError(f"{where}: ground-truth camera {gt_px.round(2).tolist()} px falls outside "
-                           f"the {self.sat_size}-px patch")
-    mpp = MAP_METERS_PER_PIXEL * PATCH_SIZE_MAP_PX / self.sat_size
+                           f"the {size}-px patch")
+    mpp = MAP_METERS_PER_PIXEL * PATCH_SIZE_MAP_PX / size
 
     image = read_image(self.root / ground)
     if (image.shape[1], image.shape[0]) != GROUND_WH:
@@ -235,13 +249,10 @@ class CrossViewOxford:
                            f"expected {GROUND_WH[0]}x{GROUND_WH[1]}")
     image = cv2.resize(image, self.image_hw[::-1], interpolation=cv2.INTER_AREA)
 
-    # Heading CCW from patch-right: 90 - heading_cw north-up, plus the patch rotation.
-    yaw_patch = np.radians(90.0 - heading_cw + angle)
-    pos = np.array([(gt_px[0] - self.sat_size / 2) * mpp, -(gt_px[1] - self.sat_size / 2) * mpp])
-    c, s = np.cos(yaw_patch), np.sin(yaw_patch)
-    pose = np.eye(4)
-    pose[:3, 0], pose[:3, 1], pose[:3, 2] = (s, -c, 0.0), (0.0, 0.0, -1.0), (c, s, 0.0)
-    pose[:3, 3] = (pos[0], pos[1], self.camera_height_m)
+    # Heading CCW from patch-right: the north-up heading plus the patch rotation.
+    yaw_patch = float(geo.wrap_angle(heading_ccw_from_east(yaw) + np.radians(angle)))
+    pos = np.array([(gt_px[0] - size / 2) * mpp, -(gt_px[1] - size / 2) * mpp])
+    pose = geo.level_camera_to_world(pos, self.camera_height_m, yaw_patch)
     lat, lon = geo.utm_to_latlon(easting, northing, UTM_ZONE)
     h, w = self.image_hw
     return {
@@ -253,6 +264,7 @@ class CrossViewOxford:
         "meters_per_pixel": np.float32(mpp),
         # Prior = patch centre; the orientation is known in this protocol, so the prior yaw is true.
         "gps_noisy": np.array([0.0, 0.0, yaw_patch], np.float32),
+        "gps_true": np.array([pos[0], pos[1], yaw_patch], np.float32),
         "lat_lon": np.array([lat, lon]),
         # Oxford only:
         "gt_px": gt_px.astype(np.float32),            # continuous (col, row) of the camera in the patch
