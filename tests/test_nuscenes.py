@@ -90,8 +90,8 @@ def cameras(expected):
 
 @pytest.fixture(scope="module")
 def source(root, version, nusc, cameras):
-  # The tile as stored (world origin at the tile centre), so pixels compare with expected.json.
-  return nus.NuScenesSource(root, version, cameras=cameras, nusc=nusc, centre_on_prior=False)
+  # The tile as stored, world origin at its centre: pixels compare with expected.json.
+  return nus.NuScenesSource(root, version, cameras=cameras, nusc=nusc)
 
 
 def _close(actual, want, atol, what=""):
@@ -296,11 +296,13 @@ def test_lidar_projection(nusc, root, expected, sample_cam, tol):
                                tol["projected_uv_px_times_depth_all_points"])
   _close(coloring, depth, tol["projected_depth_m"])
 
-  # The rasterised depth map holds every kept point (or a nearer one on the same pixel).
-  dmap = nus.depth_image(uv, depth, rec["height"], rec["width"])
-  got = dmap[np.rint(uv[:, 1]).astype(int), np.rint(uv[:, 0]).astype(int)]
+  # The rasterised depth map holds every kept point (or a nearer one on the same pixel), in the
+  # pixel (floor v, floor u) of its continuous coordinates (OpenCV's + 0.5).
+  cont = uv + 0.5
+  dmap = nus.depth_image(cont, depth, rec["height"], rec["width"])
+  got = dmap[np.floor(cont[:, 1]).astype(int), np.floor(cont[:, 0]).astype(int)]
   assert np.all((got > 0) & (got <= depth.astype(np.float32)))
-  assert int((dmap > 0).sum()) == len(np.unique(np.rint(uv).astype(int), axis=0))
+  assert int((dmap > 0).sum()) == len(np.unique(np.floor(cont).astype(int), axis=0))
 
   raw = np.fromfile(root / nusc.get("sample_data", lidar_sd)["filename"], np.float32).reshape(-1, 5)
   image = nus.read_image(root / rec["filename"])
@@ -428,24 +430,39 @@ def test_source_sample_dict(source, nusc, root, expected, sample_token, tol, cam
   assert d["meters_per_pixel"] == tile.metres_per_pixel
   assert d["sample_token"] == sample_token and d["scene_name"] == exp["scene_name"]
   assert d["cameras"] == cameras and d["location"] == exp["location"]
-  _close(d["lat_lon"], [exp["ego_pose"]["lat_deg"], exp["ego_pose"]["lon_deg"]], tol["latlon_deg"])
 
   # The world frame is the satellite frame: the ego and CAM_FRONT land on their expected tile pixels.
   mpp = float(d["meters_per_pixel"])
   to_px = lambda xy: np.array([S / 2 + xy[0] / mpp, S / 2 - xy[1] / mpp])
-  _close(to_px(d["gps_true"][:2]), exp["satellite"]["ego_pixel_uv"], tol["satellite_px"])
-  _close(d["gps_true"][2], math.radians(exp["ego_pose"]["yaw_deg"]), 1e-6)
+  _close(to_px(d["ego_pose"][:2]), exp["satellite"]["ego_pixel_uv"], tol["satellite_px"])
+  _close(d["ego_pose"][2], math.radians(exp["ego_pose"]["yaw_deg"]), 1e-6)
+  # gps_true and lat_lon are the query camera, view 0: its position and the heading of its optical
+  # axis; lat/lon through the tile's own formula lands on the camera's pixel.
+  query = np.asarray(exp[cameras[0]]["cam_to_world_4x4"])
+  _close(d["gps_true"][:2], d["cam_to_world"][0][:2, 3], 1e-5)
+  _close(d["gps_true"][2], math.atan2(query[1, 2], query[0, 2]), 1e-6)
+  _close(tile.latlon_to_pixel(*d["lat_lon"]), to_px(d["gps_true"][:2]), tol["satellite_px"])
+  if cameras[0] == "CAM_FRONT":
+    _close(to_px(d["gps_true"][:2]), exp["satellite"]["cam_front_pixel_uv"], tol["satellite_px"])
   offset = np.array([*d["world_origin_global"], 0.0])
   for i, cam in enumerate(cameras):
     e = exp[cam]
     # float32 in the world frame (|t| < 200 m): ~1e-5 m resolution.
     _close(d["cam_to_world"][i][:3, :3], np.asarray(e["cam_to_world_4x4"])[:3, :3], 1e-6)
     _close(d["cam_to_world"][i][:3, 3] + offset, np.asarray(e["cam_to_world_4x4"])[:3, 3], 5e-5)
-    _close(d["intrinsics"][i], e["intrinsic"], 1e-4)
+    # The devkit's OpenCV K with the pixel centres moved to j + 1/2.
+    K = np.asarray(e["intrinsic"], np.float64)
+    _close(d["intrinsics"][i], K + [[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]], 1e-4)
     assert d["timestamps"][i] == e["timestamp"]
     assert int((d["depth"][i] > 0).sum()) <= e["lidar_projection"]["num_points"]
+    # A named lidar point projected with the sample's own K and pose: at the devkit's pixel + 1/2,
+    # and its depth (or a nearer one's) in pixel (floor v, floor u).
+    T = d["cam_to_world"][i].astype(np.float64)
     for name, p in e.get("named_points", {}).items():
-      z = d["depth"][i][int(round(p["v"])), int(round(p["u"]))]
+      q = np.linalg.inv(T) @ np.append(np.asarray(p["xyz_world"]) - offset, 1.0)
+      u, v, w = d["intrinsics"][i].astype(np.float64) @ q[:3]
+      _close([u / w, v / w], [p["u"] + 0.5, p["v"] + 0.5], tol["projected_uv_px_named_points"], name)
+      z = d["depth"][i][int(np.floor(v / w)), int(np.floor(u / w))]
       assert 0 < z <= p["depth_m"] + tol["projected_depth_m"], name
     if cam == "CAM_FRONT":
       _close(to_px(d["cam_to_world"][i][:2, 3]), exp["satellite"]["cam_front_pixel_uv"],
@@ -477,7 +494,8 @@ def test_source_len_and_splits(root, version, nusc, expected):
 
 def test_noise_protocol(root, version, nusc, expected):
   tokens = [t for s in expected["scenes"].values() for t in s["sample_tokens"]]
-  ev = nus.NuScenesSource(root, version, nusc=nusc, seed=7, centre_on_prior=False)
+  ev = nus.NuScenesSource(root, version, nusc=nusc, seed=7)
+  assert ev.noise == "eval"
   # Fixed per sample, keyed by token: the same in any split, on every access.
   for i, (_, toks) in enumerate(ev.samples):
     _close(ev[i]["noise_uvt"], nus.eval_noise(toks[0], 7), 1e-7)
@@ -487,8 +505,7 @@ def test_noise_protocol(root, version, nusc, expected):
   _close(one[0]["noise_uvt"], nus.eval_noise(one.samples[0][1][0], 7), 1e-7)
   assert not np.allclose(nus.eval_noise(tokens[0], 7), nus.eval_noise(tokens[0], 8))
   # Fresh in training: per sample and per epoch (item i = sample i % n, draw i // n), reproducibly.
-  tr = nus.NuScenesSource(root, version, nusc=nusc, training=True, seed=7, epochs=2,
-                          centre_on_prior=False)
+  tr = nus.NuScenesSource(root, version, nusc=nusc, noise="train", seed=7, epochs=2)
   n = len(tr.samples)
   assert len(tr) == 2 * n
   first, again = tr[0]["noise_uvt"], tr[n]["noise_uvt"]
@@ -509,37 +526,23 @@ def test_noise_protocol(root, version, nusc, expected):
   _close(p, [1.0 + 5.0, 2.0 + 10.0, math.radians(100)], 1e-12)
 
 
-def test_centre_on_prior_and_resize(root, version, nusc, expected):
+def test_noise_none_and_resize(root, version, nusc, expected):
   token = sorted(expected["samples"])[0]
-  base = nus.NuScenesSource(root, version, nusc=nusc, centre_on_prior=False)
-  cut = nus.NuScenesSource(root, version, nusc=nusc)   # the default: patch centred on the prior
-  i = _index_of(base, token)
-  a, b = base[i], cut[i]
-  _close(b["gps_noisy"][:2], [0, 0], 0)
-  _close(b["gps_true"][:2], a["gps_true"][:2] - a["gps_noisy"][:2], 1e-4)
-  _close(b["world_origin_global"], a["world_origin_global"] + a["gps_noisy"][:2], 1e-4)
-  S, mpp = b["satellite"].shape[0], float(b["meters_per_pixel"])
-  # The patch is the tile translated: each patch pixel centre samples the tile (bilinearly) at the
-  # same world point. OpenCV quantises coordinates to 1/32 px, hence a few levels of tolerance.
-  tile = a["satellite"]
-  rows, cols = np.mgrid[:S, :S] + 0.5                         # (S, S) continuous patch coords
-  shift = np.array([b["gps_true"][0] - a["gps_true"][0], a["gps_true"][1] - b["gps_true"][1]]) / mpp
-  su, sv = cols - shift[0] - 0.5, rows - shift[1] - 0.5       # tile index coordinates
-  j0, i0 = np.floor(su).astype(int), np.floor(sv).astype(int)
-  fu, fv = (su - j0)[..., None], (sv - i0)[..., None]
-  ok = (j0 >= 0) & (i0 >= 0) & (j0 + 1 < S) & (i0 + 1 < S)
-  j0, i0 = np.clip(j0, 0, S - 2), np.clip(i0, 0, S - 2)
-  want = ((1 - fv) * ((1 - fu) * tile[i0, j0] + fu * tile[i0, j0 + 1])
-          + fv * ((1 - fu) * tile[i0 + 1, j0] + fu * tile[i0 + 1, j0 + 1]))
-  assert ok.mean() > 0.5
-  _close(b["satellite"][ok], want[ok], 8 / 255)
-  _close(b["satellite"][~ok & (np.abs(su - S / 2) > S / 2 + 1)], 0, 0)    # black outside the tile
-  _close(b["gps_noisy"][2], a["gps_noisy"][2], 0)
-  _close(b["cam_to_world"][:, :2, 3], a["cam_to_world"][:, :2, 3] - a["gps_noisy"][:2], 1e-4)
-  big = nus.NuScenesSource(root, version, nusc=nusc, centre_on_prior=False,
-                           satellite_size=2 * a["satellite"].shape[0])[i]
-  assert big["satellite"].shape[0] == 2 * a["satellite"].shape[0]
-  _close(big["meters_per_pixel"], a["meters_per_pixel"] / 2, 1e-7)
+  a = nus.NuScenesSource(root, version, nusc=nusc)
+  none = nus.NuScenesSource(root, version, nusc=nusc, noise="none")
+  i = _index_of(a, token)
+  _close(none[i]["gps_noisy"], none[i]["gps_true"], 0)
+  _close(none[i]["gps_true"], a[i]["gps_true"], 0)
+  assert not np.allclose(a[i]["gps_noisy"], a[i]["gps_true"])
+  big = nus.NuScenesSource(root, version, nusc=nusc, satellite_size=2 * a[i]["satellite"].shape[0])[i]
+  assert big["satellite"].shape[0] == 2 * a[i]["satellite"].shape[0]
+  _close(big["meters_per_pixel"], a[i]["meters_per_pixel"] / 2, 1e-7)
+  _close(big["cam_to_world"], a[i]["cam_to_world"], 0)    # the same metric frame
+  # The default follows the devkit split: train noise for training splits, the fixed draw else.
+  assert nus.NuScenesSource(root, version, split="mini_train", nusc=nusc).noise == "train"
+  assert nus.NuScenesSource(root, version, split="mini_val", nusc=nusc).noise == "eval"
+  with pytest.raises(ValueError, match="noise"):
+    nus.NuScenesSource(root, version, nusc=nusc, noise="random")
 
 
 # --- bad input ---

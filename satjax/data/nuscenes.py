@@ -6,12 +6,21 @@ tile of ~250 m x 250 m per sample from a user folder, the noise protocol of §5,
 
 Frames (all right-handed):
   global     nuScenes map frame: metres, x east, y north, z up, origin at the map's SW corner
-  world      the satellite frame of SYNTHETIC.md: origin at the patch centre, x east, y north, z up.
-             world = global - (g0_x, g0_y, 0), a pure translation; g0 is chosen so that the sample's ego
-             position lands exactly where the tile's own lat/lon formula puts it (see `sample_world_origin`)
+  world      the satellite frame of docs/conventions.md: origin at the tile centre, x east, y north,
+             z up. world = global - (g0_x, g0_y, 0), a pure translation; g0 is chosen so that the
+             sample's ego position lands exactly where the tile's own lat/lon formula puts it (see
+             `sample_world_origin`)
   ego        x forward, y left, z up;  camera: OpenCV (x right, y down, z forward), as nuScenes stores it.
 
-Layout expected under `dataroot` (the devkit's, plus `satmap/`):
+The query camera is the first of `cameras` at the sample's keyframe: `gps_true` is its ground pose
+(the heading of its optical axis), `gps_noisy` that pose under the noise protocol, `lat_lon` its
+position; the ego pose (rear axle) stays as the extra `ego_pose`.
+
+Intrinsics: the devkit's K is OpenCV's (pixel centres on integers); the samples carry it with cx, cy
++ 0.5, the continuous convention of docs/conventions.md, and splat lidar depth with it: a point at
+continuous (u, v) lands in pixel (floor v, floor u).
+
+Layout expected under `root` (the devkit's dataroot, plus `satmap/`):
   <version>/*.json                        the 13 tables (v1.0-trainval, v1.0-mini, ...)
   samples/CAM_*/..jpg, samples/LIDAR_TOP/..pcd.bin, sweeps/...   as released
   maps/<map_token>.png                    the devkit checks they exist
@@ -215,12 +224,16 @@ def project_points(points: np.ndarray, T_cam_from_pts: np.ndarray, K: np.ndarray
   return uv[index], depth[index], index
 
 
+# OpenCV pixel coordinates (centres on integers) -> continuous ones (centres at j + 1/2).
+OPENCV_TO_CONTINUOUS = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
+
+
 def depth_image(uv: np.ndarray, depth: np.ndarray, height: int, width: int) -> np.ndarray:
-  """(H, W) float32 sparse depth, 0 = invalid; a point lands on the pixel whose centre is nearest
-  (integer coordinates, OpenCV intrinsics), the nearest point wins where several do."""
+  """(H, W) float32 sparse depth, 0 = invalid, from (M, 2) continuous pixel coordinates: a point at
+  (u, v) lands in pixel (floor v, floor u); the nearest point wins where several do."""
   out = np.full((height, width), np.inf, np.float32)
-  cols = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, width - 1)
-  rows = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, height - 1)
+  cols = np.clip(np.floor(uv[:, 0]).astype(np.int64), 0, width - 1)
+  rows = np.clip(np.floor(uv[:, 1]).astype(np.int64), 0, height - 1)
   np.minimum.at(out, (rows, cols), depth.astype(np.float32))
   out[np.isinf(out)] = 0.0
   return out
@@ -360,29 +373,27 @@ class NuScenesSource:
   """Random-access nuScenes + satellite samples (`len(source)`, `source[i]` -> sample dict).
 
   One sample = a keyframe with `cameras` (and the same cameras at `history` previous keyframes), its
-  tile cut to the satellite frame, lidar depth and the noisy prior. Samples with fewer than `history`
-  earlier keyframes in their scene are left out.
+  north-up tile as stored (the world origin at its centre), lidar depth and the noisy prior of the
+  query camera (`cameras[0]` at the keyframe). Samples with fewer than `history` earlier keyframes in
+  their scene are left out.
 
   Args:
-    dataroot: the devkit dataroot; version: "v1.0-trainval", "v1.0-mini", ...
+    root: the devkit dataroot; version: "v1.0-trainval", "v1.0-mini", ...
     split: a devkit split name (create_splits_scenes: "train", "val", "mini_train", ...), a list of
       scene names, or None for every scene of the version.
-    satmap_dir: tile folder; default <dataroot>/satmap.
-    training: noise `train_noise(token, seed, draw)`, fresh per sample and epoch; else the fixed
-      `eval_noise(token, seed)`. Item i is sample i % n with draw i // n, for `epochs` (train only).
-    nsweeps: lidar sweeps accumulated for the depth maps (1 = the keyframe only).
     satellite_size: resize the tile to this many pixels (INTER_AREA), None = as stored.
-    centre_on_prior: (default) cut a tile-sized, north-up patch centred on the noisy prior (black
-      outside the tile, as the KITTI peers' translated tiles); the world origin moves with it, so
-      `gps_noisy` = (0, 0, noisy yaw) as in the synthetic world. False: the tile as stored, world
-      origin at the tile centre, `gps_noisy` = the prior in that frame.
+    noise: "train" = `train_noise(token, seed, draw)`, fresh per sample and epoch (item i is sample
+      i % n with draw i // n, for `epochs`); "eval" = the fixed `eval_noise(token, seed)`; "none" =
+      the prior is the truth. Default: "train" for a devkit split whose name holds "train", else
+      "eval".
+    satmap_dir: tile folder; default <root>/satmap.
+    nsweeps: lidar sweeps accumulated for the depth maps (1 = the keyframe only).
   """
 
-  def __init__(self, dataroot, version="v1.0-trainval", split=None, satmap_dir=None,
-               cameras=("CAM_FRONT",), history=0, training=False, seed=0, epochs=1, nsweeps=1,
-               min_dist=1.0, satellite_size=None, centre_on_prior=True,
-               earth_radius_m=EARTH_RADIUS_M, nusc=None):
-    self.nusc = nusc if nusc is not None else open_nuscenes(dataroot, version)
+  def __init__(self, root, version="v1.0-trainval", split=None, satellite_size=None, noise=None,
+               seed=0, epochs=1, *, satmap_dir=None, cameras=("CAM_FRONT",), history=0, nsweeps=1,
+               min_dist=1.0, earth_radius_m=EARTH_RADIUS_M, nusc=None):
+    self.nusc = nusc if nusc is not None else open_nuscenes(root, version)
     self.satmap_dir = pathlib.Path(satmap_dir or pathlib.Path(self.nusc.dataroot) / "satmap")
     if not self.satmap_dir.is_dir():
       raise _missing("satellite folder", self.satmap_dir)
@@ -390,13 +401,16 @@ class NuScenesSource:
     bad = [c for c in self.cameras if c not in CAMERAS]
     if bad:
       raise ValueError(f"nuScenes: unknown cameras {bad}; choose from {CAMERAS}")
-    self.history, self.training, self.seed = int(history), bool(training), int(seed)
-    if not self.training and epochs != 1:
-      raise ValueError(f"nuScenes: evaluation noise is fixed per sample; epochs must be 1, got {epochs}")
-    self.epochs = int(epochs)
-    self.nsweeps, self.min_dist = int(nsweeps), float(min_dist)
-    self.satellite_size, self.centre_on_prior = satellite_size, bool(centre_on_prior)
-    self.earth_radius_m = float(earth_radius_m)
+    if noise is None:
+      noise = "train" if isinstance(split, str) and "train" in split else "eval"
+    if noise not in ("train", "eval", "none"):
+      raise ValueError(f"nuScenes: noise must be 'train', 'eval' or 'none', got {noise!r}")
+    if noise != "train" and epochs != 1:
+      raise ValueError(f"nuScenes: noise={noise!r} is fixed per sample; epochs must be 1, "
+                       f"got {epochs}")
+    self.noise, self.seed, self.epochs = noise, int(seed), int(epochs)
+    self.history, self.nsweeps, self.min_dist = int(history), int(nsweeps), float(min_dist)
+    self.satellite_size, self.earth_radius_m = satellite_size, float(earth_radius_m)
     self.scenes = self._select_scenes(split)
     self.samples = []            # [(scene_name, [sample tokens, query first, then older])]
     for scene in self.scenes:
@@ -421,18 +435,20 @@ class NuScenesSource:
   def __len__(self) -> int:
     return len(self.samples) * self.epochs
 
-  def noise(self, index: int) -> np.ndarray:
-    """(3,) (u, v, theta) of item `index`: `train_noise` in training, `eval_noise` otherwise."""
+  def noise_uvt(self, index: int) -> np.ndarray:
+    """(3,) (u, v, theta) of item `index` under the source's noise."""
     token = self.samples[index % len(self.samples)][1][0]
-    if self.training:
+    if self.noise == "train":
       return train_noise(token, self.seed, index // len(self.samples))
-    return eval_noise(token, self.seed)
+    if self.noise == "eval":
+      return eval_noise(token, self.seed)
+    return np.zeros(3)
 
   def __getitem__(self, index: int) -> dict[str, Any]:
     index = int(index)
     if not 0 <= index < len(self):
       raise IndexError(f"index {index} out of range for a nuScenes source of length {len(self)}")
-    return self.load(index % len(self.samples), self.noise(index))
+    return self.load(index % len(self.samples), self.noise_uvt(index))
 
   def load(self, index: int, noise_uvt: Sequence[float]) -> dict[str, Any]:
     """The sample dict of `index` with a given noise (u, v, theta) in [-1, 1]."""
@@ -443,46 +459,40 @@ class NuScenesSource:
     location = scene_location(nusc, sample["scene_token"])
     ego = sample_ego_pose(nusc, token)
     ego_xy = np.asarray(ego["translation"][:2], np.float64)
-    yaw = quaternion_yaw(ego["rotation"])
 
     sat, tile = read_tile(self.satmap_dir, scene_name, token)
     origin = sample_world_origin(location, ego_xy, tile, self.earth_radius_m)
-    gps_true = np.array([*(ego_xy - origin), yaw])
-    gps_noisy = noisy_pose(*gps_true, noise_uvt)
-    mpp = tile.metres_per_pixel
-    # Ground truth must lie on the stored tile (before any re-cut, which would only show black there).
+    to_world = np.eye(4)
+    to_world[:2, 3] = -origin    # global -> world
     views = []
     for tok in tokens:
       data = nusc.get("sample", tok)["data"]
       missing = [c for c in self.cameras if c not in data]
       if missing:
         raise BadSampleError(f"nuScenes: sample {tok} has no {missing} keyframe")
-      views += [(tok, data["LIDAR_TOP"], data[c], c) for c in self.cameras]
-    xy = np.array([gps_true[:2]] + [sensor_to_global(nusc, v[2])[:2, 3] - origin for v in views])
-    px = np.stack(tile.metres_to_pixel(xy[:, 0], xy[:, 1]), -1)        # (1 + N, 2)
+      views += [(data["LIDAR_TOP"], data[c], c) for c in self.cameras]
+    poses = np.stack([to_world @ sensor_to_global(nusc, cam_sd) for _, cam_sd, _ in views])
+    gps_true = geo.ground_pose(poses[0])                                   # the query camera
+    gps_noisy = noisy_pose(*gps_true, noise_uvt)
+    gps_noisy[2] = geo.wrap_angle(gps_noisy[2])
+    ego_pose = np.array([*(ego_xy - origin), quaternion_yaw(ego["rotation"])])
+
+    # The ground truth (ego and cameras) must lie on the tile.
+    xy = np.concatenate([ego_pose[None, :2], poses[:, :2, 3]])             # (1 + N, 2)
+    px = np.stack(tile.metres_to_pixel(xy[:, 0], xy[:, 1]), -1)
     if not np.all(geo.inside(px, tile.width_px)):
       raise BadSampleError(f"nuScenes: ground truth of sample {token} falls outside its satellite "
                            f"patch {tile.image} (ego and camera pixels {px.round(1).tolist()}, "
                            f"tile {tile.width_px} px)")
-    if self.centre_on_prior:
-      # A north-up patch of the tile's size centred on the prior: the world origin moves there.
-      centre = np.array(tile.metres_to_pixel(gps_noisy[0], gps_noisy[1]))
-      sat, _ = geo.cut_patch(sat, centre, tile.width_px)
-      origin = origin + gps_noisy[:2]
-      gps_true[:2] -= gps_noisy[:2]
-      gps_noisy[:2] = 0.0
-    size = sat.shape[0]
+    mpp, size = tile.metres_per_pixel, sat.shape[0]
     if self.satellite_size and self.satellite_size != size:
       sat = cv2.resize(sat, (self.satellite_size, self.satellite_size), interpolation=cv2.INTER_AREA
                        if self.satellite_size < size else cv2.INTER_LINEAR)
       mpp *= size / self.satellite_size
-      size = self.satellite_size
-    to_world = np.eye(4)
-    to_world[:2, 3] = -origin    # global -> world
 
-    images, depths, Ks, poses, stamps, names = [], [], [], [], [], []
+    images, depths, Ks, stamps, names = [], [], [], [], []
     points, points_sd = None, None
-    for _, lidar_sd, cam_sd, cam in views:
+    for lidar_sd, cam_sd, cam in views:
       if points_sd != lidar_sd:
         points, points_sd = lidar_points(nusc, lidar_sd, self.nsweeps, self.min_dist), lidar_sd
       rec = nusc.get("sample_data", cam_sd)
@@ -492,34 +502,29 @@ class NuScenesSource:
         raise BadSampleError(f"nuScenes: image {rec['filename']} is {W}x{H} px, the table says "
                              f"{rec['width']}x{rec['height']}")
       K = camera_intrinsics(nusc, cam_sd)
+      # The devkit's filter on its own (OpenCV) coordinates; depth and K in continuous ones.
       uv, z, _ = project_points(points, lidar_to_camera(nusc, lidar_sd, cam_sd), K, W, H,
                                 self.min_dist)
       images.append(image.astype(np.float32) / 255.0)
-      depths.append(depth_image(uv, z, H, W))
-      Ks.append(K)
-      poses.append(to_world @ sensor_to_global(nusc, cam_sd))
+      depths.append(depth_image(uv + 0.5, z, H, W))
+      Ks.append(OPENCV_TO_CONTINUOUS @ K)
       stamps.append(rec["timestamp"])
       names.append(cam)
 
-    cam_xy = np.stack(poses)[:, :2, 3]                                   # (N, 2) world metres
-    px = np.stack([size / 2 + cam_xy[:, 0] / mpp, size / 2 - cam_xy[:, 1] / mpp], -1)
-    ego_px = np.array([size / 2 + gps_true[0] / mpp, size / 2 - gps_true[1] / mpp])
-    if not (geo.inside(ego_px, size) and np.all(geo.inside(px, size))):
-      raise BadSampleError(f"nuScenes: ground truth of sample {token} falls outside its satellite "
-                           f"patch {tile.image} (ego pixel {ego_px.round(1).tolist()}, "
-                           f"cameras {px.round(1).tolist()}, patch {size} px)")
-    lat, lon = global_to_latlon(location, ego_xy[0], ego_xy[1], self.earth_radius_m)
+    cam_xy = poses[0, :2, 3] + origin                                      # global metres
+    lat, lon = global_to_latlon(location, cam_xy[0], cam_xy[1], self.earth_radius_m)
     return {
         "images": np.stack(images),                          # (N, H, W, 3) float32 [0, 1]
         "depth": np.stack(depths),                           # (N, H, W) metres, 0 = invalid
-        "intrinsics": np.stack(Ks).astype(np.float32),       # (N, 3, 3)
-        "cam_to_world": np.stack(poses).astype(np.float32),  # (N, 4, 4) OpenCV camera -> world
+        "intrinsics": np.stack(Ks).astype(np.float32),       # (N, 3, 3) continuous pixels
+        "cam_to_world": poses.astype(np.float32),            # (N, 4, 4) OpenCV camera -> world
         "satellite": sat.astype(np.float32) / 255.0,         # (S, S, 3) north-up
         "meters_per_pixel": np.float32(mpp),
         "gps_noisy": gps_noisy.astype(np.float32),           # (3,) x, y m, yaw rad (0 = east, CCW)
-        "lat_lon": np.array([lat, lon], np.float64),         # (2,) true ego position, degrees
+        "gps_true": gps_true.astype(np.float32),             # (3,) the query camera
+        "lat_lon": np.array([lat, lon], np.float64),         # (2,) query camera, degrees
         # nuScenes only
-        "gps_true": gps_true.astype(np.float32),             # (3,) ego at the sample timestamp
+        "ego_pose": ego_pose.astype(np.float32),             # (3,) ego (rear axle) x, y, yaw
         "noise_uvt": np.asarray(noise_uvt, np.float32),      # (3,) labels in [-1, 1]
         "world_origin_global": origin,                       # (2,) float64: global = world + this
         "timestamps": np.asarray(stamps, np.int64),          # (N,) microseconds
