@@ -134,6 +134,7 @@ def test_training_crops_and_noise(root, expected):
     np.testing.assert_array_equal(np.concatenate([c - 600, c + 600]),
                                   smp["noise_free_crop1200_x0y0_x1y1"])
     np.testing.assert_allclose(s["gt_px"], 256, atol=0.5 * 0.64 * np.sqrt(2) + 1e-6)
+    np.testing.assert_array_equal(s["gps_noisy"], s["gps_true"])     # no noise: the prior is true
     r = rand[i]
     off = r["patch_centre_map_px"] - np.round(r["map_px"])
     assert np.linalg.norm(off) < oxford.TRAIN_MAX_OFFSET_PX and np.all(off == np.round(off))

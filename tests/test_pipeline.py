@@ -1,6 +1,9 @@
-"""Tests of satjax.data.pipeline on small in-test sources that follow the sample contract."""
+"""Tests of satjax.data.pipeline on small in-test sources that follow the sample contract, and of
+every real source (synthetic and the dataset fixtures) through it."""
 
+import dataclasses
 import json
+import re
 
 import cv2
 import grain
@@ -8,20 +11,19 @@ import jax
 import numpy as np
 import pytest
 
-from satjax.data import BadSampleError, pipeline
+from satjax.data import BadSampleError, geo, pipeline
 
 H, W, SAT = 48, 64, 32
 K = np.array([[40.0, 0.0, 32.0], [0.0, 40.0, 24.0], [0.0, 0.0, 1.0]])
 
 
 def _pose(x: float, y: float) -> np.ndarray:
-  pose = np.eye(4)
-  pose[:2, 3] = x, y
-  return pose
+  return geo.level_camera_to_world((x, y), 1.5, 0.0)
 
 
 class FakeSource:
-  """n samples; sample i has views_of(i) frames whose pixels and pose x encode (i, frame)."""
+  """n samples; sample i has views_of(i) frames whose pixels and pose x encode (i, frame). The prior
+  is the satellite frame's origin and axes, so the pipeline's frame is the source's."""
 
   def __init__(self, n, views_of=lambda i: 3, bad=(), outside=(), tag=0.0):
     self.n, self.views_of, self.bad, self.outside, self.tag = n, views_of, set(bad), set(outside), tag
@@ -37,16 +39,20 @@ class FakeSource:
     images = rng.random((m, H, W, 3), dtype=np.float32)
     images[:, 0, 0, 0] = i / self.n
     x = 100.0 if i in self.outside else 0.0
+    poses = np.stack([_pose(x + f, self.tag) for f in range(m)])
     return dict(
         images=images, depth=rng.random((m, H, W), dtype=np.float32) + 1.0,
-        intrinsics=np.stack([K] * m), cam_to_world=np.stack([_pose(x + f, self.tag) for f in range(m)]),
+        intrinsics=np.stack([K] * m), cam_to_world=poses,
         satellite=rng.random((SAT, SAT, 3), dtype=np.float32), meters_per_pixel=0.5,
-        gps_noisy=np.array([1.0, 2.0, 0.1]), lat_lon=np.array([49.0 + i * 1e-5, 8.4]))
+        gps_noisy=np.zeros(3), gps_true=geo.ground_pose(poses[0]),
+        lat_lon=np.array([49.0 + i * 1e-5, 8.4]))
 
 
 def _config(**overrides):
+  """Half-size images; the 16 m FakeSource patch at 1 m/px."""
   cfg = pipeline.default_config()
   cfg.image_size, cfg.satellite_size, cfg.batch_size = (H // 2, W // 2), SAT // 2, 4
+  cfg.meters_per_pixel = 1.0
   cfg.update(overrides)
   return cfg
 
@@ -159,7 +165,9 @@ def test_batch_shapes_static_across_n():
       assert batch["view_mask"][b, :n].all() and not batch["view_mask"][b, n:].any()
       assert n <= 1 + batch["index"][b] % 3
       xs = batch["cam_to_world"][b, :n, 0, 3]
-      np.testing.assert_array_equal(np.diff(xs), 1.0)  # consecutive frames, in order
+      np.testing.assert_array_equal(xs, np.arange(n))  # the first n frames, in order
+      np.testing.assert_allclose(batch["gps_true"][b], geo.ground_pose(batch["cam_to_world"][b, 0]),
+                                 atol=1e-6)  # slot 0 is the query camera
       assert not batch["images"][b, n:].any() and not batch["depth"][b, n:].any()
       np.testing.assert_array_equal(batch["intrinsics"][b, n:], batch["intrinsics"][b, n - 1:n]
                                     .repeat(3 - n, 0))
@@ -322,10 +330,17 @@ def test_ground_truth_outside_satellite_is_skipped_or_raises():
     list(pipeline.build_dataset(src, _config(num_epochs=1), shard_count=1))
 
 
-def test_satellite_resize_rescales_meters_per_pixel():
-  batch = next(iter(pipeline.build_dataset(FakeSource(4), _config(), shard_count=1)))
+def test_satellite_is_resampled_to_the_config_resolution():
+  """0.5 m/px in, 1 m/px out: the INTER_AREA average of the source patch (the prior is the origin
+  and the axes of the source frame, so the warp after it is the identity)."""
+  src = FakeSource(4)
+  cfg = _config(shuffle=False, num_epochs=1)
+  batch = next(iter(pipeline.build_dataset(src, cfg, shard_count=1)))
   assert batch["satellite"].shape == (4, SAT // 2, SAT // 2, 3)
-  np.testing.assert_allclose(batch["meters_per_pixel"], 0.5 * SAT / (SAT // 2))
+  np.testing.assert_array_equal(batch["meters_per_pixel"], 1.0)
+  for b, i in enumerate(batch["index"]):
+    want = cv2.resize(src[i]["satellite"], (SAT // 2, SAT // 2), interpolation=cv2.INTER_AREA)
+    np.testing.assert_allclose(batch["satellite"][b], want, atol=1e-6)
 
 
 def test_global_batch_is_sharded_over_data_axis():
@@ -374,16 +389,268 @@ def test_synthetic_world_through_the_pipeline():
   synthetic = pytest.importorskip("satjax.data.synthetic")
   source = synthetic.SyntheticSource("train", num_samples=4, seed=0)
   raw = source[0]
-  cfg = _config(image_size=(56, 112), satellite_size=64, batch_size=2, shuffle=False,
-                random_views=False, random_crop=True, extra_keys=("noise", "scale"),
+  cfg = _config(image_size=(56, 112), satellite_size=64, meters_per_pixel=1.6, batch_size=2,
+                shuffle=False, random_views=False, random_crop=True, extra_keys=("noise", "scale"),
                 extra_view_keys=("semantic",))
   batch = next(iter(pipeline.build_dataset(source, cfg, shard_count=1)))
   assert batch["images"].shape == (2, 3, 56, 112, 3) and batch["semantic"].shape == (2, 3, 56, 112)
   assert batch["view_mask"].all()
   np.testing.assert_allclose(batch["intrinsics"][0, :, :2, :2], raw["intrinsics"][:, :2, :2] / 2)
-  np.testing.assert_allclose(batch["meters_per_pixel"][0], raw["meters_per_pixel"] * 2)
+  np.testing.assert_array_equal(batch["meters_per_pixel"], np.float32(1.6))
   np.testing.assert_array_equal(batch["noise"][0], raw["noise"])
-  np.testing.assert_array_equal(batch["cam_to_world"][0], raw["cam_to_world"])
+  # Heading-aligned: the prior is the origin facing +x; the truth moved rigidly with the poses.
+  np.testing.assert_allclose(batch["gps_noisy"][0], 0, atol=1e-6)
+  np.testing.assert_allclose(batch["gps_true"][0], geo.ground_pose(batch["cam_to_world"][0, 0]),
+                             atol=1e-5)
+  want = pipeline.canonicalize(raw, 64, 1.6)["cam_to_world"]
+  np.testing.assert_allclose(batch["cam_to_world"][0], want, atol=1e-6)
   # the depth and the label maps went through the same crop: no depth in the sky
   assert not (batch["depth"] > 0)[batch["semantic"] == synthetic.SKY].any()
   assert (batch["depth"] > 0).any()
+
+
+# ---------------------------------------------------------------------------------------------
+# Value checks
+
+
+def _nan_image(s):
+  s["images"][1, 3, 4, 0] = np.nan
+
+
+def _scale_255(s):
+  s["images"] = s["images"] * 255.0
+
+
+def _negative_depth(s):
+  s["depth"][0, 5, 5] = -0.5
+
+
+def _inf_depth(s):
+  s["depth"][2, 0, 0] = np.inf
+
+
+def _nan_satellite(s):
+  s["satellite"][0, 0, 2] = np.nan
+
+
+def _sheared_pose(s):
+  s["cam_to_world"][1, 0, 1] = 0.3
+
+
+def _nan_prior(s):
+  s["gps_noisy"] = np.array([0.0, np.nan, 0.0])
+
+
+SPOILERS = {1: (_nan_image, "images[1]"), 2: (_scale_255, "images[0]"),
+            3: (_negative_depth, "depth[0]"), 4: (_inf_depth, "depth[2]"),
+            5: (_nan_satellite, "satellite"), 6: (_sheared_pose, "cam_to_world[1]"),
+            7: (_nan_prior, "gps_noisy")}
+
+
+class SpoiledSource(FakeSource):
+  def __getitem__(self, i):
+    sample = super().__getitem__(i)
+    if i in SPOILERS:
+      SPOILERS[i][0](sample)
+    return sample
+
+
+def test_bad_values_are_bad_samples_naming_source_index_and_key():
+  src = SpoiledSource(10)
+  cfg = _config(num_epochs=1, drop_remainder=False, skip_bad_samples=True, random_views=False)
+  batches = list(pipeline.build_dataset(src, cfg, shard_count=1))
+  seen = sum((b["index"][b["sample_mask"]].tolist() for b in batches), [])
+  assert sorted(seen) == [0, 8, 9]
+  assert sum(int(b["stats"]["num_skipped"]) for b in batches) == len(SPOILERS)
+  strict = _config(num_epochs=1, shuffle=False, random_views=False)
+  for i, (_, key) in SPOILERS.items():
+    one = {"kitti": _Only(src, i)}
+    with pytest.raises(BadSampleError, match=rf"^kitti\[0\]: {re.escape(key)}: "):
+      list(pipeline.build_dataset(one, strict, shard_count=1))
+  with pytest.raises(BadSampleError, match=r"source\[0\]: images\[0\]: values span \[[\d.]+, "
+                                           r"25\d[\d.]*\], expected finite and in \[0, 1\]"):
+    list(pipeline.build_dataset(_Only(src, 2), strict, shard_count=1))
+
+
+class _Only:
+  """Sample i of a source as a source of length 1."""
+
+  def __init__(self, source, i):
+    self.source, self.i = source, i
+
+  def __len__(self):
+    return 1
+
+  def __getitem__(self, index):
+    return self.source[self.i]
+
+
+# ---------------------------------------------------------------------------------------------
+# canonicalize: one satellite frame and resolution
+
+
+def _gaussian_marks(size, m, marks, sigma_px=1.5):
+  """(size, size, 3) black patch at m metres per pixel with a Gaussian blob per channel c at the
+  metric point marks[c] of its satellite frame."""
+  patch = np.zeros((size, size, 3), np.float32)
+  rows, cols = np.mgrid[:size, :size] + 0.5
+  for c, (x, y) in enumerate(marks):
+    u, v = size / 2 + x / m, size / 2 - y / m
+    patch[..., c] = np.exp(-((cols - u) ** 2 + (rows - v) ** 2) / (2 * sigma_px ** 2))
+  return patch
+
+
+def _channel_centroids(patch):
+  rows, cols = np.mgrid[:patch.shape[0], :patch.shape[1]] + 0.5
+  w = patch.astype(np.float64)
+  return np.stack([[(w[..., c] * cols).sum(), (w[..., c] * rows).sum()] / w[..., c].sum()
+                   for c in range(patch.shape[-1])])
+
+
+@pytest.mark.parametrize("out_size,out_mpp", [(64, 0.75), (96, 0.25)])   # shrink, enlarge
+def test_canonicalize_puts_a_metric_point_where_the_frame_says(out_size, out_mpp):
+  """Marks 10 m ahead of the prior, 6 m to its left and 4 m behind-right: with heading alignment
+  they land right of, above and below-left of the patch centre, whatever the source's axes."""
+  prior = np.array([3.0, -2.0, 2.4])                         # yaw past 90 deg: axes turn a lot
+  fwd, left = np.array([np.cos(prior[2]), np.sin(prior[2])]), np.array([-np.sin(prior[2]),
+                                                                        np.cos(prior[2])])
+  marks = [prior[:2] + 10 * fwd, prior[:2] + 6 * left, prior[:2] - 4 * fwd - 4 * left]
+  truth = geo.level_camera_to_world(marks[0], 1.6, prior[2] + 0.1)
+  sample = dict(satellite=_gaussian_marks(100, 0.5, marks), meters_per_pixel=np.float32(0.5),
+                gps_noisy=prior, gps_true=geo.ground_pose(truth), cam_to_world=truth[None])
+  c = out_size / 2
+  for alignment, want in [
+      ("heading", [(c + 10 / out_mpp, c), (c, c - 6 / out_mpp), (c - 4 / out_mpp, c + 4 / out_mpp)]),
+      ("none", [(c + (p[0] - prior[0]) / out_mpp, c - (p[1] - prior[1]) / out_mpp) for p in marks])]:
+    out = pipeline.canonicalize(sample, out_size, out_mpp, alignment)
+    assert out["satellite"].shape == (out_size, out_size, 3)
+    assert out["meters_per_pixel"] == np.float32(out_mpp)
+    np.testing.assert_allclose(_channel_centroids(out["satellite"]), want, atol=0.1)
+    turn = prior[2] if alignment == "heading" else 0.0
+    np.testing.assert_allclose(out["gps_noisy"], [0, 0, prior[2] - turn], atol=1e-6)
+    # The camera standing on the first mark: where that mark is, in metres, turned with the frame.
+    x, y, yaw = out["gps_true"]
+    np.testing.assert_allclose([c + x / out_mpp, c - y / out_mpp], want[0], atol=1e-4)
+    np.testing.assert_allclose(yaw, 0.1 + prior[2] - turn, atol=1e-6)
+    np.testing.assert_allclose(out["gps_true"], geo.ground_pose(out["cam_to_world"][0]), atol=1e-5)
+    np.testing.assert_allclose(out["canonical_to_source"] @ out["cam_to_world"][0], truth, atol=1e-5)
+  with pytest.raises(ValueError, match="alignment"):
+    pipeline.canonicalize(sample, out_size, out_mpp, "north")
+
+
+def test_canonicalize_keeps_poses_rigid():
+  rng = np.random.default_rng(0)
+  pitch = np.eye(4)
+  pitch[1:3, 1:3] = [[np.cos(0.2), -np.sin(0.2)], [np.sin(0.2), np.cos(0.2)]]
+  poses = np.stack([geo.level_camera_to_world(rng.uniform(-20, 20, 2), 1.7, rng.uniform(-3, 3))
+                    @ (pitch if k == 1 else np.eye(4)) for k in range(3)])
+  sample = dict(satellite=np.zeros((64, 64, 3), np.float32), meters_per_pixel=np.float32(1.0),
+                gps_noisy=np.array([5.0, -7.0, -3.0]), gps_true=geo.ground_pose(poses[0]),
+                cam_to_world=poses.astype(np.float32))
+  out = pipeline.canonicalize(sample, 32, 1.5)
+  T = out["cam_to_world"].astype(np.float64)
+  R = T[:, :3, :3]
+  np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), (3, 3, 3)),
+                             atol=1e-6)
+  np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-6)
+  np.testing.assert_array_equal(T[:, 3], np.broadcast_to([0, 0, 0, 1], (3, 4)))
+  for k in (1, 2):  # relative poses, heights and distances do not move
+    np.testing.assert_allclose(np.linalg.inv(T[0]) @ T[k], np.linalg.inv(poses[0]) @ poses[k],
+                               atol=1e-4)
+  np.testing.assert_allclose(T[:, 2, 3], poses[:, 2, 3], atol=1e-6)
+  np.testing.assert_allclose(out["gps_true"], geo.ground_pose(T[0]), atol=1e-5)
+
+
+def test_two_native_resolutions_give_the_same_model_input():
+  """One synthetic scene rendered at 0.8 m/px x 128 px and at 0.4 m/px x 256 px (the same 102.4 m):
+  the same extent, poses and priors after the pipeline's frame, and near-identical patches."""
+  synthetic = pytest.importorskip("satjax.data.synthetic")
+  coarse = synthetic.SyntheticSettings(image_hw=(28, 56), num_frames=2)
+  fine = dataclasses.replace(coarse, sat_size=256, meters_per_pixel=0.4)
+  a, b = (pipeline.canonicalize(synthetic.sample("train", 3, settings=s), 128, 0.8)
+          for s in (coarse, fine))
+  for key in ("cam_to_world", "gps_noisy", "gps_true"):
+    np.testing.assert_allclose(a[key], b[key], atol=1e-5, err_msg=key)
+  assert a["satellite"].shape == b["satellite"].shape == (128, 128, 3)
+  assert a["meters_per_pixel"] == b["meters_per_pixel"] == np.float32(0.8)
+  diff = np.abs(a["satellite"] - b["satellite"]).mean(-1)
+  # Both box-filter the same scene (2x2 vs 4x4 sub-samples per output pixel), then one warp.
+  assert diff.mean() < 0.01 and np.percentile(diff, 99) < 0.08, (diff.mean(), np.percentile(diff, 99))
+  # A control that can fail: the same patch half a pixel off is already further apart.
+  shifted = np.abs(a["satellite"][:, 1:] - b["satellite"][:, :-1]).mean()
+  assert shifted > 2 * diff.mean()
+
+
+# ---------------------------------------------------------------------------------------------
+# Every source through the pipeline
+
+
+def _every_source(name, root, noise):
+  """Source `name` on its dataset fixture under `root` (synthetic: no files)."""
+  if name == "synthetic":
+    from satjax.data import synthetic
+    settings = synthetic.SyntheticSettings(image_hw=(28, 56), num_frames=2, sat_size=72)
+    return synthetic.SyntheticSource("train", num_samples=3, settings=settings, noise=noise)
+  if name == "kitti":
+    from satjax.data import kitti
+    return kitti.CrossViewKitti(root / "kitti_cvl_mini", "test1", num_views=3, noise=noise,
+                                depth="none")
+  if name == "oxford":
+    from satjax.data import oxford
+    return oxford.CrossViewOxford(root / "oxford_cvl_mini", "val", noise=noise)
+  pytest.importorskip("nuscenes")
+  from satjax.data import nuscenes
+  folder = root / "nuscenes_mini"
+  version = json.loads((folder / "expected.json").read_text())["version"]
+  return nuscenes.NuScenesSource(folder, version, noise=noise,
+                                 cameras=("CAM_FRONT", "CAM_FRONT_LEFT"))
+
+
+SOURCES = ("synthetic", "kitti", "oxford", "nuscenes")
+
+
+@pytest.mark.parametrize("name", SOURCES)
+def test_every_source_keeps_the_contract(name, dataset_fixtures):
+  """gps_true is the query camera, cam_to_world[0], in every sample of every source; yaws in
+  (-pi, pi]; the noise moves the prior and nothing else."""
+  src = _every_source(name, dataset_fixtures, None)
+  plain = _every_source(name, dataset_fixtures, "none")
+  for i in range(len(src)):
+    s, p = src[i], plain[i]
+    for key in ("gps_noisy", "gps_true"):
+      assert s[key].shape == (3,) and -np.pi < s[key][2] <= np.pi, key
+    np.testing.assert_allclose(s["gps_true"], geo.ground_pose(s["cam_to_world"][0]), atol=1e-5)
+    np.testing.assert_allclose(p["gps_noisy"], p["gps_true"], atol=1e-5)
+    assert s["lat_lon"].shape == (2,) and s["lat_lon"].dtype == np.float64
+    # The views of a source do not depend on its noise; only the prior (and the patch) do.
+    np.testing.assert_array_equal(s["images"], p["images"])
+    assert not np.allclose(s["gps_noisy"], s["gps_true"], atol=1e-3)
+
+
+@pytest.mark.parametrize("alignment", ["heading", "none"])
+@pytest.mark.parametrize("name", SOURCES)
+def test_every_source_without_noise_gives_the_prior_at_the_truth(name, alignment, dataset_fixtures):
+  src = _every_source(name, dataset_fixtures, "none")
+  cfg = _config(image_size=(32, 64), satellite_size=64, meters_per_pixel=0.8, batch_size=2,
+                shuffle=False, num_epochs=1, drop_remainder=False, random_views=False,
+                satellite_alignment=alignment)
+  seen = 0
+  for batch in pipeline.build_dataset(src, cfg, shard_count=1):
+    for b in np.nonzero(batch["sample_mask"])[0]:
+      raw = src[int(batch["index"][b])]
+      n = min(len(raw["images"]), cfg.num_views)
+      assert batch["view_mask"][b].sum() == n and batch["view_mask"][b, :n].all()
+      np.testing.assert_allclose(batch["gps_noisy"][b], batch["gps_true"][b], atol=1e-4)
+      np.testing.assert_allclose(batch["gps_true"][b], geo.ground_pose(batch["cam_to_world"][b, 0]),
+                                 atol=1e-4)
+      np.testing.assert_allclose(batch["gps_true"][b, :2], 0, atol=1e-4)
+      want_yaw = 0.0 if alignment == "heading" else raw["gps_true"][2]
+      np.testing.assert_allclose(batch["gps_true"][b, 2], want_yaw, atol=1e-5)
+      # The real views keep their poses relative to the query camera.
+      T = batch["cam_to_world"][b, :n].astype(np.float64)
+      R = raw["cam_to_world"][:n].astype(np.float64)
+      for k in range(1, n):
+        np.testing.assert_allclose(np.linalg.inv(T[0]) @ T[k], np.linalg.inv(R[0]) @ R[k],
+                                   atol=1e-3)
+      seen += 1
+  assert seen == len(src)

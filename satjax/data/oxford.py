@@ -12,7 +12,7 @@ it to the full-res pixel first: at most 0.46 px at 512).
 World frame of a sample: origin on the ground under the patch centre, x = patch right, y = patch up,
 z up; with `heading_up` the camera faces +y. The prior is the patch centre with the true heading (the
 orientation is known in this protocol): `gps_noisy` = (0, 0, yaw), `gps_true` = (x, y, yaw) of the
-camera, yaw in (-pi, pi].
+camera, yaw in (-pi, pi]; with noise="none" the prior is the truth.
 
 Intrinsics: Boosting's Bumblebee K as published, scaled with the image and shifted by the 40-px crop;
 taken to be in the continuous pixel convention (no half-pixel term; the RobotCar SDK does not say).
@@ -253,6 +253,10 @@ class CrossViewOxford:
     yaw_patch = float(geo.wrap_angle(heading_ccw_from_east(yaw) + np.radians(angle)))
     pos = np.array([(gt_px[0] - size / 2) * mpp, -(gt_px[1] - size / 2) * mpp])
     pose = geo.level_camera_to_world(pos, self.camera_height_m, yaw_patch)
+    # The prior: the patch centre with the true heading (the orientation is known in this protocol);
+    # without noise the truth itself, as the peers' noise-free crop is centred on the rounded pixel.
+    gps_true = np.array([pos[0], pos[1], yaw_patch])
+    gps_noisy = gps_true if self.noise == "none" else np.array([0.0, 0.0, yaw_patch])
     lat, lon = geo.utm_to_latlon(easting, northing, UTM_ZONE)
     h, w = self.image_hw
     return {
@@ -262,9 +266,8 @@ class CrossViewOxford:
         "cam_to_world": pose[None].astype(np.float32),                      # (1, 4, 4)
         "satellite": sat.astype(np.float32) / 255.0,                        # (S, S, 3)
         "meters_per_pixel": np.float32(mpp),
-        # Prior = patch centre; the orientation is known in this protocol, so the prior yaw is true.
-        "gps_noisy": np.array([0.0, 0.0, yaw_patch], np.float32),
-        "gps_true": np.array([pos[0], pos[1], yaw_patch], np.float32),
+        "gps_noisy": gps_noisy.astype(np.float32),
+        "gps_true": gps_true.astype(np.float32),
         "lat_lon": np.array([lat, lon]),
         # Oxford only:
         "gt_px": gt_px.astype(np.float32),            # continuous (col, row) of the camera in the patch

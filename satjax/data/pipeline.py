@@ -3,20 +3,28 @@
   per source k:  range(len) -> shuffle(seed_k, reshuffled every epoch) -> [host::host_count] -> repeat
                  -> map(source[i])
   mix by weights (grain's proportional interleave; a single source skips it)
-  -> random_map: pick views, decode (cv2), resize + crop with the intrinsics updated, satellite to S
+  -> random_map: check values, pick views, decode (cv2), resize + crop with the intrinsics updated,
+     satellite and poses into one metric frame (`canonicalize`)
   -> to_iter_dataset (thread prefetch) -> skip-and-batch (static shapes) -> optional mp_prefetch
 
+One satellite frame (docs/conventions.md). `canonicalize` resamples every patch in one affine warp to
+`satellite_size` px at `meters_per_pixel`, centred on the prior `gps_noisy` and, with
+`satellite_alignment="heading"`, turned so the prior heading points along +x; every pose moves with
+it. So a pixel is the same distance in every sample and source.
+
 Static shapes. Every batch has the same shapes whatever N each sample has: `num_views` (config) is a
-fixed maximum; each sample keeps n in [min_views, num_views] consecutive frames (random n and start
-when `random_views`, else the first min(num_views, M)) and is padded to `num_views` with a boolean
-`view_mask` (B, num_views). One compiled train step then serves all N, sources with different N mix in
-one batch, and `min_views == num_views` gives a fixed N per config through the same code path.
-Padded views have zero images and depth (depth 0 = invalid) and repeat the last real view's
-intrinsics and pose, so nothing downstream divides by zero. An incomplete final batch (finite
-epochs, `drop_remainder=False`) is padded with copies of its last sample and `sample_mask` False.
+fixed maximum; each sample keeps its first n views, n in [min_views, num_views] (random when
+`random_views`, else min(num_views, M)), so view 0 stays the query camera, and is padded to
+`num_views` with a boolean `view_mask` (B, num_views). One compiled train step then serves all N,
+sources with different N mix in one batch, and `min_views == num_views` gives a fixed N per config
+through the same code path. Padded views have zero images and depth (depth 0 = invalid) and repeat
+the last real view's intrinsics and pose, so nothing downstream divides by zero. An incomplete final
+batch (finite epochs, `drop_remainder=False`) is padded with copies of its last sample and
+`sample_mask` False.
 
 Bad samples. A `BadSampleError` from a source, from decoding (missing, corrupt or truncated image) or
-from the pipeline's own checks (fewer views than `min_views`, ground-truth camera outside the satellite
+from the pipeline's own checks (fewer views than `min_views`, images or satellite not finite in
+[0, 1], depth not finite >= 0, poses not finite and rigid, ground-truth camera outside the satellite
 patch) is, with `skip_bad_samples`, skipped and counted: `batch["stats"]["num_skipped"]` is the number
 of samples dropped while filling that batch (sum it on the host; with mp workers it is still exact;
 if only bad samples are left at the end of a finite stream, a batch of padding, `sample_mask` all
@@ -33,6 +41,7 @@ Sources must be pure functions of the index for that (no global RNG in `__getite
 from __future__ import annotations
 
 import logging
+import math
 import os
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -43,7 +52,7 @@ import jax
 import ml_collections
 import numpy as np
 
-from satjax.data import BadSampleError
+from satjax.data import BadSampleError, geo
 from satjax.data.imageio import decode_image
 
 Array = np.ndarray
@@ -55,10 +64,12 @@ def default_config() -> ml_collections.ConfigDict:
   return ml_collections.ConfigDict(dict(
       batch_size=8,  # global, over all hosts
       image_size=(112, 224),  # (H, W) after resize + crop
-      satellite_size=128,  # S; meters_per_pixel is rescaled with it
+      satellite_size=128,  # S: every patch is resampled to S x S px ...
+      meters_per_pixel=0.8,  # ... at this resolution (the synthetic world's), centred on the prior
+      satellite_alignment="heading",  # prior heading along +x (image right); "none": source axes
       num_views=3,  # static maximum N; shorter samples are padded and masked
       min_views=1,
-      random_views=True,  # random n in [min_views, num_views] and random start; else the first frames
+      random_views=True,  # random n in [min_views, num_views] (the first n views); else all
       random_crop=True,  # random crop offset after the cover-resize; else centred
       shuffle=True,
       seed=0,
@@ -107,7 +118,7 @@ def load_image(item, what: str = "image") -> Array:
     return image.astype(np.float32) / 255.0
   if image.dtype == np.uint16:
     return image.astype(np.float32) / 65535.0
-  return image.astype(np.float32)
+  return np.asarray(image, np.float32)
 
 
 def load_depth(item, what: str = "depth", png_scale: float = 256.0) -> Array:
@@ -136,7 +147,7 @@ def resize_and_crop(image: Array, intrinsics: Array, size: Sequence[int],
 
   Returns (image, intrinsics, nearest maps), the maps (depth, labels: (H, W) each) resized and
   cropped alike. The crop is centred, or uniformly random with `rng`. Pixel convention: continuous, as
-  everywhere in satjax (BEV_PROJECTION.md §1, the synthetic world): K maps to coordinates in which
+  everywhere in satjax (docs/conventions.md, the synthetic world): K maps to coordinates in which
   pixel (row i, column j) spans [j, j+1) x [i, i+1), so its centre is (j + 0.5, i + 0.5). cv2.resize
   maps pixel centres onto pixel centres, which in these coordinates is exactly x' = sx x, y' = sy y;
   the crop subtracts its offset. So K' = T S K with S = diag(sx, sy, 1) (sx, sy from the rounded new
@@ -167,18 +178,96 @@ def resize_and_crop(image: Array, intrinsics: Array, size: Sequence[int],
           [np.ascontiguousarray(m[crop]) for m in nearest])
 
 
-def resize_satellite(satellite: Array, meters_per_pixel: float, size: int) -> tuple[Array, float]:
-  """Resizes a square north-up patch to (size, size); metres per pixel scale by S_old / S_new.
+ALIGNMENTS = ("heading", "none")
 
-  The world origin stays at the patch centre (S/2, S/2 in edge coordinates), so poses are unchanged.
+
+def canonicalize(sample: Mapping[str, Any], satellite_size: int, meters_per_pixel: float,
+                 alignment: str = "heading") -> dict[str, Any]:
+  """One sample in the pipeline's satellite frame (docs/conventions.md, "What the pipeline makes
+  uniform"): origin on the prior `gps_noisy`, x along the prior heading ("heading") or along the
+  source's x ("none"), at `meters_per_pixel`.
+
+  The patch is resampled in one affine warp to (satellite_size, satellite_size), black outside the
+  source patch; when that shrinks it, it is first averaged down (INTER_AREA) to about the target
+  resolution, so the warp does not alias. `cam_to_world`, `gps_noisy` and `gps_true` move into the
+  new frame: `gps_noisy` becomes (0, 0, 0) with "heading" and (0, 0, yaw) with "none".
+
+  Args:
+    sample: a dict with satellite (S, S, 3) float array, meters_per_pixel, gps_noisy (3,),
+      gps_true (3,) and cam_to_world (N, 4, 4) in the source's satellite frame.
+
+  Returns:
+    A shallow copy with those keys replaced (float32) and `canonical_to_source` (4, 4) float64, the
+    rigid motion from the new frame back to the source's (to map predictions back). Source-specific
+    extras (pixels, labels) stay as they are, in the source's frame.
   """
-  s = satellite.shape[0]
-  if satellite.shape[:2] != (s, s):
-    raise BadSampleError(f"satellite patch must be square, got shape {satellite.shape}")
-  if s != size:
-    interp = cv2.INTER_AREA if size < s else cv2.INTER_LINEAR
-    satellite = cv2.resize(satellite, (size, size), interpolation=interp)
-  return np.ascontiguousarray(satellite, np.float32), float(meters_per_pixel) * s / size
+  if alignment not in ALIGNMENTS:
+    raise ValueError(f"satellite alignment must be one of {ALIGNMENTS}, got {alignment!r}")
+  satellite = np.asarray(sample["satellite"], np.float32)
+  S = satellite.shape[0]
+  if satellite.ndim != 3 or satellite.shape[:2] != (S, S):
+    raise BadSampleError(f"satellite: expected a square (S, S, C) patch, got shape {satellite.shape}")
+  m, size, mpp = float(sample["meters_per_pixel"]), int(satellite_size), float(meters_per_pixel)
+  x, y, yaw = np.asarray(sample["gps_noisy"], np.float64)
+  turn = yaw if alignment == "heading" else 0.0
+
+  # The new frame: p' = R(-turn) (p - prior), as a (4, 4) rigid motion of the source's frame.
+  c, s = np.cos(turn), np.sin(turn)
+  to_new = np.eye(4)
+  to_new[:2, :2] = [[c, s], [-s, c]]
+  to_new[:2, 3] = -to_new[:2, :2] @ (x, y)
+
+  if mpp > m * (1 + 1e-6):
+    small = max(1, round(S * m / mpp))
+    satellite = cv2.resize(satellite, (small, small), interpolation=cv2.INTER_AREA)
+    m, S = m * S / small, small
+  # Source pixel -> source metres -> new metres -> patch pixel: (col, row) = (S/2 + x/m, S/2 - y/m).
+  from_px = np.array([[m, 0.0, -S / 2 * m], [0.0, -m, S / 2 * m]])
+  to_px = np.array([[1 / mpp, 0.0, size / 2], [0.0, -1 / mpp, size / 2]])
+  affine = geo.compose(to_px, geo.compose(to_new[:2][:, [0, 1, 3]], from_px))
+
+  def move(pose):
+    pose = np.asarray(pose, np.float64)
+    xy = to_new[:2, :2] @ pose[:2] + to_new[:2, 3]
+    return np.array([xy[0], xy[1], geo.wrap_angle(pose[2] - turn)], np.float32)
+
+  out = dict(sample)
+  out["satellite"] = geo.warp_patch(satellite, affine, size).reshape(size, size, -1)
+  out["meters_per_pixel"] = np.float32(mpp)
+  out["cam_to_world"] = (to_new @ np.asarray(sample["cam_to_world"], np.float64)).astype(np.float32)
+  out["gps_noisy"] = np.array([0.0, 0.0, geo.wrap_angle(yaw - turn)], np.float32)
+  out["gps_true"] = move(sample["gps_true"])
+  out["canonical_to_source"] = np.linalg.inv(to_new)
+  return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Value checks
+
+
+def check_range(x: Array, key: str, high: float | None = None) -> None:
+  """BadSampleError naming `key` unless x is finite, >= 0 and (with `high`) <= high."""
+  low, top = float(np.min(x)), float(np.max(x))  # NaN propagates through both
+  ok = low >= 0.0 and (top <= high if high is not None else math.isfinite(top))
+  if not ok:
+    want = f"in [0, {high:g}]" if high is not None else ">= 0"
+    raise BadSampleError(f"{key}: values span [{low:g}, {top:g}], expected finite and {want}")
+
+
+def check_poses(sample: Mapping[str, Any], tol: float = 1e-4) -> None:
+  """BadSampleError naming the key unless the intrinsics and priors are finite and every
+  cam_to_world is a finite rigid motion (orthonormal rotation with det +1, last row 0 0 0 1)."""
+  for key in ("intrinsics", "gps_noisy", "gps_true"):
+    if not np.all(np.isfinite(np.asarray(sample[key], np.float64))):
+      raise BadSampleError(f"{key}: not finite: {np.asarray(sample[key]).tolist()}")
+  poses = np.asarray(sample["cam_to_world"], np.float64)
+  for v, pose in enumerate(poses):
+    R = pose[:3, :3]
+    if not np.all(np.isfinite(pose)):
+      raise BadSampleError(f"cam_to_world[{v}]: not finite")
+    if (np.abs(R @ R.T - np.eye(3)).max() > tol or np.linalg.det(R) < 0
+        or np.abs(pose[3] - (0, 0, 0, 1)).max() > tol):
+      raise BadSampleError(f"cam_to_world[{v}]: not a rigid motion: {pose.round(4).tolist()}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -215,11 +304,15 @@ class _Load(grain.transforms.Map):
 
 
 class _Transform(grain.transforms.RandomMap):
-  """Raw sample -> fixed-shape sample: views picked, decoded, resized + cropped, satellite resized."""
+  """Raw sample -> fixed-shape sample: values checked, the first views decoded, resized + cropped,
+  satellite and poses canonicalised."""
 
   def __init__(self, config):
     self._size = tuple(config.image_size)
-    self._sat_size = int(config.satellite_size)
+    self._sat_size, self._mpp = int(config.satellite_size), float(config.meters_per_pixel)
+    self._alignment = str(config.satellite_alignment)
+    if self._alignment not in ALIGNMENTS:
+      raise ValueError(f"satellite_alignment must be one of {ALIGNMENTS}, got {self._alignment!r}")
     self._num_views, self._min_views = int(config.num_views), int(config.min_views)
     self._random_views, self._random_crop = bool(config.random_views), bool(config.random_crop)
     self._skip = bool(config.skip_bad_samples)
@@ -251,8 +344,11 @@ class _Transform(grain.transforms.RandomMap):
     n = min(self._num_views, count)
     if self._random_views:
       n = min(int(rng.integers(self._min_views, self._num_views + 1)), count)
-    start = int(rng.integers(0, count - n + 1)) if self._random_views else 0
-    views = range(start, start + n)
+    check_poses(sample)
+    satellite = load_image(sample["satellite"], f"{name} satellite")
+    check_range(satellite, "satellite", 1.0)
+    sample = canonicalize(dict(sample, satellite=satellite), self._sat_size, self._mpp,
+                          self._alignment)
 
     out_h, out_w = self._size
     out_images = np.zeros((self._num_views, out_h, out_w, 3), np.float32)
@@ -263,34 +359,34 @@ class _Transform(grain.transforms.RandomMap):
     crop_rng = rng if self._random_crop else None
     out_maps = {key: np.zeros((self._num_views, out_h, out_w), np.asarray(sample[key][0]).dtype)
                 for key in self._extra_view_keys}
-    for slot, v in enumerate(views):
+    for v in range(n):  # the first n views: view 0 is the query camera
       image = load_image(images[v], f"{name} image {v}")
-      maps = [load_depth(depths[v], f"{name} depth {v}", png_scale)]
-      maps += [np.asarray(sample[key][v]) for key in self._extra_view_keys]
-      out_images[slot], out_k[slot], maps = resize_and_crop(
+      check_range(image, f"images[{v}]", 1.0)
+      depth = load_depth(depths[v], f"{name} depth {v}", png_scale)
+      check_range(depth, f"depth[{v}]")
+      maps = [depth] + [np.asarray(sample[key][v]) for key in self._extra_view_keys]
+      out_images[v], out_k[v], maps = resize_and_crop(
           image, sample["intrinsics"][v], self._size, crop_rng, maps)
-      out_depth[slot] = maps[0]
+      out_depth[v] = maps[0]
       for key, m in zip(self._extra_view_keys, maps[1:]):
-        out_maps[key][slot] = m
-      out_pose[slot] = np.asarray(sample["cam_to_world"][v], np.float32)
+        out_maps[key][v] = m
+      out_pose[v] = sample["cam_to_world"][v]
     out_k[n:], out_pose[n:] = out_k[n - 1], out_pose[n - 1]
 
-    satellite, mpp = resize_satellite(load_image(sample["satellite"], f"{name} satellite"),
-                                      sample["meters_per_pixel"], self._sat_size)
-    half = 0.5 * self._sat_size * mpp
+    half = 0.5 * self._sat_size * self._mpp
     xy = out_pose[:n, :2, 3]
     outside = np.nonzero(np.any(np.abs(xy) >= half, axis=-1))[0]
     if outside.size:
       v = int(outside[0])
       raise BadSampleError(
-          f"ground-truth camera {start + v} at (x, y) = ({xy[v, 0]:.2f}, {xy[v, 1]:.2f}) m lies "
+          f"ground-truth camera {v} at (x, y) = ({xy[v, 0]:.2f}, {xy[v, 1]:.2f}) m lies "
           f"outside the satellite patch (half-width {half:.2f} m)")
 
     out = dict(
         images=out_images, depth=out_depth, intrinsics=out_k, cam_to_world=out_pose,
         view_mask=np.arange(self._num_views) < n,
-        satellite=satellite, meters_per_pixel=np.float32(mpp),
-        gps_noisy=np.asarray(sample["gps_noisy"], np.float32),
+        satellite=sample["satellite"], meters_per_pixel=sample["meters_per_pixel"],
+        gps_noisy=sample["gps_noisy"], gps_true=sample["gps_true"],
         lat_lon=np.asarray(sample["lat_lon"], np.float64),
         source_id=np.int32(sample["source_id"]), index=np.int64(sample["index"]))
     for key in self._extra_keys:
@@ -389,9 +485,10 @@ def build_dataset(sources: Mapping[str, Sequence] | Sequence, config, *,
   Returns:
     An IterDataset of host-local batches of `config.batch_size // shard_count` samples: images
     (B, N, H, W, 3), depth (B, N, H, W), intrinsics (B, N, 3, 3), cam_to_world (B, N, 4, 4),
-    view_mask (B, N), satellite (B, S, S, 3), meters_per_pixel (B,), gps_noisy (B, ...),
-    lat_lon (B, 2) float64, source_id (B,), index (B,), sample_mask (B,), and
-    stats = {"num_skipped": ()} (host-side, not batched).
+    view_mask (B, N), satellite (B, S, S, 3), meters_per_pixel (B,), gps_noisy (B, 3),
+    gps_true (B, 3), lat_lon (B, 2) float64, source_id (B,), index (B,), sample_mask (B,), the
+    config's extra keys, and stats = {"num_skipped": ()} (host-side, not batched). Poses are in the
+    canonical satellite frame of `canonicalize`.
   """
   if not isinstance(sources, Mapping):
     sources = {"source": sources}

@@ -1,4 +1,4 @@
-"""The synthetic cross-view world of design/SYNTHETIC.md: ground frames that are scale-ambiguous by
+"""The synthetic cross-view world of docs/synthetic.md: ground frames that are scale-ambiguous by
 construction, and a satellite patch that is not.
 
 A scene is generated in *canonical* units (the world at global scale s = 1): a road with lane
@@ -9,7 +9,7 @@ canonical point for every s: the ground images do not change with s, the depth i
 and only the satellite patch, rendered at a fixed metres per pixel, shows how big the world is.
 Textures are functions of the canonical point, never of metric coordinates.
 
-Frames (BEV_PROJECTION.md §1, SYNTHETIC.md):
+Frames (docs/conventions.md):
   canonical C  origin under camera 0 at s = 1, x east, y north, z up (never returned)
   world W      the satellite frame: metric, origin at the patch centre, x east, y north, z up;
                p_W = s * p_C - centre, where centre (metric, in s * C) is the noisy GPS of camera 0
