@@ -278,7 +278,8 @@ def test_sample_contract(sources):
   assert s["cam_to_world"].shape == (n, 4, 4) and s["satellite"].shape == (sz, sz, 3)
   np.testing.assert_allclose(s["cam_to_world"][0, 2, 3], kitti.CAMERA_HEIGHT_M)
   np.testing.assert_allclose(s["lat_lon"], s["oxts_lat_lon_yaw"][:2], atol=2e-5)   # ~1 m lever arm
-  small = kitti.CrossViewKitti(sources["test2"].root, "test2", satellite_size=256, image_hw=(112, 448),
+  small = kitti.CrossViewKitti(sources["test2"].root, "test2", satellite_size=256,
+                               image_hw=(112, 448),
                                depth="none")[0]
   assert small["satellite"].shape == (256, 256, 3) and small["images"].shape == (1, 112, 448, 3)
   np.testing.assert_allclose(small["gt_px"], s["gt_px"] / 2, atol=1e-4)
@@ -306,7 +307,8 @@ def test_gps_true_is_the_query_camera(sources):
 def test_relative_yaw_wraps_across_180_degrees(root, expected):
   name = next(iter(expected["frames"]))
   date, drive, png = name.split("/")
-  base = kitti.read_oxts(root / "raw_data" / date / drive / "oxts" / "data" / png.replace("png", "txt"))
+  base = kitti.read_oxts(root / "raw_data" / date / drive / "oxts" / "data" /
+                         png.replace("png", "txt"))
   for ya, yb, want in ((179.88, -179.88, 0.24), (-179.88, 179.88, -0.24), (-5.0, 175.0, 180.0)):
     a, b = base.copy(), base.copy()
     a[5], b[5] = np.radians(ya), np.radians(yb)

@@ -461,7 +461,8 @@ def test_source_sample_dict(source, nusc, root, expected, sample_token, tol, cam
     for name, p in e.get("named_points", {}).items():
       q = np.linalg.inv(T) @ np.append(np.asarray(p["xyz_world"]) - offset, 1.0)
       u, v, w = d["intrinsics"][i].astype(np.float64) @ q[:3]
-      _close([u / w, v / w], [p["u"] + 0.5, p["v"] + 0.5], tol["projected_uv_px_named_points"], name)
+      _close([u / w, v / w], [p["u"] + 0.5, p["v"] + 0.5], tol["projected_uv_px_named_points"],
+             name)
       z = d["depth"][i][int(np.floor(v / w)), int(np.floor(u / w))]
       assert 0 < z <= p["depth_m"] + tol["projected_depth_m"], name
     if cam == "CAM_FRONT":
@@ -534,8 +535,9 @@ def test_noise_none_and_resize(root, version, nusc, expected):
   _close(none[i]["gps_noisy"], none[i]["gps_true"], 0)
   _close(none[i]["gps_true"], a[i]["gps_true"], 0)
   assert not np.allclose(a[i]["gps_noisy"], a[i]["gps_true"])
-  big = nus.NuScenesSource(root, version, nusc=nusc, satellite_size=2 * a[i]["satellite"].shape[0])[i]
-  assert big["satellite"].shape[0] == 2 * a[i]["satellite"].shape[0]
+  S = a[i]["satellite"].shape[0]
+  big = nus.NuScenesSource(root, version, nusc=nusc, satellite_size=2 * S)[i]
+  assert big["satellite"].shape[0] == 2 * S
   _close(big["meters_per_pixel"], a[i]["meters_per_pixel"] / 2, 1e-7)
   _close(big["cam_to_world"], a[i]["cam_to_world"], 0)    # the same metric frame
   # The default follows the devkit split: train noise for training splits, the fixed draw else.

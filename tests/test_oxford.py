@@ -180,18 +180,17 @@ def test_gps_true_is_the_camera_and_the_prior_has_its_heading(root, sources):
 
 @pytest.mark.parametrize("yaw_deg,want_deg", [(4.7, 175.3), (-4.7, -175.3), (0.0, 180.0)])
 def test_north_up_heading_wraps_across_180_degrees(root, yaw_deg, want_deg):
-  """The lists' yaw is clockwise from west: 4.7 deg is 274.7 deg clockwise from north, i.e. 175.3 deg
-  counter-clockwise from east (not -184.7)."""
+  """The lists' yaw is clockwise from west: 4.7 deg is 274.7 deg clockwise from north, i.e.
+  175.3 deg counter-clockwise from east (not -184.7)."""
   src = oxford.CrossViewOxford(root, "val", heading_up=False)
   src.yaws = src.yaws.copy()
   src.yaws[0] = np.radians(yaw_deg)
   s = src[0]
   np.testing.assert_allclose(np.degrees(s["gps_true"][2]), want_deg, atol=1e-5)
   np.testing.assert_allclose(s["gps_noisy"][2], s["gps_true"][2], atol=0)
-  np.testing.assert_allclose(s["cam_to_world"][0, :2, 2], [np.cos(np.radians(want_deg)),
-                                                            np.sin(np.radians(want_deg))], atol=1e-6)
-  np.testing.assert_allclose(oxford.heading_ccw_from_east(np.radians(yaw_deg)), np.radians(want_deg),
-                             atol=1e-12)
+  want = np.radians(want_deg)
+  np.testing.assert_allclose(s["cam_to_world"][0, :2, 2], [np.cos(want), np.sin(want)], atol=1e-6)
+  np.testing.assert_allclose(oxford.heading_ccw_from_east(np.radians(yaw_deg)), want, atol=1e-12)
 
 
 # --- bad input ---

@@ -518,10 +518,10 @@ def test_canonicalize_puts_a_metric_point_where_the_frame_says(out_size, out_mpp
   truth = geo.level_camera_to_world(marks[0], 1.6, prior[2] + 0.1)
   sample = dict(satellite=_gaussian_marks(100, 0.5, marks), meters_per_pixel=np.float32(0.5),
                 gps_noisy=prior, gps_true=geo.ground_pose(truth), cam_to_world=truth[None])
-  c = out_size / 2
+  c, k = out_size / 2, 1 / out_mpp
   for alignment, want in [
-      ("heading", [(c + 10 / out_mpp, c), (c, c - 6 / out_mpp), (c - 4 / out_mpp, c + 4 / out_mpp)]),
-      ("none", [(c + (p[0] - prior[0]) / out_mpp, c - (p[1] - prior[1]) / out_mpp) for p in marks])]:
+      ("heading", [(c + 10 * k, c), (c, c - 6 * k), (c - 4 * k, c + 4 * k)]),
+      ("none", [(c + (p[0] - prior[0]) * k, c - (p[1] - prior[1]) * k) for p in marks])]:
     out = pipeline.canonicalize(sample, out_size, out_mpp, alignment)
     assert out["satellite"].shape == (out_size, out_size, 3)
     assert out["meters_per_pixel"] == np.float32(out_mpp)
@@ -533,7 +533,8 @@ def test_canonicalize_puts_a_metric_point_where_the_frame_says(out_size, out_mpp
     np.testing.assert_allclose([c + x / out_mpp, c - y / out_mpp], want[0], atol=1e-4)
     np.testing.assert_allclose(yaw, 0.1 + prior[2] - turn, atol=1e-6)
     np.testing.assert_allclose(out["gps_true"], geo.ground_pose(out["cam_to_world"][0]), atol=1e-5)
-    np.testing.assert_allclose(out["canonical_to_source"] @ out["cam_to_world"][0], truth, atol=1e-5)
+    np.testing.assert_allclose(out["canonical_to_source"] @ out["cam_to_world"][0], truth,
+                               atol=1e-5)
   with pytest.raises(ValueError, match="alignment"):
     pipeline.canonicalize(sample, out_size, out_mpp, "north")
 
@@ -575,7 +576,7 @@ def test_two_native_resolutions_give_the_same_model_input():
   assert a["meters_per_pixel"] == b["meters_per_pixel"] == np.float32(0.8)
   diff = np.abs(a["satellite"] - b["satellite"]).mean(-1)
   # Both box-filter the same scene (2x2 vs 4x4 sub-samples per output pixel), then one warp.
-  assert diff.mean() < 0.01 and np.percentile(diff, 99) < 0.08, (diff.mean(), np.percentile(diff, 99))
+  assert diff.mean() < 0.01 and np.percentile(diff, 99) < 0.08, np.percentile(diff, [50, 99])
   # A control that can fail: the same patch half a pixel off is already further apart.
   shifted = np.abs(a["satellite"][:, 1:] - b["satellite"][:, :-1]).mean()
   assert shifted > 2 * diff.mean()

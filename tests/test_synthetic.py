@@ -240,7 +240,7 @@ def test_noise_fresh_in_train_fixed_in_eval():
 
 
 def test_noise_modes():
-  """"train" and "eval" are the two streams whatever the split; "none" puts the prior on the truth."""
+  """"train" and "eval" are the two streams whatever the split; "none": the prior is the truth."""
   for split in ("train", "test_cross_area"):
     none = syn.sample(split, 2, settings=SMALL, noise="none")
     np.testing.assert_array_equal(none["noise"], 0)

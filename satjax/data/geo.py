@@ -58,7 +58,7 @@ def latlon_to_offset(lat0_deg, lon0_deg, lat_deg, lon_deg, radius_m=EARTH_RADIUS
 
 
 def wrap_angle(angle):
-  """Angles (radians, numpy-vectorised) wrapped to (-pi, pi], the convention of every yaw in satjax."""
+  """Angles (radians, numpy-vectorised) wrapped to (-pi, pi], the convention of every yaw."""
   return np.pi - np.mod(np.pi - np.asarray(angle, np.float64), 2 * np.pi)
 
 

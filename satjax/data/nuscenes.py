@@ -374,8 +374,8 @@ class NuScenesSource:
 
   One sample = a keyframe with `cameras` (and the same cameras at `history` previous keyframes), its
   north-up tile as stored (the world origin at its centre), lidar depth and the noisy prior of the
-  query camera (`cameras[0]` at the keyframe). Samples with fewer than `history` earlier keyframes in
-  their scene are left out.
+  query camera (`cameras[0]` at the keyframe). Samples with fewer than `history` earlier keyframes
+  in their scene are left out.
 
   Args:
     root: the devkit dataroot; version: "v1.0-trainval", "v1.0-mini", ...

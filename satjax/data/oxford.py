@@ -10,12 +10,13 @@ random disc offset (r < 200 sqrt 2 px). The ground truth is kept at its float po
 it to the full-res pixel first: at most 0.46 px at 512).
 
 World frame of a sample: origin on the ground under the patch centre, x = patch right, y = patch up,
-z up; with `heading_up` the camera faces +y. The prior is the patch centre with the true heading (the
-orientation is known in this protocol): `gps_noisy` = (0, 0, yaw), `gps_true` = (x, y, yaw) of the
-camera, yaw in (-pi, pi]; with noise="none" the prior is the truth.
+z up; with `heading_up` the camera faces +y. The prior is the patch centre with the true heading
+(the orientation is known in this protocol): `gps_noisy` = (0, 0, yaw), `gps_true` = (x, y, yaw) of
+the camera, yaw in (-pi, pi]; with noise="none" the prior is the truth.
 
-Intrinsics: Boosting's Bumblebee K as published, scaled with the image and shifted by the 40-px crop;
-taken to be in the continuous pixel convention (no half-pixel term; the RobotCar SDK does not say).
+Intrinsics: Boosting's Bumblebee K as published, scaled with the image and shifted by the 40-px
+crop; taken to be in the continuous pixel convention (no half-pixel term; the RobotCar SDK does not
+say).
 """
 
 import functools
@@ -82,8 +83,8 @@ def heading_cw_from_north_deg(yaw_rad):
 
 
 def heading_ccw_from_east(yaw_rad):
-  """The lists' yaw -> heading of the camera in the north-up map frame, radians counter-clockwise from
-  east (x), in (-pi, pi]: 90 deg - heading_cw_from_north_deg."""
+  """The lists' yaw -> heading of the camera in the north-up map frame, radians counter-clockwise
+  from east (x), in (-pi, pi]: 90 deg - heading_cw_from_north_deg."""
   return geo.wrap_angle(np.radians(90.0 - heading_cw_from_north_deg(yaw_rad)))
 
 
@@ -162,8 +163,8 @@ class CrossViewOxford:
   """Random-access Cross-View Oxford source: `len(src)`, `src[i]` -> sample dict (satjax.data).
 
   split: 'train', 'val', 'test1', 'test2', 'test3'; list_dir defaults to the root.
-  satellite_size: the patch side in pixels; it always spans 800 map pixels (73.9 m); default 512, the
-    peers' size.
+  satellite_size: the patch side in pixels; it always spans 800 map pixels (73.9 m); default 512,
+    the peers' size.
   noise: 'eval' (val/test default: the deterministic 400-px grid), 'train' (train default: the disc
     offset from (seed, index)), 'none' (patch centred on the rounded GT pixel, the peers' noise-free
     crop).
@@ -195,7 +196,8 @@ class CrossViewOxford:
     if self.noise != "train" and epochs != 1:
       raise ValueError(f"noise={self.noise!r} is fixed per sample; epochs must be 1, got {epochs}")
     self.epochs = epochs
-    self.image_hw, self.satellite_size, self.heading_up = tuple(image_hw), satellite_size, heading_up
+    self.image_hw, self.satellite_size = tuple(image_hw), satellite_size
+    self.heading_up = heading_up
     self.peer_compatible_intrinsics, self.seed = peer_compatible_intrinsics, seed
     self.camera_height_m = camera_height_m
     self.affine = utm_to_map_affine()

@@ -7,8 +7,8 @@
      satellite and poses into one metric frame (`canonicalize`)
   -> to_iter_dataset (thread prefetch) -> skip-and-batch (static shapes) -> optional mp_prefetch
 
-One satellite frame (docs/conventions.md). `canonicalize` resamples every patch in one affine warp to
-`satellite_size` px at `meters_per_pixel`, centred on the prior `gps_noisy` and, with
+One satellite frame (docs/conventions.md). `canonicalize` resamples every patch in one affine warp
+to `satellite_size` px at `meters_per_pixel`, centred on the prior `gps_noisy` and, with
 `satellite_alignment="heading"`, turned so the prior heading points along +x; every pose moves with
 it. So a pixel is the same distance in every sample and source.
 
@@ -206,7 +206,7 @@ def canonicalize(sample: Mapping[str, Any], satellite_size: int, meters_per_pixe
   satellite = np.asarray(sample["satellite"], np.float32)
   S = satellite.shape[0]
   if satellite.ndim != 3 or satellite.shape[:2] != (S, S):
-    raise BadSampleError(f"satellite: expected a square (S, S, C) patch, got shape {satellite.shape}")
+    raise BadSampleError(f"satellite: expected a square (S, S, C) patch, got {satellite.shape}")
   m, size, mpp = float(sample["meters_per_pixel"]), int(satellite_size), float(meters_per_pixel)
   x, y, yaw = np.asarray(sample["gps_noisy"], np.float64)
   turn = yaw if alignment == "heading" else 0.0
@@ -350,6 +350,15 @@ class _Transform(grain.transforms.RandomMap):
     sample = canonicalize(dict(sample, satellite=satellite), self._sat_size, self._mpp,
                           self._alignment)
 
+    half = 0.5 * self._sat_size * self._mpp
+    xy = sample["cam_to_world"][:n, :2, 3]
+    outside = np.nonzero(np.any(np.abs(xy) >= half, axis=-1))[0]
+    if outside.size:
+      v = int(outside[0])
+      raise BadSampleError(
+          f"ground-truth camera {v} at (x, y) = ({xy[v, 0]:.2f}, {xy[v, 1]:.2f}) m lies "
+          f"outside the satellite patch (half-width {half:.2f} m)")
+
     out_h, out_w = self._size
     out_images = np.zeros((self._num_views, out_h, out_w, 3), np.float32)
     out_depth = np.zeros((self._num_views, out_h, out_w), np.float32)
@@ -372,15 +381,6 @@ class _Transform(grain.transforms.RandomMap):
         out_maps[key][v] = m
       out_pose[v] = sample["cam_to_world"][v]
     out_k[n:], out_pose[n:] = out_k[n - 1], out_pose[n - 1]
-
-    half = 0.5 * self._sat_size * self._mpp
-    xy = out_pose[:n, :2, 3]
-    outside = np.nonzero(np.any(np.abs(xy) >= half, axis=-1))[0]
-    if outside.size:
-      v = int(outside[0])
-      raise BadSampleError(
-          f"ground-truth camera {v} at (x, y) = ({xy[v, 0]:.2f}, {xy[v, 1]:.2f}) m lies "
-          f"outside the satellite patch (half-width {half:.2f} m)")
 
     out = dict(
         images=out_images, depth=out_depth, intrinsics=out_k, cam_to_world=out_pose,
