@@ -535,6 +535,11 @@ def test_canonicalize_puts_a_metric_point_where_the_frame_says(out_size, out_mpp
     np.testing.assert_allclose(out["gps_true"], geo.ground_pose(out["cam_to_world"][0]), atol=1e-5)
     np.testing.assert_allclose(out["canonical_to_source"] @ out["cam_to_world"][0], truth,
                                atol=1e-5)
+  # User data to predict on has a prior and a patch only.
+  bare = {k: sample[k] for k in ("satellite", "meters_per_pixel", "gps_noisy")}
+  out = pipeline.canonicalize(bare, out_size, out_mpp)
+  assert "gps_true" not in out and "cam_to_world" not in out
+  np.testing.assert_allclose(_channel_centroids(out["satellite"])[0], (c + 10 * k, c), atol=0.1)
   with pytest.raises(ValueError, match="alignment"):
     pipeline.canonicalize(sample, out_size, out_mpp, "north")
 

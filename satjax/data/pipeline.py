@@ -193,8 +193,9 @@ def canonicalize(sample: Mapping[str, Any], satellite_size: int, meters_per_pixe
   new frame: `gps_noisy` becomes (0, 0, 0) with "heading" and (0, 0, yaw) with "none".
 
   Args:
-    sample: a dict with satellite (S, S, 3) float array, meters_per_pixel, gps_noisy (3,),
-      gps_true (3,) and cam_to_world (N, 4, 4) in the source's satellite frame.
+    sample: a dict with satellite (S, S, 3) float array, meters_per_pixel and gps_noisy (3,) in the
+      source's satellite frame, and, where known (not on user data to predict on), gps_true (3,)
+      and cam_to_world (N, 4, 4).
 
   Returns:
     A shallow copy with those keys replaced (float32) and `canonical_to_source` (4, 4) float64, the
@@ -234,9 +235,12 @@ def canonicalize(sample: Mapping[str, Any], satellite_size: int, meters_per_pixe
   out = dict(sample)
   out["satellite"] = geo.warp_patch(satellite, affine, size).reshape(size, size, -1)
   out["meters_per_pixel"] = np.float32(mpp)
-  out["cam_to_world"] = (to_new @ np.asarray(sample["cam_to_world"], np.float64)).astype(np.float32)
   out["gps_noisy"] = np.array([0.0, 0.0, geo.wrap_angle(yaw - turn)], np.float32)
-  out["gps_true"] = move(sample["gps_true"])
+  if "gps_true" in sample:
+    out["gps_true"] = move(sample["gps_true"])
+  if "cam_to_world" in sample:
+    poses = np.asarray(sample["cam_to_world"], np.float64)
+    out["cam_to_world"] = (to_new @ poses).astype(np.float32)
   out["canonical_to_source"] = np.linalg.inv(to_new)
   return out
 
