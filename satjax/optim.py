@@ -45,11 +45,14 @@ class GroupConfig:
 class OptimConfig:
   stages: tuple[tuple[str, float], ...] = (("stage1", 0.8), ("stage2", 0.2))
   groups: tuple[tuple[str, GroupConfig], ...] = (  # sorted by name
-      ("correction", GroupConfig("stage2")), ("metric", GroupConfig("stage1")))
+      ("clone", GroupConfig("stage1", learning_rate=1e-5)),  # the pretrained satellite clone
+      ("correction", GroupConfig("stage2")),
+      ("metric", GroupConfig("stage1")))
   param_groups: tuple[tuple[str, str], ...] = (
       (r"^ground/", FROZEN),
+      (r"^satellite/", "clone"),
       (r"^correction_head/", "correction"),
-      (r"^(satellite|fusion|query_embed|beta_head|offset_head|align|baseline)(/|$)", "metric"),
+      (r"^(fusion|beta_head|offset_head|align|baseline)/", "metric"),
   )
   clip_norm: float = 1.0
   b1: float = 0.9

@@ -1,0 +1,63 @@
+"""The blocks every training config composes: each library module's own default_config().
+
+Configs are code (`get_config(arg)`); this module only assembles the shared skeleton and parses the
+`:key=value,...` argument. Nothing here is inherited: a config calls `skeleton(...)` and sets what is
+its own.
+"""
+
+import ml_collections
+
+from satjax import objective, optim, static_config
+from satjax.data import pipeline
+from satjax.models import satmetric
+
+
+def parse_arg(arg: str | None, **defaults):
+  """'variant=tiny,ablation=nosat' (or a bare 'tiny' for the first key) -> ConfigDict of defaults
+  overridden; an unknown key is an error naming the known ones."""
+  out = ml_collections.ConfigDict(defaults)
+  if not arg:
+    return out
+  first = next(iter(defaults)) if defaults else None
+  for part in arg.split(","):
+    key, sep, value = part.partition("=")
+    if not sep:
+      key, value = first, part
+    if key not in defaults:
+      raise ValueError(f"unknown config argument {key!r}; known: {sorted(defaults)}")
+    out[key] = type(defaults[key])(value) if not isinstance(defaults[key], bool) else (
+        value.lower() in ("1", "true", "yes"))
+  return out
+
+
+def skeleton(model: satmetric.SatMetricConfig) -> ml_collections.ConfigDict:
+  c = ml_collections.ConfigDict()
+  c.task = "metric"  # "metric": the paper's model; "base": the Pi3 base with Pi3's own loss
+  c.seed = 0
+  c.data = pipeline.default_config()
+  c.train_data = ml_collections.ConfigDict()  # {name: {kind, weight, args}}, see satjax.data.sources
+  c.eval_data = ml_collections.ConfigDict()
+  c.model = static_config.to_config(model)
+  c.objective = objective.default_config()
+  c.objective.meters_per_pixel = c.data.get_ref("meters_per_pixel")  # the BEV grid is the patch's
+  c.optim = optim.default_config()
+  c.init = ml_collections.ConfigDict({"pi3_checkpoint": ""})  # "" = random init (tests, smoke runs)
+  c.total_steps = -1  # -1: one pass over the training sources (their `epochs` included)
+  c.log_every_steps = 50
+  c.eval_every_steps = 0  # 0: evaluate at the end only
+  c.checkpoint = ml_collections.ConfigDict({"every_steps": 1000, "keep": 2})
+  c.mesh_shape = (-1, 1)  # (data, fsdp); -1 takes the remaining devices
+  c.sharding_rules = ((r".*", "fsdp"),)  # (regex over param paths, "fsdp" | "replicated")
+  c.eval = ml_collections.ConfigDict({"batch_size": 8, "protocols": ("localization",),
+                                      "max_samples": -1})
+  return c
+
+
+def ablate(config: ml_collections.ConfigDict, ablation: str) -> None:
+  """The paper's Table 6 switches: '' (full), 'nosat' (w/o Sat), 'nocorrection' (w/o Correction)."""
+  if ablation == "nosat":
+    config.model.use_satellite = False
+  elif ablation == "nocorrection":
+    config.model.use_correction = False
+  elif ablation:
+    raise ValueError(f"unknown ablation {ablation!r}; known: '', 'nosat', 'nocorrection'")

@@ -1,0 +1,44 @@
+"""Cross-View KITTI, the paper's localisation setting (Table 4) with Pi3-large.
+
+  python train.py --config=configs/kitti.py --workdir=runs/kitti \
+      --config.train_data.kitti.args.root=/data/KITTI --config.init.pi3_checkpoint=checkpoints/pi3_large
+
+prints a progress line every 50 steps (step, stage, steps/s, ETA, loss terms), writes checkpoints,
+metrics.jsonl and TensorBoard events under the workdir, and ends with the localisation table on
+test1 (same area) and test2 (cross area). Variants (`--config=configs/kitti.py:<arg>`):
+  variant=tiny        a tiny random-init model on small images: checks the data path end to end
+  ablation=nosat|nocorrection   the paper's Table 6 switches
+"""
+
+from configs import common
+from satjax.models import satmetric
+
+KITTI_ROOT = "data/KITTI"
+
+
+def get_config(arg=None):
+  arg = common.parse_arg(arg, variant="large", ablation="")
+  large = arg.variant == "large"
+  model = (satmetric.SatMetricConfig.large(satellite_input_size=518) if large else
+           satmetric.SatMetricConfig.tiny(satellite_input_size=126))
+  c = common.skeleton(model)
+  common.ablate(c, arg.ablation)
+  c.data.image_size = (252, 1008) if large else (56, 224)  # the peers' 256x1024, to multiples of 14
+  c.data.satellite_size = 512 if large else 128
+  c.data.meters_per_pixel = 0.2 if large else 0.8  # KITTI tiles are 0.196 m/px at 512 px
+  c.data.num_views = 3  # the paper: N random in [1, 3]
+  c.data.min_views = 1
+  c.data.batch_size = 8
+  c.train_data.kitti = dict(kind="kitti", weight=1.0, args=dict(
+      root=KITTI_ROOT, split="train", num_views=3, noise="train", epochs=100,
+      satellite_size=512, depth="auto"))
+  c.eval_data.test1 = dict(kind="kitti", args=dict(root=KITTI_ROOT, split="test1", num_views=3,
+                                                   noise="eval", depth="auto"))
+  c.eval_data.test2 = dict(kind="kitti", args=dict(root=KITTI_ROOT, split="test2", num_views=3,
+                                                   noise="eval", depth="auto"))
+  c.init.pi3_checkpoint = "checkpoints/pi3_large" if large else ""
+  c.model.pi3.compute_dtype = "bfloat16" if large else "float32"
+  c.model.pi3.remat = large
+  c.eval.protocols = ("localization", "mono_depth", "video_depth")
+  c.checkpoint.every_steps = 2000
+  return c

@@ -1,0 +1,42 @@
+"""nuScenes with satellite tiles, the paper's setting for Tables 3 and 6, with Pi3-large.
+
+  python train.py --config=configs/nuscenes.py --workdir=runs/nuscenes \
+      --config.train_data.nuscenes.args.root=/data/nuscenes --config.init.pi3_checkpoint=checkpoints/pi3_large
+
+prints a progress line every 50 steps (step, stage, steps/s, ETA, loss terms), writes checkpoints,
+metrics.jsonl and TensorBoard events under the workdir, and ends with the point-cloud and depth
+tables on the val split. Variants (`--config=configs/nuscenes.py:<arg>`):
+  variant=tiny        a tiny random-init model on small images: checks the data path end to end
+  ablation=nosat|nocorrection   the paper's Table 6 rows
+"""
+
+from configs import common
+from satjax.models import satmetric
+
+NUSCENES_ROOT = "data/nuscenes"
+CAMERAS = ("CAM_FRONT",)
+
+
+def get_config(arg=None):
+  arg = common.parse_arg(arg, variant="large", ablation="")
+  large = arg.variant == "large"
+  model = (satmetric.SatMetricConfig.large(satellite_input_size=518) if large else
+           satmetric.SatMetricConfig.tiny(satellite_input_size=126))
+  c = common.skeleton(model)
+  common.ablate(c, arg.ablation)
+  c.data.image_size = (280, 504) if large else (56, 98)  # 1600x900, to multiples of 14
+  c.data.satellite_size = 512 if large else 128
+  c.data.meters_per_pixel = 0.25 if large else 1.0  # 128 m around the prior from the 250 m tiles
+  c.data.num_views = 3  # the query keyframe and the two before it
+  c.data.min_views = 1
+  c.data.batch_size = 8
+  common_args = dict(root=NUSCENES_ROOT, version="v1.0-trainval", cameras=CAMERAS, history=2)
+  c.train_data.nuscenes = dict(kind="nuscenes", weight=1.0, args=dict(
+      common_args, split="train", noise="train", epochs=100))
+  c.eval_data.val = dict(kind="nuscenes", args=dict(common_args, split="val", noise="eval"))
+  c.init.pi3_checkpoint = "checkpoints/pi3_large" if large else ""
+  c.model.pi3.compute_dtype = "bfloat16" if large else "float32"
+  c.model.pi3.remat = large
+  c.eval.protocols = ("pointcloud", "video_depth", "mono_depth", "localization")
+  c.checkpoint.every_steps = 2000
+  return c

@@ -1,0 +1,40 @@
+"""Cross-View Oxford RobotCar, the paper's Table 5 (orientation known), with Pi3-large.
+
+  python train.py --config=configs/oxford.py --workdir=runs/oxford \
+      --config.train_data.oxford.args.root=/data/oxford --config.init.pi3_checkpoint=checkpoints/pi3_large
+
+prints a progress line every 50 steps (step, stage, steps/s, ETA, loss terms), writes checkpoints,
+metrics.jsonl and TensorBoard events under the workdir, and ends with the localisation table on
+test1, test2 and test3. Oxford has no depth: the scale term counts no sample, the rotation,
+translation and triplet terms train. Variants: variant=tiny, ablation=nosat|nocorrection.
+"""
+
+from configs import common
+from satjax.models import satmetric
+
+OXFORD_ROOT = "data/oxford"
+
+
+def get_config(arg=None):
+  arg = common.parse_arg(arg, variant="large", ablation="")
+  large = arg.variant == "large"
+  model = (satmetric.SatMetricConfig.large(satellite_input_size=518) if large else
+           satmetric.SatMetricConfig.tiny(satellite_input_size=126))
+  c = common.skeleton(model)
+  common.ablate(c, arg.ablation)
+  c.data.image_size = (224, 336) if large else (56, 84)  # 1200x800, to multiples of 14
+  c.data.satellite_size = 512 if large else 128
+  c.data.meters_per_pixel = 0.144 if large else 0.6  # the peers' 800 map px -> 512 (73.9 m)
+  c.data.num_views = 1  # single frames
+  c.data.min_views = 1
+  c.data.batch_size = 8
+  c.train_data.oxford = dict(kind="oxford", weight=1.0, args=dict(
+      root=OXFORD_ROOT, split="train", noise="train", epochs=100))
+  for split in ("test1", "test2", "test3"):
+    c.eval_data[split] = dict(kind="oxford", args=dict(root=OXFORD_ROOT, split=split, noise="eval"))
+  c.init.pi3_checkpoint = "checkpoints/pi3_large" if large else ""
+  c.model.pi3.compute_dtype = "bfloat16" if large else "float32"
+  c.model.pi3.remat = large
+  c.eval.protocols = ("localization",)
+  c.checkpoint.every_steps = 2000
+  return c

@@ -1,0 +1,118 @@
+"""Data sources from a config: `{name: {kind, weight, args}}` blocks -> source objects.
+
+A training config names its sources as data, e.g.
+
+    config.train_data = {"kitti": {"kind": "kitti", "weight": 1.0,
+                                   "args": {"root": "/data/KITTI", "split": "train"}}}
+
+`kind` is one of KINDS, an explicit table from name to class (no string lookups elsewhere), `args`
+the class's constructor arguments (see docs/datasets.md), `weight` the mixing proportion. A missing
+dataset root stops the run before anything compiles, with what to get, from where and where to put it.
+"""
+
+import os
+from typing import Any
+
+import jax
+import ml_collections
+import numpy as np
+
+from satjax import static_config
+
+
+def _synthetic(**args):
+  from satjax.data import synthetic
+  settings = args.pop("settings", None)
+  if settings is not None:
+    args["settings"] = static_config.to_dataclass(synthetic.SyntheticSettings, settings)
+  return synthetic.SyntheticSource(**args)
+
+
+def _kitti(**args):
+  from satjax.data.kitti import CrossViewKitti
+  return CrossViewKitti(**args)
+
+
+def _oxford(**args):
+  from satjax.data.oxford import CrossViewOxford
+  return CrossViewOxford(**args)
+
+
+def _nuscenes(**args):
+  from satjax.data.nuscenes import NuScenesSource
+  return NuScenesSource(**args)
+
+
+KINDS = {"synthetic": _synthetic, "kitti": _kitti, "oxford": _oxford, "nuscenes": _nuscenes}
+
+# What a user must fetch for each real dataset, and where it goes (docs/datasets.md has the layouts).
+WHERE_TO_GET = {
+    "kitti": "Cross-View KITTI: the KITTI raw 'synced+rectified' drives "
+             "(https://www.cvlibs.net/datasets/kitti/raw_data.php) under <root>/raw_data/, the "
+             "satellite tiles of Shi & Li (on request, see github.com/YujiaoShi/HighlyAccurate) "
+             "under <root>/satmap/, and that repository's split lists under <root>/splits/",
+    "oxford": "Cross-View Oxford RobotCar: the preprocessed stereo-centre frames and "
+              "satellite_map_new.png of github.com/tudelft-iv/CrossViewMetricLocalization, with "
+              "its list and yaw files, all in <root>/",
+    "nuscenes": "nuScenes (https://www.nuscenes.org/download, v1.0-trainval) as released in <root>/, "
+                "plus one north-up satellite tile per keyframe under <root>/satmap/ (not public: "
+                "fetch your own, layout in docs/datasets.md)",
+}
+
+
+def make_source(kind: str, args: Any):
+  """The source of `kind` built with the constructor arguments `args`."""
+  if kind not in KINDS:
+    raise ValueError(f"unknown data source kind {kind!r}; known: {sorted(KINDS)}")
+  args = args.to_dict() if isinstance(args, ml_collections.ConfigDict) else dict(args)
+  return KINDS[kind](**args)
+
+
+def _blocks(config: ml_collections.ConfigDict, key: str) -> dict[str, Any]:
+  blocks = config.get(key) or {}
+  for name, block in blocks.items():
+    if "kind" not in block:
+      raise ValueError(f"config.{key}.{name} needs a 'kind' (one of {sorted(KINDS)})")
+  return dict(blocks)
+
+
+def check_paths(config: ml_collections.ConfigDict) -> None:
+  """Every dataset root and checkpoint a config names must exist; the error says what to get."""
+  for key in ("train_data", "eval_data"):
+    for name, block in _blocks(config, key).items():
+      root = block.get("args", {}).get("root")
+      if block["kind"] != "synthetic" and (not root or not os.path.exists(root)):
+        raise FileNotFoundError(
+            f"config.{key}.{name}.args.root = {root!r} does not exist. Get {WHERE_TO_GET[block['kind']]}, "
+            f"then pass --config.{key}.{name}.args.root=<root>.")
+  init = config.get("init", {})
+  path = init.get("pi3_checkpoint")
+  if path and not os.path.isdir(path):
+    raise FileNotFoundError(
+        f"config.init.pi3_checkpoint = {path!r} does not exist. Download model.safetensors from "
+        "https://huggingface.co/yyfz233/Pi3 (CC BY-NC 4.0), convert it once with "
+        f"`python -m satjax.models.convert model.safetensors {path}`, or pass "
+        "--config.init.pi3_checkpoint=<folder>.")
+
+
+def train_sources(config: ml_collections.ConfigDict) -> tuple[dict[str, Any], dict[str, float]]:
+  """({name: source}, {name: weight}) of config.train_data."""
+  blocks = _blocks(config, "train_data")
+  if not blocks:
+    raise ValueError("config.train_data names no source")
+  sources = {n: make_source(b["kind"], b.get("args", {})) for n, b in blocks.items()}
+  return sources, {n: float(b.get("weight", 1.0)) for n, b in blocks.items()}
+
+
+def eval_sources(config: ml_collections.ConfigDict) -> dict[str, Any]:
+  """{name: source} of config.eval_data."""
+  return {n: make_source(b["kind"], b.get("args", {}))
+          for n, b in _blocks(config, "eval_data").items()}
+
+
+def sum_over_hosts(value: int) -> int:
+  """An integer counter summed over all processes (each host counts its own shard)."""
+  if jax.process_count() == 1:
+    return int(value)
+  from jax.experimental import multihost_utils
+  return int(np.sum(multihost_utils.process_allgather(np.int64(value))))

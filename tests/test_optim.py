@@ -1,0 +1,98 @@
+"""satjax.optim: parameter groups by regex, stage bounds, per-group schedules and masked updates."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from satjax import optim
+
+
+def _params():
+  return {"ground": {"w": jnp.ones((2, 2))}, "satellite": {"k": jnp.ones((3, 2))},
+          "fusion": {"kernel": jnp.ones((3, 3)), "bias": jnp.ones(3)},
+          "correction_head": {"proj": {"kernel": jnp.ones((3, 2))}}}
+
+
+def test_first_matching_regex_wins_and_unmatched_leaves_are_named():
+  cfg = optim.OptimConfig()
+  labels = optim.group_labels(cfg, _params())
+  assert labels == {"ground/w": "frozen", "satellite/k": "clone", "fusion/kernel": "metric",
+                    "fusion/bias": "metric", "correction_head/proj/kernel": "correction"}
+  # First match wins: a catch-all first would freeze everything.
+  everything = dataclasses.replace(cfg, param_groups=((r".*", "frozen"),) + cfg.param_groups)
+  assert set(optim.group_labels(everything, _params()).values()) == {"frozen"}
+  with pytest.raises(ValueError, match="mystery/x"):
+    optim.group_labels(cfg, {**_params(), "mystery": {"x": jnp.ones(2)}})
+  text = optim.describe(_params(), labels)
+  assert "frozen" in text and "metric" in text
+
+
+def test_split_and_merge_round_trip():
+  params = _params()
+  labels = optim.group_labels(optim.OptimConfig(), params)
+  live, rest = optim.split(params, labels, ("metric",))
+  assert set(optim.flat(live)) == {"fusion/kernel", "fusion/bias"}
+  merged = optim.merge(live, rest)
+  assert jax.tree.structure(merged) == jax.tree.structure(params)
+
+
+def test_stage_bounds_tile_the_run_under_any_length():
+  cfg = optim.OptimConfig()
+  for total in (1, 7, 20, 1000):
+    bounds = optim.stage_bounds(cfg, total)
+    assert bounds["stage1"][0] == 0 and bounds["stage2"][1] == total
+    assert bounds["stage1"][1] == bounds["stage2"][0]
+  assert optim.stage_bounds(cfg, 20) == {"stage1": (0, 16), "stage2": (16, 20)}
+  assert optim.stage_at(cfg, 20, 15) == "stage1" and optim.stage_at(cfg, 20, 16) == "stage2"
+  assert optim.live_groups(cfg, "stage1") == ("clone", "metric")
+
+
+def test_groups_update_only_in_their_stage_with_fresh_moments_and_schedule():
+  cfg = optim.OptimConfig()
+  params = _params()
+  labels = optim.group_labels(cfg, params)
+  trainable, _ = optim.split(params, labels, [g for g, _ in cfg.groups])
+  total = 10  # stage1 [0, 8), stage2 [8, 10)
+  tx = optim.make_optimizer(cfg, labels, total)
+  state = tx.init(trainable)
+  grads = jax.tree.map(jnp.ones_like, trainable)  # every group gets a gradient every step
+  history = []
+  for step in range(total):
+    updates, state = tx.update(grads, state, trainable)
+    history.append(optim.flat(updates))
+    trainable = optax.apply_updates(trainable, updates)
+  corr, fus = "correction_head/proj/kernel", "fusion/kernel"
+  # The stage-2 group does not move in stage 1 and the stage-1 groups not in stage 2.
+  assert all(float(jnp.abs(h[corr]).max()) == 0 for h in history[:8])
+  assert all(float(jnp.abs(h[fus]).max()) == 0 for h in history[8:])
+  # Each stage opens with its own warmup (lr 0 at its first step) and a fresh Adam: the first
+  # applied update is lr (1 + weight_decay * param): bias-corrected m / sqrt(v) = 1, not a stale
+  # moment's, plus the decoupled decay of the untouched kernel (= 1).
+  assert float(jnp.abs(history[8][corr]).max()) == 0
+  lr9 = float(optim.learning_rates(cfg, total, 9)["correction"])
+  wd = dict(cfg.groups)["correction"].weight_decay
+  np.testing.assert_allclose(np.abs(np.asarray(history[9][corr])), lr9 * (1 + wd), rtol=1e-4)
+  assert lr9 == pytest.approx(1e-4, rel=1e-6)  # the peak after a one-step warmup
+  rates = [optim.learning_rates(cfg, total, s) for s in range(total)]
+  assert all(float(r["correction"]) == 0 for r in rates[:8])
+  assert all(float(r["metric"]) == 0 for r in rates[8:])
+
+
+def test_config_round_trip_and_errors():
+  c = optim.default_config()
+  assert optim.from_config(c) == optim.OptimConfig()
+  c.groups.metric.stage = "stage3"
+  with pytest.raises(ValueError, match="stage3"):
+    optim.from_config(c)
+  c = optim.default_config()
+  c.param_groups = ((r"^ground/", "freeze"),)
+  with pytest.raises(ValueError, match="freeze"):
+    optim.from_config(c)
+  c = optim.default_config()
+  c.stages = (("stage1", 0.5), ("stage2", 0.2))
+  with pytest.raises(ValueError, match="sum to 1"):
+    optim.from_config(c)
