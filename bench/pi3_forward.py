@@ -49,11 +49,12 @@ def pi3_flops(cfg, B: int, N: int, H: int, W: int) -> float:
   frame = block_flops(cfg.dec_width, cfg.dec_mlp_dim, T, BN)
   glob = block_flops(cfg.dec_width, cfg.dec_mlp_dim, N * T, B)
   flops += (cfg.dec_depth // 2) * (frame + glob)
-  for out in (cfg.point_dim, cfg.point_dim, cfg.camera_dim):
-    flops += 2 * BN * T * (2 * cfg.dec_width * cfg.head_width + cfg.head_width * out)
-    flops += cfg.head_depth * block_flops(cfg.head_width, cfg.head_mlp_dim, T, BN)
-  flops += 2 * BN * P * cfg.point_dim * 4 * p * p  # point + conf LinearPts3d
-  flops += 2 * BN * P * 6 * cfg.camera_dim ** 2    # camera head residual MLPs
+  for head in (cfg.point_decoder, cfg.conf_decoder, cfg.camera_decoder):
+    flops += 2 * BN * T * (2 * cfg.dec_width * head.width + head.width * head.out_dim)
+    flops += head.depth * block_flops(head.width, head.mlp_dim, T, BN)
+  # point + conf LinearPts3d
+  flops += 2 * BN * P * (3 * cfg.point_decoder.out_dim + cfg.conf_decoder.out_dim) * p * p
+  flops += 2 * BN * P * 6 * cfg.camera_decoder.out_dim ** 2  # camera head residual MLPs
   return flops
 
 

@@ -1,15 +1,19 @@
-"""The safetensors loader: every official key maps, bad checkpoints fail clearly, the CLI round-trips."""
+"""The safetensors loader: every official key maps, bad checkpoints fail clearly, the config says
+what the shapes say, the CLI round-trips."""
 
+import dataclasses
+import json
 import subprocess
 import sys
 
 import jax
+import ml_dtypes
 import numpy as np
 import pytest
 from safetensors.numpy import load_file, save_file
 
 from satjax.models import convert
-from satjax.models.pi3 import Pi3Config
+from satjax.models.pi3 import HEAD_DECODERS, HeadDecoderConfig, Pi3Config
 
 
 def read_key_listing(path):
@@ -35,6 +39,9 @@ def test_every_official_key_maps_with_its_shape(pi3_fixtures):
   assert len(set(flax_paths)) == len(flax_paths)  # each key lands on its own param
   params = convert.param_shapes(Pi3Config.large())
   assert sum(x.size for x in jax.tree.leaves(params)) == total
+  # The official shapes are recognised as the release: load_pi3(path) needs no config.
+  inferred, _ = convert.infer_config(official)
+  assert inferred == Pi3Config.large()
 
 
 @pytest.fixture(scope="module")
@@ -68,13 +75,97 @@ def test_unknown_missing_and_misshapen_keys_are_all_named(fixture_tensors, fixtu
   assert f"shape mismatch for {reshaped}: checkpoint {bigger}, model {original_shape}" in message
 
 
-def test_wrong_config_reports_every_key(fixture_tensors):
+def test_wrong_config_is_summarised_with_what_the_shapes_say(fixture_tensors):
   path, tensors = fixture_tensors
   with pytest.raises(ValueError) as e:
     convert.load_pi3(path, Pi3Config.large())
-  # The tiny checkpoint lacks the large model's extra blocks and mismatches everywhere else.
-  assert "missing key decoder.35.mlp.fc2.weight" in str(e.value)
-  assert "shape mismatch for encoder.pos_embed" in str(e.value)
+  message = str(e.value)
+  # Over a thousand problems (every key of the tiny checkpoint mismatches the large model): the
+  # count, the first ten and the dims the shapes show, not a thousand lines.
+  count = int(message.split("Pi3 config: ")[1].split(" problems")[0])
+  assert count > 1000
+  assert message.count("shape mismatch for") == 10
+  assert f"... and {count - 10} more" in message
+  assert "dec_width=64" in message and "encoder=ViTConfig(width=64, depth=2, num_heads=?" in message
+  assert len(message.splitlines()) < 30
+
+
+def test_no_config_on_another_checkpoint_names_its_dims(fixture_tensors):
+  path, _ = fixture_tensors
+  with pytest.raises(ValueError) as e:
+    convert.load_pi3(path)
+  message = str(e.value)
+  assert f"{path} is not the released Pi3" in message
+  assert "this looks like a" in message and "pass config=Pi3Config(...)" in message
+  for dims in ("ViTConfig(width=64, depth=2, num_heads=?, mlp_dim=256, num_registers=4, "
+               "pos_grid=5, patch_size=14)", "dec_depth=4", "dec_heads=2", "dec_registers=5",
+               "rope_base=?",
+               "point_decoder=HeadDecoderConfig(width=48, depth=2, num_heads=?, mlp_dim=192, "
+               "out_dim=40)", "camera_decoder=HeadDecoderConfig(width=48, depth=2, num_heads=?, "
+               "mlp_dim=192, out_dim=32)"):
+    assert dims in message, dims
+  assert "cannot tell the ? fields (encoder.num_heads, point_decoder.num_heads" in message
+
+
+def test_inferred_config_is_the_fixture_up_to_what_shapes_cannot_tell(fixture_tensors,
+                                                                        fixture_config):
+  _, tensors = fixture_tensors
+  inferred, untold = convert.infer_config({k: v.shape for k, v in tensors.items()})
+  heads = {f"{n}.num_heads" for n in HEAD_DECODERS}
+  assert set(untold) == {"encoder.num_heads", "rope_base", *heads}
+  told = dataclasses.replace(
+      inferred, encoder=dataclasses.replace(inferred.encoder,
+                                            num_heads=fixture_config.encoder.num_heads),
+      rope_base=fixture_config.rope_base,
+      **{n: dataclasses.replace(getattr(inferred, n),
+                                num_heads=getattr(fixture_config, n).num_heads)
+         for n in HEAD_DECODERS})
+  assert told == fixture_config
+  assert inferred.dec_heads == fixture_config.dec_heads  # from the qk-norm's head dim
+
+
+def test_head_decoders_have_their_own_dims(pi3_fixtures, tmp_path):
+  d = json.loads((pi3_fixtures / "config.json").read_text())
+  dims = d["dims"]
+  dims["camera_decoder"].update(dec_embed_dim=24, depth=1, dec_num_heads=2, out_dim=16)
+  dims["camera_head"]["dim"] = 16
+  dims["conf_decoder"] = dict(dims["point_decoder"], out_dim=8, depth=3)
+  dims["conf_head"]["dec_embed_dim"] = 8
+  (tmp_path / "config.json").write_text(json.dumps(d))
+  config = convert.config_from_fixture_json(tmp_path / "config.json")
+  assert config.camera_decoder == HeadDecoderConfig(width=24, depth=1, num_heads=2, mlp_dim=96,
+                                                    out_dim=16)
+  assert config.conf_decoder == HeadDecoderConfig(width=48, depth=3, num_heads=3, mlp_dim=192,
+                                                  out_dim=8)
+  assert config.point_decoder == Pi3Config.tiny().point_decoder
+  shapes = {k: shape for k, (_, shape) in convert.rename_table(config).items()}
+  assert shapes["camera_decoder.projects.weight"] == (24, 128)
+  assert "camera_decoder.blocks.1.norm1.weight" not in shapes
+  assert "conf_decoder.blocks.2.norm1.weight" in shapes
+  assert shapes["conf_head.proj.weight"] == (196, 8)
+  assert shapes["camera_head.fc_t.weight"] == (3, 16)
+  inferred, _ = convert.infer_config(shapes)  # and the shapes tell these dims back
+  assert inferred.camera_decoder == dataclasses.replace(config.camera_decoder, num_heads=16)
+  assert inferred.conf_decoder == dataclasses.replace(config.conf_decoder, num_heads=16)
+  # to_dict / from_dict round-trip, through JSON as convert writes it.
+  for c in (config, Pi3Config.large(), Pi3Config.tiny(compute_dtype="bfloat16", remat=True)):
+    assert Pi3Config.from_dict(json.loads(json.dumps(c.to_dict()))) == c
+  old = {k: v for k, v in Pi3Config.tiny().to_dict().items() if k not in HEAD_DECODERS}
+  with pytest.raises(ValueError, match=r"no fields \['head_depth', 'head_width'\]"):
+    Pi3Config.from_dict({**old, "head_width": 48, "head_depth": 2})
+
+
+@pytest.mark.parametrize("dtype", [np.float16, ml_dtypes.bfloat16])
+def test_half_precision_checkpoints_load_as_float32(fixture_tensors, fixture_config, tmp_path,
+                                                    dtype):
+  _, tensors = fixture_tensors
+  path = tmp_path / "half.safetensors"
+  save_file({k: v.astype(dtype) for k, v in tensors.items()}, path)  # buffers included
+  _, half = convert.load_pi3(path, fixture_config)
+  _, full = convert.load_pi3(fixture_tensors[0], fixture_config)
+  for a, b in zip(jax.tree.leaves(half), jax.tree.leaves(full)):
+    assert a.dtype == np.float32
+    np.testing.assert_array_equal(a, b.astype(dtype).astype(np.float32))  # the stored values
 
 
 def test_truncated_and_foreign_files_name_the_file(fixture_tensors, fixture_config, tmp_path):
@@ -103,9 +194,18 @@ def test_cli_writes_an_orbax_checkpoint_that_restores_exactly(pi3_fixtures, fixt
                                                             fixture_config, tmp_path):
   path, _ = fixture_tensors
   out = tmp_path / "pi3_tiny"
-  subprocess.run([sys.executable, "-m", "satjax.models.convert", str(path), str(out),
-                  f"--config_json={pi3_fixtures / 'config.json'}"], check=True,
-                 capture_output=True)
+  cli = lambda *args: subprocess.run([sys.executable, "-m", "satjax.models.convert", str(path),
+                                      str(out), *args], capture_output=True, text=True)
+  first = cli(f"--config_json={pi3_fixtures / 'config.json'}")
+  assert first.returncode == 0, first.stderr
+  # A second run into the same folder, with the config the first one wrote: refused, in one line.
+  again = cli(f"--config_json={out / 'pi3_config.json'}")
+  assert again.returncode != 0
+  refusal = f"{out} already holds a conversion (params, pi3_config.json); pass --overwrite"
+  assert refusal in again.stderr
+  assert "Traceback" not in again.stderr
+  overwritten = cli(f"--config_json={out / 'pi3_config.json'}", "--overwrite")
+  assert overwritten.returncode == 0, overwritten.stderr
   config, restored = convert.load_converted(out)
   assert config == fixture_config
   _, params = convert.load_pi3(path, fixture_config)

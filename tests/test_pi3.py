@@ -1,6 +1,8 @@
-"""Pi3 behaviour beyond parity: view-permutation equivariance, bad shapes, bfloat16, remat."""
+"""Pi3 behaviour beyond parity: view-permutation equivariance, padded views, bad shapes, bfloat16,
+remat, and the masked attention it rests on."""
 
 import dataclasses
+import functools
 import re
 
 import jax
@@ -9,7 +11,8 @@ import numpy as np
 import pytest
 
 from satjax.models import convert
-from satjax.models.pi3 import Pi3, Pi3Config, check_image_shape
+from satjax.models.attention import dot_product_attention
+from satjax.models.pi3 import HEAD_DECODERS, Pi3, Pi3Config, check_image_shape
 
 
 @pytest.fixture(scope="module")
@@ -19,22 +22,60 @@ def fixture_model(pi3_fixtures):
   return convert.load_pi3(pi3_fixtures / "model.safetensors", config)
 
 
-def forward(config, params, images):
-  return jax.jit(lambda p, x: Pi3(config).apply({"params": p}, x))(params, images)
+@functools.partial(jax.jit, static_argnums=0)
+def forward(config, params, images, view_mask=None):
+  return Pi3(config).apply({"params": params}, images, view_mask)
 
 
-def test_views_permute_outputs(fixture_model):
+OUTPUTS = ("points", "local_points", "conf", "camera_poses", "decoder_features")
+
+
+def test_views_permute_outputs_and_padded_views_change_nothing(fixture_model):
   config, params = fixture_model
   p = config.encoder.patch_size
   images = jax.random.uniform(jax.random.key(0), (2, 3, 2 * p, 3 * p, 3))
   perm = np.array([2, 0, 1])
   changed = images.at[:, 2].set(1 - images[:, 2])
-  out = forward(config, params, jnp.concatenate([images, images[:, perm], changed]))  # one compile
-  base, permuted, other = (jax.tree.map(lambda x: x[i:i + 2], out) for i in (0, 2, 4))
-  for name in ("points", "local_points", "conf", "camera_poses", "decoder_features"):
+  garbage = images.at[:, 2].set(jax.random.normal(jax.random.key(1), images[:, 2].shape) * 5)
+  mask = np.ones((8, 3), bool)
+  mask[6:, 2] = False  # the last view of the garbage rows is padding
+  out = forward(config, params, jnp.concatenate([images, images[:, perm], changed, garbage]), mask)
+  base, permuted, other, padded = (jax.tree.map(lambda x: x[i:i + 2], out) for i in (0, 2, 4, 6))
+  for name in OUTPUTS:
     np.testing.assert_allclose(permuted[name], base[name][:, perm], atol=1e-4, err_msg=name)
   # Equivariance would hold trivially if views never interacted: changing view 2 moves view 0.
   assert np.abs(other["points"][:, 0] - base["points"][:, 0]).max() > 1e-2
+
+  # A padded view is as good as no view: the real views get what they get without it.
+  two_views = forward(config, params, images[:, :2], np.ones((2, 2), bool))
+  for name in OUTPUTS:
+    np.testing.assert_allclose(padded[name][:, :2], two_views[name], rtol=1e-5, atol=1e-5,
+                               err_msg=name)
+  assert np.abs(two_views["points"] - base["points"][:, :2]).max() > 1e-2  # view 2 did matter
+
+
+def test_view_mask_must_be_batch_by_views_bool(fixture_model):
+  config, params = fixture_model
+  images = jnp.zeros((2, 3, 14, 14, 3))
+  for bad in (np.ones((2, 2), bool), np.ones((2, 3), np.float32)):
+    with pytest.raises(ValueError, match=rf"view_mask must be \(2, 3\) bool .*{bad.dtype}"):
+      Pi3(config).apply({"params": params}, images, bad)
+
+
+def test_masked_attention_is_attention_over_the_true_keys():
+  q, k, v = jax.random.normal(jax.random.key(4), (3, 2, 7, 2, 8))  # (B, T, heads, d)
+  keep = np.array([[1, 0, 1, 1, 0, 1, 1], [0, 0, 1, 0, 0, 0, 0]], bool)
+  attention = jax.jit(dot_product_attention)
+  # Masked keys with logits far above the rest and huge values: they must still weigh exactly 0.
+  masked = attention(q, k.at[~keep].multiply(1e3), v.at[~keep].set(1e6), keep)
+  none = attention(q, k, v, np.zeros((2, 7), bool))  # no key at all: finite, not NaN
+  assert np.isfinite(none).all()
+  q, k, v = (np.asarray(x, np.float64) for x in (q, k, v))
+  for b in range(2):
+    logits = np.einsum("qhd,khd->hqk", q[b], k[b][keep[b]]) / np.sqrt(q.shape[-1])
+    weights = np.exp(logits - logits.max(-1, keepdims=True))
+    alone = np.einsum("hqk,khd->qhd", weights / weights.sum(-1, keepdims=True), v[b][keep[b]])
+    np.testing.assert_allclose(masked[b], alone, rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("shape, nearest", [((1, 2, 50, 84, 3), "56x84"),
@@ -71,7 +112,9 @@ def test_bfloat16_compute_keeps_float32_params_and_heads(fixture_model):
 
 
 def test_remat_changes_nothing_but_memory():
-  config = Pi3Config.tiny(dec_depth=2, head_depth=1)  # every block kind, half the compile time
+  tiny = Pi3Config.tiny()
+  config = Pi3Config.tiny(dec_depth=2, **{  # every block kind, half the compile time
+      name: dataclasses.replace(getattr(tiny, name), depth=1) for name in HEAD_DECODERS})
   p = config.encoder.patch_size
   images = jax.random.uniform(jax.random.key(2), (1, 2, p, 2 * p, 3))
   params = Pi3(config).init(jax.random.key(3), images)["params"]
@@ -81,7 +124,7 @@ def test_remat_changes_nothing_but_memory():
 
   remat_config = dataclasses.replace(config, remat=True)
   jaxpr = str(jax.make_jaxpr(loss, static_argnums=1)(params, remat_config))
-  blocks = config.encoder.depth + config.dec_depth + 3 * config.head_depth
+  blocks = config.encoder.depth + config.dec_depth + 3
   assert len(re.findall(r"\b(?:remat\w*|checkpoint)\[", jaxpr)) == blocks
   plain = jax.jit(jax.value_and_grad(loss), static_argnums=1)(params, config)
   remat = jax.jit(jax.value_and_grad(loss), static_argnums=1)(params, remat_config)

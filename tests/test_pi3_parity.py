@@ -47,10 +47,18 @@ def test_pi3_vs_reference(fixture_model, pi3_fixtures, pi3_case):
   config, params = fixture_model
   data = dict(np.load(pi3_fixtures / pi3_case))
   images = data.pop("imgs").transpose(0, 1, 3, 4, 2)  # (B, N, 3, H, W) -> (B, N, H, W, 3)
-  apply = jax.jit(lambda p, x: Pi3(config).apply({"params": p}, x, mutable="intermediates"))
+  apply = jax.jit(lambda p, x, mask=None: Pi3(config).apply({"params": p}, x, mask,
+                                                           mutable="intermediates"))
   outputs, state = apply(params, images)
-  problems = compare(data, {**flat_intermediates(state), **outputs})
+  actual = {**flat_intermediates(state), **outputs}
+  problems = compare(data, actual)
   assert not problems, f"{pi3_case}:\n" + "\n".join(problems)
+  # The padded-view mask of a batch with no padding changes no bit of any output or intermediate.
+  outputs, state = apply(params, images, np.ones(images.shape[:2], bool))
+  masked = {**flat_intermediates(state), **outputs}
+  assert set(masked) == set(actual)
+  changed = [name for name in actual if not np.array_equal(masked[name], actual[name])]
+  assert not changed, f"{pi3_case}: an all-True view_mask changes {changed}"
 
 
 def test_dinov2_vs_reference(fixture_model, pi3_fixtures):

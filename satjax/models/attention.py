@@ -8,23 +8,37 @@ import jax.numpy as jnp
 
 from satjax.models import rope
 
+# What a masked key adds to its logit: exp of it is 0, yet it is finite far below any real logit, so
+# a sum with one stays finite and a row of masked keys gets uniform weights, never NaN.
+MASKED_LOGIT = -1e30
+
 
 def torch_linear_init():
   """PyTorch's default Linear weight init, U(-1/sqrt(fan_in), 1/sqrt(fan_in)), as a Flax kernel init."""
   return nn.initializers.variance_scaling(1 / 3, "fan_in", "uniform")
 
 
-def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array,
+                          key_mask: jax.Array | None = None) -> jax.Array:
   """softmax(q k^T / sqrt(d)) v for q (..., Tq, heads, d) and k, v (..., Tk, heads, d).
 
-  Heads go in front of the tokens first, so both products are plain batched matmuls: on CPU that is
-  about 2x faster than `jax.nn.dot_product_attention`'s einsum layout (bench/RESULTS.md). Logits
-  and softmax are float32 whatever the compute dtype.
+  key_mask: bool, broadcastable to (..., Tk); False keys get exactly zero weight (their values must
+  still be finite: 0 * NaN is NaN). Heads go in front of the tokens first, so both products are
+  plain batched matmuls: on CPU that is about 2x faster than `jax.nn.dot_product_attention`'s
+  einsum layout (bench/RESULTS.md). Logits and softmax are float32 whatever the compute dtype.
   """
   q, k, v = (jnp.swapaxes(x, -2, -3) for x in (q, k, v))  # (..., heads, T, d)
   logits = jnp.matmul(q, jnp.swapaxes(k, -1, -2), preferred_element_type=jnp.float32)
-  probs = jax.nn.softmax(logits * q.shape[-1] ** -0.5, axis=-1).astype(v.dtype)  # (..., heads, Tq, Tk)
+  logits = logits * q.shape[-1] ** -0.5  # (..., heads, Tq, Tk)
+  if key_mask is not None:
+    logits = logits + key_bias(key_mask)[..., None, None, :]
+  probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
   return jnp.swapaxes(jnp.matmul(probs, v), -2, -3)  # (..., Tq, heads, d)
+
+
+def key_bias(key_mask: jax.Array) -> jax.Array:
+  """0 for True keys, MASKED_LOGIT for False ones: an additive logit bias, float32."""
+  return jnp.where(key_mask, 0.0, MASKED_LOGIT).astype(jnp.float32)
 
 
 class Attention(nn.Module):
@@ -40,7 +54,9 @@ class Attention(nn.Module):
   kernel_init: Any = torch_linear_init()
 
   @nn.compact
-  def __call__(self, x: jax.Array, pos: jax.Array | None = None) -> jax.Array:
+  def __call__(self, x: jax.Array, pos: jax.Array | None = None,
+               key_mask: jax.Array | None = None) -> jax.Array:
+    # x (..., T, C); key_mask bool, broadcastable to (..., T)
     *lead, T, C = x.shape
     hd = C // self.num_heads
     dense = lambda n, name: nn.Dense(n, dtype=self.dtype, kernel_init=self.kernel_init, name=name)
@@ -52,7 +68,7 @@ class Attention(nn.Module):
     if self.rope_base is not None:
       q = rope.apply_rope2d(q, pos, self.rope_base)
       k = rope.apply_rope2d(k, pos, self.rope_base)
-    out = dot_product_attention(q, k, v)  # (..., T, heads, hd)
+    out = dot_product_attention(q, k, v, key_mask)  # (..., T, heads, hd)
     return dense(C, "proj")(out.reshape(*lead, T, C))
 
 
@@ -66,7 +82,9 @@ class CrossAttention(nn.Module):
   kernel_init: Any = nn.initializers.xavier_uniform()
 
   @nn.compact
-  def __call__(self, x: jax.Array, context: jax.Array) -> jax.Array:
+  def __call__(self, x: jax.Array, context: jax.Array,
+               key_mask: jax.Array | None = None) -> jax.Array:
+    # x (..., Tq, C), context (..., Tk, C'); key_mask bool, broadcastable to (..., Tk)
     *lead, Tq, C = x.shape
     Tk = context.shape[-2]
     hd = C // self.num_heads
@@ -76,5 +94,5 @@ class CrossAttention(nn.Module):
     q = dense("q")(x).reshape(*lead, Tq, self.num_heads, hd)
     k = dense("k")(context).reshape(*lead, Tk, self.num_heads, hd)
     v = dense("v")(context).reshape(*lead, Tk, self.num_heads, hd)
-    out = dot_product_attention(q, k, v)  # (..., Tq, heads, hd)
+    out = dot_product_attention(q, k, v, key_mask)  # (..., Tq, heads, hd)
     return dense("proj")(out.reshape(*lead, Tq, C))

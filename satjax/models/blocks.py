@@ -57,12 +57,14 @@ class Block(nn.Module):
   kernel_init: Any = torch_linear_init()
 
   @nn.compact
-  def __call__(self, x: jax.Array, pos: jax.Array | None = None) -> jax.Array:
+  def __call__(self, x: jax.Array, pos: jax.Array | None = None,
+               key_mask: jax.Array | None = None) -> jax.Array:
+    # x (..., T, C); pos (..., T, 2) with RoPE; key_mask bool, broadcastable to (..., T)
     scale = (lambda name: LayerScale(self.layer_scale, name=name)) if self.layer_scale else (
         lambda name: (lambda y: y))
     attn = Attention(self.num_heads, self.qk_norm, self.rope_base, self.dtype, self.kernel_init,
                      name="attn")
-    x = x + scale("ls1")(attn(layer_norm("norm1", self.dtype)(x), pos))
+    x = x + scale("ls1")(attn(layer_norm("norm1", self.dtype)(x), pos, key_mask))
     mlp = Mlp(self.mlp_dim, self.dtype, self.kernel_init, name="mlp")
     return x + scale("ls2")(mlp(layer_norm("norm2", self.dtype)(x)))
 
@@ -74,16 +76,20 @@ class BidirectionalBlock(nn.Module):
     F_G <- F_G + CA_G(LN(F_G), LN(F_S))      ground queries the satellite tokens
   both computed from the features before this layer (each direction has its own projections, as
   W^S_{Q,K,V} and W^G_{Q,K,V} in the paper), then F <- F + MLP(LN(F)) for each stream.
+  `ground_mask` (B, N*P) bool hides the tokens of padded views from the satellite queries.
   """
   num_heads: int
   mlp_dim: int
   dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, sat: jax.Array, ground: jax.Array) -> tuple[jax.Array, jax.Array]:
+  def __call__(self, sat: jax.Array, ground: jax.Array,
+               ground_mask: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     # sat (B, M, d), ground (B, N*P, d)
-    sat_n, ground_n = layer_norm("sat_norm1", self.dtype)(sat), layer_norm("ground_norm1", self.dtype)(ground)
-    sat = sat + CrossAttention(self.num_heads, self.dtype, name="sat_attn")(sat_n, ground_n)
+    sat_n = layer_norm("sat_norm1", self.dtype)(sat)
+    ground_n = layer_norm("ground_norm1", self.dtype)(ground)
+    sat = sat + CrossAttention(self.num_heads, self.dtype, name="sat_attn")(sat_n, ground_n,
+                                                                            ground_mask)
     ground = ground + CrossAttention(self.num_heads, self.dtype, name="ground_attn")(ground_n, sat_n)
     sat = sat + Mlp(self.mlp_dim, self.dtype, name="sat_mlp")(layer_norm("sat_norm2", self.dtype)(sat))
     ground = ground + Mlp(self.mlp_dim, self.dtype, name="ground_mlp")(

@@ -4,23 +4,29 @@ The mapping is a rename table built from the Flax param tree: `decoder_3/attn/qk
 upstream `decoder.3.attn.qkv.weight`, Linear weights are transposed to (in, out) and conv
 weights to (kh, kw, in, out). Every upstream key must be used exactly once.
 
-  python -m satjax.models.convert model.safetensors out_dir [--config_json=config.json]
+  python -m satjax.models.convert model.safetensors out_dir [--config_json=...] [--overwrite]
 
 writes an Orbax checkpoint of the params to out_dir/params and the model config to
-out_dir/pi3_config.json.
+out_dir/pi3_config.json. --config_json takes that pi3_config.json or an upstream-fixture
+config.json; without it the checkpoint must be the released model.
 """
 
+import dataclasses
 import json
+import math
 import os
 import re
+import shutil
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+import ml_dtypes
 import numpy as np
 from safetensors import SafetensorError, safe_open
 
-from satjax.models.pi3 import IMAGENET_MEAN, IMAGENET_STD, Pi3, Pi3Config
+from satjax.models.pi3 import (HEAD_DECODERS, IMAGENET_MEAN, IMAGENET_STD, HeadDecoderConfig, Pi3,
+                               Pi3Config)
 from satjax.models.vit import ViTConfig
 
 # Upstream buffers with no Flax parameter: the model holds them as constants, so the loader
@@ -75,14 +81,75 @@ def _set(tree: dict, path: tuple[str, ...], value) -> None:
   tree[path[-1]] = value
 
 
-def load_pi3(path: str | os.PathLike, config: Pi3Config | None = None):
-  """Reads an upstream Pi3 safetensors checkpoint. Returns (config, params).
+def infer_config(shapes: dict[str, tuple[int, ...]]) -> tuple[Pi3Config, tuple[str, ...]]:
+  """What the tensor shapes of an upstream checkpoint tell of its Pi3Config.
 
-  `config` defaults to the released model, `Pi3Config.large()`. Raises ValueError naming every
-  unknown key, missing key and shape mismatch (with both shapes), and for a file that is not a
-  complete safetensors file.
+  Widths, depths, register counts, the position-embedding grid, the patch size and every MLP and
+  output dim are in the shapes; so is the trunk decoder's head count (its qk-norm is a LayerNorm
+  over one head). The encoder's and the head decoders' head counts and the RoPE base are not:
+  they are taken from the release and returned by name as the second value. Raises KeyError or
+  ValueError when a tensor that every Pi3 has is absent or misshapen.
   """
-  config = config or Pi3Config.large()
+  large = Pi3Config.large()
+
+  def count(prefix):  # the number of blocks prefix.0., prefix.1., ...
+    pattern = re.compile(rf"{re.escape(prefix)}\.(\d+)\.")
+    return len({m.group(1) for k in shapes if (m := pattern.match(k))})
+
+  width, _, patch, _ = shapes["encoder.patch_embed.proj.weight"]
+  encoder = ViTConfig(width=width, depth=count("encoder.blocks"), num_heads=large.encoder.num_heads,
+                      mlp_dim=shapes["encoder.blocks.0.mlp.fc1.weight"][0],
+                      num_registers=shapes["encoder.register_tokens"][1],
+                      pos_grid=math.isqrt(shapes["encoder.pos_embed"][1] - 1), patch_size=patch)
+  heads = {name: HeadDecoderConfig(
+      width=shapes[f"{name}.projects.weight"][0], depth=count(f"{name}.blocks"),
+      num_heads=getattr(large, name).num_heads,
+      mlp_dim=shapes[f"{name}.blocks.0.mlp.fc1.weight"][0],
+      out_dim=shapes[f"{name}.linear_out.weight"][0]) for name in HEAD_DECODERS}
+  dec_width = shapes["decoder.0.norm1.weight"][0]
+  config = Pi3Config(encoder=encoder, dec_width=dec_width, dec_depth=count("decoder"),
+                     dec_heads=dec_width // shapes["decoder.0.attn.q_norm.weight"][0],
+                     dec_mlp_dim=shapes["decoder.0.mlp.fc1.weight"][0],
+                     dec_registers=shapes["register_token"][2], rope_base=large.rope_base, **heads)
+  untold = ("encoder.num_heads", *(f"{name}.num_heads" for name in HEAD_DECODERS), "rope_base")
+  return config, untold
+
+
+def describe(config: Pi3Config, untold: tuple[str, ...] = ()) -> str:
+  """`config` as the Pi3Config(...) expression that builds it, the `untold` fields written `?`."""
+  def expr(obj, prefix, sep):
+    args = []
+    for field in dataclasses.fields(obj):
+      name, value = prefix + field.name, getattr(obj, field.name)
+      if field.name in ("compute_dtype", "remat"):
+        continue  # how to run it, not what the checkpoint holds
+      text = (expr(value, name + ".", ", ") if dataclasses.is_dataclass(value)
+              else "?" if name in untold else repr(value))
+      args.append(f"{field.name}={text}")
+    return f"{type(obj).__name__}({sep.join(args)})"
+  return expr(config, "", ",\n    ")
+
+
+def _summary(problems: list[str], limit: int = 10) -> str:
+  shown = "\n  ".join(problems[:limit])
+  more = f"\n  ... and {len(problems) - limit} more" if len(problems) > limit else ""
+  return f"{len(problems)} problems:\n  {shown}{more}"
+
+
+def _float_tolerance(dtype) -> float:
+  """How far a stored normalisation constant may be from its float32 value: its dtype's rounding."""
+  return max(1e-6, float(ml_dtypes.finfo(dtype).eps))
+
+
+def load_pi3(path: str | os.PathLike, config: Pi3Config | None = None):
+  """Reads an upstream Pi3 safetensors checkpoint. Returns (config, params), params float32.
+
+  `config=None` takes the released model, `Pi3Config.large()`, after checking that the tensor
+  shapes are the release's; any other checkpoint raises a ValueError that names the dims its
+  shapes show (`infer_config`) and asks for the config. float16 and bfloat16 checkpoints load,
+  upcast (exactly) to float32. Raises ValueError listing the first unknown, missing and misshapen
+  keys (with both shapes) and their count, and for a file that is not a complete safetensors file.
+  """
   path = os.fspath(path)
   if not os.path.isfile(path):
     raise FileNotFoundError(f"no Pi3 checkpoint at {path}")
@@ -93,20 +160,34 @@ def load_pi3(path: str | os.PathLike, config: Pi3Config | None = None):
                      "official model.safetensors; re-download it if it is truncated.") from None
   with f:
     shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+    try:
+      inferred, untold = infer_config(shapes)
+    except (KeyError, ValueError, IndexError):
+      inferred, untold = None, ()  # not even the skeleton of a Pi3: the key check says why
+    if config is None:
+      if inferred is not None and inferred != Pi3Config.large():
+        raise ValueError(
+            f"{path} is not the released Pi3 (Pi3Config.large()); this looks like a\n  "
+            f"{describe(inferred, untold)}\ncheckpoint: pass config=Pi3Config(...) with these "
+            f"dims. The tensor shapes cannot tell the ? fields ({', '.join(untold)}; the release "
+            "has 16 heads everywhere and rope_base=100.0): take them from the code that made it.")
+      config = Pi3Config.large()
     table = rename_table(config)
     expected = {k: shape for k, (_, shape) in table.items()} | {k: (1, 3, 1, 1) for k in BUFFERS}
-    problems = [f"unknown key {k} {shapes[k]}" for k in shapes if k not in expected]
+    problems = [f"shape mismatch for {k}: checkpoint {shapes[k]}, model {expected[k]}"
+                for k in expected if k in shapes and shapes[k] != expected[k]]
+    problems += [f"unknown key {k} {shapes[k]}" for k in shapes if k not in expected]
     problems += [f"missing key {k} {expected[k]}" for k in expected if k not in shapes]
-    problems += [f"shape mismatch for {k}: checkpoint {shapes[k]}, model {expected[k]}"
-                 for k in expected if k in shapes and shapes[k] != expected[k]]
     if problems:
-      raise ValueError(f"{path} does not match the Pi3 config ({len(problems)} problems):\n  "
-                       + "\n  ".join(problems))
+      hint = (f"\nIts shapes look like\n  {describe(inferred, untold)}\n(? = not in the shapes)"
+              if inferred is not None and inferred != config else "")
+      raise ValueError(f"{path} does not match the Pi3 config: {_summary(problems)}{hint}")
     for name, value in BUFFERS.items():
-      stored = np.asarray(f.get_tensor(name), np.float32).ravel()
-      if not np.allclose(stored, value, atol=1e-6):
-        raise ValueError(f"{path}: buffer {name} is {stored.tolist()}, but Pi3 normalises with "
-                         f"{list(value)}")
+      stored = f.get_tensor(name)
+      atol = _float_tolerance(stored.dtype)
+      if not np.allclose(stored.astype(np.float32).ravel(), value, atol=atol):
+        raise ValueError(f"{path}: buffer {name} is {stored.ravel().tolist()} ({stored.dtype}), "
+                         f"but Pi3 normalises with {list(value)}")
     params = {}
     for key, (flax_path, _) in table.items():
       array = np.asarray(f.get_tensor(key), dtype=np.float32)
@@ -119,16 +200,22 @@ def config_from_fixture_json(path: str | os.PathLike) -> Pi3Config:
   with open(path) as f:
     dims = json.load(f)["dims"]
   enc, dec = dims["encoder"], dims["decoder"]
-  point, camera = dims["point_decoder"], dims["camera_decoder"]
+  heads = {name: dims[name] for name in HEAD_DECODERS}
+  if isinstance(heads["conf_decoder"], str):  # "same as point_decoder (deepcopy, ...)"
+    heads["conf_decoder"] = heads["point_decoder"]
   grid = enc["pos_embed_grid"]
   checks = {
       "square pos_embed_grid": grid[0] == grid[1],
-      "point_decoder and camera_decoder share embed dim, depth, heads, mlp ratio": all(
-          point[k] == camera[k] for k in ("dec_embed_dim", "depth", "dec_num_heads", "mlp_ratio")),
-      "head decoders take the decoder's 2x width": point["in_dim"] == 2 * dec["dim"],
+      "head decoders take the decoder's 2x width": all(
+          head["in_dim"] == 2 * dec["dim"] for head in heads.values()),
+      "integer head decoder mlp dims": all(
+          float(head["dec_embed_dim"] * head["mlp_ratio"]).is_integer() for head in heads.values()),
       "point_head input == point_decoder out_dim":
-          dims["point_head"]["dec_embed_dim"] == point["out_dim"],
-      "camera_head dim == camera_decoder out_dim": dims["camera_head"]["dim"] == camera["out_dim"],
+          dims["point_head"]["dec_embed_dim"] == heads["point_decoder"]["out_dim"],
+      "conf_head input == conf_decoder out_dim":
+          dims["conf_head"]["dec_embed_dim"] == heads["conf_decoder"]["out_dim"],
+      "camera_head dim == camera_decoder out_dim":
+          dims["camera_head"]["dim"] == heads["camera_decoder"]["out_dim"],
   }
   failed = [k for k, ok in checks.items() if not ok]
   if failed:
@@ -139,20 +226,42 @@ def config_from_fixture_json(path: str | os.PathLike) -> Pi3Config:
                         pos_grid=grid[0], patch_size=dims["patch_size"]),
       dec_width=dec["dim"], dec_depth=dec["depth"], dec_heads=dec["num_heads"],
       dec_mlp_dim=dec["mlp_hidden"], dec_registers=dec["num_register_tokens"],
-      rope_base=dec["rope_base"], head_width=point["dec_embed_dim"], head_depth=point["depth"],
-      head_heads=point["dec_num_heads"],
-      head_mlp_dim=int(point["dec_embed_dim"] * point["mlp_ratio"]),
-      point_dim=point["out_dim"], camera_dim=camera["out_dim"])
+      rope_base=dec["rope_base"],
+      **{name: HeadDecoderConfig(width=head["dec_embed_dim"], depth=head["depth"],
+                                 num_heads=head["dec_num_heads"],
+                                 mlp_dim=int(head["dec_embed_dim"] * head["mlp_ratio"]),
+                                 out_dim=head["out_dim"]) for name, head in heads.items()})
 
 
-def convert(checkpoint: str, out_dir: str, config: Pi3Config | None = None) -> None:
-  """Writes out_dir/params (Orbax) and out_dir/pi3_config.json from an upstream checkpoint."""
+def load_config_json(path: str | os.PathLike) -> Pi3Config:
+  """A Pi3Config from either JSON satjax reads: the pi3_config.json that `convert` writes
+  (`Pi3Config.to_dict`) or an upstream-fixture config.json (its `dims` section)."""
+  with open(path) as f:
+    d = json.load(f)
+  return config_from_fixture_json(path) if "dims" in d else Pi3Config.from_dict(d)
+
+
+def convert(checkpoint: str, out_dir: str, config: Pi3Config | None = None,
+            overwrite: bool = False) -> None:
+  """Writes out_dir/params (Orbax) and out_dir/pi3_config.json from an upstream checkpoint.
+
+  A folder that already holds a conversion is refused unless `overwrite`; the old one is removed
+  only once the new checkpoint has loaded.
+  """
   from satjax import checkpoint as ckpt  # keeps orbax out of the import path of the loader
 
+  params_dir = os.path.join(out_dir, "params")
+  config_path = os.path.join(out_dir, "pi3_config.json")
+  existing = [os.path.basename(p) for p in (params_dir, config_path) if os.path.exists(p)]
+  if existing and not overwrite:
+    raise FileExistsError(f"{out_dir} already holds a conversion ({', '.join(existing)}); pass "
+                          "--overwrite (convert(..., overwrite=True)) to replace it")
   config, params = load_pi3(checkpoint, config)
+  if os.path.isdir(params_dir):
+    shutil.rmtree(params_dir)
   os.makedirs(out_dir, exist_ok=True)
-  ckpt.save_params(os.path.join(out_dir, "params"), params)
-  with open(os.path.join(out_dir, "pi3_config.json"), "w") as f:
+  ckpt.save_params(params_dir, params)
+  with open(config_path, "w") as f:
     json.dump(config.to_dict(), f, indent=2)
 
 
@@ -160,9 +269,8 @@ def load_converted(out_dir: str) -> tuple[Pi3Config, Any]:
   """Reads back what `convert` wrote: (config, params)."""
   from satjax import checkpoint as ckpt
 
-  with open(os.path.join(out_dir, "pi3_config.json")) as f:
-    config = Pi3Config.from_dict(json.load(f))
-  return config, ckpt.restore_params(os.path.join(out_dir, "params"))
+  return (load_config_json(os.path.join(out_dir, "pi3_config.json")),
+          ckpt.restore_params(os.path.join(out_dir, "params")))
 
 
 def main(argv: list[str]) -> None:
@@ -170,15 +278,21 @@ def main(argv: list[str]) -> None:
 
   if len(argv) != 3:
     raise SystemExit("usage: python -m satjax.models.convert model.safetensors out_dir "
-                     "[--config_json=config.json]")
+                     "[--config_json=config.json] [--overwrite]")
   config_json = flags.FLAGS.config_json
-  convert(argv[1], argv[2], config_from_fixture_json(config_json) if config_json else None)
+  try:
+    convert(argv[1], argv[2], load_config_json(config_json) if config_json else None,
+            flags.FLAGS.overwrite)
+  except (ValueError, FileExistsError, FileNotFoundError) as e:
+    raise SystemExit(f"error: {e}") from None  # the message says it all; no traceback
   print(f"wrote {argv[2]}/params and {argv[2]}/pi3_config.json")
 
 
 if __name__ == "__main__":
   from absl import app, flags
 
-  flags.DEFINE_string("config_json", None, "upstream-fixture config.json with a `dims` section; "
-                      "default: the released model's dims (Pi3Config.large())")
+  flags.DEFINE_string("config_json", None, "the model's dims: a pi3_config.json that this tool "
+                      "wrote, or an upstream-fixture config.json with a `dims` section; default: "
+                      "the released model's (Pi3Config.large())")
+  flags.DEFINE_bool("overwrite", False, "replace a conversion already in out_dir")
   app.run(main)

@@ -21,6 +21,20 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 @dataclasses.dataclass(frozen=True)
+class HeadDecoderConfig:
+  """One upstream `TransformerDecoder` (the point, conf or camera decoder): project the
+  2 x dec_width trunk tokens to `width`, `depth` frame-wise RoPE blocks, project to `out_dim`."""
+  width: int = 1024    # upstream dec_embed_dim
+  depth: int = 5
+  num_heads: int = 16  # upstream dec_num_heads
+  mlp_dim: int = 4096  # width * upstream mlp_ratio
+  out_dim: int = 1024  # the input width of the LinearPts3d / camera head behind it
+
+
+HEAD_DECODERS = ("point_decoder", "conf_decoder", "camera_decoder")  # Pi3Config fields, param names
+
+
+@dataclasses.dataclass(frozen=True)
 class Pi3Config:
   encoder: ViTConfig = dataclasses.field(default_factory=ViTConfig)
   dec_width: int = 1024       # must equal encoder.width: there is no projection in between
@@ -28,13 +42,11 @@ class Pi3Config:
   dec_heads: int = 16
   dec_mlp_dim: int = 4096
   dec_registers: int = 5
-  rope_base: float = 100.0
-  head_width: int = 1024      # the point / conf / camera transformer decoders
-  head_depth: int = 5
-  head_heads: int = 16
-  head_mlp_dim: int = 4096
-  point_dim: int = 1024       # point and conf decoder output, input of the LinearPts3d heads
-  camera_dim: int = 512       # camera decoder output, width of the camera head
+  rope_base: float = 100.0    # the trunk's and the head decoders' RoPE2D
+  point_decoder: HeadDecoderConfig = dataclasses.field(default_factory=HeadDecoderConfig)
+  conf_decoder: HeadDecoderConfig = dataclasses.field(default_factory=HeadDecoderConfig)
+  camera_decoder: HeadDecoderConfig = dataclasses.field(
+      default_factory=lambda: HeadDecoderConfig(out_dim=512))
   compute_dtype: str = "float32"  # "bfloat16" on accelerators; params stay float32
   remat: bool = False         # rematerialise every transformer block in the backward pass
 
@@ -46,17 +58,24 @@ class Pi3Config:
   @classmethod
   def tiny(cls, **overrides) -> "Pi3Config":
     """The dims of the tiny upstream parity fixture (0.58M parameters)."""
+    head = lambda out_dim: HeadDecoderConfig(width=48, depth=2, num_heads=3, mlp_dim=192,
+                                             out_dim=out_dim)
     return cls(**{"encoder": ViTConfig(width=64, depth=2, num_heads=2, mlp_dim=256, pos_grid=5),
                   "dec_width": 64, "dec_depth": 4, "dec_heads": 2, "dec_mlp_dim": 256,
-                  "head_width": 48, "head_depth": 2, "head_heads": 3, "head_mlp_dim": 192,
-                  "point_dim": 40, "camera_dim": 32, **overrides})
+                  "point_decoder": head(40), "conf_decoder": head(40), "camera_decoder": head(32),
+                  **overrides})
 
   def to_dict(self) -> dict[str, Any]:
     return dataclasses.asdict(self)
 
   @classmethod
   def from_dict(cls, d: dict[str, Any]) -> "Pi3Config":
-    return cls(**{**d, "encoder": ViTConfig(**d["encoder"])})
+    unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+      raise ValueError(f"Pi3Config has no fields {unknown} (a config written by an older satjax? "
+                       "the head decoders are now point_decoder / conf_decoder / camera_decoder)")
+    heads = {k: HeadDecoderConfig(**d[k]) for k in HEAD_DECODERS if k in d}
+    return cls(**{**d, "encoder": ViTConfig(**d["encoder"]), **heads})
 
 
 def normalize_images(images: jax.Array) -> jax.Array:
@@ -78,23 +97,20 @@ def check_image_shape(shape: tuple[int, ...], patch_size: int = 14) -> None:
 
 class TransformerDecoder(nn.Module):
   """Upstream `TransformerDecoder`: project, frame-wise RoPE blocks (no LayerScale), project."""
-  width: int
-  depth: int
-  num_heads: int
-  mlp_dim: int
-  out_dim: int
+  config: HeadDecoderConfig
   rope_base: float
   dtype: Any = jnp.float32
   remat: bool = False
 
   @nn.compact
   def __call__(self, x: jax.Array, pos: jax.Array) -> jax.Array:
-    x = nn.Dense(self.width, dtype=self.dtype, name="projects")(x)
+    cfg = self.config
+    x = nn.Dense(cfg.width, dtype=self.dtype, name="projects")(x)
     block = nn.remat(Block) if self.remat else Block
-    for i in range(self.depth):
-      x = block(self.num_heads, self.mlp_dim, rope_base=self.rope_base, dtype=self.dtype,
+    for i in range(cfg.depth):
+      x = block(cfg.num_heads, cfg.mlp_dim, rope_base=self.rope_base, dtype=self.dtype,
                 name=f"blocks_{i}")(x, pos)
-    return nn.Dense(self.out_dim, dtype=self.dtype, name="linear_out")(x)
+    return nn.Dense(cfg.out_dim, dtype=self.dtype, name="linear_out")(x)
 
 
 def unpatchify(x: jax.Array, N: int, h: int, w: int, channels: int, patch_size: int) -> jax.Array:
@@ -156,6 +172,11 @@ class CameraHead(nn.Module):
 class Pi3(nn.Module):
   """Pi3 on (B, N, H, W, 3) images in [0, 1], H and W multiples of 14.
 
+  view_mask (B, N) bool flags the real views of each sample: the global decoder blocks hide the
+  tokens of the others (padding) from every query, so padded views change nothing on the real
+  ones; the frame-wise blocks and the heads never mix views. None: every view is real (the same
+  outputs, bit for bit, as an all-True mask).
+
   Returns:
     points        (B, N, H, W, 3) camera_poses applied to local_points: one shared frame
     local_points  (B, N, H, W, 3) per-camera points (x*exp(z), y*exp(z), exp(z))
@@ -168,7 +189,7 @@ class Pi3(nn.Module):
   config: Pi3Config
 
   @nn.compact
-  def __call__(self, images: jax.Array) -> dict[str, jax.Array]:
+  def __call__(self, images: jax.Array, view_mask: jax.Array | None = None) -> dict[str, jax.Array]:
     cfg = self.config
     p = cfg.encoder.patch_size
     check_image_shape(images.shape, p)
@@ -176,6 +197,9 @@ class Pi3(nn.Module):
       raise ValueError(f"Pi3 needs encoder.width == dec_width, got {cfg.encoder.width} and "
                        f"{cfg.dec_width}")
     B, N, H, W, _ = images.shape
+    if view_mask is not None and (view_mask.shape != (B, N) or view_mask.dtype != jnp.bool_):
+      raise ValueError(f"view_mask must be ({B}, {N}) bool for images {tuple(images.shape)}; got "
+                       f"{tuple(view_mask.shape)} {view_mask.dtype}")
     h, w, R, C = H // p, W // p, cfg.dec_registers, cfg.dec_width
     dtype = jnp.dtype(cfg.compute_dtype)
 
@@ -192,6 +216,11 @@ class Pi3(nn.Module):
                         axis=1)  # (BN, T, C)
     T = x.shape[1]
     pos = rope.grid_positions(h, w, R)[None]  # (1, T, 2), broadcast over sequences
+    # None is the all-True mask, and every mask passes a barrier, so XLA cannot specialise the
+    # attention for a constant one: the kernels it then emits round the softmax differently in the
+    # last bit. So None, a constant and a runtime all-True mask give the same bits.
+    view_mask = jnp.ones((B, N), bool) if view_mask is None else view_mask
+    token_mask = jax.lax.optimization_barrier(jnp.repeat(view_mask, T, axis=1))  # (B, N*T)
     self.sow("intermediates", "dec_tokens_in", x)
     self.sow("intermediates", "pos", jnp.broadcast_to(pos, (B * N, T, 2)))
     block = nn.remat(Block) if cfg.remat else Block
@@ -202,7 +231,7 @@ class Pi3(nn.Module):
                   name=f"decoder_{i}")(x.reshape(B * N, T, C), pos)
       else:
         x = block(cfg.dec_heads, cfg.dec_mlp_dim, 0.01, True, cfg.rope_base, dtype,
-                  name=f"decoder_{i}")(x.reshape(B, N * T, C), jnp.tile(pos, (1, N, 1)))
+                  name=f"decoder_{i}")(x.reshape(B, N * T, C), jnp.tile(pos, (1, N, 1)), token_mask)
       x = x.reshape(B * N, T, C)
       self.sow("intermediates", f"dec_block_{i}", x)
       if i >= cfg.dec_depth - 2:
@@ -210,15 +239,13 @@ class Pi3(nn.Module):
     hidden = jnp.concatenate(last_two, axis=-1)  # (BN, T, 2C)
     self.sow("intermediates", "hidden", hidden)
 
-    def head_decoder(name, out_dim):
-      out = TransformerDecoder(cfg.head_width, cfg.head_depth, cfg.head_heads, cfg.head_mlp_dim,
-                               out_dim, cfg.rope_base, dtype, cfg.remat, name=name)(hidden, pos)
+    def head_decoder(name):
+      out = TransformerDecoder(getattr(cfg, name), cfg.rope_base, dtype, cfg.remat,
+                               name=name)(hidden, pos)
       self.sow("intermediates", f"{name}_out", out)
       return out[:, R:].astype(jnp.float32)  # patch tokens only; the heads run in float32
 
-    point_tokens = head_decoder("point_decoder", cfg.point_dim)
-    conf_tokens = head_decoder("conf_decoder", cfg.point_dim)
-    camera_tokens = head_decoder("camera_decoder", cfg.camera_dim)
+    point_tokens, conf_tokens, camera_tokens = (head_decoder(name) for name in HEAD_DECODERS)
 
     xyz = LinearPts3d(3, p, name="point_head")(point_tokens, B, N, h, w)  # (B, N, H, W, 3)
     z = jnp.exp(xyz[..., 2:])
