@@ -42,6 +42,8 @@ _ONE = flags.DEFINE_string("one", None, "internal: run one 'row:mode' in this pr
 
 
 def run_one(row: str, mode: str, runs: int) -> dict:
+  import dataclasses
+
   import jax
   import jax.numpy as jnp
   from satjax.models import satmetric
@@ -49,9 +51,8 @@ def run_one(row: str, mode: str, runs: int) -> dict:
   from satjax.models.satmetric import SatMetricConfig
 
   preset, B, N, H, W, S, remat = ROWS[row]
-  config = getattr(SatMetricConfig, preset)(satellite_size=S)
-  config = SatMetricConfig(**{**config.__dict__,
-                              "pi3": config.pi3.__class__(**{**config.pi3.__dict__, "remat": remat})})
+  config = getattr(SatMetricConfig, preset)(satellite_input_size=S)
+  config = dataclasses.replace(config, pi3=dataclasses.replace(config.pi3, remat=remat))
   p = config.pi3.encoder.patch_size
   t = time.perf_counter()
   pi3_params = jax.jit(Pi3(config.pi3).init)(jax.random.key(0), jnp.zeros((1, 1, p, p, 3)))["params"]
@@ -60,18 +61,20 @@ def run_one(row: str, mode: str, runs: int) -> dict:
   init_s = time.perf_counter() - t
   images = jax.random.uniform(jax.random.key(2), (B, N, H, W, 3))
   satellite = jax.random.uniform(jax.random.key(3), (B, S, S, 3))
+  prior, view_mask = jnp.zeros((B, 3)), jnp.ones((B, N), bool)
   trainable, frozen = satmetric.split_trainable(params)
 
-  def loss(trainable, frozen, images, satellite):
-    out = satmetric.forward(config, satmetric.merge_params(trainable, frozen), images, satellite)
+  def loss(trainable, frozen, images, satellite, prior, view_mask):
+    out = satmetric.forward(config, satmetric.merge_params(trainable, frozen), images, satellite,
+                            prior, view_mask)
     return out["points_sat"].mean() + out["f_ground"].mean() + out["f_sat"].mean()
 
   fn = jax.jit(loss if mode == "fwd" else jax.value_and_grad(loss))
+  args = (trainable, frozen, images, satellite, prior, view_mask)
   t = time.perf_counter()
-  compiled = fn.lower(trainable, frozen, images, satellite).compile()
+  compiled = fn.lower(*args).compile()
   compile_s = time.perf_counter() - t
-  seconds = timing.median_seconds(
-      lambda: jax.block_until_ready(compiled(trainable, frozen, images, satellite)), runs)
+  seconds = timing.median_seconds(lambda: jax.block_until_ready(compiled(*args)), runs)
   n_params = lambda tree: sum(x.size for x in jax.tree.leaves(tree))
   return dict(row=row, mode=mode, preset=preset, N=N, HxW=f"{H}x{W}", S=S, remat=remat,
               init_s=init_s, compile_s=compile_s, seconds=seconds,

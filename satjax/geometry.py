@@ -2,16 +2,18 @@
 
 Poses are (..., 4, 4) homogeneous camera-to-frame matrices [R | t; 0 0 0 1]; points are (..., 3).
 Camera frames are OpenCV (x right, y down, z forward); the satellite frame is the one of
-`shared/design/SYNTHETIC.md`: origin on the ground under the patch centre, x east, y north, z up.
+docs/conventions.md: metres, origin on the ground under the patch centre, x along the patch's
+columns, y against its rows, z up. Yaw is counter-clockwise from the satellite frame's +x axis.
 """
 
 import jax
 import jax.numpy as jnp
 
-# The rotation that takes a level OpenCV camera looking north into the satellite frame:
-# x_cam (right) -> east, y_cam (down) -> -up, z_cam (forward) -> north. Columns are those images.
-CAMERA_TO_SATELLITE_AXES = ((1.0, 0.0, 0.0),
-                            (0.0, 0.0, 1.0),
+# The level OpenCV camera with yaw 0 (looking along +x) in the satellite frame: x_cam (right) -> -y,
+# y_cam (down) -> -z, z_cam (forward) -> +x. Columns are those images; R_z(yaw) @ this is the level
+# camera with that yaw (`satjax.data.geo.level_camera_to_world`).
+CAMERA_TO_SATELLITE_AXES = ((0.0, 0.0, 1.0),
+                            (-1.0, 0.0, 0.0),
                             (0.0, -1.0, 0.0))
 
 

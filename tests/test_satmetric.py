@@ -1,9 +1,12 @@
-"""The satellite-augmented metric model: clone, frozen ground branch, eq. (1), invariances, gradients.
+"""The satellite-augmented metric model: clone, frozen ground branch, eq. (1), the prior, padded
+views, the query view, the ablations, input checks, gradients.
 
-Few XLA compilations on purpose: one forward (B=4, N=3, 28x42 ground, 42x42 satellite) and one
-gradient, each jitted once at module level and reused; the no-ground-backward check only lowers.
+Few XLA compilations on purpose: one forward (B=4, N=3, 28x42 ground, 42x42 satellite, with the
+ground-only baseline on), the same at N=2, the "w/o Sat, w/o Correction" ablation and one gradient,
+each jitted once and reused; the no-ground-backward check only lowers.
 """
 
+import dataclasses
 import functools
 
 import jax
@@ -13,20 +16,28 @@ import optax
 import pytest
 
 from satjax import geometry
+from satjax.data.geo import level_camera_to_world
 from satjax.models import convert, satmetric
-from satjax.models.heads import OffsetHead, ScaleHead
+from satjax.models.heads import OffsetHead, ScaleHead, masked_mean
 from satjax.models.pi3 import Pi3
 from satjax.models.satmetric import SatMetricConfig
 
 B, N, H, W, S = 4, 3, 28, 42, 42
+OUTPUTS = {"local_points", "relative_poses", "conf", "beta", "C_r", "C_t", "delta_points",
+           "metric_local_points", "metric_camera_poses", "points_sat", "f_ground", "f_sat", "pi3"}
 
 
 @pytest.fixture(scope="module")
-def model(pi3_fixtures):
+def pi3_model(pi3_fixtures):
   # Trained-like upstream weights: they mix the views strongly, so view order matters inside Pi3.
   pi3_config = convert.config_from_fixture_json(pi3_fixtures / "config.json")
-  _, pi3_params = convert.load_pi3(pi3_fixtures / "model.safetensors", pi3_config)
-  config = SatMetricConfig.tiny(pi3=pi3_config)
+  return convert.load_pi3(pi3_fixtures / "model.safetensors", pi3_config)
+
+
+@pytest.fixture(scope="module")
+def model(pi3_model):
+  pi3_config, pi3_params = pi3_model
+  config = SatMetricConfig.tiny(pi3=pi3_config, ground_only_baseline=True)
   params = satmetric.init_params(jax.random.key(0), config, pi3_params)
   forward = jax.jit(functools.partial(satmetric.forward, config))
   return config, params, forward
@@ -34,24 +45,38 @@ def model(pi3_fixtures):
 
 def perturb_heads(params, seed=0, scale=0.3):
   """Random values for the zero-initialised last layers, so every path through the heads is live."""
-  out = dict(params)
-  keys = iter(jax.random.split(jax.random.key(seed), 16))
-  for name, layer in (("beta_head", "proj"), ("offset_head", "out"), ("correction_head", "proj")):
-    head = jax.tree.map(lambda x: x, params[name])
-    head[layer] = {k: scale * jax.random.normal(next(keys), v.shape) / np.sqrt(v.shape[0])
-                   for k, v in params[name][layer].items()}
-    out[name] = head
+  keys = iter(jax.random.split(jax.random.key(seed), 32))
+
+  def perturb(params):
+    out = dict(params)
+    for name, layer in (("beta_head", "proj"), ("offset_head", "out"), ("correction_head", "proj")):
+      if name in params:
+        out[name] = {**params[name], layer: {
+            k: scale * jax.random.normal(next(keys), v.shape) / np.sqrt(v.shape[0])
+            for k, v in params[name][layer].items()}}
+    return out
+  out = perturb(params)
+  if "baseline" in params:
+    out["baseline"] = perturb(params["baseline"])
   return out
 
 
-def inputs(seed=1):
-  k1, k2 = jax.random.split(jax.random.key(seed))
-  return jax.random.uniform(k1, (B, N, H, W, 3)), jax.random.uniform(k2, (B, S, S, 3))
+def inputs(seed=1, batch=B):
+  k1, k2, k3 = jax.random.split(jax.random.key(seed), 3)
+  prior = jax.random.uniform(k3, (batch, 3), minval=-1, maxval=1) * jnp.array([20.0, 20.0, np.pi])
+  return (jax.random.uniform(k1, (batch, N, H, W, 3)), jax.random.uniform(k2, (batch, S, S, 3)),
+          prior, jnp.ones((batch, N), bool))
 
 
-def points_loss(config, trainable, frozen, images, satellite, weights):
-  out = satmetric.forward(config, satmetric.merge_params(trainable, frozen), images, satellite)
-  return jnp.sum(out["points_sat"] * weights) / weights.size
+def points_loss(config, trainable, frozen, images, satellite, prior, view_mask, weights,
+                baseline_weight):
+  """sum(points_sat * weights) + baseline_weight * the baseline's C_t (if the model has one)."""
+  out = satmetric.forward(config, satmetric.merge_params(trainable, frozen), images, satellite,
+                          prior, view_mask)
+  loss = jnp.sum(out["points_sat"] * weights) / weights.size
+  if "baseline" in out:
+    loss = loss + baseline_weight * jnp.sum(out["baseline"]["C_t"])
+  return loss
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +92,8 @@ def grad_fn(model):
 def test_clone_is_exact_at_init_and_independent_after_one_step(model, grad_fn):
   config, params, _ = model
   assert set(params) == {"ground", "satellite", "fusion", "beta_head", "offset_head",
-                         "correction_head", "align"}
+                         "correction_head", "align", "baseline"}
+  assert set(params["baseline"]) == set(satmetric.BASELINE_KEYS)
   assert jax.tree.structure(params["satellite"]) == jax.tree.structure(params["ground"])
   for g, s in zip(jax.tree.leaves(params["ground"]), jax.tree.leaves(params["satellite"])):
     np.testing.assert_array_equal(g, s)
@@ -77,9 +103,8 @@ def test_clone_is_exact_at_init_and_independent_after_one_step(model, grad_fn):
   trainable, frozen = satmetric.split_trainable(perturb_heads(params))
   assert set(frozen) == {"ground"} and "ground" not in trainable
   opt = optax.adam(1e-3)
-  images, satellite = inputs()
   weights = jax.random.normal(jax.random.key(5), (B, N, H, W, 3))
-  _, grads = grad_fn(trainable, frozen, images, satellite, weights)
+  _, grads = grad_fn(trainable, frozen, *inputs(), weights, 1.0)
   step = jax.jit(lambda t, g: optax.apply_updates(t, opt.update(g, opt.init(t), t)[0]))
   new = satmetric.merge_params(step(trainable, grads), frozen)
 
@@ -106,15 +131,17 @@ def test_backward_does_no_work_for_the_ground_branch(model):
   config, params, _ = model
   images = jax.random.uniform(jax.random.key(3), (1, 2, H, W, 3))
   satellite = jax.random.uniform(jax.random.key(4), (1, S, S, 3))
+  prior, view_mask = jnp.zeros((1, 3)), jnp.ones((1, 2), bool)
   weights = jnp.ones((1, 2, H, W, 3))
   trainable, frozen = satmetric.split_trainable(params)
+  loss = lambda trainable, frozen: points_loss(config, trainable, frozen, images, satellite, prior,
+                                               view_mask, weights, 1.0)
 
   def loss_all(all_params):
-    return points_loss(config, *satmetric.split_trainable(all_params), images, satellite, weights)
+    return loss(*satmetric.split_trainable(all_params))
 
   fwd = _flops(loss_all, params)
-  grad_trainable = _flops(jax.grad(lambda t: points_loss(config, t, frozen, images, satellite,
-                                                         weights)), trainable)
+  grad_trainable = _flops(jax.grad(lambda t: loss(t, frozen)), trainable)
   grad_all = _flops(jax.grad(loss_all), params)
   ground_fwd = _flops(lambda p: Pi3(config.pi3).apply({"params": p}, images)["points"].sum(),
                       params["ground"])
@@ -169,7 +196,7 @@ def test_composition_is_eq1(mode):
   # dX = 0 gives X' = beta X exactly (bit for bit).
   zero = satmetric.compose_metric(X, T, jnp.zeros_like(X), beta, C_r, C_t, mode)
   np.testing.assert_array_equal(zero["metric_local_points"], beta[:, None, None, None, None] * X)
-  # The first view is the reference: both forms put camera 1 at C.
+  # The first view is the reference: both forms put camera 0 at C.
   np.testing.assert_allclose(zero["metric_camera_poses"][:, 0], C, atol=1e-5)
   if mode == "similarity":
     # ... and with dX = 0 the whole reconstruction is C o beta o (Pi3's first-camera-frame points).
@@ -198,26 +225,43 @@ def test_rotation_parametrisations_are_proper():
   np.testing.assert_allclose(Rz[:, 1, 0], np.sin(yaw), atol=1e-6)  # counter-clockwise about +z
   axes = np.array(geometry.CAMERA_TO_SATELLITE_AXES)
   assert geometry.is_rotation(axes)
-  np.testing.assert_allclose(axes @ [0, 0, 1.], [0, 1, 0])   # forward -> north
+  np.testing.assert_allclose(axes @ [0, 0, 1.], [1, 0, 0])   # forward -> +x
   np.testing.assert_allclose(axes @ [0, 1, 0.], [0, 0, -1])  # image-down -> down
+  np.testing.assert_allclose(axes @ [1, 0, 0.], [0, -1, 0])  # image-right -> -y
+  # R_z(yaw) turns it into the level camera of the contract with that yaw.
+  for psi in (-np.pi, -2.0, 0.0, 0.7, np.pi / 2, 3.1):
+    np.testing.assert_allclose(np.asarray(geometry.yaw_rotation(jnp.float32(psi))) @ axes,
+                               level_camera_to_world((0, 0), 0, psi)[:3, :3], atol=1e-6)
+
+
+def level_cameras(prior, height):
+  return np.stack([level_camera_to_world(p[:2], height, p[2]) for p in np.asarray(prior)])
 
 
 @pytest.mark.parametrize("rotation", ["yaw", "6d"])
-def test_offset_head_rotations(rotation):
+def test_offset_head_starts_at_the_prior_and_offsets_in_its_heading_frame(rotation):
   feats = jax.random.normal(jax.random.key(11), (8, 5, 16))
   head = OffsetHead(32, rotation)
-  params = head.init(jax.random.key(12), feats)["params"]
-  prior = jnp.linspace(-0.5, 0.5, 8)
-  axes = np.array(geometry.CAMERA_TO_SATELLITE_AXES)
-  # Zero-init: C is the prior pose exactly.
+  prior = jnp.stack([jnp.linspace(-30, 30, 8), jnp.linspace(5, -5, 8),
+                     jnp.array([-np.pi, -3.1, -1.0, 0.0, 0.5, 2.0, 3.1, np.pi])], axis=-1)
+  params = head.init(jax.random.key(12), feats, prior)["params"]
+  # Zero-init: C is the level camera at (x, y, height_prior) with the prior yaw, exactly.
   C_r, C_t = head.apply({"params": params}, feats, prior)
-  np.testing.assert_allclose(C_r, np.asarray(geometry.yaw_rotation(prior)) @ axes, atol=1e-6)
-  np.testing.assert_allclose(C_t, np.broadcast_to([0, 0, 1.65], (8, 3)), atol=1e-7)
+  expect = level_cameras(prior, 1.65)
+  np.testing.assert_allclose(C_r, expect[:, :3, :3], atol=1e-6)
+  np.testing.assert_allclose(C_t, expect[:, :3, 3], atol=1e-5)
+  # A raw translation (1, 0, 0) is translation_scale metres along the prior heading.
+  forward_only = jax.tree.map(jnp.zeros_like, params["out"])
+  forward_only["bias"] = forward_only["bias"].at[-3].set(1.0)
+  _, C_t = head.apply({"params": {**params, "out": forward_only}}, feats, prior)
+  yaw = np.asarray(prior[:, 2])
+  np.testing.assert_allclose(C_t - expect[:, :3, 3],
+                             10 * np.stack([np.cos(yaw), np.sin(yaw), 0 * yaw], -1), atol=1e-5)
   # Random last layer: always a proper rotation; yaw mode stays a rotation about gravity.
   params["out"]["kernel"] = 2 * jax.random.normal(jax.random.key(13), params["out"]["kernel"].shape)
   C_r, _ = head.apply({"params": params}, feats, prior)
   assert geometry.is_rotation(C_r)
-  R_head = np.asarray(C_r) @ axes.T  # R_z(prior) R_head
+  R_head = np.asarray(C_r) @ np.array(geometry.CAMERA_TO_SATELLITE_AXES).T  # R_z(prior) R_head
   about_z = (np.abs(R_head[:, 2, :] - [0, 0, 1]).max() < 1e-5
              and np.abs(R_head[:, :, 2] - [0, 0, 1]).max() < 1e-5)
   assert about_z == (rotation == "yaw")
@@ -233,74 +277,220 @@ def test_scale_head_starts_at_the_prior_and_stays_positive():
   assert np.all(beta > 0) and not np.allclose(beta, 4.0)
 
 
+def test_masked_mean_ignores_masked_tokens():
+  tokens = jax.random.normal(jax.random.key(16), (2, 6, 4))
+  mask = np.array([[1, 1, 0, 1, 0, 0], [0, 0, 0, 0, 0, 1]], bool)
+  garbage = tokens.at[~mask].set(1e6)
+  pooled = masked_mean(garbage, mask)
+  for b in range(2):
+    np.testing.assert_allclose(pooled[b], np.asarray(tokens)[b][mask[b]].mean(0), rtol=1e-6)
+  np.testing.assert_allclose(masked_mean(tokens), tokens.mean(1), rtol=1e-6)
+
+
 # ---------------------------------------------------------------------------------------------------
 # The full model
 
 
 def test_init_outputs_are_the_prior_and_dx_zero(model):
   config, params, forward = model
-  images, satellite = inputs()
-  out = forward(params, images, satellite)
+  images, satellite, prior, view_mask = inputs()
+  prior = prior.at[:, 2].set(jnp.array([np.pi, -np.pi, 3.14159, -3.14159]))  # yaw near +-pi
+  out = forward(params, images, satellite, prior, view_mask)
+  assert set(out) == OUTPUTS | {"baseline"}
+  assert set(out["baseline"]) == {"beta", "C_r", "C_t"}
   np.testing.assert_allclose(out["beta"], config.beta_prior, rtol=1e-6)
   np.testing.assert_array_equal(out["delta_points"], 0.0)
+  np.testing.assert_array_equal(out["local_points"], out["pi3"]["local_points"])
   np.testing.assert_array_equal(out["metric_local_points"],
-                                out["beta"][:, None, None, None, None] * out["pi3"]["local_points"])
-  np.testing.assert_allclose(out["C_t"], np.broadcast_to([0, 0, config.height_prior], (B, 3)))
-  np.testing.assert_allclose(out["C_r"], np.broadcast_to(geometry.CAMERA_TO_SATELLITE_AXES, (B, 3, 3)))
+                                out["beta"][:, None, None, None, None] * out["local_points"])
+  # C is the prior, in the contract's convention: the query camera is the level camera there.
+  expect = level_cameras(prior, config.height_prior)
+  np.testing.assert_allclose(out["metric_camera_poses"][:, 0], expect, atol=1e-5)
+  np.testing.assert_allclose(out["C_r"], expect[:, :3, :3], atol=1e-6)
+  np.testing.assert_allclose(out["baseline"]["C_t"], expect[:, :3, 3], atol=1e-5)
+  np.testing.assert_allclose(out["baseline"]["beta"], config.beta_prior, rtol=1e-6)
   assert out["f_ground"].shape == (B, N, H, W, config.align_dim)
   assert out["f_sat"].shape == (B, S, S, config.align_dim)
   assert out["points_sat"].shape == (B, N, H, W, 3) and out["metric_camera_poses"].shape == (B, N, 4, 4)
 
 
-def test_views_permuted(model):
-  """Full permutations of the views permute the per-view outputs and leave beta, C unchanged.
+def _rows(out, i):
+  return jax.tree.map(lambda x: np.asarray(x[i]), out)
 
-  beta and C come from satellite tokens attending to the *set* of all ground tokens (no view
-  embedding), and Pi3 is view-equivariant, so they are invariant under every permutation; dX, X',
-  conf, f_G are equivariant. T' and points_sat are relative to the first view, so they permute
-  only when view 1 stays first; otherwise the relative poses change to the new reference.
+
+def test_query_view_padded_views_and_the_set_of_other_views(model):
+  """View 0 is the query: permuting views 1..N-1 (with their masks) leaves beta and C unchanged and
+  permutes the per-view outputs; moving another view into slot 0 changes C; a padded view changes
+  nothing on the real views, for the full model and the ground-only baseline alike.
   """
   config, params, forward = model
   params = perturb_heads(params)
-  x, s = inputs()
-  x, s = x[:1], jnp.broadcast_to(s[:1], (B, S, S, 3))
-  perm_all, perm_tail = np.array([2, 0, 1]), np.array([0, 2, 1])
-  changed = x.at[:, 1].set(1 - x[:, 1])
-  out = forward(params, jnp.concatenate([x, x[:, perm_all], x[:, perm_tail], changed]), s)
-  o = jax.tree.map(np.asarray, out)
+  x, s, prior, mask = inputs()
+  x, s, prior = x[:1], jnp.broadcast_to(s[:1], (B, S, S, 3)), jnp.broadcast_to(prior[:1], (B, 3))
+  garbage = 5 * jax.random.normal(jax.random.key(20), x[:, 0].shape)
+  tail, swap = np.array([0, 2, 1]), np.array([1, 0, 2])
+  padded = x.at[:, 2].set(garbage)
+  batch = jnp.concatenate([x, x[:, tail], x[:, swap], padded])
+  mask = mask.at[3, 2].set(False)
+  o = _rows(forward(params, batch, s, prior, mask), slice(None))
+  per_view = ("delta_points", "metric_local_points", "conf", "f_ground", "metric_camera_poses",
+              "points_sat", "local_points")
+  # 1e-5, but points_sat is metres around a prior up to 20 m away: 1e-5 is a few float32 ulps there.
+  close = lambda a, b, err_msg="": np.testing.assert_allclose(
+      a, b, rtol=1e-5, atol=1e-4 if err_msg == "points_sat" else 1e-5, err_msg=err_msg)
 
+  C = lambda o, i: np.concatenate([o["C_r"][i].ravel(), o["C_t"][i]])
+  base_C = lambda o, i: np.concatenate([o["baseline"]["C_r"][i].ravel(), o["baseline"]["C_t"][i]])
+  for get in (lambda o, i: o["beta"][i], C, lambda o, i: o["baseline"]["beta"][i], base_C):
+    close(get(o, 1), get(o, 0))
+  for name in per_view:
+    np.testing.assert_allclose(o[name][1], o[name][0][tail], rtol=1e-4, atol=2e-4, err_msg=name)
+  # The query-view embedding tells the fusion which view C belongs to.
+  assert np.abs(C(o, 2) - C(o, 0)).max() > 1e-3
+  assert np.abs(base_C(o, 2) - base_C(o, 0)).max() > 1e-3
+
+  # Padding: row 3 is the 2-view sample [x0, x1] plus garbage; without it, the same numbers.
+  two = _rows(forward(params, x[:, :2], s[:1], prior[:1], np.ones((1, 2), bool)), 0)
+  row = _rows(o, 3)
   for name in ("beta", "C_r", "C_t"):
-    for row in (1, 2):
-      np.testing.assert_allclose(o[name][row], o[name][0], rtol=1e-5, atol=1e-5, err_msg=name)
-  for name in ("delta_points", "metric_local_points", "conf", "f_ground"):
-    for row, perm in ((1, perm_all), (2, perm_tail)):
-      np.testing.assert_allclose(o[name][row], o[name][0][perm], rtol=1e-4, atol=1e-4, err_msg=name)
-  for name in ("metric_camera_poses", "points_sat"):
-    np.testing.assert_allclose(o[name][2], o[name][0][perm_tail], rtol=1e-4, atol=2e-4, err_msg=name)
-  rel = o["relative_poses"][0]
-  np.testing.assert_allclose(o["relative_poses"][1],
-                             np.linalg.inv(rel[perm_all[0]]) @ rel[perm_all], atol=1e-4)
-  # Not trivially so: the views interact, and the heads see them.
-  assert np.abs(o["beta"][3] - o["beta"][0]) > 1e-4 * o["beta"][0]
-  assert np.abs(o["delta_points"][3, 0] - o["delta_points"][0, 0]).max() > 1e-3
-  assert np.abs(o["delta_points"][0]).max() > 1e-3
+    close(row[name], two[name], err_msg=name)
+    close(row["baseline"][name], two["baseline"][name], err_msg=f"baseline {name}")
+  for name in per_view + ("relative_poses",):
+    close(row[name][:2], two[name], err_msg=name)
+  close(row["f_sat"], two["f_sat"])
+  assert np.abs(two["beta"] - o["beta"][0]) > 1e-4 * o["beta"][0]  # view 2 mattered when real
+
+  # Permuting views 1..N-1 together with their masks: the padded view moves to slot 1.
+  moved = forward(params, jnp.broadcast_to(padded[:, [0, 2, 1]], batch.shape), s, prior,
+                  jnp.broadcast_to(np.array([True, False, True]), (B, N)))
+  moved = _rows(moved, 0)
+  for name in ("beta", "C_r", "C_t"):
+    close(moved[name], row[name], err_msg=name)
+    close(moved["baseline"][name], row["baseline"][name], err_msg=f"baseline {name}")
+  for name in per_view:
+    close(moved[name][[0, 2]], row[name][:2], err_msg=name)
 
 
 def test_gradients_reach_heads_fusion_and_satellite_clone(model, grad_fn):
   config, params, _ = model
   trainable, frozen = satmetric.split_trainable(perturb_heads(params, seed=1))
-  images, satellite = inputs(seed=2)
+  args = inputs(seed=2)
   weights = jax.random.normal(jax.random.key(6), (B, N, H, W, 3))
-  loss, grads = grad_fn(trainable, frozen, images, satellite, weights)
+  loss, grads = grad_fn(trainable, frozen, *args, weights, 0.0)
   assert np.isfinite(loss)
   norm = lambda tree: float(optax.tree.norm(tree))
   for name in ("beta_head", "offset_head", "correction_head", "fusion"):
     assert norm(grads[name]) > 0, name
   for path in (("beta_head", "proj"), ("offset_head", "out"), ("correction_head", "proj"),
-               ("fusion", "sat_proj"), ("fusion", "ground_proj"),
+               ("fusion", "sat_proj"), ("fusion", "ground_proj"), ("fusion", "query_view_embed"),
                ("satellite", "encoder", "patch_embed"), ("satellite", "decoder_3")):
     node = grads
     for key in path:
       node = node[key]
     assert norm(node) > 0, path
   assert all(np.isfinite(x).all() for x in jax.tree.leaves(grads))
+  # The baseline learns from its own loss only, and its loss reaches nothing else.
+  assert norm(grads["baseline"]) == 0
+  _, grads = grad_fn(trainable, frozen, *args, 0 * weights, 1.0)
+  assert norm(grads["baseline"]["offset_head"]) > 0 and norm(grads["baseline"]["fusion"]) > 0
+  assert norm({k: v for k, v in grads.items() if k != "baseline"}) == 0
+
+
+def test_ablations_drop_their_modules_and_the_baseline_is_the_ground_only_model(model, pi3_model):
+  """use_satellite=False, use_correction=False: no clone, no f_sat, dX = 0, and with the same
+  fusion and head params its beta and C are the full model's in-run baseline, number for number."""
+  full_config, full_params, full_forward = model
+  _, pi3_params = pi3_model
+  config = dataclasses.replace(full_config, use_satellite=False, use_correction=False,
+                               ground_only_baseline=False)
+  params = satmetric.init_params(jax.random.key(0), config, pi3_params)
+  assert set(params) == {"ground", "fusion", "beta_head", "offset_head", "align"}
+  full_params = perturb_heads(full_params, seed=3)
+  params.update(full_params["baseline"])
+  assert (jax.tree.structure(params["fusion"])
+          == jax.tree.structure(full_params["baseline"]["fusion"]))
+  images, satellite, prior, mask = inputs(seed=4)
+  mask = mask.at[1, 2].set(False)
+  out = jax.jit(functools.partial(satmetric.forward, config))(params, images, None, prior, mask)
+  assert set(out) == OUTPUTS - {"f_sat"}
+  np.testing.assert_array_equal(out["delta_points"], 0.0)
+  full = full_forward(full_params, images, satellite, prior, mask)["baseline"]
+  for name in ("beta", "C_r", "C_t"):
+    np.testing.assert_allclose(out[name], full[name], rtol=1e-5, atol=1e-5, err_msg=name)
+  assert np.abs(out["beta"] - config.beta_prior).max() > 1e-3  # the perturbed heads are live
+  assert "correction_head" not in satmetric.init_params(
+      jax.random.key(0), dataclasses.replace(full_config, use_correction=False), pi3_params)
+
+
+def test_config_round_trip_and_its_errors():
+  config = SatMetricConfig.tiny(use_correction=False, ground_only_baseline=True, rotation="6d")
+  assert SatMetricConfig.from_dict(config.to_dict()) == config
+  old = {**config.to_dict(), "satellite_size": 42}
+  del old["satellite_input_size"]
+  with pytest.raises(ValueError, match="satellite_size is now satellite_input_size"):
+    SatMetricConfig.from_dict(old)
+  with pytest.raises(ValueError, match="satellite_input_size must be a multiple of 14"):
+    SatMetricConfig.tiny(satellite_input_size=40)
+  with pytest.raises(ValueError, match="use_satellite=False the model is that baseline"):
+    SatMetricConfig.tiny(use_satellite=False, ground_only_baseline=True)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Input checks: the shapes in forward (before any work: params={} would fail next), the values on
+# the host.
+
+
+def _good():
+  return (np.zeros((B, N, H, W, 3), np.float32), np.zeros((B, S, S, 3), np.float32),
+          np.zeros((B, 3), np.float32), np.ones((B, N), bool))
+
+
+@pytest.mark.parametrize("arg, value, message", [
+    (0, np.zeros((B, N, 3, H, W), np.float32),
+     r"images must be \(B, N, H, W, 3\).*got \(4, 3, 3, 28, 42\); it looks channels-first"),
+    (0, np.zeros((B, H, W, 3), np.float32), r"images must be .*a single view is images\[:, None\]"),
+    (0, np.zeros((B, N, H, W, 3), np.uint8),
+     r"images \(4, 3, 28, 42, 3\) has dtype uint8.*divide by 255"),
+    (0, np.zeros((B, N, 30, W, 3), np.float32), r"multiples of 14.*nearest valid size is 28x42"),
+    (1, np.zeros((B, 3, S, S), np.float32),
+     r"satellite must be \(B, S, S, 3\).*got \(4, 3, 42, 42\); it looks channels-first"),
+    (1, np.zeros((B, S, 56, 3), np.float32), r"satellite must be \(B, S, S, 3\), a square"),
+    (1, np.zeros((B, S, S, 3), np.uint8),
+     r"satellite \(4, 42, 42, 3\) has dtype uint8.*divide by 255"),
+    (1, np.zeros((2, S, S, 3), np.float32),
+     r"images \(4, 3, 28, 42, 3\) and satellite \(2, 42, 42, 3\) have different batch sizes"),
+    (2, np.zeros((B,), np.float32),
+     r"prior must be \(B, 3\) = \(4, 3\), the \(x, y, yaw\).*got \(4,\)"),
+    (3, np.ones((B, N), np.float32),
+     r"view_mask must be \(B, N\) = \(4, 3\) bool; got \(4, 3\) float32"),
+    (3, np.ones((B, N + 1), bool),
+     r"view_mask must be \(B, N\) = \(4, 3\) bool; got \(4, 4\) bool"),
+])
+def test_forward_names_the_bad_argument_and_its_shape(arg, value, message):
+  args = list(_good())
+  args[arg] = value
+  with pytest.raises(ValueError, match=message):
+    satmetric.forward(SatMetricConfig.tiny(), {}, *args)
+
+
+def test_without_the_satellite_forward_ignores_it():
+  images, _, prior, mask = _good()
+  with pytest.raises(KeyError):  # past the checks: the (empty) params are all that is missing
+    satmetric.forward(SatMetricConfig.tiny(use_satellite=False), {}, images, None, prior, mask)
+
+
+@pytest.mark.parametrize("arg, index, value, message", [
+    (0, (0, 1, 2, 3, 0), np.nan, r"images \(4, 3, 28, 42, 3\): 1 non-finite values, the first at "
+     r"\(0, 1, 2, 3, 0\)"),
+    (0, (1, 0, 0, 0, 0), 255.0,
+     r"images \(4, 3, 28, 42, 3\) reach 255 > 1: 0..255\? divide by 255"),
+    (1, (0, 0, 0, 0), -0.5, r"satellite \(4, 42, 42, 3\) go down to -0.5 < 0"),
+    (2, (3, 2), np.inf, r"prior \(4, 3\): 1 non-finite values"),
+    (3, (1, 0), False, r"view_mask\[:, 0\] must be True .* False for samples \[1\]"),
+])
+def test_check_input_values_names_the_bad_argument(arg, index, value, message):
+  args = list(_good())
+  satmetric.check_input_values(*args)  # the good ones pass
+  args[arg][index] = value
+  with pytest.raises(ValueError, match=message):
+    satmetric.check_input_values(*args)

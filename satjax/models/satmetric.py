@@ -1,12 +1,17 @@
 """The satellite-augmented metric model: frozen Pi3 on the ground views, a trainable Pi3 clone on the
 satellite patch, bidirectional cross-attention between the two, and the heads D_beta, D_C, D_dX.
 
+Inputs and outputs are the sample contract of docs/conventions.md. View 0 is the query camera:
+the one the prior (x, y, yaw) belongs to and whose pose C predicts; a learned query-view embedding
+on its tokens tells the fusion which view that is. Padded views (view_mask False) are hidden from
+Pi3's global attention, the fusion and every pooling, so they change nothing on the real views.
+
 What X and T are. Pi3 returns `local_points` X_i (B, N, H, W, 3) in each camera's own OpenCV frame and
 `camera_poses` (camera -> a shared frame that Pi3 pins to no view, so it is arbitrary). We take
     X_i = local_points_i                 (camera i's frame, scale-free)
-    T_i = T_1^-1 T_i                     (camera i -> camera 1, so T_1 = I; `geometry.relative_to_first`)
-so the reconstruction lives in the first camera's frame, the one the offset C maps into the satellite
-frame (origin on the ground under the patch centre, x east, y north, z up; SYNTHETIC.md).
+    T_i = T_0^-1 T_i          (camera i -> camera 0, so T_0 = I; `geometry.relative_to_first`)
+so the reconstruction lives in the query camera's frame, the one the offset C maps into the
+satellite frame (metres, origin on the ground under the patch centre, z up; docs/conventions.md).
 
 Composition, eq. (1) of the paper, T'_i = [C_r T_r,i ; beta T_t,i + C_t], X'_i = beta (X_i + dX_i):
     X'_i          = beta (X_i + dX_i)                                  metric, camera i's frame
@@ -15,14 +20,19 @@ Composition, eq. (1) of the paper, T'_i = [C_r T_r,i ; beta T_t,i + C_t], X'_i =
                   = beta C_r T_t,i + C_t        (pose_composition="similarity", the default)
     points_sat_i  = T'_i X'_i = C_r T_r,i beta (X_i + dX_i) + T'_i transl.
 The algebra: with "similarity", points_sat_i = C_r (beta (T_r,i (X_i + dX_i) + T_t,i)) + C_t, i.e. the
-whole first-camera reconstruction (with dX rotated into it) scaled by beta and moved rigidly by C:
+whole camera-0 reconstruction (with dX rotated into it) scaled by beta and moved rigidly by C:
 exactly a similarity transform, so the views stay consistent with each other. With "paper", the
 rotation C_r turns every camera but not the baseline T_t,i between cameras: T_t,i is a vector in
-camera-1 coordinates (x right, y down, z forward) added unrotated to the satellite-frame C_t, and
+camera-0 coordinates (x right, y down, z forward) added unrotated to the satellite-frame C_t, and
 since C_r also carries the camera -> satellite axis change (a forward motion would become an "up"
-motion), the views disagree unless C_r = I. Both forms coincide for the first view (T_1 = I), and
+motion), the views disagree unless C_r = I. Both forms coincide for view 0 (T_0 = I), and
 for every view when C_r = I. X' and the scale-target beta_hat (losses) are camera-frame quantities
 and do not depend on C.
+
+Ablations (the paper's Table 6) are config switches: `use_satellite=False` ("w/o Sat": ground-only
+self-attention fusion, no clone, no f_sat), `use_correction=False` ("w/o Correction": dX = 0), and
+`ground_only_baseline=True` runs a "w/o Sat" beta and C beside the full model, on its own params and
+the frozen ground tokens, so one training run reports both rows.
 """
 
 import dataclasses
@@ -32,11 +42,13 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from satjax import geometry
-from satjax.models.blocks import BidirectionalBlock, gelu, layer_norm
+from satjax.models.blocks import BidirectionalBlock, Block, gelu, layer_norm
 from satjax.models.heads import CorrectionHead, OffsetHead, ScaleHead
-from satjax.models.pi3 import Pi3, Pi3Config, flat_intermediates, normalize_images
+from satjax.models.pi3 import (Pi3, Pi3Config, check_image_shape, flat_intermediates,
+                               normalize_images)
 from satjax.models.vit import DinoV2, ViTConfig
 
 
@@ -48,23 +60,27 @@ class SatMetricConfig:
   pi3: Pi3Config = dataclasses.field(default_factory=Pi3Config)
   fusion_dim: int = 256            # d: width of F_S, F_G and the cross-attention
   fusion_heads: int = 8
-  fusion_layers: int = 2           # bidirectional blocks
+  fusion_layers: int = 2           # bidirectional (without the satellite: self-attention) blocks
   fusion_mlp_dim: int = 1024
   offset_hidden: int = 256         # D_C MLP width
   rotation: str = "yaw"            # C_r: "yaw" (about gravity) | "6d" (Gram-Schmidt, full SO(3))
   beta_prior: float = 10.0         # initial beta: metres per Pi3 unit
   translation_scale: float = 10.0  # metres per unit of the raw C_t output
-  height_prior: float = 1.65       # initial height of camera 1 above the ground plane, metres
+  height_prior: float = 1.65       # initial height of camera 0 above the ground plane, metres
   pose_composition: str = "similarity"  # "similarity" | "paper"; see the module docstring
-  satellite_size: int = 518        # the satellite patch is resized to this (a multiple of 14)
+  satellite_input_size: int = 518  # the clone's input: the patch resized to this (a multiple of 14)
   align_blocks: tuple[int, ...] = (5, 11, 17, 23)       # encoder blocks merged into f_G / f_S
   align_scales: tuple[float, ...] = (4.0, 2.0, 1.0, 0.5)  # their resampling of the patch grid
   align_dim: int = 128             # width of f_G and f_S
+  use_satellite: bool = True       # False: "w/o Sat", no clone, no cross-attention, no f_sat
+  use_correction: bool = True      # False: "w/o Correction", dX = 0, no correction head
+  ground_only_baseline: bool = False  # out["baseline"]: "w/o Sat" beta, C on params["baseline"]
 
   def __post_init__(self):
     p = self.pi3.encoder.patch_size
-    if self.satellite_size % p:
-      raise ValueError(f"satellite_size must be a multiple of {p}, got {self.satellite_size}")
+    if self.satellite_input_size % p:
+      raise ValueError(f"satellite_input_size must be a multiple of {p}, got "
+                       f"{self.satellite_input_size}")
     if len(self.align_blocks) != len(self.align_scales) or not self.align_blocks:
       raise ValueError(f"align_blocks {self.align_blocks} and align_scales {self.align_scales} "
                        "must be non-empty and of the same length")
@@ -76,6 +92,9 @@ class SatMetricConfig:
     if self.pose_composition not in ("similarity", "paper"):
       raise ValueError(f"pose_composition must be 'similarity' or 'paper', got "
                        f"{self.pose_composition!r}")
+    if self.ground_only_baseline and not self.use_satellite:
+      raise ValueError("ground_only_baseline compares with the satellite model; with "
+                       "use_satellite=False the model is that baseline already")
 
   @classmethod
   def large(cls, **overrides) -> "SatMetricConfig":
@@ -86,7 +105,7 @@ class SatMetricConfig:
   def tiny(cls, **overrides) -> "SatMetricConfig":
     """The Pi3 parity-fixture dims, a 32-wide fusion and a 42 px satellite: for tests and CPU demos."""
     return cls(**{"pi3": Pi3Config.tiny(), "fusion_dim": 32, "fusion_heads": 2, "fusion_layers": 2,
-                  "fusion_mlp_dim": 64, "offset_hidden": 32, "satellite_size": 42,
+                  "fusion_mlp_dim": 64, "offset_hidden": 32, "satellite_input_size": 42,
                   "align_blocks": (0, 1), "align_scales": (2.0, 1.0), "align_dim": 16, **overrides})
 
   def to_dict(self) -> dict[str, Any]:
@@ -94,25 +113,51 @@ class SatMetricConfig:
 
   @classmethod
   def from_dict(cls, d: dict[str, Any]) -> "SatMetricConfig":
+    unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+      raise ValueError(f"SatMetricConfig has no fields {unknown}"
+                       + (" (satellite_size is now satellite_input_size)"
+                          if "satellite_size" in unknown else ""))
     return cls(**{**d, "pi3": Pi3Config.from_dict(d["pi3"]), "align_blocks": tuple(d["align_blocks"]),
                   "align_scales": tuple(d["align_scales"])})
 
 
-class CrossViewFusion(nn.Module):
-  """Projects F_S, F_G to d, runs `fusion_layers` bidirectional blocks, normalises: F~_S, F~_G."""
-  config: SatMetricConfig
+class Fusion(nn.Module):
+  """Projects F_G (and F_S) to d, marks the query view, runs `layers` blocks, normalises.
+
+  With the satellite, the blocks are bidirectional cross-attention (the paper's fusion); without it
+  (`use_satellite=False`: "w/o Sat" and the in-run baseline) they are pre-norm self-attention over
+  the ground tokens of all views. Either way the tokens of padded views are masked as keys.
+  """
+  dim: int
+  num_heads: int
+  layers: int
+  mlp_dim: int
+  use_satellite: bool = True
+  dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, sat: jax.Array, ground: jax.Array) -> tuple[jax.Array, jax.Array]:
-    # sat (B, M, 2C) satellite decoder patch tokens; ground (B, N*P, 2C) ground ones, view-major
-    cfg = self.config
-    dtype = jnp.dtype(cfg.pi3.compute_dtype)
-    sat = nn.Dense(cfg.fusion_dim, dtype=dtype, name="sat_proj")(sat)           # (B, M, d)
-    ground = nn.Dense(cfg.fusion_dim, dtype=dtype, name="ground_proj")(ground)  # (B, N*P, d)
-    for i in range(cfg.fusion_layers):
-      sat, ground = BidirectionalBlock(cfg.fusion_heads, cfg.fusion_mlp_dim, dtype,
-                                       name=f"layers_{i}")(sat, ground)
-    return layer_norm("sat_norm", dtype)(sat), layer_norm("ground_norm", dtype)(ground)
+  def __call__(self, ground: jax.Array, view_mask: jax.Array,
+               sat: jax.Array | None = None) -> tuple[jax.Array | None, jax.Array]:
+    # ground (B, N, P, 2C) decoder patch tokens, view_mask (B, N) bool, sat (B, M, 2C) or None
+    if (sat is not None) != self.use_satellite:
+      raise ValueError(f"Fusion(use_satellite={self.use_satellite}) got sat={sat is not None}")
+    B, N, P, _ = ground.shape
+    ground = nn.Dense(self.dim, dtype=self.dtype, name="ground_proj")(ground)  # (B, N, P, d)
+    # The fusion sees the ground tokens as one unordered set; C is view 0's pose, so mark view 0.
+    query = self.param("query_view_embed", nn.initializers.normal(0.02), (self.dim,))
+    ground = ground.at[:, 0].add(query.astype(ground.dtype)).reshape(B, N * P, self.dim)
+    mask = jnp.repeat(view_mask, P, axis=1)  # (B, N*P)
+    if not self.use_satellite:
+      for i in range(self.layers):
+        ground = Block(self.num_heads, self.mlp_dim, dtype=self.dtype, name=f"layers_{i}")(
+            ground, key_mask=mask)
+      return None, layer_norm("ground_norm", self.dtype)(ground)
+    sat = nn.Dense(self.dim, dtype=self.dtype, name="sat_proj")(sat)  # (B, M, d)
+    for i in range(self.layers):
+      sat, ground = BidirectionalBlock(self.num_heads, self.mlp_dim, self.dtype,
+                                       name=f"layers_{i}")(sat, ground, mask)
+    return layer_norm("sat_norm", self.dtype)(sat), layer_norm("ground_norm", self.dtype)(ground)
 
 
 class AlignmentFPN(nn.Module):
@@ -141,41 +186,57 @@ class AlignmentFPN(nn.Module):
     return nn.Dense(self.dim, name="out")(y)
 
 
-def _modules(config: SatMetricConfig) -> dict[str, nn.Module]:
-  p = config.pi3.encoder.patch_size
-  return {
-      "fusion": CrossViewFusion(config),
+BASELINE_KEYS = ("fusion", "beta_head", "offset_head")  # what params["baseline"] holds
+
+
+def _modules(config: SatMetricConfig, use_satellite: bool) -> dict[str, nn.Module]:
+  """The modules besides the two Pi3s, by their params key."""
+  mods = {
+      "fusion": Fusion(config.fusion_dim, config.fusion_heads, config.fusion_layers,
+                       config.fusion_mlp_dim, use_satellite, jnp.dtype(config.pi3.compute_dtype)),
       "beta_head": ScaleHead(config.beta_prior),
       "offset_head": OffsetHead(config.offset_hidden, config.rotation, config.translation_scale,
                                 config.height_prior),
-      "correction_head": CorrectionHead(p),
       "align": AlignmentFPN(config.align_dim, config.align_scales),
   }
+  if config.use_correction:
+    mods["correction_head"] = CorrectionHead(config.pi3.encoder.patch_size)
+  return mods
 
 
 @functools.partial(jax.jit, static_argnums=1)
 def _init_new_modules(rng: jax.Array, config: SatMetricConfig) -> dict[str, Any]:
   C2, d, C = 2 * config.pi3.dec_width, config.fusion_dim, config.pi3.encoder.width
-  mods = _modules(config)
-  r = jax.random.split(rng, 5)
-  tokens, fused = jnp.zeros((1, 4, C2)), jnp.zeros((1, 4, d))  # param shapes do not depend on counts
-  return {
-      "fusion": mods["fusion"].init(r[0], tokens, tokens)["params"],
-      "beta_head": mods["beta_head"].init(r[1], fused)["params"],
-      "offset_head": mods["offset_head"].init(r[2], fused)["params"],
-      "correction_head": mods["correction_head"].init(r[3], fused, 1, 2, 2)["params"],
-      "align": mods["align"].init(r[4], [jnp.zeros((1, 2, 2, C))] * len(config.align_blocks))["params"],
-  }
+  # Param shapes do not depend on the token counts: one view of 4 tokens does.
+  ground, sat, fused = jnp.zeros((1, 1, 4, C2)), jnp.zeros((1, 4, C2)), jnp.zeros((1, 4, d))
+  view_mask, prior = jnp.ones((1, 1), bool), jnp.zeros((1, 3))
+
+  def init(mods, use_satellite, rng):
+    args = {"fusion": (ground, view_mask, sat if use_satellite else None), "beta_head": (fused,),
+            "offset_head": (fused, prior), "correction_head": (fused, 1, 2, 2),
+            "align": ([jnp.zeros((1, 2, 2, C))] * len(config.align_blocks),)}
+    rngs = jax.random.split(rng, len(mods))
+    return {name: mod.init(r, *args[name])["params"] for (name, mod), r in zip(mods.items(), rngs)}
+
+  rng, baseline_rng = jax.random.split(rng)
+  params = init(_modules(config, config.use_satellite), config.use_satellite, rng)
+  if config.ground_only_baseline:
+    mods = _modules(config, use_satellite=False)
+    params["baseline"] = init({k: mods[k] for k in BASELINE_KEYS}, False, baseline_rng)
+  return params
 
 
 def init_params(rng: jax.Array, config: SatMetricConfig, pi3_params: Any) -> dict[str, Any]:
-  """{ground: pi3_params, satellite: an exact copy in its own buffers, fusion, *_head, align}."""
+  """{ground: pi3_params, satellite: an exact copy in its own buffers, fusion, *_head, align}.
+
+  Without the satellite there is no clone, without the correction no correction_head; with the
+  baseline, `baseline` holds its own fusion, beta_head and offset_head.
+  """
   ground_params = jax.tree.map(jnp.asarray, pi3_params)
-  return {
-      "ground": ground_params,
-      "satellite": jax.tree.map(lambda x: jnp.array(x, copy=True), ground_params),
-      **_init_new_modules(rng, config),
-  }
+  params = {"ground": ground_params}
+  if config.use_satellite:
+    params["satellite"] = jax.tree.map(lambda x: jnp.array(x, copy=True), ground_params)
+  return {**params, **_init_new_modules(rng, config)}
 
 
 def split_trainable(params: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -194,13 +255,13 @@ def compose_metric(local_points: jax.Array, relative_poses: jax.Array, delta_poi
                    pose_composition: str = "similarity") -> dict[str, jax.Array]:
   """Eq. (1): X' = beta (X + dX), T' = [C_r T_r, beta (C_r) T_t + C_t], points_sat = T' X'.
 
-  local_points, delta_points (B, N, H, W, 3); relative_poses (B, N, 4, 4) camera -> camera 1;
+  local_points, delta_points (B, N, H, W, 3); relative_poses (B, N, 4, 4) camera -> camera 0;
   beta (B,); C_r (B, 3, 3); C_t (B, 3). See the module docstring for the two pose compositions.
   """
   b = beta[:, None, None, None, None]
   metric_points = b * (local_points + delta_points)  # (B, N, H, W, 3), camera frames, metres
   R = jnp.einsum("bij,bnjk->bnik", C_r, relative_poses[..., :3, :3])  # (B, N, 3, 3)
-  t = beta[:, None, None] * relative_poses[..., :3, 3]  # (B, N, 3), metres, camera-1 axes
+  t = beta[:, None, None] * relative_poses[..., :3, 3]  # (B, N, 3), metres, camera-0 axes
   if pose_composition == "similarity":
     t = jnp.einsum("bij,bnj->bni", C_r, t)
   elif pose_composition != "paper":
@@ -218,66 +279,179 @@ def _encoder_levels(inter: dict[str, jax.Array], blocks: tuple[int, ...], enc: V
           for i in blocks]
 
 
-def forward(config: SatMetricConfig, params: dict[str, Any], images: jax.Array, satellite: jax.Array,
-            prior_yaw: jax.Array | None = None) -> dict[str, Any]:
-  """The full model on ground images (B, N, H, W, 3) and satellite patches (B, S, S', 3), in [0, 1].
+def _channels_hint(shape: tuple[int, ...]) -> str:
+  if shape and shape[-1] != 3 and 3 in shape[1:-1]:
+    axis = shape.index(3, 1)
+    return f"; it looks channels-first: move axis {axis} last (jnp.moveaxis(x, {axis}, -1))"
+  return ""
 
-  prior_yaw (B,): the GPS heading, radians counter-clockwise from north (default 0).
+
+def _check_float(name: str, x: jax.Array) -> None:
+  if not jnp.issubdtype(x.dtype, jnp.floating):
+    hint = ": divide by 255 (x.astype(np.float32) / 255)" if x.dtype == jnp.uint8 else ""
+    raise ValueError(f"{name} {tuple(x.shape)} has dtype {x.dtype}; the model takes float RGB in "
+                     f"[0, 1]{hint}")
+
+
+def check_inputs(config: SatMetricConfig, images: jax.Array, satellite: jax.Array | None,
+                 prior: jax.Array, view_mask: jax.Array | None = None) -> None:
+  """Raises ValueError naming the argument and its shape when `forward`'s inputs break the contract.
+
+  Shapes and dtypes only, so it runs under jit; `check_input_values` checks the values.
+  """
+  shape = tuple(images.shape)
+  if len(shape) != 5 or shape[-1] != 3:
+    hint = _channels_hint(shape) or (
+        "; a single view is images[:, None]" if len(shape) == 4 and shape[-1] == 3 else "")
+    raise ValueError(f"images must be (B, N, H, W, 3) RGB, channels last; got {shape}{hint}")
+  _check_float("images", images)
+  check_image_shape(shape, config.pi3.encoder.patch_size)
+  B, N = shape[:2]
+  if config.use_satellite:  # without it the satellite is ignored
+    if satellite is None:
+      raise ValueError("satellite is None, but the model uses it (use_satellite=True)")
+    sat = tuple(satellite.shape)
+    if len(sat) != 4 or sat[-1] != 3 or sat[1] != sat[2]:
+      raise ValueError(f"satellite must be (B, S, S, 3), a square RGB patch, channels last; got "
+                       f"{sat}{_channels_hint(sat)}")
+    _check_float("satellite", satellite)
+    if sat[0] != B:
+      raise ValueError(f"images {shape} and satellite {sat} have different batch sizes")
+  if tuple(prior.shape) != (B, 3):
+    raise ValueError(f"prior must be (B, 3) = ({B}, 3), the (x, y, yaw) of the query camera in the "
+                     f"satellite frame; got {tuple(prior.shape)}")
+  if view_mask is not None and (tuple(view_mask.shape) != (B, N) or view_mask.dtype != jnp.bool_):
+    raise ValueError(f"view_mask must be (B, N) = ({B}, {N}) bool; got {tuple(view_mask.shape)} "
+                     f"{view_mask.dtype}")
+
+
+def check_input_values(images, satellite, prior, view_mask=None) -> None:
+  """Host-side (numpy) value checks of `forward`'s inputs, for debugging and the predict CLI:
+  everything finite (padded views too: a masked key's weight is 0, and 0 * NaN is NaN), images and
+  satellite in [0, 1], view 0 a real view. Raises ValueError naming the argument."""
+  arrays = {"images": images, "satellite": satellite, "prior": prior}
+  for name, x in arrays.items():
+    if x is None:
+      continue
+    x = np.asarray(x)
+    bad = ~np.isfinite(x)
+    if bad.any():
+      raise ValueError(f"{name} {x.shape}: {int(bad.sum())} non-finite values, the first at "
+                       f"{tuple(int(i) for i in np.argwhere(bad)[0])}")
+    if name == "prior" or not x.size:
+      continue
+    lo, hi = float(x.min()), float(x.max())
+    if hi > 1:
+      raise ValueError(f"{name} {x.shape} reach {hi:g} > 1: 0..255? divide by 255")
+    if lo < 0:
+      raise ValueError(f"{name} {x.shape} go down to {lo:g} < 0; the model takes RGB in [0, 1] "
+                       "(it normalises by itself)")
+  if view_mask is not None:
+    first = np.asarray(view_mask)[:, 0]
+    if not first.all():
+      raise ValueError(f"view_mask[:, 0] must be True (view 0 is the query camera, the one the "
+                       f"prior and C belong to); it is False for samples "
+                       f"{np.flatnonzero(~first).tolist()}")
+
+
+def _fuse_and_regress(mods: dict[str, nn.Module], params: dict[str, Any], ground_tokens: jax.Array,
+                      view_mask: jax.Array, prior: jax.Array, sat_tokens: jax.Array | None = None):
+  """Fusion, then D_beta and D_C on the fused satellite tokens or, without a satellite, on the
+  ground stream pooled over its real views. Returns beta, C_r, C_t and the fused ground tokens."""
+  fused_sat, fused_ground = mods["fusion"].apply({"params": params["fusion"]}, ground_tokens,
+                                                 view_mask, sat_tokens)  # (B, M, d), (B, N*P, d)
+  if fused_sat is None:
+    pooled, mask = fused_ground, jnp.repeat(view_mask, ground_tokens.shape[2], axis=1)
+  else:
+    pooled, mask = fused_sat, None
+  beta = mods["beta_head"].apply({"params": params["beta_head"]}, pooled, mask)
+  C_r, C_t = mods["offset_head"].apply({"params": params["offset_head"]}, pooled, prior, mask)
+  return beta, C_r, C_t, fused_ground
+
+
+def forward(config: SatMetricConfig, params: dict[str, Any], images: jax.Array,
+            satellite: jax.Array | None, prior: jax.Array,
+            view_mask: jax.Array | None = None) -> dict[str, Any]:
+  """The full model on one batch of the sample contract (docs/conventions.md).
+
+  Args:
+    images (B, N, H, W, 3) float in [0, 1], H and W multiples of 14; view 0 is the query camera.
+    satellite (B, S, S, 3) float in [0, 1]; ignored (may be None) with use_satellite=False.
+    prior (B, 3): (x, y, yaw) of the query camera, metres in the satellite frame and radians
+      counter-clockwise from its +x axis (the batch's `gps_noisy`).
+    view_mask (B, N) bool: the real views (None: all). view_mask[:, 0] must be True.
   Returns
-    beta (B,), C_r (B, 3, 3), C_t (B, 3)     scale and camera-1 -> satellite-frame offset
-    delta_points (B, N, H, W, 3)             dX, scale-free camera-frame units
-    metric_local_points (B, N, H, W, 3)      X' = beta (X + dX), metres, camera frames
-    metric_camera_poses (B, N, 4, 4)         T', camera -> satellite frame
-    points_sat (B, N, H, W, 3)               T' X', metres, satellite frame (what the BEV splats)
+    local_points (B, N, H, W, 3)             X: Pi3's scale-free points, camera frames
+    relative_poses (B, N, 4, 4)              T = T_0^-1 T_i: camera i -> camera 0, scale-free
     conf (B, N, H, W, 1)                     the ground Pi3 confidence logits
-    relative_poses (B, N, 4, 4)              T = T_1^-1 T_i, the Pi3 poses relative to view 1
+    beta (B,), C_r (B, 3, 3), C_t (B, 3)     metres per Pi3 unit; camera 0 -> satellite frame
+    delta_points (B, N, H, W, 3)             dX, scale-free camera-frame units (0: no correction)
+    metric_local_points (B, N, H, W, 3)      X' = beta (X + dX), metres, camera frames
+    metric_camera_poses (B, N, 4, 4)         T', camera i -> satellite frame
+    points_sat (B, N, H, W, 3)               T' X', metres, satellite frame (what the BEV splats)
     f_ground (B, N, H, W, align_dim)         per-pixel alignment features (FPN output upsampled
                                              bilinearly from max(align_scales) x the patch grid)
-    f_sat (B, S, S', align_dim)              satellite alignment features at the input patch's
-                                             resolution (same upsampling), so its metres per pixel hold
+    f_sat (B, S, S, align_dim)               satellite alignment features at the input patch's
+                                             resolution (same upsampling), so its metres per pixel
+                                             hold; absent with use_satellite=False
     pi3                                      the raw ground Pi3 outputs
+    baseline                                 {beta, C_r, C_t} of the ground-only baseline, when on
+  At init C is the prior: the level camera at (x, y, height_prior) looking along yaw.
   """
   cfg, enc = config, config.pi3.encoder
+  check_inputs(cfg, images, satellite, prior, view_mask)
   p, R = enc.patch_size, cfg.pi3.dec_registers
   B, N, H, W, _ = images.shape
-  _, S, S2, _ = satellite.shape
-  h, w, s = H // p, W // p, cfg.satellite_size // p
-  mods = _modules(cfg)
+  h, w = H // p, W // p
+  view_mask = jnp.ones((B, N), bool) if view_mask is None else view_mask
+  prior = prior.astype(jnp.float32)
+  mods = _modules(cfg, cfg.use_satellite)
+  dtype = jnp.dtype(cfg.pi3.compute_dtype)
 
   # Ground branch: the frozen Pi3, nothing upstream of it is differentiated.
   ground_params = jax.lax.stop_gradient(params["ground"])
   pi3, state = Pi3(cfg.pi3).apply({"params": ground_params}, jax.lax.stop_gradient(images),
-                                  mutable="intermediates")
+                                  view_mask, mutable="intermediates")
   ground_levels = _encoder_levels(flat_intermediates(state), cfg.align_blocks, enc, h, w)
+  ground_tokens = pi3["decoder_features"][:, :, R:].astype(jnp.float32)  # (B, N, P, 2C)
 
   # Satellite branch: the trainable clone on the resized patch.
-  sat_image = jax.image.resize(satellite.astype(jnp.float32),
-                               (B, cfg.satellite_size, cfg.satellite_size, 3), "linear")
-  sat_out = Pi3(cfg.pi3).apply({"params": params["satellite"]}, sat_image[:, None])
-  sat_tokens = sat_out["decoder_features"][:, 0, R:].astype(jnp.float32)  # (B, M, 2C)
-  ground_tokens = pi3["decoder_features"][:, :, R:].astype(jnp.float32).reshape(
-      B, N * h * w, -1)  # (B, N*P, 2C), view-major
+  sat_tokens = None
+  if cfg.use_satellite:
+    S, s = satellite.shape[1], cfg.satellite_input_size
+    sat_image = jax.image.resize(satellite.astype(jnp.float32), (B, s, s, 3), "linear")
+    sat_out = Pi3(cfg.pi3).apply({"params": params["satellite"]}, sat_image[:, None])
+    sat_tokens = sat_out["decoder_features"][:, 0, R:].astype(jnp.float32)  # (B, M, 2C)
 
-  fused_sat, fused_ground = mods["fusion"].apply({"params": params["fusion"]}, sat_tokens,
-                                                 ground_tokens)  # (B, M, d), (B, N*P, d)
-  beta = mods["beta_head"].apply({"params": params["beta_head"]}, fused_sat)
-  C_r, C_t = mods["offset_head"].apply({"params": params["offset_head"]}, fused_sat, prior_yaw)
-  delta = mods["correction_head"].apply({"params": params["correction_head"]}, fused_ground, N, h, w)
-
+  beta, C_r, C_t, fused_ground = _fuse_and_regress(mods, params, ground_tokens, view_mask, prior,
+                                                   sat_tokens)
+  if cfg.use_correction:
+    delta = mods["correction_head"].apply({"params": params["correction_head"]}, fused_ground,
+                                          N, h, w)  # (B, N, H, W, 3)
+  else:
+    delta = jnp.zeros_like(pi3["local_points"])
   relative = geometry.relative_to_first(pi3["camera_poses"])
-  out = compose_metric(pi3["local_points"], relative, delta, beta, C_r, C_t, cfg.pose_composition)
+  metric = compose_metric(pi3["local_points"], relative, delta, beta, C_r, C_t,
+                          cfg.pose_composition)
 
   # Alignment features: the frozen ground encoder (params["ground"]["encoder"], no third copy) on
   # both views, merged by the shared trainable FPN.
-  _, sat_state = DinoV2(enc, jnp.dtype(cfg.pi3.compute_dtype)).apply(
-      {"params": ground_params["encoder"]}, normalize_images(sat_image), mutable="intermediates")
-  sat_levels = _encoder_levels(flat_intermediates(sat_state), cfg.align_blocks, enc, s, s)
   align = lambda levels: mods["align"].apply({"params": params["align"]}, levels)
-  f_ground = align(ground_levels)  # (B*N, h', w', a)
-  f_ground = jax.image.resize(f_ground, (B * N, H, W, cfg.align_dim), "linear").reshape(
-      B, N, H, W, cfg.align_dim)
-  f_sat = jax.image.resize(align(sat_levels), (B, S, S2, cfg.align_dim), "linear")
+  f_ground = jax.image.resize(align(ground_levels), (B * N, H, W, cfg.align_dim), "linear")
+  out = {"local_points": pi3["local_points"], "relative_poses": relative, "conf": pi3["conf"],
+         "beta": beta, "C_r": C_r, "C_t": C_t, "delta_points": delta, **metric,
+         "f_ground": f_ground.reshape(B, N, H, W, cfg.align_dim)}
+  if cfg.use_satellite:
+    _, sat_state = DinoV2(enc, dtype).apply({"params": ground_params["encoder"]},
+                                            normalize_images(sat_image), mutable="intermediates")
+    sat_levels = _encoder_levels(flat_intermediates(sat_state), cfg.align_blocks, enc, s // p,
+                                 s // p)
+    out["f_sat"] = jax.image.resize(align(sat_levels), (B, S, S, cfg.align_dim), "linear")
+  out["pi3"] = pi3
 
-  return {"beta": beta, "C_r": C_r, "C_t": C_t, "delta_points": delta, **out,
-          "conf": pi3["conf"], "relative_poses": relative, "f_ground": f_ground, "f_sat": f_sat,
-          "pi3": pi3}
+  if cfg.ground_only_baseline:  # "w/o Sat" on the same frozen tokens; its loss trains only it
+    beta_b, C_r_b, C_t_b, _ = _fuse_and_regress(
+        _modules(cfg, use_satellite=False), params["baseline"],
+        jax.lax.stop_gradient(ground_tokens), view_mask, prior)
+    out["baseline"] = {"beta": beta_b, "C_r": C_r_b, "C_t": C_t_b}
+  return out
