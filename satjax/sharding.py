@@ -76,6 +76,7 @@ def param_shardings(mesh: jax.sharding.Mesh, params: Any,
 def opt_state_shardings(mesh: jax.sharding.Mesh, tx: optax.GradientTransformation,
                         opt_state_shapes: Any, params_shardings: Any) -> Any:
   """The optimiser state placed like the params it mirrors (moments), scalars replicated."""
+  masked = lambda x: isinstance(x, optax.transforms.MaskedNode)  # another group's slot
   return optax.tree_utils.tree_map_params(
-      tx, lambda _, sharding: sharding, opt_state_shapes, params_shardings,
-      transform_non_params=lambda _: replicated(mesh))
+      tx, lambda leaf, sharding: leaf if masked(leaf) else sharding, opt_state_shapes,
+      params_shardings, transform_non_params=lambda _: replicated(mesh), is_leaf=masked)

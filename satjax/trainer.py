@@ -34,7 +34,7 @@ import optax
 from satjax import checkpoint, objective, optim, sharding, static_config, writer
 from satjax import losses, geometry
 from satjax.data import pipeline, sources as data_sources
-from satjax.models import satmetric
+from satjax.models import convert, satmetric
 from satjax.models.pi3 import Pi3
 
 TASKS = ("metric", "base")
@@ -105,6 +105,8 @@ def make_task(config: ml_collections.ConfigDict) -> Task:
 def init_params(task: Task, config: ml_collections.ConfigDict, rng: jax.Array, mesh, rules):
   """The full params, created already sharded: (params, shardings)."""
   pi3_dir = config.init.pi3_checkpoint
+  if pi3_dir:
+    convert.check_converted_config(pi3_dir, task.model.pi3)
   pi3_model = Pi3(task.model.pi3)
   p = task.model.pi3.encoder.patch_size
   init_pi3 = lambda r: pi3_model.init(r, jnp.zeros((1, 1, p, p, 3)))["params"]
@@ -118,7 +120,7 @@ def init_params(task: Task, config: ml_collections.ConfigDict, rng: jax.Array, m
   if pi3_dir:
     target = jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh),
                           pi3_shapes, shardings["ground"])
-    pi3 = checkpoint.restore_params(pi3_dir, target)
+    pi3 = checkpoint.restore_params(os.path.join(pi3_dir, "params"), target)
   else:
     pi3 = jax.jit(init_pi3, out_shardings=shardings["ground"])(rng)
   params = jax.jit(build, out_shardings=shardings)(rng, pi3)
@@ -190,18 +192,36 @@ def _progress(step: int, total: int, row: dict, terms: tuple[str, ...]) -> str:
           f"loss={row['loss']:.4g} {parts} |g|={row['grad_norm']:.3g}")
 
 
+class _QuietLibraries(logging.Filter):
+  """Keeps the INFO chatter of Orbax and grain out of the training log (warnings still pass)."""
+
+  def filter(self, record: logging.LogRecord) -> bool:
+    return record.levelno >= logging.WARNING or not any(
+        f"{os.sep}{lib}{os.sep}" in record.pathname for lib in ("orbax", "grain", "jax"))
+
+
+def quiet_library_logs() -> None:
+  for handler in logging.getLogger().handlers + logging.getLogger("absl").handlers:
+    if not any(isinstance(f, _QuietLibraries) for f in handler.filters):
+      handler.addFilter(_QuietLibraries())
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   """Trains `config` in `workdir`, resuming from its latest checkpoint; returns the final metrics."""
+  quiet_library_logs()
   workdir = os.path.abspath(workdir)
   data_sources.check_paths(config)  # missing data or checkpoints stop here, before compiling
   task = make_task(config)
   optim_config = optim.from_config(config.optim)
-  total_steps = int(config.total_steps)
   mesh = sharding.make_mesh(tuple(config.mesh_shape))
   rules = tuple(tuple(r) for r in config.sharding_rules)
   log = writer.MetricWriter(workdir)
   log.write_config(config)
 
+  train, weights = data_sources.train_sources(config)
+  total_steps = int(config.total_steps)
+  if total_steps < 0:  # one pass over the training sources, their noise epochs included
+    total_steps = sum(len(s) for s in train.values()) // config.data.batch_size
   rng = jax.random.key(config.seed)
   params, param_sh = init_params(task, config, rng, mesh, rules)
   labels = optim.group_labels(optim_config, params)
@@ -222,7 +242,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
                         bad_terms=rep)
   state = jax.device_put(state, state_sh)
 
-  train_ds = pipeline.build_dataset(*data_sources.train_sources(config), config.data)
+  train_ds = pipeline.build_dataset(train, config.data, weights=weights if len(train) > 1 else None)
   data_it = iter(train_ds)
   bounds = optim.stage_bounds(optim_config, total_steps)
   ckpt = checkpoint.Checkpointer(os.path.join(workdir, "checkpoints"), config.checkpoint.keep,
@@ -283,6 +303,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
       stats = batch.pop(pipeline.STATS_KEY)
   ckpt.wait()
   ckpt.close()
+  if task.kind == "base":
+    export_base(os.path.join(workdir, "pi3"), task, optim.merge(state.params, frozen))
   log.close()
   return {} if metrics is None else {k: float(v) for k, v in jax.device_get(metrics).items()}
 
@@ -316,3 +338,11 @@ def _truncate_log(path: str, step: int) -> None:
 def json_line(row: dict) -> str:
   import json
   return json.dumps(row) + "\n"
+
+
+def export_base(directory: str, task: Task, params: Any) -> None:
+  """A trained base as a converted-Pi3 folder (params + pi3_config.json), what
+  config.init.pi3_checkpoint of a metric run takes."""
+  if jax.process_index() == 0:
+    os.makedirs(directory, exist_ok=True)
+  convert.save_converted(directory, task.model.pi3, params["ground"], overwrite=True)

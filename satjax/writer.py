@@ -17,6 +17,8 @@ def _plain(value: Any) -> Any:
   """JSON-ready numbers: numpy/jax scalars -> Python floats/ints, non-finite floats -> None."""
   if isinstance(value, dict):
     return {k: _plain(v) for k, v in value.items()}
+  if isinstance(value, str) or value is None:
+    return value
   value = np.asarray(value)
   if value.ndim:
     return value.tolist()

@@ -248,21 +248,45 @@ def convert(checkpoint: str, out_dir: str, config: Pi3Config | None = None,
   A folder that already holds a conversion is refused unless `overwrite`; the old one is removed
   only once the new checkpoint has loaded.
   """
-  from satjax import checkpoint as ckpt  # keeps orbax out of the import path of the loader
+  _refuse_existing(out_dir, overwrite)
+  config, params = load_pi3(checkpoint, config)
+  save_converted(out_dir, config, params, overwrite)
 
-  params_dir = os.path.join(out_dir, "params")
-  config_path = os.path.join(out_dir, "pi3_config.json")
-  existing = [os.path.basename(p) for p in (params_dir, config_path) if os.path.exists(p)]
+
+def _refuse_existing(out_dir: str, overwrite: bool) -> None:
+  existing = [name for name in ("params", "pi3_config.json")
+              if os.path.exists(os.path.join(out_dir, name))]
   if existing and not overwrite:
     raise FileExistsError(f"{out_dir} already holds a conversion ({', '.join(existing)}); pass "
                           "--overwrite (convert(..., overwrite=True)) to replace it")
-  config, params = load_pi3(checkpoint, config)
+
+
+def save_converted(out_dir: str, config: Pi3Config, params: Any, overwrite: bool = False) -> None:
+  """out_dir/params + out_dir/pi3_config.json: a Pi3 that `load_converted` and a training config's
+  `init.pi3_checkpoint` read (the converted release, or a base trained by satjax)."""
+  from satjax import checkpoint as ckpt  # keeps orbax out of the import path of the loader
+
+  _refuse_existing(out_dir, overwrite)
+  params_dir = os.path.join(out_dir, "params")
   if os.path.isdir(params_dir):
     shutil.rmtree(params_dir)
   os.makedirs(out_dir, exist_ok=True)
   ckpt.save_params(params_dir, params)
-  with open(config_path, "w") as f:
+  with open(os.path.join(out_dir, "pi3_config.json"), "w") as f:
     json.dump(config.to_dict(), f, indent=2)
+
+
+def check_converted_config(out_dir: str, expected: Pi3Config) -> None:
+  """The converted Pi3 in out_dir must have the dims the model config expects."""
+  path = os.path.join(out_dir, "pi3_config.json")
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f"{out_dir} holds no pi3_config.json: not a converted Pi3 (write one "
+                            "with `python -m satjax.models.convert model.safetensors <folder>`)")
+  stored = dataclasses.replace(load_config_json(path), compute_dtype=expected.compute_dtype,
+                               remat=expected.remat)
+  if stored != expected:
+    raise ValueError(f"the Pi3 in {out_dir} is {stored}, but the model config expects {expected}; "
+                     "set config.model.pi3 to the checkpoint's dims")
 
 
 def load_converted(out_dir: str) -> tuple[Pi3Config, Any]:

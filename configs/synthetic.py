@@ -1,0 +1,64 @@
+"""The embedded synthetic world: the whole method on this CPU, no downloads (docs/synthetic.md).
+
+  python train.py --config=configs/synthetic.py --workdir=runs/synthetic
+
+trains stages 1 and 2 on top of the shipped base (checkpoints/synthetic_base), printing a progress
+line every 50 steps, then evaluates on test_cross_area and prints the tables and one RESULT line.
+  :base       trains that base (stage 0: the tiny Pi3 with Pi3's own loss) into <workdir>/pi3
+  :smoke      a few steps of everything at the smallest sizes (what the tests run)
+  ablation=nosat|nocorrection   the paper's Table 6 switches
+"""
+
+from configs import common
+from satjax.models import satmetric
+
+BASE_CHECKPOINT = "checkpoints/synthetic_base"
+
+
+def get_config(arg=None):
+  arg = common.parse_arg(arg, variant="metric", ablation="")
+  model = satmetric.SatMetricConfig.tiny(satellite_input_size=126, beta_prior=1.0,
+                                         ground_only_baseline=True)
+  c = common.skeleton(model)
+  common.ablate(c, arg.ablation)
+  c.data.image_size = (112, 224)
+  c.data.satellite_size = 128
+  c.data.meters_per_pixel = 0.8
+  c.data.num_views = 3
+  c.data.min_views = 1
+  c.data.batch_size = 8
+  c.train_data.synthetic = dict(kind="synthetic", weight=1.0, args=dict(
+      split="train", num_samples=2000, seed=0, noise="train", epochs=1))
+  c.eval_data.test_cross_area = dict(kind="synthetic", args=dict(
+      split="test_cross_area", num_samples=64, seed=0, noise="eval"))
+  c.init.pi3_checkpoint = BASE_CHECKPOINT
+  c.total_steps = 1000
+  c.log_every_steps = 50
+  c.checkpoint.every_steps = 500
+  if arg.variant == "base":
+    c.task = "base"
+    c.init.pi3_checkpoint = ""
+    c.optim.stages = (("base", 1.0),)
+    c.optim.param_groups = ((r"^ground/", "base"),)
+    c.optim.groups = {"base": dict(stage="base", learning_rate=1e-3, warmup_fraction=0.05,
+                                   final_lr_fraction=0.05, weight_decay=0.05)}
+    c.data.min_views = 2
+  elif arg.variant == "smoke":
+    c.init.pi3_checkpoint = ""
+    c.data.image_size = (28, 56)
+    c.data.satellite_size = 32
+    c.data.meters_per_pixel = 3.2
+    c.data.batch_size = 2
+    c.model.satellite_input_size = 42
+    c.train_data.synthetic.args.num_samples = 8
+    c.train_data.synthetic.args.settings = dict(image_hw=(28, 56), sat_size=32,
+                                                meters_per_pixel=3.2)
+    c.eval_data.test_cross_area.args.num_samples = 4
+    c.eval_data.test_cross_area.args.settings = dict(image_hw=(28, 56), sat_size=32,
+                                                     meters_per_pixel=3.2)
+    c.total_steps = 4
+    c.log_every_steps = 1
+    c.checkpoint.every_steps = 2
+  elif arg.variant != "metric":
+    raise ValueError(f"unknown synthetic variant {arg.variant!r}; known: metric, base, smoke")
+  return c
