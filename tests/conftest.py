@@ -1,5 +1,10 @@
-"""Test setup: 8 fake CPU devices, so sharding is testable on one CPU. Runs before jax is imported."""
+"""Test setup: 8 fake CPU devices, so sharding is testable on one CPU. Runs before jax is imported.
 
+Fixture folders ship in tests/fixtures (tests/fixtures/README.md); an environment variable points a
+test run at another folder of the same format instead.
+"""
+
+import functools
 import os
 import pathlib
 import shutil
@@ -9,15 +14,27 @@ os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
 
 import pytest  # noqa: E402
 
-SHARED_FIXTURES = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures"
+FIXTURES = pathlib.Path(__file__).resolve().parent / "fixtures"
+DATASET_ENV = "SATJAX_DATASET_FIXTURES"
+# The dataset folders every loader test runs on unless DATASET_ENV names one.
+DATASET_DEFAULTS = ("datasets",)
 
 
 def fixture_dir(env_var: str, default: str) -> pathlib.Path:
-  """A fixture folder from `env_var`, else ../shared/fixtures/<default>; it must exist."""
-  path = pathlib.Path(os.environ.get(env_var, SHARED_FIXTURES / default)).resolve()
+  """A fixture folder from `env_var`, else tests/fixtures/<default>; it must exist."""
+  path = pathlib.Path(os.environ.get(env_var, FIXTURES / default)).resolve()
   if not path.is_dir():
     raise pytest.UsageError(f"fixture folder {path} not found; set {env_var} to its location")
   return path
+
+
+@functools.cache
+def dataset_roots() -> tuple[pathlib.Path, ...]:
+  """The dataset fixture folders: $SATJAX_DATASET_FIXTURES alone, else both repo copies. Built
+  once, so a module-scoped fixture parametrised with them is built once per folder."""
+  if DATASET_ENV in os.environ:
+    return (fixture_dir(DATASET_ENV, ""),)
+  return tuple(fixture_dir(DATASET_ENV, name) for name in DATASET_DEFAULTS)
 
 
 @pytest.fixture(scope="session")
@@ -26,8 +43,8 @@ def pi3_fixtures() -> pathlib.Path:
 
 
 @pytest.fixture(scope="session")
-def dataset_fixtures() -> pathlib.Path:
-  return fixture_dir("SATJAX_DATASET_FIXTURES", "datasets")
+def metric_fixtures() -> pathlib.Path:
+  return fixture_dir("SATJAX_METRIC_FIXTURES", "metrics")
 
 
 @pytest.fixture
@@ -51,8 +68,7 @@ def pytest_generate_tests(metafunc):
     if not cases:
       raise pytest.UsageError("no io_*.npz cases in the Pi3 fixture folder")
     metafunc.parametrize("pi3_case", cases)
-
-
-@pytest.fixture(scope="session")
-def metric_fixtures() -> pathlib.Path:
-  return fixture_dir("SATJAX_METRIC_FIXTURES", "metrics")
+  # Every dataset test runs once per dataset folder.
+  if "dataset_fixtures" in metafunc.fixturenames:
+    roots = dataset_roots()
+    metafunc.parametrize("dataset_fixtures", roots, ids=[r.name for r in roots], scope="session")

@@ -15,7 +15,7 @@ import pytest
 pytest.importorskip("nuscenes")
 os.environ.setdefault("MPLBACKEND", "Agg")   # the devkit imports pyplot; no display here
 
-from conftest import fixture_dir  # noqa: E402
+from conftest import dataset_roots  # noqa: E402
 from nuscenes.eval.common.utils import quaternion_yaw as devkit_quaternion_yaw  # noqa: E402
 from nuscenes.nuscenes import NuScenesExplorer  # noqa: E402
 from nuscenes.scripts.export_poses import derive_latlon  # noqa: E402
@@ -30,35 +30,39 @@ from satjax.data import nuscenes as nus  # noqa: E402
 CAMERA_KEYS = [c for c in nus.CAMERAS]
 
 
-def _root():
-  return fixture_dir("SATJAX_DATASET_FIXTURES", "datasets") / "nuscenes_mini"
-
-
-def _expected():
-  return json.loads((_root() / "expected.json").read_text())
+def _cases(name, exp):
+  """[(value, id)] of one per-case argument, read from a folder's expected.json."""
+  if name == "scene_name":
+    return [(n, n) for n in sorted(exp["scenes"])]
+  if name == "sample_token":
+    return [(t, t[:8]) for t in sorted(exp["samples"])]
+  if name == "sample_cam":
+    return [((t, c), f"{t[:8]}-{c}") for t, s in sorted(exp["samples"].items()) for c in CAMERA_KEYS
+            if c in s]
+  return [((n, k[:-len("_chain")]), f"{n}-{k[:-len('_chain')]}") for n, s in sorted(exp["scenes"].items())
+          for k in sorted(s) if k.endswith("_chain")]
 
 
 def pytest_generate_tests(metafunc):
-  # Parametrise from the fixture's own files, so another root brings its own scenes and samples.
-  if not {"scene_name", "sample_token", "sample_cam", "scene_chain"} & set(metafunc.fixturenames):
+  # Every test runs on each dataset folder (conftest.dataset_roots); the per-scene, per-sample and
+  # per-camera ones take their cases from that folder's own expected.json.
+  if "root" not in metafunc.fixturenames:
     return
-  exp = _expected()
-  if "scene_name" in metafunc.fixturenames:
-    metafunc.parametrize("scene_name", sorted(exp["scenes"]))
-  if "sample_token" in metafunc.fixturenames:
-    metafunc.parametrize("sample_token", sorted(exp["samples"]))
-  if "sample_cam" in metafunc.fixturenames:
-    pairs = [(t, c) for t, s in sorted(exp["samples"].items()) for c in CAMERA_KEYS if c in s]
-    metafunc.parametrize("sample_cam", pairs, ids=[f"{t[:8]}-{c}" for t, c in pairs])
-  if "scene_chain" in metafunc.fixturenames:
-    chains = [(n, k[:-len("_chain")]) for n, s in sorted(exp["scenes"].items()) for k in sorted(s)
-              if k.endswith("_chain")]
-    metafunc.parametrize("scene_chain", chains, ids=[f"{n}-{c}" for n, c in chains])
-
-
-@pytest.fixture(scope="module")
-def root():
-  return _root()
+  names = [n for n in ("scene_name", "sample_token", "sample_cam", "scene_chain")
+           if n in metafunc.fixturenames]
+  assert len(names) <= 1, f"{metafunc.function.__name__} takes several per-case arguments {names}"
+  values, ids = [], []
+  for folder in dataset_roots():
+    root = folder / "nuscenes_mini"
+    if not names:
+      values.append((root,))
+      ids.append(folder.name)
+      continue
+    exp = json.loads((root / "expected.json").read_text())
+    for value, case_id in _cases(names[0], exp):
+      values.append((root, value))
+      ids.append(f"{folder.name}-{case_id}")
+  metafunc.parametrize(["root", *names], values, ids=ids, scope="module")
 
 
 @pytest.fixture(scope="module")
