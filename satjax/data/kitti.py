@@ -220,12 +220,14 @@ def camera_position_m(oxts) -> np.ndarray:
 
 
 def relative_pose(oxts_a, oxts_b) -> tuple[float, float, float]:
-  """Camera b relative to camera a: (forward m, left m, yaw rad CCW), in a's heading frame."""
+  """Camera b relative to camera a: (forward m, left m, yaw rad CCW in (-pi, pi]), in a's heading
+  frame."""
   d = camera_position_m(oxts_b) - camera_position_m(oxts_a)
   ya = oxts_a[5]
   fwd = d @ np.array([np.cos(ya), np.sin(ya)])
   left = d @ np.array([-np.sin(ya), np.cos(ya)])
-  return float(fwd), float(left), float(oxts_b[5] - ya)
+  dyaw = oxts_b[5] - ya
+  return float(fwd), float(left), float(np.arctan2(np.sin(dyaw), np.cos(dyaw)))   # across +-pi too
 
 
 def camera_px_in_tile(yaw, mpp=METERS_PER_PIXEL, size=SATMAP_SIZE) -> np.ndarray:
