@@ -226,6 +226,16 @@ def test_relative_poses_and_multi_view_samples(root, expected):
   pytest.fail("no test line whose previous frame has an expected relative pose")
 
 
+def depth_png_path(root, drive, frame):
+  """The annotated depth map of a frame, in the train or the val folder; None if there is none."""
+  for sub in ("train", "val"):
+    path = (root / "depth" / "data_depth_annotated" / sub / drive / "proj_depth" / "groundtruth" /
+            "image_02" / f"{frame:010d}.png")
+    if path.is_file():
+      return path
+  return None
+
+
 def test_velodyne_projection_and_depth_png(root, expected):
   for vp in expected["velodyne_projection"]:
     date, drive, frame = vp["frame"].split("/")
@@ -236,8 +246,7 @@ def test_velodyne_projection_and_depth_png(root, expected):
                                           kitti.read_calib(d / "calib_velo_to_cam.txt"))
     uv, z = kitti.project_points(pts[vp["point_index"]][None, :3], proj)
     np.testing.assert_allclose([uv[0, 0], uv[0, 1], z[0]], [vp["u"], vp["v"], vp["depth_m"]], atol=1e-4)
-    png = (root / "depth" / "data_depth_annotated" / "train" / drive / "proj_depth" / "groundtruth" /
-           "image_02" / f"{frame}.png")
+    png = depth_png_path(root, drive, int(frame))
     raw = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
     col, row = int(np.floor(vp["u"])), int(np.floor(vp["v"]))
     stored = raw[row, col] if 0 <= row < raw.shape[0] and 0 <= col < raw.shape[1] else 0
@@ -252,21 +261,32 @@ def test_sample_depth_sources(root, sources):
   src_png = kitti.CrossViewKitti(root, "test1", depth="png")
   src_velo = kitti.CrossViewKitti(root, "test1", depth="velodyne")
   for i, e in enumerate(src_png.entries):
-    has_png = any((root / "depth" / "data_depth_annotated" / sub / e.drive / "proj_depth" / "groundtruth" /
-                   "image_02" / f"{e.frame:010d}.png").is_file() for sub in ("train", "val"))
+    has_png = depth_png_path(root, e.drive, e.frame) is not None
     s_auto, s_png, s_velo = sources["test1"][i], src_png[i], src_velo[i]
     assert s_auto["depth_source"] == (("png",) if has_png else ("velodyne",))
     assert s_velo["depth_source"] == ("velodyne",) and s_velo["depth"].shape == (1, *kitti.DEFAULT_IMAGE_HW)
     assert (s_velo["depth"] > 0).any()
-    if has_png:
-      # The PNG stores floor(u) at full size, so after resizing a point may sit one pixel over.
-      near = cv2.dilate((s_velo["depth"][0] > 0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-      assert np.all(near[s_png["depth"][0] > 0])
-      both = (s_png["depth"] > 0) & (s_velo["depth"] > 0)
-      assert both.sum() > 0.5 * (s_png["depth"] > 0).sum()
-      np.testing.assert_allclose(s_png["depth"][both], s_velo["depth"][both], rtol=0.02)
-    else:
+    if not has_png:
       assert s_png["depth_source"] == ("none",) and not s_png["depth"].any()
+      continue
+    # The PNG stores each point at its full-size pixel floor(u); resized, that pixel's centre may
+    # land one pixel away from floor(u * scale), where the scan puts the point, and on either pixel
+    # a nearer point may win. So each resized PNG value is the depth of a scan point at most one
+    # pixel away (to the PNG's 1/256 m), and the scan map has a value next to it.
+    d = root / "raw_data" / e.date
+    pts = kitti.read_velodyne(d / e.drive / "velodyne_points" / "data" / f"{e.frame:010d}.bin")
+    proj = kitti.velo_to_image_projection(*src_velo.calib(e.date))
+    uv, z = kitti.project_points(pts[:, :3], proj)
+    image = kitti.read_image(d / e.drive / "image_02" / "data" / f"{e.frame:010d}.png")
+    h, w = kitti.DEFAULT_IMAGE_HW
+    col, row = np.floor(uv[:, 0] * w / image.shape[1]), np.floor(uv[:, 1] * h / image.shape[0])
+    rows, cols = np.nonzero(s_png["depth"][0])
+    near = ((np.abs(row[None] - rows[:, None]) <= 1) & (np.abs(col[None] - cols[:, None]) <= 1)
+            & (z[None] > 0))                                          # (pixels, points)
+    gap = np.where(near, np.abs(z[None] - s_png["depth"][0][rows, cols][:, None]), np.inf).min(1)
+    assert np.all(gap <= 0.5 / 256 + 1e-5)
+    scan = cv2.dilate((s_velo["depth"][0] > 0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    assert np.all(scan[rows, cols])
 
 
 def test_sample_contract(sources):

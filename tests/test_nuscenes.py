@@ -9,6 +9,7 @@ import json
 import math
 import os
 
+import cv2
 import numpy as np
 import pytest
 
@@ -256,14 +257,16 @@ def test_camera_pose(nusc, root, expected, sample_cam, tol):
     v_at = lambda u: -(line[0] * u + line[2]) / line[1]
     _close([v_at(0), v_at(rec["width"])],
            [e["painted"]["horizon_v_at_u0"], e["painted"]["horizon_v_at_u1600"]], 1e-6)
-    # Below the horizon the commonest colour is the painted ground (JPEG: +-3 levels).
+    # Where the painted sky shows it is above that line, where the painted ground shows below it
+    # (either may be hidden by objects). A pixel shows a colour when its 5 x 5 neighbourhood has
+    # it (+-3 levels): JPEG ringing at object edges can mimic a flat colour on a pixel or two.
+    horizon = v_at(np.arange(image.shape[1]))[None, :]
     rows = np.arange(image.shape[0])[:, None]
-    below = rows > v_at(np.arange(image.shape[1]))[None, :] + 20
-    colours, counts = np.unique(image[below], axis=0, return_counts=True)
-    _close(colours[np.argmax(counts)], e["painted"]["ground_rgb"], 3)
-    # The painted sky colour never shows below the horizon (it may be hidden by buildings above).
-    sky = np.all(np.abs(image.astype(int) - e["painted"]["sky_rgb"]) <= 3, axis=-1)
-    assert not np.any(sky & below)
+    shows = lambda rgb: cv2.erode(np.all(np.abs(image.astype(int) - rgb) <= 3, axis=-1).astype(np.uint8),
+                                  np.ones((5, 5), np.uint8)) > 0
+    sky, ground = shows(e["painted"]["sky_rgb"]), shows(e["painted"]["ground_rgb"])
+    assert sky.any() or ground.any()
+    assert not np.any(sky & (rows > horizon + 20)) and not np.any(ground & (rows < horizon - 20))
 
 
 def test_lidar_projection(nusc, root, expected, sample_cam, tol):
@@ -331,8 +334,10 @@ def test_lidar_projection(nusc, root, expected, sample_cam, tol):
     _close(points[p["index"], :3], p["xyz_lidar"], 1e-6, name)
     _close(q[2], p["depth_m"], tol["projected_depth_m"], name)
     pix = (K @ q)[:2] / q[2]
-    # Far outside the image a float32 chain moves pixels by |du| * depth <= the all-points bound.
-    _close(pix, [p["u"], p["v"]], tol["projected_uv_px_times_depth_all_points"] / abs(q[2]), name)
+    # The devkit's float32 chain moves a point by ~1e-4 m, which bounds its (u, v) * depth, not its
+    # (u, v): those grow without bound as the depth nears 0 (just behind the camera).
+    _close((K @ q)[:2], np.array([p["u"], p["v"]]) * p["depth_m"],
+           tol["projected_uv_px_times_depth_all_points"], name)
     inside = 1 < pix[0] < rec["width"] - 1 and 1 < pix[1] < rec["height"] - 1
     assert (q[2] > exp["min_dist"]) and not inside or q[2] <= exp["min_dist"], name
     if "behind" in p["reason"]:
@@ -449,8 +454,13 @@ def test_source_sample_dict(source, nusc, root, expected, sample_token, tol, cam
     assert d["timestamps"][i] == e["timestamp"]
     assert int((d["depth"][i] > 0).sum()) <= e["lidar_projection"]["num_points"]
     for name, p in e.get("named_points", {}).items():
-      z = d["depth"][i][int(round(p["v"])), int(round(p["u"]))]
-      assert 0 < z <= p["depth_m"] + tol["projected_depth_m"], name
+      # The depth map rounds the float64 projection to the nearest pixel centre; near a pixel edge
+      # the devkit's float32 (u, v) may round to the neighbour, so look where the float64
+      # reference (within its tolerance) rounds.
+      r = tol["projected_uv_px_vs_float64_reference"]
+      at = lambda x: {int(np.rint(x - r)), int(np.rint(x + r))}
+      z = [d["depth"][i][v, u] for v in at(p["float64"]["v"]) for u in at(p["float64"]["u"])]
+      assert any(0 < x <= p["depth_m"] + tol["projected_depth_m"] for x in z), name
     if cam == "CAM_FRONT":
       _close(to_px(d["cam_to_world"][i][:2, 3]), exp["satellite"]["cam_front_pixel_uv"],
              tol["satellite_px"])

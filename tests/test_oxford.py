@@ -209,8 +209,10 @@ def test_list_line_that_does_not_parse(broken):
 
 def test_ground_truth_outside_the_map(broken):
   path = broken / "validation.txt"
-  g, sat, e, n = path.read_text().splitlines()[0].split()
-  path.write_text(f"{g} {sat} {float(e) + 2000.0} {n}\n")     # 2 km east: far off any map tile here
+  lines = path.read_text().splitlines()
+  g, sat, e, n = lines[0].split()
+  lines[0] = f"{g} {sat} {float(e) + 2000.0} {n}"       # 2 km east: far off any map tile here
+  path.write_text("\n".join(lines) + "\n")            # the other lines keep the yaw array's length
   src = oxford.CrossViewOxford(broken, "val")
   with pytest.raises(BadSampleError, match="leaves"):
     src[0]
