@@ -17,7 +17,7 @@ import pytest  # noqa: E402
 FIXTURES = pathlib.Path(__file__).resolve().parent / "fixtures"
 DATASET_ENV = "SATJAX_DATASET_FIXTURES"
 # The dataset folders every loader test runs on unless DATASET_ENV names one.
-DATASET_DEFAULTS = ("datasets",)
+DATASET_DEFAULTS = ("datasets", "datasets_second")
 
 
 def fixture_dir(env_var: str, default: str) -> pathlib.Path:
