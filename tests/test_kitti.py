@@ -342,6 +342,19 @@ def test_corrupt_and_truncated_images(broken):
     src[0]
 
 
+def test_calibration_without_p_rect_02_names_the_file(broken):
+  e = kitti.CrossViewKitti(broken, "test1", depth="none").entries[0]
+  path = broken / "raw_data" / e.date / "calib_cam_to_cam.txt"
+  lines = path.read_text().splitlines()
+  path.write_text("\n".join(l for l in lines if not l.startswith("P_rect_02:")) + "\n")
+  with pytest.raises(ValueError, match=re.escape(f"{path} has no P_rect_02 entry")):
+    kitti.CrossViewKitti(broken, "test1", depth="none")[0]
+  short = [" ".join(l.split()[:-1]) if l.startswith("P_rect_02:") else l for l in lines]
+  path.write_text("\n".join(short) + "\n")
+  with pytest.raises(ValueError, match=re.escape(f"{path}: P_rect_02 has 11 numbers, expected 12")):
+    kitti.CrossViewKitti(broken, "test1", depth="none")[0]
+
+
 def test_split_line_that_does_not_parse(broken):
   path = broken / "splits" / "test1_files.txt"
   lines = path.read_text().splitlines()

@@ -579,10 +579,28 @@ def test_missing_satmap_and_tile(copy, version, expected):
     nus.NuScenesSource(copy, version, satmap_dir=copy / "no_satmap")
   src = nus.NuScenesSource(copy, version)
   png, side = nus.tile_paths(sat, expected["samples"][token]["scene_name"], token)
+  # One sample's tile is gone: a BadSampleError, which the pipeline's skip_bad_samples skips.
+  png.unlink()
+  with pytest.raises(BadSampleError, match="satellite tile not found") as e:
+    src[_index_of(src, token)]
+  assert str(png) in str(e.value) and str(side) in str(e.value)
   side.unlink()
-  with pytest.raises(FileNotFoundError, match="satellite sidecar") as e:
+  with pytest.raises(BadSampleError, match="satellite sidecar not found") as e:
     src[_index_of(src, token)]
   assert str(side) in str(e.value) and "expected nuScenes layout" in str(e.value)
+
+
+def test_truncated_table_names_the_file(copy, version):
+  path = copy / version / "sample_data.json"
+  data = path.read_bytes()
+  path.write_bytes(data[: len(data) // 2])
+  with pytest.raises(ValueError, match="is not valid JSON") as e:
+    nus.NuScenesSource(copy, version)
+  assert str(path) in str(e.value)
+  (copy / version / "visibility.json").unlink()
+  with pytest.raises(FileNotFoundError, match="table visibility") as e:
+    nus.open_nuscenes(copy, version)
+  assert str(copy / version / "visibility.json") in str(e.value)
 
 
 def test_missing_and_truncated_image(copy, version, expected):

@@ -101,8 +101,10 @@ def read_oxts(path) -> np.ndarray:
   return values
 
 
-def read_calib(path) -> dict[str, np.ndarray]:
-  """A KITTI `key: numbers` calibration file; non-numeric entries (calib_time) are dropped."""
+def read_calib(path, required: dict[str, int] | None = None) -> dict[str, np.ndarray]:
+  """A KITTI `key: numbers` calibration file; non-numeric entries (calib_time) are dropped.
+  `required` maps the keys a caller needs to their number of values: a missing or short one
+  raises ValueError naming the file."""
   path = pathlib.Path(path)
   if not path.is_file():
     raise FileNotFoundError(f"calibration file {path} not found.\n{LAYOUT}")
@@ -113,6 +115,11 @@ def read_calib(path) -> dict[str, np.ndarray]:
       out[key.strip()] = np.array(value.split(), np.float64)
     except ValueError:
       continue
+  for key, size in (required or {}).items():
+    if key not in out:
+      raise ValueError(f"calibration file {path} has no {key} entry ({size} numbers)")
+    if out[key].size != size:
+      raise ValueError(f"calibration file {path}: {key} has {out[key].size} numbers, expected {size}")
   return out
 
 
@@ -344,9 +351,13 @@ class CrossViewKitti:
     return len(self.entries) * self.epochs
 
   def calib(self, date):
+    """(calib_cam_to_cam, calib_velo_to_cam) of a date, with the entries this source uses."""
     if date not in self._calib:
       d = self.root / "raw_data" / date
-      self._calib[date] = (read_calib(d / "calib_cam_to_cam.txt"), read_calib(d / "calib_velo_to_cam.txt"))
+      velodyne = self.depth in ("auto", "velodyne")
+      cam = {"P_rect_02": 12, **({"R_rect_00": 9} if velodyne else {})}
+      self._calib[date] = (read_calib(d / "calib_cam_to_cam.txt", cam),
+                           read_calib(d / "calib_velo_to_cam.txt", {"R": 9, "T": 3} if velodyne else {}))
     return self._calib[date]
 
   def offsets(self, index) -> np.ndarray:

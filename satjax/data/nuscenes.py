@@ -57,6 +57,8 @@ LAYOUT = """expected nuScenes layout (dataroot):
   <satmap_dir>/<scene_name>/<sample_token>.png + <sample_token>.json (north-up tile + sidecar)"""
 
 _SIDECAR_KEYS = ("centre_lat_deg", "centre_lon_deg", "width_px", "height_px", "metres_per_pixel")
+TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose",
+          "log", "scene", "sample", "sample_data", "sample_annotation", "map")   # what NuScenes() opens
 
 
 def _missing(what: str, path: os.PathLike) -> FileNotFoundError:
@@ -72,11 +74,25 @@ def open_nuscenes(dataroot: os.PathLike, version: str = "v1.0-trainval", verbose
     raise _missing("dataroot", root)
   if not (root / version).is_dir():
     raise _missing(f"table folder for version {version!r}", root / version)
-  for table in ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "log"):
+  for table in TABLES:
     if not (root / version / f"{table}.json").is_file():
       raise _missing(f"table {table}", root / version / f"{table}.json")
   from nuscenes.nuscenes import NuScenes  # optional extra: imported only when a dataset is opened
-  return NuScenes(version=version, dataroot=str(root), verbose=verbose)
+  try:
+    return NuScenes(version=version, dataroot=str(root), verbose=verbose)
+  except json.JSONDecodeError as e:
+    # The devkit's message names no file; find the table that does not parse (error path only).
+    bad = next((p for p in (root / version / f"{t}.json" for t in TABLES) if not _parses(p)),
+               root / version)
+    raise ValueError(f"nuScenes: table {bad} is not valid JSON (truncated or corrupt): {e}") from e
+
+
+def _parses(path: pathlib.Path) -> bool:
+  try:
+    json.loads(path.read_bytes())
+    return True
+  except json.JSONDecodeError:
+    return False
 
 
 def map_origin_latlon(location: str) -> tuple[float, float]:
@@ -274,10 +290,11 @@ def tile_paths(satmap_dir: os.PathLike, scene_name: str, sample_token: str):
 
 
 def read_tile(satmap_dir: os.PathLike, scene_name: str, sample_token: str):
-  """(image (H, W, 3) uint8 RGB, Tile) of a sample; errors name the file and the layout."""
+  """(image (H, W, 3) uint8 RGB, Tile) of a sample. A missing, unreadable or inconsistent tile is
+  a BadSampleError naming the file (the layout too when missing), so the pipeline can skip it."""
   png, side = tile_paths(satmap_dir, scene_name, sample_token)
   if not side.is_file():
-    raise _missing("satellite sidecar", side)
+    raise BadSampleError(f"nuScenes: satellite sidecar not found: {side}\n{LAYOUT}")
   try:
     meta = json.loads(side.read_text())
   except json.JSONDecodeError as e:
@@ -290,6 +307,8 @@ def read_tile(satmap_dir: os.PathLike, scene_name: str, sample_token: str):
   if meta["width_px"] != meta["height_px"]:
     raise BadSampleError(f"nuScenes: satellite sidecar {side}: tiles must be square")
   image_path = side.parent / meta.get("image", png.name)
+  if not image_path.is_file():
+    raise BadSampleError(f"nuScenes: satellite tile not found: {image_path} (named by {side})\n{LAYOUT}")
   image = read_image(image_path)
   if image.shape[:2] != (meta["height_px"], meta["width_px"]):
     raise BadSampleError(f"nuScenes: tile {image_path} is {image.shape[1]}x{image.shape[0]} px, "
