@@ -129,10 +129,11 @@ def test_test_samples_reproduce_expected_labels_and_pixels(root, expected, sourc
 
 
 def test_peer_compatible_intrinsics_switch(root, expected):
-  t = next(t for t in expected["test_lines"]
-           if expected["frames"][t["line"].split()[0]]["K_resized_peer_convention"] !=
-           expected["frames"][t["line"].split()[0]]["K_resized_true_size"])
-  f = expected["frames"][t["line"].split()[0]]
+  # A line of a date whose images are not 1242x375 if there is one: there the switch matters.
+  frame = lambda t: expected["frames"][t["line"].split()[0]]
+  t = max(expected["test_lines"],
+          key=lambda t: frame(t)["K_resized_peer_convention"] != frame(t)["K_resized_true_size"])
+  f = frame(t)
   i = locate(root, t["split"], t["line"])
   src = kitti.CrossViewKitti(root, SPLITS[t["split"]], peer_compatible_intrinsics=True, depth="none")
   np.testing.assert_allclose(src[i]["intrinsics"][0], f["K_resized_peer_convention"], atol=1e-4)
