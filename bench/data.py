@@ -55,53 +55,59 @@ def synthetic_rows(samples: int) -> list[tuple[str, dict]]:
       ("synthetic train 3x224x448 + sat 256", "train",
        synthetic.SyntheticSettings(image_hw=(224, 448), sat_size=256)),
   ]
-  return [(name, time_source(synthetic.SyntheticSource(split, 0, 10_000, settings), samples))
+  return [(name, measured(lambda: time_source(synthetic.SyntheticSource(split, 0, 10_000, settings),
+                                              samples)))
           for name, split, settings in cases]
+
+
+def measured(run) -> dict:
+  """run() -> a row's numbers, or {"error": message}: one failing row does not lose the others."""
+  try:
+    return run()
+  except Exception as e:  # noqa: BLE001 - any failure becomes the row's text
+    return {"error": f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
 
 
 def real_loader_rows(samples: int) -> list[tuple[str, dict]]:
   """The real loaders on the dataset fixtures (tiny images: these rows time the parsing, geometry
-  and satellite resampling, not full-size decoding)."""
-  from satjax.data import kitti, oxford
-  root = pathlib.Path(os.environ.get("SATJAX_DATASET_FIXTURES", REPO / ".." / "shared" / "fixtures" /
-                                     "datasets"))
-  rows = []
-  if (root / "kitti_cvl_mini").is_dir():
-    src = kitti.CrossViewKitti(root / "kitti_cvl_mini", "test1")
-    rows.append(("kitti test1 (fixture, 1 view, sat 512)", time_source(src, samples)))
-  if (root / "oxford_cvl_mini").is_dir():
-    src = oxford.CrossViewOxford(root / "oxford_cvl_mini", "test1")
-    rows.append(("oxford test1 (fixture, sat 512)", time_source(src, samples)))
-  try:
-    from satjax.data import nuscenes
-    src = nuscenes.NuScenesSource(root / "nuscenes_mini", "v1.0-mini",
-                                  cameras=("CAM_FRONT", "CAM_FRONT_LEFT"))
-    rows.append(("nuscenes (fixture, 2 cameras 1600x900)", time_source(src, samples)))
-  except ImportError:
-    print("nuscenes row skipped: the devkit is not installed")
-  return rows
+  and satellite resampling, not full-size decoding). The fixtures are the repo's copies
+  (tests/fixtures/datasets) unless SATJAX_DATASET_FIXTURES names another folder."""
+  from satjax.data import kitti, nuscenes, oxford
+  root = pathlib.Path(os.environ.get("SATJAX_DATASET_FIXTURES",
+                                     REPO / "tests" / "fixtures" / "datasets"))
+  cases = [
+      ("kitti test1 (fixture, 1 view, sat 512)",
+       lambda: kitti.CrossViewKitti(root / "kitti_cvl_mini", "test1")),
+      ("oxford test1 (fixture, sat 512)",
+       lambda: oxford.CrossViewOxford(root / "oxford_cvl_mini", "test1")),
+      ("nuscenes (fixture, 2 cameras 1600x900)",   # needs nuscenes-devkit
+       lambda: nuscenes.NuScenesSource(root / "nuscenes_mini", "v1.0-mini",
+                                       cameras=("CAM_FRONT", "CAM_FRONT_LEFT"))),
+  ]
+  return [(name, measured(lambda: time_source(make(), samples))) for name, make in cases]
 
 
 def pipeline_rows(samples: int, batch_size: int = 8) -> list[tuple[str, dict]]:
   """The full grain pipeline over the synthetic train source, per sample, without and with
   multiprocessing (grain mp_prefetch workers)."""
+  return [(f"pipeline synthetic B={batch_size}, {workers} workers",
+           measured(lambda: pipeline_rate(workers, samples, batch_size))) for workers in (0, 2)]
+
+
+def pipeline_rate(workers: int, samples: int, batch_size: int) -> dict:
   from satjax.data import pipeline
-  rows = []
-  for workers in (0, 2):
-    config = pipeline.default_config()
-    config.batch_size, config.num_workers = batch_size, workers
-    ds = pipeline.build_dataset(synthetic.SyntheticSource("train", 0, 10_000), config)
-    it = iter(ds)
-    next(it)  # start-up (worker processes, first batches)
-    batches = max(2, samples // batch_size)
-    t0, c0 = time.perf_counter(), time.process_time()
-    for _ in range(batches):
-      next(it)
-    wall = (time.perf_counter() - t0) / (batches * batch_size) * 1e3
-    cpu = (time.process_time() - c0) / (batches * batch_size) * 1e3
-    rows.append((f"pipeline synthetic B={batch_size}, {workers} workers",
-                 {"median_ms": wall, "p90_ms": float("nan"), "cpu_ms": cpu, "per_s": 1e3 / wall}))
-  return rows
+  config = pipeline.default_config()
+  config.batch_size, config.num_workers = batch_size, workers
+  ds = pipeline.build_dataset(synthetic.SyntheticSource("train", 0, 10_000), config)
+  it = iter(ds)
+  next(it)  # start-up (worker processes, first batches)
+  batches = max(2, samples // batch_size)
+  t0, c0 = time.perf_counter(), time.process_time()
+  for _ in range(batches):
+    next(it)
+  wall = (time.perf_counter() - t0) / (batches * batch_size) * 1e3
+  cpu = (time.process_time() - c0) / (batches * batch_size) * 1e3
+  return {"median_ms": wall, "p90_ms": float("nan"), "cpu_ms": cpu, "per_s": 1e3 / wall}
 
 
 def train_step_rate(batch_size: int = 8) -> float:
@@ -149,17 +155,26 @@ def main() -> None:
   print(f"{'source':50s} {'median ms':>10s} {'p90 ms':>8s} {'cpu ms':>8s} {'samples/s':>10s}")
   rows = synthetic_rows(args.samples) + real_loader_rows(args.samples) + pipeline_rows(args.samples)
   for name, r in rows:
+    if "error" in r:
+      print(f"{name:50s} failed: {r['error']}")
+      continue
     print(f"{name:50s} {r['median_ms']:10.1f} {r['p90_ms']:8.1f} {r['cpu_ms']:8.1f} "
           f"{r['per_s']:10.1f}")
-  step = train_step_rate()
-  best = max(r["per_s"] for name, r in rows if name.startswith("pipeline"))
-  print(f"\ntrain step (tiny SatMetric fwd+bwd, B=8, 3x112x224 + sat 128): {step:.1f} samples/s; "
-        f"the pipeline delivers {best:.1f} samples/s = {best / step:.1f}x what it consumes")
+  step = measured(lambda: {"per_s": train_step_rate()})
+  pipelines = [r["per_s"] for name, r in rows if name.startswith("pipeline") and "error" not in r]
+  if "error" in step or not pipelines:
+    print(f"\ntrain step: {step.get('error', 'no pipeline row to compare with')}")
+  else:
+    best = max(pipelines)
+    print(f"\ntrain step (tiny SatMetric fwd+bwd, B=8, 3x112x224 + sat 128): {step['per_s']:.1f} "
+          f"samples/s; the pipeline delivers {best:.1f} samples/s = {best / step['per_s']:.1f}x "
+          "what it consumes")
   default = rows[0][1]
-  verdict = "within" if default["median_ms"] < BUDGET_MS else "OVER"
-  print(f"\nbudget: 3-frame 112x224 + 128 px satellite = {default['median_ms']:.1f} ms wall "
-        f"({default['cpu_ms']:.1f} ms CPU) per sample on one core vs {BUDGET_MS:.0f} ms: {verdict} "
-        f"({BUDGET_MS / default['median_ms']:.1f}x headroom)")
+  if "error" not in default:
+    verdict = "within" if default["median_ms"] < BUDGET_MS else "OVER"
+    print(f"\nbudget: 3-frame 112x224 + 128 px satellite = {default['median_ms']:.1f} ms wall "
+          f"({default['cpu_ms']:.1f} ms CPU) per sample on one core vs {BUDGET_MS:.0f} ms: "
+          f"{verdict} ({BUDGET_MS / default['median_ms']:.1f}x headroom)")
 
 
 if __name__ == "__main__":
