@@ -4,11 +4,12 @@
   python bench/bev.py --sizes=64,128 --channels=16 --runs=5
 
 Every row is jitted; the time is the median of --runs calls after one warm-up (compile excluded).
-Levels follow KITTI's feature pyramid, m = 0.1958285 * 512 / S metres per cell (BEV_PROJECTION.md
-section 1), BEV and satellite of the same size S. The splat scatters --views x 64 x 128 points (a
-ground feature map per view). 'conv' is Boosting's formulation (a grouped convolution, batch as
-groups) written here only for this comparison; satjax.bev.correlate uses the FFT. 'fwd+bwd' is
-splat + FFT correlate + a scalar of d, differentiated w.r.t. the points, features and satellite.
+Levels follow KITTI's feature pyramid, m = 0.1958285 * 512 / S metres per cell (docs/datasets.md,
+KITTI: frames and the satellite patch), BEV and satellite of the same size S. The splat scatters
+--views x 64 x 128 points (a ground feature map per view). 'conv' is Boosting's formulation (a
+grouped convolution, batch as groups) written here only for this comparison; satjax.bev.correlate
+uses the FFT. 'fwd+bwd' is splat + FFT correlate + a scalar of d, differentiated w.r.t. the
+points, features and satellite.
 """
 
 import pathlib

@@ -5,7 +5,8 @@
 
 Prints one row per source: median and p90 wall ms per sample, CPU ms per sample (what the work costs
 when the machine is shared), and samples/s from the median wall time; then the synthetic world's
-default sample (3 frames of 112x224 + a 128 px satellite) against its 50 ms budget (SYNTHETIC.md).
+default sample (3 frames of 112x224 + a 128 px satellite) against its 50 ms budget
+(docs/synthetic.md, Rendering).
 Then the real loaders on the dataset fixtures, the full grain pipeline with and without worker
 processes, and what a tiny SatMetric forward+backward consumes, to say by how much the input outruns
 the train step.
@@ -28,7 +29,7 @@ import numpy as np  # noqa: E402
 
 from satjax.data import synthetic  # noqa: E402
 
-BUDGET_MS = 50.0  # SYNTHETIC.md: a 3-frame 112x224 sample + 128 px satellite, one core
+BUDGET_MS = 50.0  # a 3-frame 112x224 sample + 128 px satellite on one core (docs/synthetic.md)
 
 
 def time_source(source, samples: int, warmup: int = 2) -> dict:

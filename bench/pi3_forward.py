@@ -3,7 +3,7 @@
   python bench/pi3_forward.py                       # all rows, float32, a fresh process per row
   python bench/pi3_forward.py --dtypes=float32,bfloat16 --rows=large_224_n1
 
-FLOPs are the matmul/conv FLOPs of the analytic model in shared/fixtures/pi3/TIMINGS.md (2 per
+FLOPs are the matmul/conv FLOPs of the analytic model in tests/fixtures/pi3/TIMINGS.md (2 per
 multiply-add; softmax, norms and elementwise work not counted), so GFLOP/s compares with the
 upstream PyTorch numbers there. The peak is a 2048x2048 float32 matmul timed in the same process.
 Rows use random weights (speed does not depend on their values); peak RSS is the whole process's,

@@ -30,7 +30,8 @@ def _field(xy: np.ndarray, C: int = 6, seed: int = 0) -> np.ndarray:
 
 
 def test_metric_pixel_convention():
-  # SYNTHETIC.md: camera at (x, y) is at satellite pixel (S/2 + x/m, S/2 - y/m); cell (i, j) centre at
+  # docs/conventions.md, Frames: camera at (x, y) is at satellite pixel (S/2 + x/m, S/2 - y/m); cell
+  # (i, j) centre at
   # continuous (j + 0.5, i + 0.5).
   grid = bev.BevGrid(8, 0.5)
   colrow = bev.metric_to_pixel(jnp.array([[1.0, 0.5], [0.0, 0.0]]), 8, 0.5)

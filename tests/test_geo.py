@@ -50,7 +50,8 @@ def test_kitti_meters_per_pixel(kitti_expected):
 
 
 def test_oxford_meters_per_pixel_is_zoom_20(oxford_expected):
-  # The peers' 0.0924 m/px is Web-Mercator zoom 20 at Oxford's latitude (inference in DATASETS.md).
+  # The peers' 0.0924 m/px is Web-Mercator zoom 20 at Oxford's latitude (an inference;
+  # docs/datasets.md, Oxford: map pixels, metres and headings).
   a = np.asarray(oxford_expected["affine_utm_to_px"])
   e, n = oxford_expected["samples"][0]["easting"], oxford_expected["samples"][0]["northing"]
   lat, _ = geo.utm_to_latlon(e, n, zone=30)

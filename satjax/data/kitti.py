@@ -1,11 +1,12 @@
 """Cross-View KITTI (Shi & Li 2022): KITTI raw drives + one 512x512 north-up satellite tile per frame.
 
-Follows shared/design/DATASETS.md §1 and §5 (the HighlyAccurate / Boosting / DenseFlow conventions).
+Follows docs/datasets.md, Cross-View KITTI (the HighlyAccurate / Boosting / DenseFlow conventions).
 Layout under the dataset root (see LAYOUT); the split lists are read verbatim, test offsets included.
 
 The satellite chain of the peers (rotate by -yaw, shift by the camera lever arm, shift by the noise,
 rotate by the yaw noise, four PIL resamplings) is one rigid transform of the tile; we compose it and
-resample once (bilinear), which lands the camera on the label formula of §1.7 without the nearest-
+resample once (bilinear), which lands the camera on the label formula (docs/datasets.md, KITTI:
+frames and the satellite patch) without the nearest-
 neighbour jitter of the peers' chain (their chain agrees with the formula to < 1 px).
 
 World frame of a sample (the satellite frame of satjax.data): origin on the ground under the patch
@@ -38,7 +39,7 @@ OXTS_FIELDS = ("lat", "lon", "alt", "roll", "pitch", "yaw", "vn", "ve", "vf", "v
                "vel_accuracy", "navstat", "numsats", "posmode", "velmode", "orimode")
 SPLIT_FILES = {"train": "train_files.txt", "test1": "test1_files.txt", "test2": "test2_files.txt"}
 
-LAYOUT = """expected Cross-View KITTI layout (DATASETS.md §1.2):
+LAYOUT = """expected Cross-View KITTI layout (docs/datasets.md, KITTI: files on disk):
   <root>/raw_data/<date>/calib_cam_to_cam.txt, calib_velo_to_cam.txt, calib_imu_to_velo.txt
   <root>/raw_data/<date>/<drive>_sync/image_02/data/NNNNNNNNNN.png
   <root>/raw_data/<date>/<drive>_sync/oxts/data/NNNNNNNNNN.txt
@@ -156,7 +157,8 @@ def intrinsics(calib_cam: dict, image_wh, out_hw, peer_compatible: bool = False)
   """(3, 3) K of image_02 resized to out_hw, from P_rect_02.
 
   True-size scaling (default) uses the real image size; `peer_compatible` uses 1242x375 for every
-  date as all peers do (DATASETS.md §1.5; ~1.3% off in fx on 2011_09_30). No half-pixel term, as the peers.
+  date as all peers do (docs/datasets.md, KITTI: where we differ from the peers; ~1.3% off in fx
+  on 2011_09_30). No half-pixel term, as the peers.
   """
   p = calib_cam["P_rect_02"]
   w, h = PEER_IMAGE_WH if peer_compatible else image_wh
@@ -244,7 +246,8 @@ def camera_px_in_tile(yaw, mpp=METERS_PER_PIXEL, size=SATMAP_SIZE) -> np.ndarray
 
 
 def label_px(offsets, mpp=METERS_PER_PIXEL, size=SATMAP_SIZE) -> np.ndarray:
-  """(2,) continuous camera pixel in the processed patch for labels (u, v, theta) (§1.7): the camera
+  """(2,) continuous camera pixel in the processed patch for labels (u, v, theta) (docs/datasets.md,
+  KITTI: frames and the satellite patch): the camera
   is 20u m ahead and 20v m left of the patch centre along its heading, which is 10 theta deg CCW
   from image-right."""
   u, v, th = offsets
@@ -273,7 +276,7 @@ def satellite_affine(yaw, offsets, tile_size=SATMAP_SIZE, out_size=SATMAP_SIZE) 
 
 def draw_noise(seed: int, index: int) -> np.ndarray:
   """(3,) training offsets (u, v, theta) ~ U(-1, 1), a pure function of (seed, index) so every
-  worker draws the same numbers (DATASETS.md §5: explicit per-sample keys)."""
+  worker draws the same numbers (docs/datasets.md, Noise and evaluation, common to all)."""
   return np.random.default_rng([seed, index]).uniform(-1.0, 1.0, 3)
 
 

@@ -1,8 +1,10 @@
 """nuScenes with satellite tiles, read through the official devkit (`pip install nuscenes-devkit`).
 
-DATASETS.md §4. The devkit gives the tables, the calibrated sensors, the ego pose of every sample_data and
+docs/datasets.md, nuScenes with satellite tiles. The devkit gives the tables, the calibrated
+sensors, the ego pose of every sample_data and
 the lidar files; this module adds the satellite side: the map-origin lat/lon of each city, one north-up
-tile of ~250 m x 250 m per sample from a user folder, the noise protocol of §5, and the satjax sample dict.
+tile of ~250 m x 250 m per sample from a user folder, the noise protocol (docs/datasets.md, Noise
+and evaluation, common to all), and the satjax sample dict.
 
 Frames (all right-handed):
   global     nuScenes map frame: metres, x east, y north, z up, origin at the map's SW corner
@@ -45,8 +47,8 @@ from satjax.data import geo, imageio
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT",
            "CAM_BACK_RIGHT")
 EARTH_RADIUS_M = geo.EARTH_RADIUS_M  # as devkit export_poses.py (export_gps.py uses 6371000: ~2 m at 2 km)
-NOISE_SHIFT_M = 20.0         # §5: +-20 m longitudinal / lateral in the vehicle frame
-NOISE_YAW_DEG = 10.0         # §5: +-10 deg
+NOISE_SHIFT_M = 20.0         # +-20 m longitudinal / lateral in the vehicle frame (docs/datasets.md)
+NOISE_YAW_DEG = 10.0         # +-10 deg
 
 LAYOUT = """expected nuScenes layout (dataroot):
   <dataroot>/<version>/{attribute,calibrated_sensor,category,ego_pose,instance,log,map,sample,
@@ -332,7 +334,7 @@ def sample_world_origin(location: str, ego_xy: Sequence[float], tile: Tile,
   return np.array([ego_xy[0] - east, ego_xy[1] - north], np.float64)
 
 
-# --- noise protocol (DATASETS.md §5) ---
+# --- noise protocol (docs/datasets.md, Noise and evaluation, common to all) ---
 
 def eval_noise(sample_token: str, seed: int = 0) -> np.ndarray:
   """(3,) float64 (u, v, theta) in [-1, 1), fixed per sample for evaluation.

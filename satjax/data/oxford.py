@@ -1,10 +1,12 @@
 """Cross-View Oxford RobotCar (Xia et al. ECCV'22): preprocessed stereo-centre frames + one big map.
 
-Follows shared/design/DATASETS.md §2 and §5 (ECCV / CCVPE / Boosting conventions), CCVPE's layout: one
+Follows docs/datasets.md, Cross-View Oxford RobotCar (ECCV / CCVPE / Boosting conventions), CCVPE's
+layout: one
 root holding the ground folders, the list files, the yaw arrays and `satellite_map_new.png`.
 
 Map pixel coordinates are continuous (col, row) from the peers' 5-point UTM affine. A patch is the
-800-px (73.9 m) square of §2.3, rotated heading-up by default (the "known orientation" setting), resized
+800-px (73.9 m) square of docs/datasets.md (Oxford: patches, noise and evaluation), rotated
+heading-up by default (the "known orientation" setting), resized
 to 512 (0.1444 m/px). Validation/test use the peers' deterministic 400-px grid; training the peers'
 random disc offset (r < 200 sqrt 2 px). The ground truth is kept at its float position (the peers round
 it to the full-res pixel first: at most 0.46 px at 512).
@@ -47,7 +49,7 @@ LIST_FILES = {"train": "training.txt", "val": "validation.txt", "test1": "test1_
 YAW_FILES = {"train": "train_yaw.npy", "val": "val_yaw.npy", "test1": "test_yaw.npy",
              "test2": "test_yaw.npy", "test3": "test_yaw.npy"}
 
-LAYOUT = """expected Cross-View Oxford layout (DATASETS.md §2.1, CCVPE style):
+LAYOUT = """expected Cross-View Oxford layout (docs/datasets.md, Oxford: files on disk):
   <root>/satellite_map_new.png                     stitched north-up map (UTM -> pixel by the 5-point affine)
   <root>/<date>/ground/<easting>_<northing>.png   1200x800 RGB
   <list_dir>/training.txt validation.txt test1_j.txt test2_j.txt test3_j.txt   (default <root>)
@@ -72,7 +74,8 @@ def utm_to_map_px(easting, northing, affine=None) -> np.ndarray:
 
 
 def heading_cw_from_north_deg(yaw_rad):
-  """The lists' yaw -> heading clockwise from map-up (true north), in [0, 360) (§2.2: yaw_deg - 90)."""
+  """The lists' yaw -> heading clockwise from map-up (true north), in [0, 360): yaw_deg - 90
+  (docs/datasets.md, Oxford: map pixels, metres and headings)."""
   return np.mod(np.degrees(yaw_rad) - 90.0, 360.0)
 
 
@@ -117,7 +120,8 @@ def read_yaws(list_dir, split, lengths) -> np.ndarray:
 
 def intrinsics(image_hw, peer_compatible=False) -> np.ndarray:
   """(3, 3) K of the 1200x800 ground PNG resized to image_hw. The PNG starts 40 px into the frame,
-  so cx shifts by 40; `peer_compatible` keeps Boosting's unshifted cx (DATASETS.md §2.3)."""
+  so cx shifts by 40; `peer_compatible` keeps Boosting's unshifted cx (docs/datasets.md, Oxford:
+  where we differ from the peers)."""
   sx, sy = image_hw[1] / GROUND_WH[0], image_hw[0] / GROUND_WH[1]
   cx = CX if peer_compatible else CX - CROP_X0
   return np.array([[FX * sx, 0.0, cx * sx], [0.0, FY * sy, CY * sy], [0.0, 0.0, 1.0]])
@@ -158,7 +162,7 @@ class CrossViewOxford:
     passes (len = n * epochs): fresh noise per pass, as the synthetic and nuScenes sources do.
   heading_up: rotate the patch by yaw_deg - 90 (OpenCV, CCW) so the vehicle faces up (known
     orientation, ECCV/Boosting); False keeps it north-up (CCVPE).
-  camera_height_m: the Bumblebee's height above the road is not in DATASETS.md; z = this value.
+  camera_height_m: the Bumblebee's height above the road is not published; z = this value.
   """
 
   def __init__(self, root, split="train", list_dir=None, image_hw=DEFAULT_IMAGE_HW, sat_size=SAT_SIZE,
