@@ -9,13 +9,14 @@ import json
 import math
 import os
 
+import cv2
 import numpy as np
 import pytest
 
 pytest.importorskip("nuscenes")
 os.environ.setdefault("MPLBACKEND", "Agg")   # the devkit imports pyplot; no display here
 
-from conftest import fixture_dir  # noqa: E402
+from conftest import dataset_roots  # noqa: E402
 from nuscenes.eval.common.utils import quaternion_yaw as devkit_quaternion_yaw  # noqa: E402
 from nuscenes.nuscenes import NuScenesExplorer  # noqa: E402
 from nuscenes.scripts.export_poses import derive_latlon  # noqa: E402
@@ -30,35 +31,39 @@ from satjax.data import nuscenes as nus  # noqa: E402
 CAMERA_KEYS = [c for c in nus.CAMERAS]
 
 
-def _root():
-  return fixture_dir("SATJAX_DATASET_FIXTURES", "datasets") / "nuscenes_mini"
-
-
-def _expected():
-  return json.loads((_root() / "expected.json").read_text())
+def _cases(name, exp):
+  """[(value, id)] of one per-case argument, read from a folder's expected.json."""
+  if name == "scene_name":
+    return [(n, n) for n in sorted(exp["scenes"])]
+  if name == "sample_token":
+    return [(t, t[:8]) for t in sorted(exp["samples"])]
+  if name == "sample_cam":
+    return [((t, c), f"{t[:8]}-{c}") for t, s in sorted(exp["samples"].items()) for c in CAMERA_KEYS
+            if c in s]
+  return [((n, k[:-len("_chain")]), f"{n}-{k[:-len('_chain')]}") for n, s in sorted(exp["scenes"].items())
+          for k in sorted(s) if k.endswith("_chain")]
 
 
 def pytest_generate_tests(metafunc):
-  # Parametrise from the fixture's own files, so another root brings its own scenes and samples.
-  if not {"scene_name", "sample_token", "sample_cam", "scene_chain"} & set(metafunc.fixturenames):
+  # Every test runs on each dataset folder (conftest.dataset_roots); the per-scene, per-sample and
+  # per-camera ones take their cases from that folder's own expected.json.
+  if "root" not in metafunc.fixturenames:
     return
-  exp = _expected()
-  if "scene_name" in metafunc.fixturenames:
-    metafunc.parametrize("scene_name", sorted(exp["scenes"]))
-  if "sample_token" in metafunc.fixturenames:
-    metafunc.parametrize("sample_token", sorted(exp["samples"]))
-  if "sample_cam" in metafunc.fixturenames:
-    pairs = [(t, c) for t, s in sorted(exp["samples"].items()) for c in CAMERA_KEYS if c in s]
-    metafunc.parametrize("sample_cam", pairs, ids=[f"{t[:8]}-{c}" for t, c in pairs])
-  if "scene_chain" in metafunc.fixturenames:
-    chains = [(n, k[:-len("_chain")]) for n, s in sorted(exp["scenes"].items()) for k in sorted(s)
-              if k.endswith("_chain")]
-    metafunc.parametrize("scene_chain", chains, ids=[f"{n}-{c}" for n, c in chains])
-
-
-@pytest.fixture(scope="module")
-def root():
-  return _root()
+  names = [n for n in ("scene_name", "sample_token", "sample_cam", "scene_chain")
+           if n in metafunc.fixturenames]
+  assert len(names) <= 1, f"{metafunc.function.__name__} takes several per-case arguments {names}"
+  values, ids = [], []
+  for folder in dataset_roots():
+    root = folder / "nuscenes_mini"
+    if not names:
+      values.append((root,))
+      ids.append(folder.name)
+      continue
+    exp = json.loads((root / "expected.json").read_text())
+    for value, case_id in _cases(names[0], exp):
+      values.append((root, value))
+      ids.append(f"{folder.name}-{case_id}")
+  metafunc.parametrize(["root", *names], values, ids=ids, scope="module")
 
 
 @pytest.fixture(scope="module")
@@ -252,14 +257,16 @@ def test_camera_pose(nusc, root, expected, sample_cam, tol):
     v_at = lambda u: -(line[0] * u + line[2]) / line[1]
     _close([v_at(0), v_at(rec["width"])],
            [e["painted"]["horizon_v_at_u0"], e["painted"]["horizon_v_at_u1600"]], 1e-6)
-    # Below the horizon the commonest colour is the painted ground (JPEG: +-3 levels).
+    # Where the painted sky shows it is above that line, where the painted ground shows below it
+    # (either may be hidden by objects). A pixel shows a colour when its 5 x 5 neighbourhood has
+    # it (+-3 levels): JPEG ringing at object edges can mimic a flat colour on a pixel or two.
+    horizon = v_at(np.arange(image.shape[1]))[None, :]
     rows = np.arange(image.shape[0])[:, None]
-    below = rows > v_at(np.arange(image.shape[1]))[None, :] + 20
-    colours, counts = np.unique(image[below], axis=0, return_counts=True)
-    _close(colours[np.argmax(counts)], e["painted"]["ground_rgb"], 3)
-    # The painted sky colour never shows below the horizon (it may be hidden by buildings above).
-    sky = np.all(np.abs(image.astype(int) - e["painted"]["sky_rgb"]) <= 3, axis=-1)
-    assert not np.any(sky & below)
+    shows = lambda rgb: cv2.erode(np.all(np.abs(image.astype(int) - rgb) <= 3, axis=-1).astype(np.uint8),
+                                  np.ones((5, 5), np.uint8)) > 0
+    sky, ground = shows(e["painted"]["sky_rgb"]), shows(e["painted"]["ground_rgb"])
+    assert sky.any() or ground.any()
+    assert not np.any(sky & (rows > horizon + 20)) and not np.any(ground & (rows < horizon - 20))
 
 
 def test_lidar_projection(nusc, root, expected, sample_cam, tol):
@@ -329,8 +336,10 @@ def test_lidar_projection(nusc, root, expected, sample_cam, tol):
     _close(points[p["index"], :3], p["xyz_lidar"], 1e-6, name)
     _close(q[2], p["depth_m"], tol["projected_depth_m"], name)
     pix = (K @ q)[:2] / q[2]
-    # Far outside the image a float32 chain moves pixels by |du| * depth <= the all-points bound.
-    _close(pix, [p["u"], p["v"]], tol["projected_uv_px_times_depth_all_points"] / abs(q[2]), name)
+    # The devkit's float32 chain moves a point by ~1e-4 m, which bounds its (u, v) * depth, not its
+    # (u, v): those grow without bound as the depth nears 0 (just behind the camera).
+    _close((K @ q)[:2], np.array([p["u"], p["v"]]) * p["depth_m"],
+           tol["projected_uv_px_times_depth_all_points"], name)
     inside = 1 < pix[0] < rec["width"] - 1 and 1 < pix[1] < rec["height"] - 1
     assert (q[2] > exp["min_dist"]) and not inside or q[2] <= exp["min_dist"], name
     if "behind" in p["reason"]:
@@ -463,8 +472,12 @@ def test_source_sample_dict(source, nusc, root, expected, sample_token, tol, cam
       u, v, w = d["intrinsics"][i].astype(np.float64) @ q[:3]
       _close([u / w, v / w], [p["u"] + 0.5, p["v"] + 0.5], tol["projected_uv_px_named_points"],
              name)
-      z = d["depth"][i][int(np.floor(v / w)), int(np.floor(u / w))]
-      assert 0 < z <= p["depth_m"] + tol["projected_depth_m"], name
+      # Its depth (or a nearer one's) in pixel (floor v, floor u) of the float64 projection (+ 1/2
+      # in our convention); near a pixel edge that may be the neighbour within the tolerance.
+      r = tol["projected_uv_px_vs_float64_reference"]
+      at = lambda x: {int(np.floor(x + 0.5 - r)), int(np.floor(x + 0.5 + r))}
+      z = [d["depth"][i][vv, uu] for vv in at(p["float64"]["v"]) for uu in at(p["float64"]["u"])]
+      assert any(0 < x <= p["depth_m"] + tol["projected_depth_m"] for x in z), name
     if cam == "CAM_FRONT":
       _close(to_px(d["cam_to_world"][i][:2, 3]), exp["satellite"]["cam_front_pixel_uv"],
              tol["satellite_px"])
@@ -570,10 +583,28 @@ def test_missing_satmap_and_tile(copy, version, expected):
     nus.NuScenesSource(copy, version, satmap_dir=copy / "no_satmap")
   src = nus.NuScenesSource(copy, version)
   png, side = nus.tile_paths(sat, expected["samples"][token]["scene_name"], token)
+  # One sample's tile is gone: a BadSampleError, which the pipeline's skip_bad_samples skips.
+  png.unlink()
+  with pytest.raises(BadSampleError, match="satellite tile not found") as e:
+    src[_index_of(src, token)]
+  assert str(png) in str(e.value) and str(side) in str(e.value)
   side.unlink()
-  with pytest.raises(FileNotFoundError, match="satellite sidecar") as e:
+  with pytest.raises(BadSampleError, match="satellite sidecar not found") as e:
     src[_index_of(src, token)]
   assert str(side) in str(e.value) and "expected nuScenes layout" in str(e.value)
+
+
+def test_truncated_table_names_the_file(copy, version):
+  path = copy / version / "sample_data.json"
+  data = path.read_bytes()
+  path.write_bytes(data[: len(data) // 2])
+  with pytest.raises(ValueError, match="is not valid JSON") as e:
+    nus.NuScenesSource(copy, version)
+  assert str(path) in str(e.value)
+  (copy / version / "visibility.json").unlink()
+  with pytest.raises(FileNotFoundError, match="table visibility") as e:
+    nus.open_nuscenes(copy, version)
+  assert str(copy / version / "visibility.json") in str(e.value)
 
 
 def test_missing_and_truncated_image(copy, version, expected):
