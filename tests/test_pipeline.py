@@ -607,9 +607,10 @@ def _every_source(name, root, noise):
   pytest.importorskip("nuscenes")
   from satjax.data import nuscenes
   folder = root / "nuscenes_mini"
-  version = json.loads((folder / "expected.json").read_text())["version"]
-  return nuscenes.NuScenesSource(folder, version, noise=noise,
-                                 cameras=("CAM_FRONT", "CAM_FRONT_LEFT"))
+  expected = json.loads((folder / "expected.json").read_text())
+  sample = next(iter(expected["samples"].values()))
+  cameras = tuple(c for c in nuscenes.CAMERAS if c in sample)[:2]  # the folder's own cameras
+  return nuscenes.NuScenesSource(folder, expected["version"], noise=noise, cameras=cameras)
 
 
 SOURCES = ("synthetic", "kitti", "oxford", "nuscenes")
