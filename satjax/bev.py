@@ -186,8 +186,13 @@ class Search:
     return jnp.stack([self.zero - t[..., 1] / m, self.zero + t[..., 0] / m], axis=-1)
 
 
-def make_search(grid: BevGrid, sat_size: int, radius_m: float = 20.0) -> Search:
-  """The search for a BEV on `grid` against a sat_size-cell satellite map of the same m, +-radius_m."""
+def make_search(grid: BevGrid, sat_size: int,
+                radius_m: float = 20.0 * math.sqrt(2.0)) -> Search:
+  """The search for a BEV on `grid` against a sat_size-cell satellite map of the same m, +-radius_m.
+
+  The default covers the whole +-20 m noise square whatever its rotation in the satellite axes (a
+  forward/left offset turned by the heading reaches 20 sqrt 2 m along an axis).
+  """
   if radius_m < 0:
     raise ValueError(f"make_search: radius_m must be >= 0, got {radius_m}")
   radius = math.ceil(radius_m / grid.meters_per_pixel - 1e-6)

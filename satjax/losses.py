@@ -7,14 +7,14 @@ Pure jnp functions, jit-able, no parameters:
 * `geodesic_angle` / `rotation_loss`: the angle of R1^T R2, with finite gradients at 0 and pi.
 * `huber` / `translation_loss`: torch `huber_loss` semantics on beta_hat * T_t + C_t - P_t.
 * `triplet_loss`: Boosting's soft-margin triplet over a correlation map (distance or similarity).
-* `pi3_loss`: Pi3's own training loss (points, normals, relative cameras).
-* `total_loss`: the weighted sum, with every term returned for logging.
+* `pi3_loss`: Pi3's own training loss (points, normals, relative cameras), with padded views masked.
 
-Conventions follow `../shared/fixtures/metrics/README.md` section 6 (the reference values).
+The objective (`satjax.objective`) combines them into the training loss. The reference values and
+their conventions are in the metric fixtures (tests/fixtures/metrics/README.md, section 6).
 """
 
 import math
-from typing import Any, Mapping, Optional
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -131,8 +131,8 @@ def rotation_loss(c_r: jnp.ndarray, t_r: jnp.ndarray, p_r: jnp.ndarray) -> jnp.n
   """L_rot = angle((C_r T_r)^T P_r) per view.
 
   Args:
-    c_r: (B, 3, 3) predicted rotation of the offset C into the satellite frame.
-    t_r: (B, N, 3, 3) Pi3 camera-to-world rotations T_r.
+    c_r: (B, 3, 3) predicted rotation of the offset C (camera 0 -> satellite frame).
+    t_r: (B, N, 3, 3) rotations of Pi3's poses relative to view 0 (camera i -> camera 0).
     p_r: (B, N, 3, 3) ground-truth camera-to-satellite rotations.
 
   Returns:
@@ -172,7 +172,7 @@ def translation_loss(t_t: jnp.ndarray, c_t: jnp.ndarray, beta_hat: jnp.ndarray, 
   paper's eq. (1) leaves C_r out, which only agrees when T_t = 0 or C_r = I.
 
   Args:
-    t_t: (B, N, 3) Pi3 camera-to-world translations T_t (scale-free).
+    t_t: (B, N, 3) translations of Pi3's poses relative to view 0 (scale-free).
     c_t: (B, 3) predicted offset translation in satellite-frame metres.
     beta_hat: (B,) the L1-optimal scale.
     p_t: (B, N, 3) ground-truth camera positions in the satellite frame.
@@ -301,7 +301,7 @@ def _normal_loss(pts: jnp.ndarray, gt: jnp.ndarray, mask: jnp.ndarray) -> jnp.nd
 
 def pi3_loss(pred_local_points: jnp.ndarray, pred_c2w: jnp.ndarray, gt_world_points: jnp.ndarray,
              gt_valid: jnp.ndarray, gt_c2w: jnp.ndarray, normal_samples: jnp.ndarray,
-             align_res: int = 4096):
+             align_res: int = 4096, view_mask: Optional[jnp.ndarray] = None):
   """Pi3's training loss (local point loss + normal loss + 0.1 camera loss), re-derived in jnp.
 
   GT is moved into camera 0's frame and divided by the mean norm of its valid points; the
@@ -317,6 +317,9 @@ def pi3_loss(pred_local_points: jnp.ndarray, pred_c2w: jnp.ndarray, gt_world_poi
     gt_valid: (B, N, H, W) bool.
     gt_c2w: (B, N, 4, 4) GT camera-to-world poses.
     normal_samples: (B,) bool, the samples that get the normal loss (see PI3_NORMAL_LOSS_DATASETS).
+    view_mask: optional (B, N) bool, False on padded views: their pixels and every camera pair
+      that involves them are left out. View 0 must be real (the GT frame is camera 0's). With a
+      single real view there is no pair and the camera loss is 0.
 
   Returns:
     (total, details): details holds 'point_loss', 'camera_loss', 'local_pts_loss',
@@ -324,6 +327,8 @@ def pi3_loss(pred_local_points: jnp.ndarray, pred_c2w: jnp.ndarray, gt_world_poi
   """
   b, n, h, w, _ = pred_local_points.shape
   dt = pred_local_points.dtype
+  view_mask = jnp.ones((b, n), bool) if view_mask is None else view_mask
+  gt_valid = gt_valid & view_mask[:, :, None, None]
   # GT into camera 0, then unit mean norm.
   w2c0 = geometry.invert_pose(gt_c2w[:, :1])  # (B, 1, 4, 4)
   gt_pts = geometry.transform_points(w2c0, gt_world_points)
@@ -356,95 +361,23 @@ def pi3_loss(pred_local_points: jnp.ndarray, pred_c2w: jnp.ndarray, gt_world_poi
   count = jnp.maximum(gt_valid.sum(), 1).astype(dt)
   local_pts_loss = jnp.where(gt_valid[..., None], err, 0).sum() / (3 * count)
   per_sample = _normal_loss(aligned, gt_local, gt_valid)  # (B,)
-  n_norm = normal_samples.sum()
+  # Normalised by the 2x2 cells of the real views of the samples that get the term.
+  cells = jnp.where(normal_samples, view_mask.sum(1), 0).sum() * (h - 1) * (w - 1)
   normal_loss = jnp.where(
-      n_norm > 0,
-      jnp.where(normal_samples, per_sample, 0).sum()
-      / (jnp.maximum(n_norm, 1) * n * (h - 1) * (w - 1)) / (4 * max(h, w)), 0)
+      cells > 0,
+      jnp.where(normal_samples, per_sample, 0).sum() / jnp.maximum(cells, 1) / (4 * max(h, w)), 0)
 
   pred_poses = pred_poses.at[..., :3, 3].multiply(s[:, None, None])
   rel = lambda p: geometry.invert_pose(p)[:, :, None] @ p[:, None]  # (B, N, N, 4, 4), [i, j] = inv(P_i) P_j
-  off = ~jnp.eye(n, dtype=bool)
-  rp, rg = rel(pred_poses)[:, off], rel(poses)[:, off]  # (B, N(N-1), 4, 4)
-  trans_loss = huber(rp[..., :3, 3] - rg[..., :3, 3], 0.1)
-  rot_loss = geodesic_angle_clamped(rp[..., :3, :3], rg[..., :3, :3]).mean()
+  rp, rg = rel(pred_poses), rel(poses)
+  pairs = ~jnp.eye(n, dtype=bool) & view_mask[:, :, None] & view_mask[:, None, :]  # (B, N, N)
+  n_pairs = jnp.maximum(pairs.sum(), 1).astype(dt)  # no pair (one view): both terms are 0
+  t_err = huber(rp[..., :3, 3] - rg[..., :3, 3], 0.1, reduction="none")  # (B, N, N, 3)
+  trans_loss = jnp.where(pairs[..., None], t_err, 0).sum() / (3 * n_pairs)
+  r_err = geodesic_angle_clamped(rp[..., :3, :3], rg[..., :3, :3])  # (B, N, N)
+  rot_loss = jnp.where(pairs, r_err, 0).sum() / n_pairs
   point_loss = local_pts_loss + normal_loss
   camera_loss = 100 * trans_loss + rot_loss
   details = dict(point_loss=point_loss, camera_loss=camera_loss, local_pts_loss=local_pts_loss,
                  normal_loss=normal_loss, trans_loss=trans_loss, rot_loss=rot_loss, S_opt_local=s)
   return point_loss + 0.1 * camera_loss, details
-
-
-# --------------------------------------------------------------------------------------------------
-# Total
-
-
-DEFAULT_LOSS_CONFIG = {
-    # weights of the terms in the total
-    "scale": 1.0, "rot": 1.0, "trans": 1.0, "triplet": 1.0,
-    # term settings
-    "sigma": 1e-6,  # scale-loss guard
-    "huber_delta": 1.0,  # metres
-    "alpha": 10.0,  # triplet sharpness (Boosting's value)
-    "corr_kind": "distance",  # what `corr` maps are: 'distance' (2 - 2 NCC) or 'similarity'
-    "triplet_include_positive": False,  # True = Boosting's code, False = the paper
-    # True: C_r (beta_hat T_t) + C_t, consistent with SatMetric's default "similarity" composition
-    # (a rigid, scaled move of the whole reconstruction); False: eq. (1) as printed.
-    "rotate_translation": True,
-}
-
-
-def _settings(config: Optional[Mapping[str, Any]]) -> dict:
-  """DEFAULT_LOSS_CONFIG overridden by `config` (a dict or ConfigDict); unknown keys fail."""
-  out = dict(DEFAULT_LOSS_CONFIG)
-  if config is not None:
-    items = config.items() if hasattr(config, "items") else dict(config).items()
-    for key, value in items:
-      if key not in out:
-        raise KeyError(f"unknown loss config key {key!r}; known: {sorted(out)}")
-      out[key] = value
-  return out
-
-
-def total_loss(outputs: Mapping[str, Any], targets: Mapping[str, Any],
-               config: Optional[Mapping[str, Any]] = None):
-  """The weighted training loss and its terms.
-
-  Args:
-    outputs: the model's predictions:
-      'beta' (B,) predicted metric scale; 'points' (B, N, H, W, 3) Pi3 points X in the camera
-      frame that `targets['points']` uses (before beta and dX); 't_r' (B, N, 3, 3) and
-      't_t' (B, N, 3) Pi3 camera-to-world poses; 'c_r' (B, 3, 3) and 'c_t' (B, 3) the offset C;
-      optionally 'corr', a sequence of (B, h, w) correlation maps (one per pyramid level).
-    targets: 'points' (B, N, H, W, 3) metric ground truth in the camera frame of `points`;
-      optionally 'point_mask' (B, N, H, W) and 'point_weights' (B, N, H, W) for beta_hat;
-      'rot' (B, N, 3, 3) and 'trans' (B, N, 3) the ground-truth camera-to-satellite poses;
-      with 'corr', 'pos_hw', a sequence of (B, 2) ground-truth cells, one per level.
-    config: weights and settings, keys of DEFAULT_LOSS_CONFIG.
-
-  Returns:
-    (total, terms): a scalar and a dict of scalars 'scale', 'rot', 'trans', ['triplet'] (the
-    unweighted batch means) and 'beta_hat' (its batch mean), for logging.
-  """
-  cfg = _settings(config)
-  mask, weights = targets.get("point_mask"), targets.get("point_weights")
-  # beta_hat is a target: no gradient into the (frozen) points through the median.
-  bh = jax.vmap(beta_hat)(outputs["points"], targets["points"], weights, mask)
-  bh = jax.lax.stop_gradient(bh)  # (B,)
-  terms = {
-      "scale": scale_loss(outputs["beta"], bh, cfg["sigma"]).mean(),
-      "rot": rotation_loss(outputs["c_r"], outputs["t_r"], targets["rot"]).mean(),
-      "trans": translation_loss(outputs["t_t"], outputs["c_t"], bh, targets["trans"],
-                                cfg["huber_delta"],
-                                outputs["c_r"] if cfg["rotate_translation"] else None).mean(),
-  }
-  if "corr" in outputs:
-    if len(outputs["corr"]) != len(targets["pos_hw"]):
-      raise ValueError(f"total_loss: {len(outputs['corr'])} correlation levels but "
-                       f"{len(targets['pos_hw'])} positives")
-    terms["triplet"] = sum(
-        triplet_loss(c, p, cfg["alpha"], cfg["corr_kind"], cfg["triplet_include_positive"]).mean()
-        for c, p in zip(outputs["corr"], targets["pos_hw"]))
-  total = sum(cfg[k] * v for k, v in terms.items())
-  terms["beta_hat"] = bh.mean()
-  return total, terms

@@ -4,8 +4,8 @@ Every case and expected value comes from the fixture files, so the tests run unc
 folder of the same format (env SATJAX_METRIC_FIXTURES). The `*_float64` entries are the reference;
 the float32 runs get tolerances from how far the peers' own `*_float32` entries are from it
 (`_f32_rtol`), never tighter than a few float32 ulps. The float64 runs (jax.enable_x64) use the
-README's tolerances for exact formulas. Everything runs un-jitted on small arrays except one jit
-of the total loss, to keep compilations few.
+README's tolerances for exact formulas. Everything runs un-jitted on small arrays, to keep
+compilations few. The training objective that combines these terms is tested in test_objective.py.
 """
 
 import json
@@ -13,7 +13,6 @@ import math
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 import pytest
 
@@ -342,81 +341,6 @@ def test_triplet_gradients_and_errors(fx):
 
 
 # --------------------------------------------------------------------------------------------------
-# Total
-
-
-def _toy_batch(fx, b=2, n=2, h=4, w=5):
-  rng = np.random.default_rng(0)
-  x = rng.normal(size=(b, n, h, w, 3)).astype(np.float32) + np.array([0, 0, 3], np.float32)
-  true_scale = np.array([2.0, 0.5], np.float32)[:b]
-  noise = 0.01 * rng.normal(size=x.shape).astype(np.float32)
-  gt = x * true_scale[:, None, None, None, None] + noise
-  rand_rots = lambda hi: np.stack([[_rot(rng.normal(size=3), rng.uniform(0, hi)) for _ in range(n)]
-                                   for _ in range(b)])
-  rots = rand_rots(3.0)
-  # Correlation maps at two pyramid levels: noise with a clear minimum at the positive cell.
-  dist = rng.uniform(0.5, 2.0, size=(b, 12, 10)).astype(np.float32)
-  pos = np.stack([rng.integers(0, 12, b), rng.integers(0, 10, b)], -1)
-  dist[np.arange(b), pos[:, 0], pos[:, 1]] = 0.1
-  outputs = {
-      "beta": jnp.array([1.8, 0.6][:b], jnp.float32),
-      "points": jnp.asarray(x),
-      "t_r": jnp.asarray(rots, jnp.float32),
-      "t_t": jnp.asarray(rng.normal(size=(b, n, 3)), jnp.float32),
-      "c_r": jnp.asarray(np.stack([_rot([0, 0, 1], a) for a in (0.2, -1.0)][:b]), jnp.float32),
-      "c_t": jnp.asarray(rng.normal(size=(b, 3)), jnp.float32),
-      "corr": [jnp.asarray(dist), jnp.asarray(dist[:, ::2, ::2])],
-  }
-  targets = {
-      "points": jnp.asarray(gt),
-      "point_mask": jnp.asarray(rng.uniform(size=(b, n, h, w)) > 0.2),
-      "rot": jnp.asarray(rand_rots(3.0), jnp.float32),
-      "trans": jnp.asarray(rng.normal(size=(b, n, 3)) * 5, jnp.float32),
-      "pos_hw": [jnp.asarray(pos), jnp.asarray(pos // 2)],
-  }
-  return outputs, targets
-
-
-def test_total_loss_terms_weights_and_jit(fx):
-  outputs, targets = _toy_batch(fx)
-  cfg = ml_collections.ConfigDict({"scale": 2.0, "rot": 0.5, "trans": 0.0, "triplet": 3.0,
-                                   "huber_delta": 0.1})
-  total, terms = jax.jit(lambda o, t: losses.total_loss(o, t, cfg))(outputs, targets)
-  assert set(terms) == {"scale", "rot", "trans", "triplet", "beta_hat"}
-  bh = jax.vmap(losses.beta_hat)(outputs["points"], targets["points"], None, targets["point_mask"])
-  close(float(terms["beta_hat"]), float(bh.mean()), rtol=1e-6)
-  close(float(bh[0]), 2.0, rtol=1e-2)  # the toy scene's true scale
-  close(float(terms["scale"]), float(losses.scale_loss(outputs["beta"], bh).mean()), rtol=1e-5)
-  # The default is the rigid composition (C_r applied to the baseline), as SatMetric composes.
-  trans = losses.translation_loss(outputs["t_t"], outputs["c_t"], bh, targets["trans"], 0.1,
-                                  c_r=outputs["c_r"])
-  close(float(terms["trans"]), float(trans.mean()), rtol=1e-5)
-  trip = sum(losses.triplet_loss(c, p).mean() for c, p in zip(outputs["corr"], targets["pos_hw"]))
-  close(float(terms["triplet"]), float(trip), rtol=1e-5)
-  want = 2.0 * terms["scale"] + 0.5 * terms["rot"] + 3.0 * terms["triplet"]
-  close(float(total), float(want), rtol=1e-5)
-  with pytest.raises(KeyError, match="unknown loss config key"):
-    losses.total_loss(outputs, targets, {"scael": 1.0})
-
-
-def test_total_loss_beta_hat_ignores_c_and_gradients_are_finite(fx):
-  outputs, targets = _toy_batch(fx)
-  _, terms = losses.total_loss(outputs, targets)
-  moved = dict(outputs, c_r=outputs["c_r"][::-1], c_t=outputs["c_t"] + 10.0)
-  _, terms_moved = losses.total_loss(moved, targets)
-  assert float(terms["beta_hat"]) == float(terms_moved["beta_hat"])
-  assert float(terms["scale"]) == float(terms_moved["scale"])
-  # Gradients reach beta, C and the poses, are finite, and none flow through beta_hat.
-  grads = jax.grad(lambda o: losses.total_loss(o, targets)[0])(outputs)
-  for key, g in grads.items():
-    for leaf in jax.tree_util.tree_leaves(g):
-      assert np.all(np.isfinite(np.asarray(leaf))), key
-  for key in ("beta", "c_r", "c_t", "t_t"):
-    assert float(jnp.abs(grads[key]).max()) > 0, key
-  assert float(jnp.abs(grads["points"]).max()) == 0  # beta_hat is a target
-
-
-# --------------------------------------------------------------------------------------------------
 # Pi3's training loss
 
 
@@ -450,3 +374,30 @@ def test_pi3_loss_vs_reference(fx):
     close(got64[key], want[key], rtol=1e-6, err_msg=key)
     rtol32 = _f32_rtol(want[key], peer32[key], floor=1e-5)  # README float32: 1e-5
     close(got32[key], want[key], rtol=rtol32, err_msg=key)
+
+
+def test_pi3_loss_one_view_is_finite_and_has_no_camera_term(fx):
+  # With one view there is no camera pair: the camera loss is 0, not the mean of an empty set.
+  pred, pred_c2w, gt, valid, gt_c2w = _pi3_inputs(fx, jnp.float32)
+  normal = jnp.ones(pred.shape[0], bool)
+  total, d = losses.pi3_loss(pred[:, :1], pred_c2w[:, :1], gt[:, :1], valid[:, :1], gt_c2w[:, :1],
+                             normal)
+  assert np.isfinite(float(total))
+  assert float(d["camera_loss"]) == 0.0 and float(d["point_loss"]) > 0
+
+
+def test_pi3_loss_padded_views_change_nothing(fx):
+  # A padded view (view_mask False) holding garbage gives the loss of the batch without it.
+  pred, pred_c2w, gt, valid, gt_c2w = _pi3_inputs(fx, jnp.float32)
+  n = pred.shape[1]
+  assert n >= 2, "the fixture needs two views for this test"
+  normal = jnp.ones(pred.shape[0], bool)
+  want_total, want = losses.pi3_loss(pred[:, :n - 1], pred_c2w[:, :n - 1], gt[:, :n - 1],
+                                     valid[:, :n - 1], gt_c2w[:, :n - 1], normal)
+  garbage = lambda a: a.at[:, n - 1].set(jnp.asarray(37.0, a.dtype) if a.dtype != bool else True)
+  mask = jnp.arange(n)[None].repeat(pred.shape[0], 0) < n - 1
+  got_total, got = losses.pi3_loss(garbage(pred), garbage(pred_c2w), garbage(gt), garbage(valid),
+                                   garbage(gt_c2w), normal, view_mask=mask)
+  close(float(got_total), float(want_total), rtol=1e-5)
+  for key in ("local_pts_loss", "normal_loss", "trans_loss", "rot_loss"):
+    close(float(got[key]), float(want[key]), rtol=1e-5, atol=1e-7, err_msg=key)
