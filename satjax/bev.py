@@ -3,7 +3,7 @@
 Pure jnp functions; `BevGrid` and `Search` are frozen (hashable) dataclasses, so they can be static
 arguments of `jax.jit`.
 
-Conventions (BEV_PROJECTION.md section 1, continuous-centre variant; SYNTHETIC.md):
+Conventions (docs/conventions.md, "Pixels" and "Frames"):
 * Metric frame = the satellite frame: origin at the patch centre, x along the columns (east on a
   north-up patch), y against the rows (north), z up, ground plane z = 0.
 * A square grid of S cells at m metres per cell, channels last: (B, S, S, C), row i, column j.

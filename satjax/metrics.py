@@ -26,7 +26,7 @@ metric (`sample_stats`: per scene, medians within a scene included), every relat
 (per view pair), and the localisation means and recalls (per sample). Medians: the localisation
 medians, the only medians taken across samples.
 
-Conventions follow the peers' code as described in `../shared/fixtures/metrics/README.md`.
+Conventions follow the peers' code as described in `tests/fixtures/metrics/README.md`.
 """
 
 import functools

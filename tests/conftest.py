@@ -5,6 +5,7 @@ test run at another folder of the same format instead.
 """
 
 import functools
+import json
 import os
 import pathlib
 import shutil
@@ -72,3 +73,31 @@ def pytest_generate_tests(metafunc):
   if "dataset_fixtures" in metafunc.fixturenames:
     roots = dataset_roots()
     metafunc.parametrize("dataset_fixtures", roots, ids=[r.name for r in roots], scope="session")
+
+
+FIXTURE_SOURCES = ("synthetic", "kitti", "oxford", "nuscenes")
+
+
+@pytest.fixture
+def fixture_source(dataset_fixtures):
+  """make(name, noise) -> that source on the dataset fixture folder (synthetic: no files), small."""
+  def make(name: str, noise):
+    root = dataset_fixtures
+    if name == "synthetic":
+      from satjax.data import synthetic
+      settings = synthetic.SyntheticSettings(image_hw=(28, 56), num_frames=2, sat_size=72)
+      return synthetic.SyntheticSource("train", num_samples=3, settings=settings, noise=noise)
+    if name == "kitti":
+      from satjax.data import kitti
+      return kitti.CrossViewKitti(root / "kitti_cvl_mini", "test1", num_views=3, noise=noise,
+                                  depth="none")
+    if name == "oxford":
+      from satjax.data import oxford
+      return oxford.CrossViewOxford(root / "oxford_cvl_mini", "val", noise=noise)
+    from satjax.data import nuscenes
+    folder = root / "nuscenes_mini"
+    expected = json.loads((folder / "expected.json").read_text())
+    sample = next(iter(expected["samples"].values()))
+    cameras = tuple(c for c in nuscenes.CAMERAS if c in sample)[:2]  # the folder's own cameras
+    return nuscenes.NuScenesSource(folder, expected["version"], noise=noise, cameras=cameras)
+  return make

@@ -591,37 +591,15 @@ def test_two_native_resolutions_give_the_same_model_input():
 # Every source through the pipeline
 
 
-def _every_source(name, root, noise):
-  """Source `name` on its dataset fixture under `root` (synthetic: no files)."""
-  if name == "synthetic":
-    from satjax.data import synthetic
-    settings = synthetic.SyntheticSettings(image_hw=(28, 56), num_frames=2, sat_size=72)
-    return synthetic.SyntheticSource("train", num_samples=3, settings=settings, noise=noise)
-  if name == "kitti":
-    from satjax.data import kitti
-    return kitti.CrossViewKitti(root / "kitti_cvl_mini", "test1", num_views=3, noise=noise,
-                                depth="none")
-  if name == "oxford":
-    from satjax.data import oxford
-    return oxford.CrossViewOxford(root / "oxford_cvl_mini", "val", noise=noise)
-  pytest.importorskip("nuscenes")
-  from satjax.data import nuscenes
-  folder = root / "nuscenes_mini"
-  expected = json.loads((folder / "expected.json").read_text())
-  sample = next(iter(expected["samples"].values()))
-  cameras = tuple(c for c in nuscenes.CAMERAS if c in sample)[:2]  # the folder's own cameras
-  return nuscenes.NuScenesSource(folder, expected["version"], noise=noise, cameras=cameras)
-
-
-SOURCES = ("synthetic", "kitti", "oxford", "nuscenes")
+from conftest import FIXTURE_SOURCES as SOURCES  # noqa: E402
 
 
 @pytest.mark.parametrize("name", SOURCES)
-def test_every_source_keeps_the_contract(name, dataset_fixtures):
+def test_every_source_keeps_the_contract(name, fixture_source):
   """gps_true is the query camera, cam_to_world[0], in every sample of every source; yaws in
   (-pi, pi]; the noise moves the prior and nothing else."""
-  src = _every_source(name, dataset_fixtures, None)
-  plain = _every_source(name, dataset_fixtures, "none")
+  src = fixture_source(name, None)
+  plain = fixture_source(name, "none")
   for i in range(len(src)):
     s, p = src[i], plain[i]
     for key in ("gps_noisy", "gps_true"):
@@ -636,8 +614,9 @@ def test_every_source_keeps_the_contract(name, dataset_fixtures):
 
 @pytest.mark.parametrize("alignment", ["heading", "none"])
 @pytest.mark.parametrize("name", SOURCES)
-def test_every_source_without_noise_gives_the_prior_at_the_truth(name, alignment, dataset_fixtures):
-  src = _every_source(name, dataset_fixtures, "none")
+def test_every_source_without_noise_gives_the_prior_at_the_truth(name, alignment,
+                                                                 fixture_source):
+  src = fixture_source(name, "none")
   cfg = _config(image_size=(32, 64), satellite_size=64, meters_per_pixel=0.8, batch_size=2,
                 shuffle=False, num_epochs=1, drop_remainder=False, random_views=False,
                 satellite_alignment=alignment)

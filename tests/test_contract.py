@@ -1,0 +1,64 @@
+"""The sample contract end to end: every source -> the pipeline -> the model -> the objective.
+
+One compiled forward serves every source (the pipeline gives them all the same shapes).
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import FIXTURE_SOURCES
+from satjax import objective
+from satjax.data import geo, pipeline
+from satjax.models import satmetric
+from satjax.models.pi3 import Pi3
+
+MODEL = satmetric.SatMetricConfig.tiny(satellite_input_size=42)
+
+
+def _data_config():
+  config = pipeline.default_config()
+  config.update(batch_size=1, image_size=(28, 56), satellite_size=32, meters_per_pixel=3.2,
+                num_views=3, random_views=False, random_crop=False, shuffle=False, num_threads=0)
+  return config
+
+
+@functools.lru_cache(maxsize=1)
+def _model():
+  pi3 = Pi3(MODEL.pi3).init(jax.random.key(0), jnp.zeros((1, 1, 14, 14, 3)))["params"]
+  params = satmetric.init_params(jax.random.key(1), MODEL, pi3)
+  obj = objective.ObjectiveConfig(meters_per_pixel=3.2, search_radius_m=20.0)
+  run = jax.jit(lambda p, b: (lambda pred: (pred, objective.loss(MODEL, obj, pred,
+                                                                 objective.targets(b))))(
+      objective.predict(MODEL, obj, p, b)))
+  return params, run
+
+
+def _batch(source):
+  batch = next(iter(pipeline.build_dataset(source, _data_config())))
+  batch.pop(pipeline.STATS_KEY)
+  return {k: jnp.asarray(v) for k, v in batch.items() if k != "lat_lon"}
+
+
+@pytest.mark.parametrize("name", FIXTURE_SOURCES)
+def test_initial_model_pose_is_the_query_camera_without_noise(name, fixture_source):
+  # With zero noise the prior is the truth, so C at initialisation puts camera 0 at the
+  # horizontal position and heading of cam_to_world[0] (its height is the configured prior).
+  params, run = _model()
+  batch = _batch(fixture_source(name, "none"))
+  pred, (total, terms) = run(params, batch)
+  pose = np.asarray(pred["metric_camera_poses"][0, 0], np.float64)
+  truth = np.asarray(batch["cam_to_world"][0, 0], np.float64)
+  np.testing.assert_allclose(geo.ground_pose(pose), geo.ground_pose(truth), atol=1e-4)
+  np.testing.assert_allclose(pose[2, 3], MODEL.height_prior, atol=1e-5)
+  np.testing.assert_allclose(geo.ground_pose(truth), np.asarray(batch["gps_true"][0]), atol=1e-4)
+  # Every term is finite and each counts what it should: no depth on Oxford (and KITTI here,
+  # depth='none'), so no scale term; the rotation term counts the real views.
+  assert np.isfinite(float(total))
+  real_views = int(batch["view_mask"].sum())
+  assert float(terms["rot"][1]) == real_views
+  has_depth = bool((batch["depth"] > 0).any())
+  assert float(terms["scale"][1]) == float(has_depth)
