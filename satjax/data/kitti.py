@@ -1,11 +1,12 @@
 """Cross-View KITTI (Shi & Li 2022): KITTI raw drives + one 512x512 north-up satellite tile per frame.
 
-Follows shared/design/DATASETS.md §1 and §5 (the HighlyAccurate / Boosting / DenseFlow conventions).
+Follows docs/datasets.md, Cross-View KITTI (the HighlyAccurate / Boosting / DenseFlow conventions).
 Layout under the dataset root (see LAYOUT); the split lists are read verbatim, test offsets included.
 
 The satellite chain of the peers (rotate by -yaw, shift by the camera lever arm, shift by the noise,
 rotate by the yaw noise, four PIL resamplings) is one rigid transform of the tile; we compose it and
-resample once (bilinear), which lands the camera on the label formula of §1.7 without the nearest-
+resample once (bilinear), which lands the camera on the label formula (docs/datasets.md, KITTI:
+frames and the satellite patch) without the nearest-
 neighbour jitter of the peers' chain (their chain agrees with the formula to < 1 px).
 
 World frame of a sample (the satellite frame of satjax.data): origin on the ground under the patch
@@ -45,7 +46,7 @@ OXTS_FIELDS = ("lat", "lon", "alt", "roll", "pitch", "yaw", "vn", "ve", "vf", "v
                "vel_accuracy", "navstat", "numsats", "posmode", "velmode", "orimode")
 SPLIT_FILES = {"train": "train_files.txt", "test1": "test1_files.txt", "test2": "test2_files.txt"}
 
-LAYOUT = """expected Cross-View KITTI layout (DATASETS.md §1.2):
+LAYOUT = """expected Cross-View KITTI layout (docs/datasets.md, KITTI: files on disk):
   <root>/raw_data/<date>/calib_cam_to_cam.txt, calib_velo_to_cam.txt, calib_imu_to_velo.txt
   <root>/raw_data/<date>/<drive>_sync/image_02/data/NNNNNNNNNN.png
   <root>/raw_data/<date>/<drive>_sync/oxts/data/NNNNNNNNNN.txt
@@ -108,8 +109,10 @@ def read_oxts(path) -> np.ndarray:
   return values
 
 
-def read_calib(path) -> dict[str, np.ndarray]:
-  """A KITTI `key: numbers` calibration file; non-numeric entries (calib_time) are dropped."""
+def read_calib(path, required: dict[str, int] | None = None) -> dict[str, np.ndarray]:
+  """A KITTI `key: numbers` calibration file; non-numeric entries (calib_time) are dropped.
+  `required` maps the keys a caller needs to their number of values: a missing or short one
+  raises ValueError naming the file."""
   path = pathlib.Path(path)
   if not path.is_file():
     raise FileNotFoundError(f"calibration file {path} not found.\n{LAYOUT}")
@@ -120,6 +123,11 @@ def read_calib(path) -> dict[str, np.ndarray]:
       out[key.strip()] = np.array(value.split(), np.float64)
     except ValueError:
       continue
+  for key, size in (required or {}).items():
+    if key not in out:
+      raise ValueError(f"calibration file {path} has no {key} entry ({size} numbers)")
+    if out[key].size != size:
+      raise ValueError(f"calibration file {path}: {key} has {out[key].size} numbers, expected {size}")
   return out
 
 
@@ -156,7 +164,8 @@ def intrinsics(calib_cam: dict, image_wh, out_hw, peer_compatible: bool = False)
   """(3, 3) K of image_02 resized to out_hw, from P_rect_02.
 
   True-size scaling (default) uses the real image size; `peer_compatible` uses 1242x375 for every
-  date as all peers do (DATASETS.md §1.5; ~1.3% off in fx on 2011_09_30). No half-pixel term, as the peers.
+  date as all peers do (docs/datasets.md, KITTI: where we differ from the peers; ~1.3% off in fx
+  on 2011_09_30). No half-pixel term, as the peers.
   """
   p = calib_cam["P_rect_02"]
   w, h = PEER_IMAGE_WH if peer_compatible else image_wh
@@ -243,7 +252,8 @@ def camera_px_in_tile(yaw, mpp=METERS_PER_PIXEL, size=SATMAP_SIZE) -> np.ndarray
 
 
 def label_px(offsets, mpp=METERS_PER_PIXEL, size=SATMAP_SIZE) -> np.ndarray:
-  """(2,) continuous camera pixel in the processed patch for labels (u, v, theta) (§1.7): the camera
+  """(2,) continuous camera pixel in the processed patch for labels (u, v, theta) (docs/datasets.md,
+  KITTI: frames and the satellite patch): the camera
   is 20u m ahead and 20v m left of the patch centre along its heading, which is 10 theta deg CCW
   from image-right."""
   u, v, th = offsets
@@ -272,7 +282,7 @@ def satellite_affine(yaw, offsets, tile_size=SATMAP_SIZE, out_size=SATMAP_SIZE) 
 
 def draw_noise(seed: int, index: int) -> np.ndarray:
   """(3,) training offsets (u, v, theta) ~ U(-1, 1), a pure function of (seed, index) so every
-  worker draws the same numbers (DATASETS.md §5: explicit per-sample keys)."""
+  worker draws the same numbers (docs/datasets.md, Noise and evaluation, common to all)."""
   return np.random.default_rng([seed, index]).uniform(-1.0, 1.0, 3)
 
 
@@ -355,9 +365,13 @@ class CrossViewKitti:
     return len(self.entries) * self.epochs
 
   def calib(self, date):
+    """(calib_cam_to_cam, calib_velo_to_cam) of a date, with the entries this source uses."""
     if date not in self._calib:
       d = self.root / "raw_data" / date
-      self._calib[date] = (read_calib(d / "calib_cam_to_cam.txt"), read_calib(d / "calib_velo_to_cam.txt"))
+      velodyne = self.depth in ("auto", "velodyne")
+      cam = {"P_rect_02": 12, **({"R_rect_00": 9} if velodyne else {})}
+      self._calib[date] = (read_calib(d / "calib_cam_to_cam.txt", cam),
+                           read_calib(d / "calib_velo_to_cam.txt", {"R": 9, "T": 3} if velodyne else {}))
     return self._calib[date]
 
   def offsets(self, index) -> np.ndarray:
