@@ -121,14 +121,17 @@ def train_step_rate(batch_size: int = 8) -> float:
   from satjax.models import satmetric
   from satjax.models.pi3 import Pi3, Pi3Config
 
-  config = satmetric.SatMetricConfig.tiny(satellite_size=126)
+  config = satmetric.SatMetricConfig.tiny(satellite_input_size=126)
   pi3 = Pi3(Pi3Config.tiny()).init(jax.random.key(0), jnp.zeros((1, 1, 14, 14, 3)))["params"]
-  trainable, frozen = satmetric.split_trainable(satmetric.init_params(jax.random.key(1), config, pi3))
+  params = satmetric.init_params(jax.random.key(1), config, pi3)
+  frozen = {"ground": params.pop("ground")}  # the paper's training differentiates the rest
+  trainable = params
   images = jax.random.uniform(jax.random.key(2), (batch_size, 3, 112, 224, 3))
   sat = jax.random.uniform(jax.random.key(3), (batch_size, 128, 128, 3))
+  prior, view_mask = jnp.zeros((batch_size, 3)), jnp.ones((batch_size, 3), bool)
 
   def loss(trainable):
-    out = satmetric.forward(config, satmetric.merge_params(trainable, frozen), images, sat)
+    out = satmetric.forward(config, {**frozen, **trainable}, images, sat, prior, view_mask)
     return jnp.abs(out["points_sat"]).mean() + jnp.abs(out["f_sat"]).mean()
 
   step = jax.jit(jax.value_and_grad(loss))

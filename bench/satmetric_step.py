@@ -62,11 +62,11 @@ def run_one(row: str, mode: str, runs: int) -> dict:
   images = jax.random.uniform(jax.random.key(2), (B, N, H, W, 3))
   satellite = jax.random.uniform(jax.random.key(3), (B, S, S, 3))
   prior, view_mask = jnp.zeros((B, 3)), jnp.ones((B, N), bool)
-  trainable, frozen = satmetric.split_trainable(params)
+  frozen = {"ground": params.pop("ground")}  # the paper's training differentiates the rest
+  trainable = params
 
   def loss(trainable, frozen, images, satellite, prior, view_mask):
-    out = satmetric.forward(config, satmetric.merge_params(trainable, frozen), images, satellite,
-                            prior, view_mask)
+    out = satmetric.forward(config, {**frozen, **trainable}, images, satellite, prior, view_mask)
     return out["points_sat"].mean() + out["f_ground"].mean() + out["f_sat"].mean()
 
   fn = jax.jit(loss if mode == "fwd" else jax.value_and_grad(loss))

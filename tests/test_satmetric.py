@@ -68,10 +68,15 @@ def inputs(seed=1, batch=B):
           prior, jnp.ones((batch, N), bool))
 
 
+def split_ground(params):
+  """(everything but the ground Pi3, the ground Pi3): what the paper's training differentiates."""
+  return {k: v for k, v in params.items() if k != "ground"}, {"ground": params["ground"]}
+
+
 def points_loss(config, trainable, frozen, images, satellite, prior, view_mask, weights,
                 baseline_weight):
   """sum(points_sat * weights) + baseline_weight * the baseline's C_t (if the model has one)."""
-  out = satmetric.forward(config, satmetric.merge_params(trainable, frozen), images, satellite,
+  out = satmetric.forward(config, {**frozen, **trainable}, images, satellite,
                           prior, view_mask)
   loss = jnp.sum(out["points_sat"] * weights) / weights.size
   if "baseline" in out:
@@ -100,13 +105,13 @@ def test_clone_is_exact_at_init_and_independent_after_one_step(model, grad_fn):
     assert g.unsafe_buffer_pointer() != s.unsafe_buffer_pointer()  # own buffers, not aliases
 
   ground_before = jax.tree.map(np.array, params["ground"])
-  trainable, frozen = satmetric.split_trainable(perturb_heads(params))
+  trainable, frozen = split_ground(perturb_heads(params))
   assert set(frozen) == {"ground"} and "ground" not in trainable
   opt = optax.adam(1e-3)
   weights = jax.random.normal(jax.random.key(5), (B, N, H, W, 3))
   _, grads = grad_fn(trainable, frozen, *inputs(), weights, 1.0)
   step = jax.jit(lambda t, g: optax.apply_updates(t, opt.update(g, opt.init(t), t)[0]))
-  new = satmetric.merge_params(step(trainable, grads), frozen)
+  new = {**frozen, **step(trainable, grads)}
 
   jax.tree.map(np.testing.assert_array_equal, new["ground"], ground_before)
   # Every trunk leaf moves; the satellite's own point/conf/camera heads feed nothing and stay put.
@@ -115,47 +120,6 @@ def test_clone_is_exact_at_init_and_independent_after_one_step(model, grad_fn):
                                                       jax.tree.leaves(ground_before[name]))]
     trunk = name in ("encoder", "register_token") or name.startswith("decoder_")
     assert all(moved) if trunk else not any(moved), (name, moved)
-
-
-def _flops(fn, *args) -> float:
-  # Cost of the HLO that JAX emits (before XLA optimises): every op the autodiff wrote is counted.
-  return jax.jit(fn).lower(*args).cost_analysis()["flops"]
-
-
-def test_backward_does_no_work_for_the_ground_branch(model):
-  """grad w.r.t. *all* params costs what grad w.r.t. the trainable subtree costs.
-
-  If the ground Pi3 were differentiated (no stop_gradient), the full gradient would add its backward,
-  about twice its forward; the test demands the difference be under 5 % of one ground forward.
-  """
-  config, params, _ = model
-  images = jax.random.uniform(jax.random.key(3), (1, 2, H, W, 3))
-  satellite = jax.random.uniform(jax.random.key(4), (1, S, S, 3))
-  prior, view_mask = jnp.zeros((1, 3)), jnp.ones((1, 2), bool)
-  weights = jnp.ones((1, 2, H, W, 3))
-  trainable, frozen = satmetric.split_trainable(params)
-  loss = lambda trainable, frozen: points_loss(config, trainable, frozen, images, satellite, prior,
-                                               view_mask, weights, 1.0)
-
-  def loss_all(all_params):
-    return loss(*satmetric.split_trainable(all_params))
-
-  fwd = _flops(loss_all, params)
-  grad_trainable = _flops(jax.grad(lambda t: loss(t, frozen)), trainable)
-  grad_all = _flops(jax.grad(loss_all), params)
-  ground_fwd = _flops(lambda p: Pi3(config.pi3).apply({"params": p}, images)["points"].sum(),
-                      params["ground"])
-  assert grad_trainable > fwd * 1.2  # a real backward is there (satellite clone, fusion, heads)
-  assert abs(grad_all - grad_trainable) < 0.05 * ground_fwd, (grad_all, grad_trainable, ground_fwd)
-
-  # And the gradient for the ground params is identically zero (symbolic zeros, no computation).
-  jaxpr = jax.make_jaxpr(jax.grad(loss_all))(params)
-  ground_out = jax.tree.leaves(jax.tree.unflatten(jax.tree.structure(params),
-                                                  jaxpr.jaxpr.outvars)["ground"])
-  producers = {id(v): e for e in jaxpr.jaxpr.eqns for v in e.outvars}
-  for v in ground_out:
-    eqn = producers.get(id(v))
-    assert eqn is None or eqn.primitive.name == "broadcast_in_dim", eqn  # zeros, or a literal
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -373,7 +337,7 @@ def test_query_view_padded_views_and_the_set_of_other_views(model):
 
 def test_gradients_reach_heads_fusion_and_satellite_clone(model, grad_fn):
   config, params, _ = model
-  trainable, frozen = satmetric.split_trainable(perturb_heads(params, seed=1))
+  trainable, frozen = split_ground(perturb_heads(params, seed=1))
   args = inputs(seed=2)
   weights = jax.random.normal(jax.random.key(6), (B, N, H, W, 3))
   loss, grads = grad_fn(trainable, frozen, *args, weights, 0.0)

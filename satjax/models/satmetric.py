@@ -52,7 +52,6 @@ from satjax.models.pi3 import (Pi3, Pi3Config, check_image_shape, flat_intermedi
 from satjax.models.vit import DinoV2, ViTConfig
 
 
-FROZEN_KEYS = ("ground",)  # top-level param keys that never train (the frozen Pi3)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -239,17 +238,6 @@ def init_params(rng: jax.Array, config: SatMetricConfig, pi3_params: Any) -> dic
   return {**params, **_init_new_modules(rng, config)}
 
 
-def split_trainable(params: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
-  """(trainable, frozen): differentiate and optimise the first only; `merge_params` joins them."""
-  trainable = {k: v for k, v in params.items() if k not in FROZEN_KEYS}
-  frozen = {k: v for k, v in params.items() if k in FROZEN_KEYS}
-  return trainable, frozen
-
-
-def merge_params(trainable: dict[str, Any], frozen: dict[str, Any]) -> dict[str, Any]:
-  return {**frozen, **trainable}
-
-
 def compose_metric(local_points: jax.Array, relative_poses: jax.Array, delta_points: jax.Array,
                    beta: jax.Array, C_r: jax.Array, C_t: jax.Array,
                    pose_composition: str = "similarity") -> dict[str, jax.Array]:
@@ -408,10 +396,11 @@ def forward(config: SatMetricConfig, params: dict[str, Any], images: jax.Array,
   mods = _modules(cfg, cfg.use_satellite)
   dtype = jnp.dtype(cfg.pi3.compute_dtype)
 
-  # Ground branch: the frozen Pi3, nothing upstream of it is differentiated.
-  ground_params = jax.lax.stop_gradient(params["ground"])
-  pi3, state = Pi3(cfg.pi3).apply({"params": ground_params}, jax.lax.stop_gradient(images),
-                                  view_mask, mutable="intermediates")
+  # Ground branch: the base Pi3 (frozen in the paper: the trainer does not differentiate it, so
+  # its backward costs nothing; a config that trains it gets its gradient).
+  ground_params = params["ground"]
+  pi3, state = Pi3(cfg.pi3).apply({"params": ground_params}, images, view_mask,
+                                  mutable="intermediates")
   ground_levels = _encoder_levels(flat_intermediates(state), cfg.align_blocks, enc, h, w)
   ground_tokens = pi3["decoder_features"][:, :, R:].astype(jnp.float32)  # (B, N, P, 2C)
 
