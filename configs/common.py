@@ -13,8 +13,9 @@ from satjax.models import satmetric
 
 
 def parse_arg(arg: str | None, **defaults):
-  """'variant=tiny,ablation=nosat' (or a bare 'tiny' for the first key) -> ConfigDict of defaults
-  overridden; an unknown key is an error naming the known ones."""
+  """'variant=tiny,ablation=nosat' -> ConfigDict of defaults overridden. A bare word sets the bool
+  key of that name to True ('smoke'), else it is the value of the first key ('base' means
+  variant=base). An unknown key is an error naming the known ones."""
   out = ml_collections.ConfigDict(defaults)
   if not arg:
     return out
@@ -22,7 +23,8 @@ def parse_arg(arg: str | None, **defaults):
   for part in arg.split(","):
     key, sep, value = part.partition("=")
     if not sep:
-      key, value = first, part
+      flag = isinstance(defaults.get(part), bool)
+      key, value = (part, "true") if flag else (first, part)
     if key not in defaults:
       raise ValueError(f"unknown config argument {key!r}; known: {sorted(defaults)}")
     out[key] = type(defaults[key])(value) if not isinstance(defaults[key], bool) else (

@@ -5,7 +5,7 @@
 trains stages 1 and 2 on top of the shipped base (checkpoints/synthetic_base), printing a progress
 line every 50 steps, then evaluates on test_cross_area and prints the tables and one RESULT line.
   :base       trains that base (stage 0: the tiny Pi3 with Pi3's own loss) into <workdir>/pi3
-  :smoke      a few steps of everything at the smallest sizes (what the tests run)
+  :smoke      a few steps of everything at the smallest sizes (what the tests run); :base,smoke
   ablation=nosat|nocorrection   the paper's Table 6 switches
 """
 
@@ -16,7 +16,7 @@ BASE_CHECKPOINT = "checkpoints/synthetic_base"
 
 
 def get_config(arg=None):
-  arg = common.parse_arg(arg, variant="metric", ablation="")
+  arg = common.parse_arg(arg, variant="metric", smoke=False, ablation="")
   model = satmetric.SatMetricConfig.tiny(satellite_input_size=126, beta_prior=1.0,
                                          ground_only_baseline=True)
   c = common.skeleton(model)
@@ -43,22 +43,33 @@ def get_config(arg=None):
     c.optim.groups = {"base": dict(stage="base", learning_rate=1e-3, warmup_fraction=0.05,
                                    final_lr_fraction=0.05, weight_decay=0.05)}
     c.data.min_views = 2
-  elif arg.variant == "smoke":
-    c.init.pi3_checkpoint = ""
-    c.data.image_size = (28, 56)
-    c.data.satellite_size = 32
-    c.data.meters_per_pixel = 3.2
-    c.data.batch_size = 2
-    c.model.satellite_input_size = 42
-    c.train_data.synthetic.args.num_samples = 8
-    c.train_data.synthetic.args.settings = dict(image_hw=(28, 56), sat_size=32,
-                                                meters_per_pixel=3.2)
-    c.eval_data.test_cross_area.args.num_samples = 4
-    c.eval_data.test_cross_area.args.settings = dict(image_hw=(28, 56), sat_size=32,
-                                                     meters_per_pixel=3.2)
-    c.total_steps = 4
-    c.log_every_steps = 1
-    c.checkpoint.every_steps = 2
+    c.eval.protocols = ()
   elif arg.variant != "metric":
-    raise ValueError(f"unknown synthetic variant {arg.variant!r}; known: metric, base, smoke")
+    raise ValueError(f"unknown synthetic variant {arg.variant!r}; known: metric, base")
+  if arg.smoke:
+    shrink_to_smoke(c)
   return c
+
+
+def shrink_to_smoke(c) -> None:
+  """A few steps of everything at the smallest sizes: the smallest Pi3 that has every part."""
+  c.init.pi3_checkpoint = ""
+  c.model.pi3.encoder.depth = 1
+  c.model.pi3.dec_depth = 2
+  for head in ("point_decoder", "conf_decoder", "camera_decoder"):
+    c.model.pi3[head].depth = 1
+  c.model.align_blocks, c.model.align_scales = (0,), (1.0,)
+  c.model.fusion_layers = 1
+  c.model.satellite_input_size = 28
+  c.data.image_size = (28, 56)
+  c.data.satellite_size = 32
+  c.data.meters_per_pixel = 3.2
+  c.data.batch_size = 2
+  settings = dict(image_hw=(28, 56), sat_size=32, meters_per_pixel=3.2)
+  c.train_data.synthetic.args.num_samples = 16
+  c.train_data.synthetic.args.settings = settings
+  c.eval_data.test_cross_area.args.num_samples = 4
+  c.eval_data.test_cross_area.args.settings = settings
+  c.total_steps = 4
+  c.log_every_steps = 1
+  c.checkpoint.every_steps = 2

@@ -275,6 +275,13 @@ def _depth_edge(depth: jnp.ndarray, rtol: float) -> jnp.ndarray:
   return jnp.nan_to_num(ratio, nan=0.0) > rtol  # +-inf stay infinite, like torch's nan_to_num
 
 
+def _norm(x: jnp.ndarray) -> jnp.ndarray:
+  """|x| over the last axis with gradient 0 at x = 0, as torch's norm (jnp's is NaN there, which a
+  mask would turn into NaN * 0 = NaN: invalid pixels have GT points at 0)."""
+  sq = jnp.sum(x * x, axis=-1)
+  return jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
+
+
 def _normal_loss(pts: jnp.ndarray, gt: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
   """Pi3's per-sample normal loss: (B, N, H, W, 3) x2, (B, N, H, W) -> (B,) sums (not yet averaged).
 
@@ -292,7 +299,7 @@ def _normal_loss(pts: jnp.ndarray, gt: jnp.ndarray, mask: jnp.ndarray) -> jnp.nd
   for apex, a, b in triangles:
     n_p = jnp.cross(p[a] - p[apex], p[b] - p[apex])
     n_g = jnp.cross(g[a] - g[apex], g[b] - g[apex])
-    ang = jnp.arctan2(jnp.linalg.norm(jnp.cross(n_p, n_g), axis=-1) + 1e-12, (n_p * n_g).sum(-1))
+    ang = jnp.arctan2(_norm(jnp.cross(n_p, n_g)) + 1e-12, (n_p * n_g).sum(-1))
     ang = jnp.clip(ang, lo, hi)
     err = jnp.where(ang < beta, 0.5 * ang ** 2 / beta, ang - 0.5 * beta)
     total = total + jnp.where(m[a] & m[b] & m[apex], err, 0)

@@ -183,8 +183,10 @@ def group_schedule(g: GroupConfig, stage_steps: int) -> optax.Schedule:
   """Learning rate against the group's own update count (0 at its stage's first step)."""
   steps = max(int(stage_steps), 1)
   warmup = min(max(int(round(g.warmup_fraction * steps)), 1), steps)
-  # decay_steps counts the warmup too; the cosine needs at least one step of its own.
-  return optax.warmup_cosine_decay_schedule(0.0, g.learning_rate, warmup, max(steps, warmup + 1),
+  # Linear from peak / warmup (so a stage's first step already learns) to the peak, then cosine;
+  # decay_steps counts the warmup too, and the cosine needs at least one step of its own.
+  return optax.warmup_cosine_decay_schedule(g.learning_rate / warmup, g.learning_rate, warmup,
+                                            max(steps, warmup + 1),
                                             g.learning_rate * g.final_lr_fraction)
 
 

@@ -23,9 +23,16 @@ BATCH_AXES = AXES  # the batch dimension is split over both
 
 
 def make_mesh(shape: Sequence[int] = (-1, 1)) -> jax.sharding.Mesh:
-  """A (data, fsdp) mesh over all devices; one -1 in `shape` takes what the others leave."""
+  """A (data, fsdp) mesh; one -1 in `shape` takes the devices the others leave.
+
+  A shape without -1 may ask for fewer devices than there are (say (1, 1) to debug on one): the
+  mesh then takes the first ones, on a single host only.
+  """
   shape = list(shape)
   n = jax.device_count()
+  if -1 not in shape and 0 < int(np.prod(shape)) < n and jax.process_count() == 1:
+    devices = np.asarray(jax.devices()[:int(np.prod(shape))]).reshape(shape)
+    return jax.sharding.Mesh(devices, AXES, axis_types=(jax.sharding.AxisType.Auto,) * 2)
   if shape.count(-1) > 1 or len(shape) != 2:
     raise ValueError(f"mesh shape must be (data, fsdp) with at most one -1, got {tuple(shape)}")
   if -1 in shape:

@@ -18,6 +18,7 @@ recorded in it; the loop stops with the step and the terms at the next check (lo
 
 import dataclasses
 import functools
+import json
 import logging
 import math
 import os
@@ -31,8 +32,7 @@ import ml_collections
 import numpy as np
 import optax
 
-from satjax import checkpoint, objective, optim, sharding, static_config, writer
-from satjax import losses, geometry
+from satjax import checkpoint, geometry, losses, objective, optim, sharding, static_config, writer
 from satjax.data import pipeline, sources as data_sources
 from satjax.models import convert, satmetric
 from satjax.models.pi3 import Pi3
@@ -102,29 +102,109 @@ def make_task(config: ml_collections.ConfigDict) -> Task:
   return Task(config.task, model, obj, terms)
 
 
-def init_params(task: Task, config: ml_collections.ConfigDict, rng: jax.Array, mesh, rules):
-  """The full params, created already sharded: (params, shardings)."""
+def _pi3_init(task: Task):
+  p = task.model.pi3.encoder.patch_size
+  return lambda r: Pi3(task.model.pi3).init(r, jnp.zeros((1, 1, p, p, 3)))["params"]
+
+
+def _build_params(task: Task):
+  """(rng, pi3 params) -> the full params of the task."""
+  if task.kind == "base":
+    return lambda r, pi3: {"ground": pi3}
+  return lambda r, pi3: satmetric.init_params(r, task.model, pi3)
+
+
+@dataclasses.dataclass(frozen=True)
+class Setup:
+  """Everything about a run that follows from its config, before any array exists."""
+  task: Task
+  optim: optim.OptimConfig
+  total_steps: int
+  mesh: jax.sharding.Mesh
+  labels: dict[str, str]                 # param path -> group
+  tx: optax.GradientTransformation
+  param_shapes: Any                      # ShapeDtypeStructs (with shardings) of all params
+  state_shapes: TrainState               # ShapeDtypeStructs (with shardings), trainable part
+  frozen_shapes: Any
+
+  @property
+  def trainable_groups(self) -> tuple[str, ...]:
+    return tuple(g for g, _ in self.optim.groups)
+
+
+def make_setup(config: ml_collections.ConfigDict, total_steps: int,
+               mesh: jax.sharding.Mesh | None = None) -> Setup:
+  task = make_task(config)
+  optim_config = optim.from_config(config.optim)
+  mesh = sharding.make_mesh(tuple(config.mesh_shape)) if mesh is None else mesh
+  rules = tuple(tuple(r) for r in config.sharding_rules)
+  rng = jax.random.key(config.seed)
+  shapes = jax.eval_shape(_build_params(task), rng, jax.eval_shape(_pi3_init(task), rng))
+  shardings = sharding.param_shardings(mesh, shapes, rules)
+  with_sh = lambda t, sh: jax.tree.map(
+      lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), t, sh)
+  param_shapes = with_sh(shapes, shardings)
+  labels = optim.group_labels(optim_config, shapes)
+  trainable, frozen = optim.split(param_shapes, labels, [g for g, _ in optim_config.groups])
+  tx = optim.make_optimizer(optim_config, labels, total_steps)
+  opt_shapes = jax.eval_shape(tx.init, trainable)
+  opt_sh = sharding.opt_state_shardings(mesh, tx, opt_shapes, optim.split(
+      shardings, labels, [g for g, _ in optim_config.groups])[0])
+  rep = sharding.replicated(mesh)
+  scalar = lambda dtype, shape=(): jax.ShapeDtypeStruct(shape, dtype, sharding=rep)
+  state_shapes = TrainState(
+      step=scalar(jnp.int32), params=trainable, opt_state=with_sh(opt_shapes, opt_sh),
+      rng=scalar(jnp.uint32, jax.random.key_data(rng).shape), bad_step=scalar(jnp.int32),
+      bad_terms=scalar(jnp.bool_, (len(task.terms),)))
+  return Setup(task, optim_config, total_steps, mesh, labels, tx, param_shapes, state_shapes,
+               frozen)
+
+
+def _shardings(shapes: Any) -> Any:
+  return jax.tree.map(lambda s: s.sharding, shapes)
+
+
+def init_state(setup: Setup, config: ml_collections.ConfigDict) -> tuple[TrainState, Any]:
+  """(the initial train state, the frozen params), created already sharded."""
+  task = setup.task
+  rng = jax.random.key(config.seed)
+  ground_sh = _shardings(setup.param_shapes["ground"])
   pi3_dir = config.init.pi3_checkpoint
   if pi3_dir:
     convert.check_converted_config(pi3_dir, task.model.pi3)
-  pi3_model = Pi3(task.model.pi3)
-  p = task.model.pi3.encoder.patch_size
-  init_pi3 = lambda r: pi3_model.init(r, jnp.zeros((1, 1, p, p, 3)))["params"]
-  if task.kind == "base":
-    build = lambda r, pi3: {"ground": pi3}
+    pi3 = checkpoint.restore_params(os.path.join(pi3_dir, "params"), setup.param_shapes["ground"])
   else:
-    build = lambda r, pi3: satmetric.init_params(r, task.model, pi3)
-  pi3_shapes = jax.eval_shape(init_pi3, rng)
-  shapes = jax.eval_shape(build, rng, pi3_shapes)
-  shardings = sharding.param_shardings(mesh, shapes, rules)
-  if pi3_dir:
-    target = jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh),
-                          pi3_shapes, shardings["ground"])
-    pi3 = checkpoint.restore_params(os.path.join(pi3_dir, "params"), target)
-  else:
-    pi3 = jax.jit(init_pi3, out_shardings=shardings["ground"])(rng)
-  params = jax.jit(build, out_shardings=shardings)(rng, pi3)
-  return params, shardings
+    pi3 = jax.jit(_pi3_init(task), out_shardings=ground_sh)(rng)
+  params = jax.jit(_build_params(task), out_shardings=_shardings(setup.param_shapes))(rng, pi3)
+  trainable, frozen = optim.split(params, setup.labels, setup.trainable_groups)
+  opt_state = jax.jit(setup.tx.init, out_shardings=_shardings(setup.state_shapes.opt_state))(
+      trainable)
+  state = TrainState(step=jnp.zeros((), jnp.int32), params=trainable, opt_state=opt_state,
+                     rng=jax.random.key_data(rng), bad_step=jnp.full((), -1, jnp.int32),
+                     bad_terms=jnp.zeros((len(task.terms),), bool))
+  return jax.device_put(state, _shardings(setup.state_shapes)), frozen
+
+
+def jit_train_step(setup: Setup, stage: str, batch_shapes: dict[str, Any]):
+  """The jitted train step of `stage` (its groups live), shardings explicit, the state donated."""
+  fn = functools.partial(train_step, task=setup.task, tx=setup.tx, labels=setup.labels,
+                         live=optim.live_groups(setup.optim, stage), optim_config=setup.optim,
+                         total_steps=setup.total_steps)
+  return jax.jit(fn, in_shardings=(_shardings(setup.state_shapes), _shardings(setup.frozen_shapes),
+                                   _shardings(batch_shapes)),
+                 out_shardings=(_shardings(setup.state_shapes), sharding.replicated(setup.mesh)),
+                 donate_argnums=(0,))
+
+
+def lower_train_step(config: ml_collections.ConfigDict, stage: str | None = None,
+                     mesh: jax.sharding.Mesh | None = None, total_steps: int = 1000):
+  """The train step of `stage` (default: the first) lowered on abstract arrays: no parameter or
+  batch is allocated, so any preset can be inspected on any machine (`.cost_analysis()`, or
+  `.compile().memory_analysis()` for the per-device memory)."""
+  setup = make_setup(config, total_steps, mesh)
+  batch = pipeline.batch_shapes(config.data, sharding.batch_sharding(setup.mesh))
+  stage = stage or setup.optim.stages[0][0]
+  return jit_train_step(setup, stage, batch).lower(setup.state_shapes, setup.frozen_shapes, batch)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -143,7 +223,7 @@ def train_step(state: TrainState, frozen: Any, batch: dict[str, jax.Array], *, t
 
   (total, terms), live_grads = jax.value_and_grad(loss_fn, has_aux=True)(live_params)
   grads = optim.merge(live_grads, jax.tree.map(jnp.zeros_like, idle_params))
-  grad_norm = optax.global_norm(grads)
+  grad_norm = optax.tree.norm(grads)
   updates, opt_state = tx.update(grads, state.opt_state, state.params)
   params = optax.apply_updates(state.params, updates)
 
@@ -206,85 +286,66 @@ def quiet_library_logs() -> None:
       handler.addFilter(_QuietLibraries())
 
 
-def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
-  """Trains `config` in `workdir`, resuming from its latest checkpoint; returns the final metrics."""
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
+                       stop_after: int | None = None) -> dict[str, Any]:
+  """Trains `config` in `workdir`, resuming from its latest checkpoint; returns the last metrics.
+
+  stop_after: end this run after that many steps (with a checkpoint), as a preempted job would;
+  the next call resumes there. The schedule is always the one of the full `total_steps`.
+  """
   quiet_library_logs()
   workdir = os.path.abspath(workdir)
   data_sources.check_paths(config)  # missing data or checkpoints stop here, before compiling
-  task = make_task(config)
-  optim_config = optim.from_config(config.optim)
-  mesh = sharding.make_mesh(tuple(config.mesh_shape))
-  rules = tuple(tuple(r) for r in config.sharding_rules)
-  log = writer.MetricWriter(workdir)
-  log.write_config(config)
-
   train, weights = data_sources.train_sources(config)
   total_steps = int(config.total_steps)
   if total_steps < 0:  # one pass over the training sources, their noise epochs included
     total_steps = sum(len(s) for s in train.values()) // config.data.batch_size
-  rng = jax.random.key(config.seed)
-  params, param_sh = init_params(task, config, rng, mesh, rules)
-  labels = optim.group_labels(optim_config, params)
-  logging.info("parameter groups:\n%s", optim.describe(params, labels))
-  trainable_groups = [g for g, _ in optim_config.groups]
-  trainable, frozen = optim.split(params, labels, trainable_groups)
-  trainable_sh, frozen_sh = optim.split(param_sh, labels, trainable_groups)
-  del params
-  tx = optim.make_optimizer(optim_config, labels, total_steps)
-  opt_shapes = jax.eval_shape(tx.init, trainable)
-  opt_sh = sharding.opt_state_shardings(mesh, tx, opt_shapes, trainable_sh)
-  opt_state = jax.jit(tx.init, out_shardings=opt_sh)(trainable)
-  rep = sharding.replicated(mesh)
-  state = TrainState(step=jnp.zeros((), jnp.int32), params=trainable, opt_state=opt_state,
-                     rng=jax.random.key_data(rng), bad_step=jnp.full((), -1, jnp.int32),
-                     bad_terms=jnp.zeros((len(task.terms),), bool))
-  state_sh = TrainState(step=rep, params=trainable_sh, opt_state=opt_sh, rng=rep, bad_step=rep,
-                        bad_terms=rep)
-  state = jax.device_put(state, state_sh)
+  setup = make_setup(config, total_steps)
+  task = setup.task
+  log = writer.MetricWriter(workdir)
+  log.write_config(config)
+  logging.info("parameter groups:\n%s", optim.describe(setup.param_shapes, setup.labels))
 
-  train_ds = pipeline.build_dataset(train, config.data, weights=weights if len(train) > 1 else None)
-  data_it = iter(train_ds)
-  bounds = optim.stage_bounds(optim_config, total_steps)
+  state, frozen = init_state(setup, config)
+  data_it = iter(pipeline.build_dataset(train, config.data,
+                                        weights=weights if len(train) > 1 else None))
+  bounds = optim.stage_bounds(setup.optim, total_steps)
   ckpt = checkpoint.Checkpointer(os.path.join(workdir, "checkpoints"), config.checkpoint.keep,
                                  keep_steps=[end for _, end in bounds.values()][:-1])
+  pi3_dir = config.init.pi3_checkpoint
   meta = {"config": config.to_json_best_effort(), "task": task.kind,
-          "pi3_checkpoint": config.init.pi3_checkpoint or None,
-          "pi3_hash": checkpoint.directory_hash(config.init.pi3_checkpoint)
-          if config.init.pi3_checkpoint else None}
+          "pi3_checkpoint": os.path.abspath(pi3_dir) if pi3_dir else None,
+          "pi3_hash": checkpoint.directory_hash(pi3_dir) if pi3_dir else None}
   start = ckpt.latest_step()
   if start is not None:
-    params_r, opt_r, train_r, _ = ckpt.restore(start, state.params, state.opt_state,
-                                               _train_item(state), data_it)
-    state = state.replace(params=params_r, opt_state=opt_r, **train_r)
+    params, opt_state, train_item, _ = ckpt.restore(start, state.params, state.opt_state,
+                                                    _train_item(state), data_it)
+    state = state.replace(params=params, opt_state=opt_state, **train_item)
     _truncate_log(os.path.join(workdir, "metrics.jsonl"), start)
     logging.info("resumed from step %d", start)
   start = int(start or 0)
+  end = total_steps if stop_after is None else min(total_steps, int(stop_after))
 
-  batch_sh = sharding.batch_sharding(mesh)
-  host_batch = next(data_it)
-  batch = pipeline.make_global_batch(host_batch, batch_sh)
-  stats = batch.pop(pipeline.STATS_KEY)
-  batch_shapes = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding),
-                              batch)
-  steps = {}
-  for stage in bounds:
-    fn = functools.partial(train_step, task=task, tx=tx, labels=labels,
-                           live=optim.live_groups(optim_config, stage), optim_config=optim_config,
-                           total_steps=total_steps)
-    jitted = jax.jit(fn, in_shardings=(state_sh, frozen_sh, jax.tree.map(lambda s: s.sharding,
-                                                                           batch_shapes)),
-                     out_shardings=(state_sh, rep), donate_argnums=(0,))
-    steps[stage] = jitted.lower(state, frozen, batch_shapes).compile()
+  batch_sh = sharding.batch_sharding(setup.mesh)
+  next_batch = lambda: pipeline.make_global_batch(next(data_it), batch_sh)
+  batch = next_batch() if start < end else None
+  steps = {}  # every stage still to run, compiled before the first step
+  for stage, (first, last) in bounds.items():
+    if start < end and last > max(first, start) and first < end:
+      shapes = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding),
+                            {k: v for k, v in batch.items() if k != pipeline.STATS_KEY})
+      steps[stage] = jit_train_step(setup, stage, shapes).lower(
+          setup.state_shapes, setup.frozen_shapes, shapes).compile()
 
-  skipped, t_log, step_log = 0, time.perf_counter(), start
-  metrics = None
-  for step in range(start, total_steps):
-    stage = optim.stage_at(optim_config, total_steps, step)
+  skipped, t_log, step_log, metrics = 0, time.perf_counter(), start, None
+  for step in range(start, end):
+    stage = optim.stage_at(setup.optim, total_steps, step)
+    stats = batch.pop(pipeline.STATS_KEY)
     state, metrics = steps[stage](state, frozen, batch)
     skipped += int(stats["num_skipped"])
     done = step + 1
-    last = done == total_steps
-    if done % config.log_every_steps == 0 or last:
+    finish = done == end
+    if done % config.log_every_steps == 0 or finish:
       _check_finite(state, task, ckpt)
       now = time.perf_counter()
       rate = (done - step_log) / max(now - t_log, 1e-9)
@@ -293,17 +354,15 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
       log.write(done, row)
       logging.info(_progress(done, total_steps, row, task.terms))
       t_log, step_log = now, done
-    if done % config.checkpoint.every_steps == 0 or last or done in [e for _, e in bounds.values()]:
+    if done % config.checkpoint.every_steps == 0 or finish or done in [e for _, e in bounds.values()]:
       _check_finite(state, task, ckpt)
       ckpt.save(done, state.params, state.opt_state, _train_item(state), data_it,
                 {**meta, "step": done, "stage": stage})
-    if not last:
-      host_batch = next(data_it)
-      batch = pipeline.make_global_batch(host_batch, batch_sh)
-      stats = batch.pop(pipeline.STATS_KEY)
+    if not finish:
+      batch = next_batch()
   ckpt.wait()
   ckpt.close()
-  if task.kind == "base":
+  if task.kind == "base" and end == total_steps:
     export_base(os.path.join(workdir, "pi3"), task, optim.merge(state.params, frozen))
   log.close()
   return {} if metrics is None else {k: float(v) for k, v in jax.device_get(metrics).items()}
@@ -332,12 +391,9 @@ def _truncate_log(path: str, step: int) -> None:
     return
   rows = [r for r in writer.read_metrics(path) if r["step"] <= step]
   with open(path, "w") as f:
-    f.writelines(json_line(r) for r in rows)
+    f.writelines(json.dumps(r) + "\n" for r in rows)
 
 
-def json_line(row: dict) -> str:
-  import json
-  return json.dumps(row) + "\n"
 
 
 def export_base(directory: str, task: Task, params: Any) -> None:

@@ -10,8 +10,16 @@ import os
 import pathlib
 import shutil
 
+# 8 fake CPU devices; LLVM at -O0 halves XLA's compile time, which is most of this suite's time on
+# tiny models (numerics are unchanged: XLA:CPU's fast-math stays off).
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                           " --xla_force_host_platform_device_count=8").strip()
+                           " --xla_force_host_platform_device_count=8"
+                           " --xla_backend_optimization_level=0").strip()
+# Programs that several tests compile alike (the same tiny train step) compile once per session,
+# and a second run of the suite compiles nothing it compiled before.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                      str(pathlib.Path.home() / ".cache" / "satjax" / "jax-tests"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 import pytest  # noqa: E402
 

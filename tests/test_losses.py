@@ -401,3 +401,16 @@ def test_pi3_loss_padded_views_change_nothing(fx):
   close(float(got_total), float(want_total), rtol=1e-5)
   for key in ("local_pts_loss", "normal_loss", "trans_loss", "rot_loss"):
     close(float(got[key]), float(want[key]), rtol=1e-5, atol=1e-7, err_msg=key)
+
+
+def test_pi3_loss_gradients_are_finite_with_invalid_pixels(fx):
+  # Invalid pixels hold GT points at 0, so their normals are 0: the masked terms must not send a
+  # NaN gradient back (jnp's norm has one at 0; torch's does not).
+  pred, pred_c2w, gt, valid, gt_c2w = _pi3_inputs(fx, jnp.float32)
+  gt = jnp.where(valid[..., None], gt, 0.0)
+  normal = jnp.ones(pred.shape[0], bool)
+  grads = jax.grad(lambda p, c: losses.pi3_loss(p, c, gt, valid, gt_c2w, normal)[0],
+                   argnums=(0, 1))(pred, pred_c2w)
+  for g in grads:
+    assert np.all(np.isfinite(np.asarray(g)))
+  assert float(jnp.abs(grads[0]).max()) > 0

@@ -69,14 +69,20 @@ def test_groups_update_only_in_their_stage_with_fresh_moments_and_schedule():
   # The stage-2 group does not move in stage 1 and the stage-1 groups not in stage 2.
   assert all(float(jnp.abs(h[corr]).max()) == 0 for h in history[:8])
   assert all(float(jnp.abs(h[fus]).max()) == 0 for h in history[8:])
-  # Each stage opens with its own warmup (lr 0 at its first step) and a fresh Adam: the first
-  # applied update is lr (1 + weight_decay * param): bias-corrected m / sqrt(v) = 1, not a stale
-  # moment's, plus the decoupled decay of the untouched kernel (= 1).
-  assert float(jnp.abs(history[8][corr]).max()) == 0
-  lr9 = float(optim.learning_rates(cfg, total, 9)["correction"])
-  wd = dict(cfg.groups)["correction"].weight_decay
-  np.testing.assert_allclose(np.abs(np.asarray(history[9][corr])), lr9 * (1 + wd), rtol=1e-4)
-  assert lr9 == pytest.approx(1e-4, rel=1e-6)  # the peak after a one-step warmup
+  # Each stage opens with its own warmup and a fresh Adam: the stage's first update is
+  # lr (1 + weight_decay * param), bias-corrected m / sqrt(v) = 1 rather than a stale moment's,
+  # plus the decoupled decay of the untouched kernel (= 1); lr is the warmup's first value.
+  g = dict(cfg.groups)["correction"]
+  lr8 = float(optim.learning_rates(cfg, total, 8)["correction"])
+  assert lr8 == pytest.approx(g.learning_rate, rel=1e-6)  # a one-step warmup starts at the peak
+  np.testing.assert_allclose(np.abs(np.asarray(history[8][corr])), lr8 * (1 + g.weight_decay),
+                             rtol=1e-4)
+  # A longer warmup rises linearly from peak / warmup to the peak, then decays by a cosine.
+  sched = optim.group_schedule(optim.GroupConfig("stage1", 1.0, warmup_fraction=0.25,
+                                                 final_lr_fraction=0.1), 100)
+  warm = lambda t: 1 / 25 + (1 - 1 / 25) * t / 25  # 25 warmup steps
+  np.testing.assert_allclose([float(sched(t)) for t in (0, 12, 25, 100)],
+                             [warm(0), warm(12), 1.0, 0.1], rtol=1e-5)
   rates = [optim.learning_rates(cfg, total, s) for s in range(total)]
   assert all(float(r["correction"]) == 0 for r in rates[:8])
   assert all(float(r["metric"]) == 0 for r in rates[8:])

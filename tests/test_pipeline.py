@@ -92,6 +92,22 @@ def test_host_shards_disjoint_and_covering(n):
   assert all(len(s) >= n // 3 for s in shards)
 
 
+def test_a_sample_is_transformed_alike_on_one_host_or_many():
+  # Random views and crops depend on the record, not on its place in a host's stream: the same
+  # global batch, whatever the number of hosts (multi-host training matches a single process).
+  src = FakeSource(12, views_of=lambda i: 3)
+  cfg = _config(num_epochs=1, batch_size=4, random_views=True, random_crop=True, min_views=1)
+  by_index = lambda batches: {int(i): (b["view_mask"][k].sum(), b["images"][k].sum())
+                              for b in batches for k, i in enumerate(b["index"])}
+  one = by_index(pipeline.build_dataset(src, cfg, shard_index=0, shard_count=1))
+  two = {**by_index(pipeline.build_dataset(src, cfg, shard_index=0, shard_count=2)),
+         **by_index(pipeline.build_dataset(src, cfg, shard_index=1, shard_count=2))}
+  assert one.keys() == two.keys() == set(range(12))
+  for i in one:
+    assert one[i][0] == two[i][0] and np.isclose(one[i][1], two[i][1]), i
+  assert len({int(v[0]) for v in one.values()}) > 1  # the views are random at all
+
+
 def _blob(K_, point, shape, sigma):
   """A Gaussian blob centred where K projects `point`, in continuous pixel coordinates (pixel (i, j)
   spans [j, j+1) x [i, i+1), as the synthetic world renders)."""

@@ -3,7 +3,7 @@
   per source k:  range(len) -> shuffle(seed_k, reshuffled every epoch) -> [host::host_count] -> repeat
                  -> map(source[i])
   mix by weights (grain's proportional interleave; a single source skips it)
-  -> random_map: check values, pick views, decode (cv2), resize + crop with the intrinsics updated,
+  -> map: check values, pick views, decode (cv2), resize + crop with the intrinsics updated,
      satellite and poses into one metric frame (`canonicalize`)
   -> to_iter_dataset (thread prefetch) -> skip-and-batch (static shapes) -> optional mp_prefetch
 
@@ -307,11 +307,17 @@ class _Load(grain.transforms.Map):
     return sample
 
 
-class _Transform(grain.transforms.RandomMap):
+class _Transform(grain.transforms.Map):
   """Raw sample -> fixed-shape sample: values checked, the first views decoded, resized + cropped,
-  satellite and poses canonicalised."""
+  satellite and poses canonicalised.
 
-  def __init__(self, config):
+  Its randomness (how many views, where to crop) is a pure function of (seed, source, record
+  index), not of the sample's position in this host's stream: a sample is transformed alike on one
+  host or many, and after a resume.
+  """
+
+  def __init__(self, config, seed: int):
+    self._seed = int(seed)
     self._size = tuple(config.image_size)
     self._sat_size, self._mpp = int(config.satellite_size), float(config.meters_per_pixel)
     self._alignment = str(config.satellite_alignment)
@@ -325,9 +331,10 @@ class _Transform(grain.transforms.RandomMap):
     if not 1 <= self._min_views <= self._num_views:
       raise ValueError(f"need 1 <= min_views <= num_views, got {self._min_views}, {self._num_views}")
 
-  def random_map(self, element, rng: np.random.Generator):
+  def map(self, element):
     if isinstance(element, _Skipped):
       return element
+    rng = np.random.default_rng([self._seed, int(element["source_id"]), int(element["index"])])
     try:
       return self._transform(element, rng)
     except BadSampleError as e:
@@ -521,7 +528,7 @@ def build_dataset(sources: Mapping[str, Sequence] | Sequence, config, *,
     ds = per_source[0]
   else:
     ds = grain.MapDataset.mix(per_source, None if weights is None else [weights[n] for n in names])
-  ds = ds.random_map(_Transform(config), seed=_derived_seed(config.seed, 1))
+  ds = ds.map(_Transform(config, _derived_seed(config.seed, 1)))
   ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=int(config.num_threads),
                                             prefetch_buffer_size=int(config.prefetch_buffer_size)))
   ds = _SkipAndBatchIterDataset(ds, config.batch_size // shard_count, bool(config.drop_remainder))
@@ -539,6 +546,25 @@ def batch_sharding(mesh: jax.sharding.Mesh, axis: str | Sequence[str] = "data"
                    ) -> jax.sharding.NamedSharding:
   """Leading (batch) dimension split over `axis` of `mesh`, the rest replicated."""
   return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(axis))
+
+
+def batch_shapes(config, sharding: jax.sharding.Sharding | None = None) -> dict[str, Any]:
+  """ShapeDtypeStructs of a global batch of `build_dataset` -> `make_global_batch` (float32 and
+  int32 as on device without x64), for lowering a step without data; `extra_keys` are not known
+  here and left out."""
+  B, N = int(config.batch_size), int(config.num_views)
+  H, W = (int(v) for v in config.image_size)
+  S = int(config.satellite_size)
+  f32, i32 = np.float32, np.int32
+  shapes = {"images": ((B, N, H, W, 3), f32), "depth": ((B, N, H, W), f32),
+            "intrinsics": ((B, N, 3, 3), f32), "cam_to_world": ((B, N, 4, 4), f32),
+            "view_mask": ((B, N), bool), "satellite": ((B, S, S, 3), f32),
+            "meters_per_pixel": ((B,), f32), "gps_noisy": ((B, 3), f32), "gps_true": ((B, 3), f32),
+            "lat_lon": ((B, 2), f32), "source_id": ((B,), i32), "index": ((B,), i32),
+            "sample_mask": ((B,), bool)}
+  shapes.update({k: ((B, N, H, W), np.uint8) for k in config.extra_view_keys})
+  return {k: jax.ShapeDtypeStruct(shape, dtype, sharding=sharding)
+          for k, (shape, dtype) in shapes.items()}
 
 
 def make_global_batch(batch: dict[str, Any], sharding: jax.sharding.NamedSharding) -> dict[str, Any]:

@@ -1,0 +1,294 @@
+"""satjax.trainer: stages and freezing as data, one trace per stage, resume bit for bit, sharding,
+two processes, non-finite stops, and configs that fail early.
+
+Every run uses the synthetic smoke config (the smallest model that has every part), so the
+persistent compilation cache serves the repeated programs: one straight run compiles, the resumed
+and killed runs reuse it.
+"""
+
+import json
+import os
+import pathlib
+import socket
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from satjax import checkpoint, objective, optim, trainer
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+SMOKE = str(REPO / "configs" / "synthetic.py") + ":smoke"
+
+
+def smoke(**overrides):
+  """The smoke config (4 steps: 3 in stage 1, 1 in stage 2), unlocked, with overrides."""
+  from configs import synthetic
+  c = synthetic.get_config("smoke")
+  c.eval.protocols = ()
+  c.mesh_shape = (1, 1)  # batch 2: one device (the mesh tests take 8)
+  c.checkpoint.every_steps = 1
+  c.checkpoint.keep = 10
+  for key, value in overrides.items():
+    node = c
+    *path, leaf = key.split(".")
+    for name in path:
+      node = node[name]
+    node[leaf] = value
+  return c
+
+
+def checkpoint_params(workdir, step):
+  ckpt = checkpoint.Checkpointer(os.path.join(workdir, "checkpoints"))
+  params, meta = ckpt.restore_params(step)
+  ckpt.close()
+  return jax.tree.map(np.asarray, params), meta
+
+
+def init_params(config):
+  """Every parameter at initialisation (trainable and frozen), as numpy."""
+  setup = trainer.make_setup(config, int(config.total_steps))
+  state, frozen = trainer.init_state(setup, config)
+  return jax.tree.map(np.asarray, optim.merge(state.params, frozen))
+
+
+def groups_of(config, params):
+  labels = optim.group_labels(optim.from_config(config.optim), params)
+  out = {}
+  for path, leaf in optim.flat(params).items():
+    out.setdefault(labels[path], {})[path] = leaf
+  return out
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory):
+  """Four steps straight through both stages, a checkpoint after each, traces counted."""
+  workdir = tmp_path_factory.mktemp("straight")
+  traces = []
+  real = objective.predict
+  with pytest.MonkeyPatch.context() as mp:
+    mp.setattr(objective, "predict", lambda *a, **k: (traces.append(1), real(*a, **k))[1])
+    trainer.train_and_evaluate(smoke(), str(workdir))
+  return workdir, len(traces)
+
+
+def test_stage_one_trains_its_groups_and_leaves_the_rest_bit_identical(straight):
+  workdir, _ = straight
+  config = smoke()
+  init = groups_of(config, init_params(config))
+  end1, meta = checkpoint_params(workdir, 3)  # stage 1 is steps [0, 3)
+  assert meta["stage"] == "stage1" and meta["step"] == 3
+  assert "ground" not in end1  # the frozen base is not written into checkpoints
+  after = optim.flat(end1)
+  for path, leaf in init["correction"].items():
+    np.testing.assert_array_equal(after[path], leaf, err_msg=path)
+  for group in ("clone", "metric"):
+    moved = [p for p, leaf in init[group].items() if not np.array_equal(after[p], leaf)]
+    assert len(moved) > len(init[group]) // 2, (group, len(moved), len(init[group]))
+
+
+def test_stage_two_trains_only_the_correction(straight):
+  workdir, _ = straight
+  config = smoke()
+  labels = optim.group_labels(optim.from_config(config.optim), init_params(config))
+  end1, end2 = (optim.flat(checkpoint_params(workdir, s)[0]) for s in (3, 4))
+  for path in end1:
+    same = np.array_equal(end1[path], end2[path])
+    assert same == (labels[path] != "correction"), path
+
+
+def test_one_trace_per_stage(straight):
+  _, traces = straight
+  assert traces == 2  # stage 1 and stage 2, both compiled before the first step; no retrace
+
+
+def test_logs_and_config_are_written(straight):
+  workdir, _ = straight
+  rows = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+  assert [r["step"] for r in rows] == [1, 2, 3, 4]
+  assert [r["stage"] for r in rows] == ["stage1"] * 3 + ["stage2"]
+  for key in ("loss", "scale", "rot", "trans", "triplet", "points", "grad_norm", "lr/metric",
+              "lr/clone", "lr/correction", "steps_per_s", "eta_s", "num_skipped"):
+    assert key in rows[-1], key
+  assert rows[-1]["lr/metric"] == 0 and rows[0]["lr/correction"] == 0
+  assert json.loads((workdir / "config.json").read_text())["task"] == "metric"
+  assert list((workdir / "tensorboard").glob("events.out.tfevents.*"))
+
+
+def test_resume_is_bit_identical(straight, tmp_path):
+  workdir, _ = straight
+  trainer.train_and_evaluate(smoke(), str(tmp_path), stop_after=2)
+  assert checkpoint.Checkpointer(tmp_path / "checkpoints").latest_step() == 2
+  trainer.train_and_evaluate(smoke(), str(tmp_path))
+  want, got = checkpoint_params(workdir, 4)[0], checkpoint_params(tmp_path, 4)[0]
+  jax.tree.map(np.testing.assert_array_equal, got, want)
+  steps = [json.loads(line)["step"] for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+  assert steps == [1, 2, 3, 4]
+
+
+KILL_DURING_SAVE = textwrap.dedent("""
+    import os, sys, threading
+    sys.path.insert(0, {repo!r})
+    from satjax import checkpoint, trainer
+    from tests.test_trainer import smoke
+    real = checkpoint.Checkpointer.save
+    def save(self, step, *args, **kwargs):
+      real(self, step, *args, **kwargs)
+      if step == 3:  # the asynchronous write of step 3 has started: die in the middle of it
+        os._exit(17)
+    checkpoint.Checkpointer.save = save
+    trainer.train_and_evaluate(smoke(), sys.argv[1])
+""")
+
+
+def test_a_process_killed_while_saving_resumes_from_the_previous_checkpoint(straight, tmp_path):
+  workdir, _ = straight
+  env = {**os.environ, "PYTHONPATH": str(REPO)}
+  run = subprocess.run([sys.executable, "-c", KILL_DURING_SAVE.format(repo=str(REPO)),
+                        str(tmp_path)], env=env, capture_output=True, text=True, timeout=600)
+  assert run.returncode == 17, run.stderr[-3000:]
+  latest = checkpoint.Checkpointer(tmp_path / "checkpoints").latest_step()
+  assert latest in (2, 3)  # 3 only if the write had finished; a torn one is never "latest"
+  trainer.train_and_evaluate(smoke(), str(tmp_path))
+  jax.tree.map(np.testing.assert_array_equal, checkpoint_params(tmp_path, 4)[0],
+               checkpoint_params(workdir, 4)[0])
+
+
+def test_a_non_finite_loss_stops_naming_the_step_and_keeps_the_last_checkpoint(tmp_path):
+  # A learning rate that blows the parameters up after the first update.
+  config = smoke(**{"optim.groups.metric.learning_rate": 1e30, "log_every_steps": 1})
+  with pytest.raises(FloatingPointError, match=r"non-finite loss at step \d") as info:
+    trainer.train_and_evaluate(config, str(tmp_path))
+  assert any(t in str(info.value) for t in trainer.make_task(config).terms + ("gradient",))
+  latest = checkpoint.Checkpointer(tmp_path / "checkpoints").latest_step()
+  params, _ = checkpoint_params(tmp_path, latest)
+  assert all(np.isfinite(leaf).all() for leaf in jax.tree.leaves(params))
+
+
+def base_config(mesh_shape):
+  """Stage 0 of the smoke config (the Pi3 base with Pi3's own loss, all of it trained: the regex
+  says so), one step of a batch of 8 on `mesh_shape`."""
+  from configs import synthetic
+  c = synthetic.get_config("base,smoke")
+  c.data.batch_size = 8
+  c.mesh_shape, c.total_steps = mesh_shape, 1
+  # Adam's first step is lr * g / (|g| + eps): with the default eps every gradient, however small,
+  # moves its parameter by about lr, so the meshes' different summation orders (a random Pi3's
+  # camera-head SVD makes some gradients sensitive to them) would show far above 1e-5. With
+  # eps = 1 the step is about lr * g: still the whole train step, but well conditioned.
+  c.optim.eps = 1.0
+  return c
+
+
+def _one_step(workdir, mesh_shape):
+  config = base_config(mesh_shape)
+  trainer.train_and_evaluate(config, str(workdir))
+  target = trainer.make_setup(base_config((1, 1)), 1).state_shapes.params  # restored on 1 device
+  ckpt = checkpoint.Checkpointer(os.path.join(workdir, "checkpoints"))
+  params, _ = ckpt.restore_params(1, target)
+  ckpt.close()
+  return jax.tree.map(np.asarray, params)
+
+
+@pytest.fixture(scope="module")
+def one_device_step(tmp_path_factory):
+  return _one_step(tmp_path_factory.mktemp("mesh11"), (1, 1))
+
+
+@pytest.mark.parametrize("mesh_shape", [(8, 1), (4, 2)])
+def test_one_step_is_the_same_on_every_mesh(mesh_shape, one_device_step, tmp_path):
+  got = _one_step(tmp_path, mesh_shape)
+  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=1e-5), got,
+               one_device_step)
+  # The regex list trains the ground Pi3 here: it moved.
+  init = init_params(base_config((1, 1)))["ground"]
+  moved = [not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(got["ground"]),
+                                                     jax.tree.leaves(init))]
+  assert sum(moved) > len(moved) // 2
+
+
+TWO_PROCESSES = textwrap.dedent("""
+    import os, sys
+    os.environ["XLA_FLAGS"] += " --xla_force_host_platform_device_count=4"
+    sys.path.insert(0, {repo!r})
+    from satjax import trainer
+    trainer.initialize_distributed("127.0.0.1:{port}", 2, int(sys.argv[1]))
+    from tests.test_trainer import base_config
+    trainer.train_and_evaluate(base_config((8, 1)), sys.argv[2])
+""")
+
+
+def test_two_processes_train_like_one(one_device_step, tmp_path):
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+  env = {**os.environ, "PYTHONPATH": str(REPO), "XLA_FLAGS": " ".join(
+      f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f)}
+  script = TWO_PROCESSES.format(repo=str(REPO), port=port)
+  procs = [subprocess.Popen([sys.executable, "-c", script, str(i), str(tmp_path / "run")], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+           for i in range(2)]
+  outs = [p.communicate(timeout=900)[0] for p in procs]
+  for p, out in zip(procs, outs):
+    assert p.returncode == 0, out[-3000:]
+  target = trainer.make_setup(base_config((1, 1)), 1).state_shapes.params
+  ckpt = checkpoint.Checkpointer(tmp_path / "run" / "checkpoints")
+  got = jax.tree.map(np.asarray, ckpt.restore_params(1, target)[0])
+  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=1e-5), got,
+               one_device_step)
+
+
+def test_frozen_parameters_cost_no_backward():
+  """The train step differentiates only what the config trains: freezing the ground Pi3 removes
+  its backward (about twice its forward) from the program, training it adds it back."""
+  cost = {}
+  for name, rules in (("frozen", None), ("trained", ((r"^ground/", "clone"),))):
+    config = smoke(**{"total_steps": 1, "optim.stages": (("stage1", 1.0),),
+                      "optim.groups.correction.stage": "stage1"})
+    if rules:
+      config.optim.param_groups = rules + tuple(config.optim.param_groups[1:])
+    cost[name] = trainer.lower_train_step(config).cost_analysis()["flops"]
+  from satjax.models.pi3 import Pi3
+  config = smoke()
+  task = trainer.make_task(config)
+  B, N = config.data.batch_size, config.data.num_views
+  images = jax.ShapeDtypeStruct((B, N, *config.data.image_size, 3), jnp.float32)
+  pi3 = jax.eval_shape(trainer._pi3_init(task), jax.random.key(0))
+  ground_forward = jax.jit(lambda p, x: Pi3(task.model.pi3).apply({"params": p}, x)).lower(
+      pi3, images).cost_analysis()["flops"]
+  assert cost["trained"] - cost["frozen"] > 1.5 * ground_forward, (cost, ground_forward)
+
+
+@pytest.mark.parametrize("name", ["synthetic", "kitti", "nuscenes", "oxford"])
+def test_every_config_builds_locks_and_rejects_typos(name):
+  module = __import__(f"configs.{name}", fromlist=["get_config"])
+  args = {"synthetic": ["", "base", "smoke", "ablation=nosat"],
+          "kitti": ["", "variant=tiny", "ablation=nocorrection"],
+          "nuscenes": ["", "variant=tiny,ablation=nosat"], "oxford": ["", "variant=tiny"]}[name]
+  for arg in args:
+    config = module.get_config(arg or None)
+    config.lock()
+    trainer.make_task(config)
+    optim.from_config(config.optim)
+    with pytest.raises(AttributeError):
+      config.total_stepz = 3
+    with pytest.raises(ValueError, match="unknown config argument"):
+      module.get_config("varient=tiny")
+
+
+def test_a_missing_dataset_root_stops_before_anything_compiles(tmp_path):
+  from configs import kitti
+  config = kitti.get_config("variant=tiny")
+  config.train_data.kitti.args.root = str(tmp_path / "nowhere")
+  with pytest.raises(FileNotFoundError, match="Cross-View KITTI.*--config.train_data.kitti"):
+    trainer.train_and_evaluate(config, str(tmp_path / "run"))
+  assert not (tmp_path / "run" / "checkpoints").exists()
+  config = kitti.get_config()
+  config.train_data.kitti.args.root = str(tmp_path)
+  config.eval_data = {}
+  with pytest.raises(FileNotFoundError, match="huggingface.co/yyfz233/Pi3"):
+    trainer.train_and_evaluate(config, str(tmp_path / "run"))
