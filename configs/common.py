@@ -59,6 +59,7 @@ def ablate(config: ml_collections.ConfigDict, ablation: str) -> None:
   """The paper's Table 6 switches: '' (full), 'nosat' (w/o Sat), 'nocorrection' (w/o Correction)."""
   if ablation == "nosat":
     config.model.use_satellite = False
+    config.model.ground_only_baseline = False  # the model is that baseline already
   elif ablation == "nocorrection":
     config.model.use_correction = False
   elif ablation:
