@@ -50,8 +50,16 @@ def skeleton(model: satmetric.SatMetricConfig) -> ml_collections.ConfigDict:
   c.checkpoint = ml_collections.ConfigDict({"every_steps": 1000, "keep": 2})
   c.mesh_shape = (-1, 1)  # (data, fsdp); -1 takes the remaining devices
   c.sharding_rules = ((r".*", "fsdp"),)  # (regex over param paths, "fsdp" | "replicated")
-  c.eval = ml_collections.ConfigDict({"batch_size": 8, "protocols": ("localization",),
-                                      "max_samples": -1})
+  c.eval = ml_collections.ConfigDict({
+      "protocols": ("localization",),  # see satjax.evaluate.PROTOCOLS
+      "batch_size": 8,
+      "max_samples": -1,  # per eval source; -1: all
+      "max_depth": 80.0,  # depth metrics count 0 < gt < max_depth (0: no cap)
+      "icp_threshold": 0.1,  # point clouds: ICP correspondence distance, metres (Pi3's protocol)
+      "pointcloud_max_points": 0,  # 0: every valid point (Pi3's protocol); else a seeded subset
+      "baselines": {},  # {method: .npz of its predictions} (docs/evaluation.md)
+      "result_line": False,  # print the one-line RESULT summary after the final evaluation
+  })
   return c
 
 

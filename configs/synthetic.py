@@ -32,6 +32,11 @@ def get_config(arg=None):
   c.eval_data.test_cross_area = dict(kind="synthetic", args=dict(
       split="test_cross_area", num_samples=64, seed=0, noise="eval"))
   c.init.pi3_checkpoint = BASE_CHECKPOINT
+  c.eval.protocols = ("video_depth", "mono_depth", "localization", "pointcloud", "ablation")
+  c.eval.max_depth = 0.0  # the world's depth is exact to its horizon
+  c.eval.icp_threshold = 1.0
+  c.eval.pointcloud_max_points = 8000
+  c.eval.result_line = True
   c.total_steps = 1000
   c.log_every_steps = 50
   c.checkpoint.every_steps = 500
@@ -69,6 +74,8 @@ def shrink_to_smoke(c) -> None:
   c.train_data.synthetic.args.num_samples = 16
   c.train_data.synthetic.args.settings = settings
   c.eval_data.test_cross_area.args.num_samples = 4
+  c.eval.batch_size = 2
+  c.eval.pointcloud_max_points = 500
   c.eval_data.test_cross_area.args.settings = settings
   c.total_steps = 4
   c.log_every_steps = 1

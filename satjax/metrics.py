@@ -478,7 +478,7 @@ def accuracy_completion(pred, gt, pred_normals, gt_normals) -> dict:
 
 
 def reconstruction_metrics(pred_points, gt_points, mask, icp_threshold: Optional[float] = 0.1,
-                           normals_k: int = 30) -> dict:
+                           normals_k: int = 30, with_scale: bool = True) -> dict:
   """Pi3's multi-view reconstruction metrics of one scene.
 
   Umeyama Sim(3) of the valid predicted points onto the GT, then (unless icp_threshold is None)
@@ -490,6 +490,8 @@ def reconstruction_metrics(pred_points, gt_points, mask, icp_threshold: Optional
     pred_points: (N, H, W, 3) predicted point maps in one frame (any scale).
     gt_points: (N, H, W, 3) ground-truth point maps.
     mask: (N, H, W) bool, valid GT points (Pi3: GT depth > 1e-4).
+    with_scale: False aligns rigidly (Umeyama without its scale): for predictions that are metric,
+      whose scale error must show ("Pred" rows); True is Pi3's Sim(3) ("GT scale" rows).
 
   Returns:
     `accuracy_completion`'s dict.
@@ -501,7 +503,7 @@ def reconstruction_metrics(pred_points, gt_points, mask, icp_threshold: Optional
   if not mask.any():
     raise ValueError("reconstruction_metrics: the mask has no valid point")
   src, dst = pred[mask].astype(np.float64), gt[mask].astype(np.float64)  # (P, 3), row-major
-  c, r, t = umeyama(src, dst)
+  c, r, t = umeyama(src, dst, with_scale)
   src = c * src @ r.T + t
   if icp_threshold is not None:
     T, _, _ = icp_point_to_point(src, dst, icp_threshold)

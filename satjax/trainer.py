@@ -32,7 +32,8 @@ import ml_collections
 import numpy as np
 import optax
 
-from satjax import checkpoint, geometry, losses, objective, optim, sharding, static_config, writer
+from satjax import (checkpoint, evaluate, geometry, losses, objective, optim, sharding,
+                    static_config, viz, writer)
 from satjax.data import pipeline, sources as data_sources
 from satjax.models import convert, satmetric
 from satjax.models.pi3 import Pi3
@@ -164,8 +165,9 @@ def _shardings(shapes: Any) -> Any:
   return jax.tree.map(lambda s: s.sharding, shapes)
 
 
-def init_state(setup: Setup, config: ml_collections.ConfigDict) -> tuple[TrainState, Any]:
-  """(the initial train state, the frozen params), created already sharded."""
+def init_params(setup: Setup, config: ml_collections.ConfigDict) -> tuple[Any, Any]:
+  """(trainable, frozen) initial parameters, created already sharded: the base Pi3 from
+  config.init.pi3_checkpoint (random without one), the rest from the config's seed."""
   task = setup.task
   rng = jax.random.key(config.seed)
   ground_sh = _shardings(setup.param_shapes["ground"])
@@ -176,7 +178,14 @@ def init_state(setup: Setup, config: ml_collections.ConfigDict) -> tuple[TrainSt
   else:
     pi3 = jax.jit(_pi3_init(task), out_shardings=ground_sh)(rng)
   params = jax.jit(_build_params(task), out_shardings=_shardings(setup.param_shapes))(rng, pi3)
-  trainable, frozen = optim.split(params, setup.labels, setup.trainable_groups)
+  return optim.split(params, setup.labels, setup.trainable_groups)
+
+
+def init_state(setup: Setup, config: ml_collections.ConfigDict) -> tuple[TrainState, Any]:
+  """(the initial train state, the frozen params), created already sharded."""
+  task = setup.task
+  rng = jax.random.key(config.seed)
+  trainable, frozen = init_params(setup, config)
   opt_state = jax.jit(setup.tx.init, out_shardings=_shardings(setup.state_shapes.opt_state))(
       trainable)
   state = TrainState(step=jnp.zeros((), jnp.int32), params=trainable, opt_state=opt_state,
@@ -294,6 +303,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   the next call resumes there. The schedule is always the one of the full `total_steps`.
   """
   quiet_library_logs()
+  t_start = time.perf_counter()
   workdir = os.path.abspath(workdir)
   data_sources.check_paths(config)  # missing data or checkpoints stop here, before compiling
   train, weights = data_sources.train_sources(config)
@@ -360,12 +370,53 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
                 {**meta, "step": done, "stage": stage})
     if not finish:
       batch = next_batch()
+    if config.eval_every_steps and done % config.eval_every_steps == 0 and not finish:
+      _evaluate(config, workdir, optim.merge(state.params, frozen), done, setup.mesh, log)
   ckpt.wait()
   ckpt.close()
-  if task.kind == "base" and end == total_steps:
+  final = end == total_steps
+  if jax.process_index() == 0 and os.path.exists(os.path.join(workdir, "metrics.jsonl")):
+    viz.plot_curves(os.path.join(workdir, "metrics.jsonl"), os.path.join(workdir, "curves.png"))
+  if task.kind == "base" and final:
     export_base(os.path.join(workdir, "pi3"), task, optim.merge(state.params, frozen))
+  results = {}
+  if final and task.kind == "metric" and config.eval.protocols:
+    results = _evaluate(config, workdir, optim.merge(state.params, frozen), end, setup.mesh, log)
+    for name in config.eval.protocols:
+      print(evaluate.markdown_table(name, results[name]))
+    if config.eval.result_line:
+      print(evaluate.result_line(results, time.perf_counter() - t_start))
   log.close()
-  return {} if metrics is None else {k: float(v) for k, v in jax.device_get(metrics).items()}
+  last = {} if metrics is None else {k: float(v) for k, v in jax.device_get(metrics).items()}
+  return {"train": last, "eval": results}
+
+
+def _evaluate(config, workdir, params, step, mesh, log) -> dict:
+  results = evaluate.evaluate(config, params, workdir, step=step, mesh=mesh)
+  flat = {f"{p}/{src}/{row}/{k}": v for p, by_src in results.items() for src, rows in by_src.items()
+          for row, vals in rows.items() for k, v in vals.items()}
+  log.write(step, flat, "eval_metrics.jsonl")
+  return results
+
+
+def restore_for_eval(config: ml_collections.ConfigDict, workdir: str, step: int | None = None,
+                     ) -> tuple[Any, int, Setup]:
+  """(the full params of `step` (default: the latest) of the run in workdir, step, setup): the
+  trainable ones from its checkpoint, the frozen ones from where the config takes them."""
+  ckpt = checkpoint.Checkpointer(os.path.join(os.path.abspath(workdir), "checkpoints"))
+  step = ckpt.latest_step() if step is None else int(step)
+  if step is None:
+    raise FileNotFoundError(f"no checkpoint under {workdir}/checkpoints: train first "
+                            "(python train.py --config=... --workdir=...)")
+  if step not in ckpt.all_steps():
+    raise FileNotFoundError(f"no checkpoint of step {step} under {workdir}/checkpoints; there are "
+                            f"{ckpt.all_steps()}")
+  setup = make_setup(config, max(step, 1))
+  data_sources.check_paths(config)
+  _, frozen = init_params(setup, config)
+  trainable, _ = ckpt.restore_params(step, setup.state_shapes.params)
+  ckpt.close()
+  return optim.merge(trainable, frozen), step, setup
 
 
 def _train_item(state: TrainState) -> dict[str, jax.Array]:

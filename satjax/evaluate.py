@@ -1,0 +1,534 @@
+"""Evaluation: the paper's protocols on a trained model, what `python eval.py` runs.
+
+    eval sources -> pipeline (every sample once, padded last batch) -> one jitted predict
+    -> each protocol's per-batch stats (satjax.metrics: exact (sum, count) pairs, per-sample medians)
+    -> gathered over hosts -> DIR/eval/<protocol>.json, a Markdown table, pictures
+
+Protocols (an explicit table, `PROTOCOLS`):
+  mono_depth    paper Table 1: the model on view 0 alone (the others masked out), metric depth
+  video_depth   Table 2: every view; rows "GT scale" (one scale per sequence, the L1-optimal beta_hat)
+                and "Pred" (metric as predicted)
+  pointcloud    Table 3: Accuracy / Completion / Normal Consistency of the satellite-frame point
+                cloud; "GT scale" rows align by Sim(3), "Pred" rows rigidly (scale errors show)
+  localization  Tables 4-5: position, lateral, longitudinal, yaw errors and recalls from the prior,
+                the prior's own errors beside them, and recall against a correlation confidence
+  ablation      Table 6: Acc / Comp / NC of "w/o Sat" (the in-run ground-only baseline, when the
+                model has one), "w/o Correction" (dX = 0) and the full model
+Every table has the frozen base Pi3 aligned to the ground-truth scale, and other methods'
+predictions when the config names files of them (docs/evaluation.md has the format).
+
+Rows of the depth tables: "Ours" (beta (X + dX)), "Ours, GT scale" (beta_hat (X + dX)), "w/o Sat"
+(the baseline's beta X), "Pi3, GT scale" (beta_hat X). The scale error of a sample is
+|beta / beta_hat - 1|, beta_hat its L1-optimal scale (the scale loss's target).
+"""
+
+import dataclasses
+import functools
+import json
+import logging
+import math
+import os
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from satjax import bev, geometry, losses, metrics, objective, viz
+from satjax.data import pipeline
+from satjax.models import satmetric
+
+# --------------------------------------------------------------------------------------------------
+# What every protocol reads: one jitted predict per run
+
+
+def eval_data_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """The data block for evaluation: every sample once, in order, all its views, no augmentation."""
+  d = ml_collections.ConfigDict(config.data.to_dict())
+  d.update(batch_size=int(config.eval.batch_size), shuffle=False, num_epochs=1,
+           drop_remainder=False, random_views=False, random_crop=False, min_views=1)
+  return d
+
+
+def make_predict(model: satmetric.SatMetricConfig, obj: objective.ObjectiveConfig) -> Callable:
+  """(params, batch) -> everything the protocols read, on device; jit once per run."""
+
+  @jax.jit
+  def predict(params, batch):
+    pred = objective.predict(model, obj, params, batch)
+    tgt = objective.targets(batch)
+    X = pred["local_points"]
+    fit = lambda p: jax.vmap(losses.beta_hat)(p, tgt["gt_local_points"], None, tgt["point_mask"])
+    out = {k: pred[k] for k in ("beta", "C_r", "C_t", "local_points", "delta_points",
+                                "metric_camera_poses", "relative_poses", "points_sat")}
+    out.update(beta_hat=fit(X), gt_local_points=tgt["gt_local_points"],
+               point_mask=tgt["point_mask"], view_mask=tgt["view_mask"],
+               pose=jnp.concatenate([pred["C_t"][:, :2], _heading(pred["C_r"])[:, None]], -1))
+    if "corr" in pred:
+      out.update(corr=pred["corr"], position_corr=pred["position_corr"])
+    if "baseline" in pred:  # the ground-only beta and C, placing the uncorrected points
+      b = pred["baseline"]
+      placed = satmetric.compose_metric(X, pred["relative_poses"], jnp.zeros_like(X), b["beta"],
+                                        b["C_r"], b["C_t"], model.pose_composition)
+      out["baseline"] = {"beta": b["beta"], "points_sat": placed["points_sat"],
+                         "pose": jnp.concatenate([b["C_t"][:, :2], _heading(b["C_r"])[:, None]],
+                                                 -1)}
+    return out
+
+  return predict
+
+
+def _heading(R: jax.Array) -> jax.Array:
+  """(B, 3, 3) camera -> satellite rotations -> (B,) yaw of the optical axis (CCW from +x)."""
+  return jnp.arctan2(R[:, 1, 2], R[:, 0, 2])
+
+
+def only_view_0(batch: dict[str, Any]) -> dict[str, Any]:
+  """The batch with every view but the query masked out: the model sees a single image."""
+  mask = np.asarray(batch["view_mask"]).copy()
+  mask[:, 1:] = False
+  return {**batch, "view_mask": mask}
+
+
+# --------------------------------------------------------------------------------------------------
+# Protocols: update(batch, pred) per batch (host numpy), then stats; rows -> {metric: value}
+
+
+def _depth_rows(pred: dict, with_baseline: bool) -> dict[str, np.ndarray]:
+  """{row: (B, N, H, W) depth}: the model's metric prediction and the GT-scale rows."""
+  X, dX = pred["local_points"], pred["delta_points"]
+  beta, bh = pred["beta"][:, None, None, None], pred["beta_hat"][:, None, None, None]
+  rows = {"Ours": beta * (X + dX)[..., 2], "Ours, GT scale": bh * (X + dX)[..., 2],
+          "Pi3, GT scale": bh * X[..., 2]}
+  if with_baseline and "baseline" in pred:
+    rows["w/o Sat"] = pred["baseline"]["beta"][:, None, None, None] * X[..., 2]
+  return rows
+
+
+class _Protocol:
+  """Accumulates per-batch stats of named rows; `result()` gives {row: {metric: value}}."""
+  name: str
+  view0_only = False
+
+  def __init__(self, config: ml_collections.ConfigDict, extra_rows: dict[str, Any]):
+    self.config, self.extra, self.stats = config, extra_rows, {}
+
+  def add(self, row: str, stats: dict) -> None:
+    self.stats[row] = metrics.merge(self.stats.get(row, {}), _gather(stats))
+
+  def result(self) -> dict[str, dict[str, float]]:
+    return {row: metrics.summarize(s) for row, s in self.stats.items()}
+
+
+class MonoDepth(_Protocol):
+  name = "mono_depth"
+  view0_only = True
+  columns = ("abs_rel", "sq_rel", "rmse", "log_rmse", "delta_1.25", "delta_1.25^2", "delta_1.25^3")
+
+  def update(self, batch, pred):
+    sample = np.asarray(batch["sample_mask"])
+    gt = np.asarray(batch["depth"])[:, :1]
+    max_depth = self.config.eval.max_depth or None
+    for row, depth in {**_depth_rows(pred, True), **_file_rows(self.extra, batch, "depth")}.items():
+      m = metrics.depth_metrics(depth[:, :1], gt, "metric", max_depth=max_depth)
+      self.add(row, metrics.depth_stats(m, sample[:, None]))
+    valid = sample & (pred["beta_hat"] > 0)
+    self.add("scale error", {"Ours": metrics.Median(
+        np.abs(pred["beta"] / np.where(valid, pred["beta_hat"], 1) - 1), valid), **(
+        {"w/o Sat": metrics.Median(np.abs(pred["baseline"]["beta"] / np.where(
+            valid, pred["beta_hat"], 1) - 1), valid)} if "baseline" in pred else {})})
+
+
+class VideoDepth(MonoDepth):
+  name = "video_depth"
+  view0_only = False
+
+  def update(self, batch, pred):
+    sample = np.asarray(batch["sample_mask"])
+    gt = np.where(np.asarray(pred["view_mask"])[..., None, None], np.asarray(batch["depth"]), 0)
+    for row, depth in {**_depth_rows(pred, True), **_file_rows(self.extra, batch, "depth")}.items():
+      m = metrics.depth_metrics(depth, gt, "metric", max_depth=self.config.eval.max_depth or None,
+                                pooled_ndim=3)
+      self.add(row, metrics.depth_stats(m, sample))
+    valid = sample & (pred["beta_hat"] > 0)
+    err = lambda beta: metrics.Median(np.abs(beta / np.where(valid, pred["beta_hat"], 1) - 1), valid)
+    self.add("scale error", {"Ours": err(pred["beta"]), **(
+        {"w/o Sat": err(pred["baseline"]["beta"])} if "baseline" in pred else {})})
+
+
+def _world_points(pred: dict, which: str) -> np.ndarray:
+  """(B, N, H, W, 3) satellite-frame points of a row: 'ours' T' X', 'nocorr' with dX = 0,
+  'base' the base Pi3's X (its scale-free frame of view 0; only Sim(3) rows use it)."""
+  X, T = pred["local_points"], pred["metric_camera_poses"]
+  if which == "ours":
+    return pred["points_sat"]
+  if which == "nocorr":
+    metric = pred["beta"][:, None, None, None, None] * X
+    return np.einsum("bnij,bnhwj->bnhwi", T[..., :3, :3], metric) + T[:, :, None, None, :3, 3]
+  rel = pred["relative_poses"]
+  return np.einsum("bnij,bnhwj->bnhwi", rel[..., :3, :3], X) + rel[:, :, None, None, :3, 3]
+
+
+class PointCloud(_Protocol):
+  name = "pointcloud"
+  columns = ("acc_mean", "acc_median", "comp_mean", "comp_median", "nc_mean", "nc_median")
+  rows_of = {"Ours": ("ours", False), "Ours, GT scale": ("ours", True),
+             "Pi3, GT scale": ("base", True)}
+
+  def _gt(self, batch, pred):
+    poses = np.asarray(batch["cam_to_world"], np.float64)
+    gt = pred["gt_local_points"]
+    return np.einsum("bnij,bnhwj->bnhwi", poses[..., :3, :3], gt) + poses[:, :, None, None, :3, 3]
+
+  def _scene(self, pred_pts, gt_pts, mask, with_scale, index):
+    keep = np.flatnonzero(mask.reshape(-1))
+    limit = self.config.eval.pointcloud_max_points
+    if limit and keep.size > limit:  # the same points for every row of a sample
+      keep = np.sort(np.random.default_rng(index).choice(keep, limit, replace=False))
+    sel = np.zeros(mask.size, bool)
+    sel[keep] = True
+    sel = sel.reshape(mask.shape)
+    return metrics.reconstruction_metrics(pred_pts, gt_pts, sel, self.config.eval.icp_threshold,
+                                          with_scale=with_scale)
+
+  def rows(self, pred):
+    return {row: (_world_points(pred, which), scale) for row, (which, scale) in self.rows_of.items()}
+
+  def update(self, batch, pred):
+    gt, masks = self._gt(batch, pred), np.asarray(pred["point_mask"])
+    sample, index = np.asarray(batch["sample_mask"]), np.asarray(batch["index"])
+    for row, (points, with_scale) in self.rows(pred).items():
+      per = [self._scene(points[b], gt[b], masks[b], with_scale, int(index[b]))
+             if sample[b] and masks[b].sum() >= 32 else None for b in range(len(sample))]
+      if not any(p is not None for p in per):
+        continue
+      keys = next(p for p in per if p is not None).keys()
+      values = {k: np.array([p[k] if p is not None else 0.0 for p in per]) for k in keys}
+      self.add(row, metrics.sample_stats(values, np.array([p is not None for p in per])))
+
+
+class Ablation(PointCloud):
+  name = "ablation"
+  rows_of = {"w/o Correction": ("nocorr", False), "Ours": ("ours", False)}
+
+  def rows(self, pred):
+    rows = super().rows(pred)
+    if "baseline" in pred:
+      rows = {"w/o Sat": (pred["baseline"]["points_sat"], False), **rows}
+    return rows
+
+
+class Localization(_Protocol):
+  name = "localization"
+  columns = ("position_mean", "position_median", "lateral_mean", "lateral_median",
+             "longitudinal_mean", "longitudinal_median", "yaw_mean", "yaw_median",
+             "position_within_1m", "position_within_3m", "position_within_5m",
+             "yaw_within_1deg", "yaw_within_3deg", "yaw_within_5deg")
+  confidence_fractions = (0.25, 0.5, 0.75, 1.0)
+
+  def __init__(self, config, extra_rows):
+    super().__init__(config, extra_rows)
+    self.confidence, self.errors = [], []
+
+  def update(self, batch, pred):
+    sample, true = np.asarray(batch["sample_mask"]), np.asarray(batch["gps_true"])
+    prior = np.asarray(batch["gps_noisy"])
+    rows = {"Ours (regression C)": pred["pose"]}
+    if "position_corr" in pred:
+      rows = {"Ours": np.concatenate([pred["position_corr"], pred["pose"][:, 2:]], -1), **rows}
+    if "baseline" in pred:
+      rows["w/o Sat (regression C)"] = pred["baseline"]["pose"]
+    rows.update(_file_rows(self.extra, batch, "pose"))
+    for i, (row, pose) in enumerate(rows.items()):
+      stats = metrics.localisation_stats(pose, true, prior if i == 0 else None, sample)
+      start = {k[len("start_"):]: v for k, v in stats.items() if k.startswith("start_")}
+      self.add(row, {k: v for k, v in stats.items() if not k.startswith("start_")})
+      if start:
+        self.add("Start (GPS prior)", start)
+    if "corr" in pred:
+      _, search = objective.bev_search(_objective_config(self.config), batch["satellite"].shape[1])
+      conf = correlation_confidence(pred["corr"], search, self.config.objective.triplet_alpha)
+      err = np.asarray(metrics.localisation_errors(rows["Ours"], true)["position"])
+      self.confidence.append(conf[sample])
+      self.errors.append(err[sample])
+
+  def result(self):
+    out = super().result()
+    if self.confidence:
+      conf, err = np.concatenate(_gather_list(self.confidence)), np.concatenate(
+          _gather_list(self.errors))
+      order = np.argsort(-conf)
+      for f in self.confidence_fractions:
+        top = err[order[:max(1, int(round(f * len(err))))]]
+        out[f"Ours, {int(f * 100)} % most confident"] = {
+            "position_median": float(np.median(top)),
+            **{f"position_within_{r}m": float(np.mean(top < r)) for r in (1, 3, 5)},
+            "confidence_min": float(conf[order[max(1, int(round(f * len(err)))) - 1]])}
+    return out
+
+
+def correlation_confidence(corr: np.ndarray, search: bev.Search, alpha: float = 10.0,
+                           radius_m: float = 2.0) -> np.ndarray:
+  """(B, M, M) distance maps -> (B,) confidence in [0, 1] of each arg-min.
+
+  The map as a distribution, p ∝ exp(-alpha d) (alpha as in the triplet loss, which trains d to
+  separate the positive by that sharpness), and the confidence is its mass within radius_m of the
+  arg-min: near 1 when one peak stands out, low when the map is flat or has rival peaks.
+  """
+  corr = np.asarray(corr, np.float64)
+  B, M, _ = corr.shape
+  logits = -alpha * corr.reshape(B, -1)
+  p = np.exp(logits - logits.max(-1, keepdims=True))
+  p /= p.sum(-1, keepdims=True)
+  best = np.argmin(corr.reshape(B, -1), -1)
+  r, c = np.divmod(np.arange(M * M), M)
+  near = (r[None] - (best // M)[:, None]) ** 2 + (c[None] - (best % M)[:, None]) ** 2 <= (
+      radius_m / search.meters_per_pixel) ** 2
+  return (p * near).sum(-1)
+
+
+PROTOCOLS = {p.name: p for p in (MonoDepth, VideoDepth, PointCloud, Localization, Ablation)}
+
+
+# --------------------------------------------------------------------------------------------------
+# Other methods' predictions from files
+
+
+def load_prediction_files(config: ml_collections.ConfigDict) -> dict[str, dict[str, Any]]:
+  """{method: {source: {index: {depth?, pose?}}}} from config.eval.baselines = {method: path}.
+
+  A file is an .npz with `source` (M,) names of config.eval_data entries, `index` (M,) record
+  indices of that source, and `depth` (M, N, H, W) metric depth at the eval resolution and/or
+  `pose` (M, 3) the query camera's (x, y, yaw) in the pipeline's satellite frame
+  (docs/evaluation.md).
+  """
+  out = {}
+  for method, path in (config.eval.get("baselines") or {}).items():
+    with np.load(path) as z:
+      if "index" not in z or "source" not in z:
+        raise ValueError(f"{path}: a prediction file needs 'source' and 'index' arrays")
+      keys = [k for k in ("depth", "pose") if k in z]
+      if not keys:
+        raise ValueError(f"{path}: a prediction file needs 'depth' and/or 'pose'")
+      table = {}
+      for j, (src, idx) in enumerate(zip(z["source"], z["index"])):
+        table.setdefault(str(src), {})[int(idx)] = {k: z[k][j] for k in keys}
+    out[method] = table
+  return out
+
+
+def _file_rows(extra: dict, batch: dict, key: str) -> dict[str, np.ndarray]:
+  rows = {}
+  for method, by_index in extra.items():
+    entries = [by_index.get(int(i)) for i in np.asarray(batch["index"])]
+    if all(e is not None and key in e for e in entries):
+      rows[f"{method} (Pred)"] = np.stack([e[key] for e in entries])
+  return rows
+
+
+# --------------------------------------------------------------------------------------------------
+# Hosts
+
+
+def _gather(stats: dict) -> dict:
+  """Every host's stats of one batch, stacked (satjax.metrics.merge sums or concatenates them)."""
+  if jax.process_count() == 1:
+    return stats
+  from jax.experimental import multihost_utils
+  return multihost_utils.process_allgather(stats)
+
+
+def _gather_list(arrays: list[np.ndarray]) -> list[np.ndarray]:
+  if jax.process_count() == 1:
+    return arrays
+  from jax.experimental import multihost_utils
+  flat = np.concatenate(arrays) if arrays else np.zeros((0,))
+  n = int(np.max(multihost_utils.process_allgather(np.int64(flat.size))))
+  padded = np.full(n, np.nan)
+  padded[:flat.size] = flat
+  got = np.asarray(multihost_utils.process_allgather(padded)).reshape(-1)
+  return [got[np.isfinite(got)]]
+
+
+# --------------------------------------------------------------------------------------------------
+# Running
+
+
+def _objective_config(config) -> objective.ObjectiveConfig:
+  from satjax import static_config
+  return static_config.to_dataclass(objective.ObjectiveConfig, config.objective)
+
+
+def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
+             protocols: tuple[str, ...] | None = None, step: int | None = None,
+             mesh: jax.sharding.Mesh | None = None) -> dict[str, dict[str, Any]]:
+  """Runs `protocols` (default config.eval.protocols) on every config.eval_data source.
+
+  params: the full parameters (trainable and frozen). Writes DIR/eval/<protocol>.json (every
+  number, per source and row) and <protocol>.md (the table), and pictures under DIR/eval/pictures.
+  Returns {protocol: {source: {row: {metric: value}}}}.
+  """
+  from satjax import sharding, static_config
+  from satjax.data import sources as data_sources
+  protocols = tuple(config.eval.protocols if protocols is None else protocols)
+  unknown = [p for p in protocols if p not in PROTOCOLS]
+  if unknown:
+    raise ValueError(f"unknown evaluation protocol(s) {unknown}; known: {sorted(PROTOCOLS)}")
+  model = static_config.to_dataclass(satmetric.SatMetricConfig, config.model)
+  obj = _objective_config(config)
+  mesh = sharding.make_mesh(tuple(config.mesh_shape)) if mesh is None else mesh
+  batch_sh = sharding.batch_sharding(mesh)
+  predict = make_predict(model, obj)
+  files = load_prediction_files(config)
+  data_config = eval_data_config(config)
+  out_dir = os.path.join(workdir, "eval")
+  results: dict[str, dict[str, Any]] = {p: {} for p in protocols}
+  for source_name, source in data_sources.eval_sources(config).items():
+    extra = {m: t.get(source_name, {}) for m, t in files.items()}
+    runs = {p: PROTOCOLS[p](config, extra) for p in protocols}
+    max_samples = int(config.eval.get("max_samples", -1))
+    seen, pictures = 0, None
+    for host_batch in pipeline.build_dataset(source, data_config):
+      host_batch.pop(pipeline.STATS_KEY)
+      outs = {}
+      for view0 in sorted({r.view0_only for r in runs.values()}):
+        b = only_view_0(host_batch) if view0 else host_batch
+        outs[view0] = jax.device_get(predict(params, pipeline.make_global_batch(b, batch_sh)))
+      for run in runs.values():
+        run.update(_local(host_batch), _local_pred(outs[run.view0_only], host_batch))
+      if pictures is None:
+        pictures = (host_batch, outs[False])
+      seen += int(np.sum(host_batch["sample_mask"]))
+      if 0 < max_samples <= seen:
+        break
+    for name, run in runs.items():
+      results[name][source_name] = run.result()
+    if jax.process_index() == 0 and pictures is not None:
+      draw_pictures(os.path.join(out_dir, "pictures", source_name), config, *pictures)
+  if jax.process_index() == 0:
+    os.makedirs(out_dir, exist_ok=True)
+    for name in protocols:
+      with open(os.path.join(out_dir, f"{name}.json"), "w") as f:
+        json.dump({"step": step, "results": results[name]}, f, indent=2)
+      with open(os.path.join(out_dir, f"{name}.md"), "w") as f:
+        f.write(markdown_table(name, results[name]))
+  return results
+
+
+def _local(batch: dict) -> dict:
+  return {k: np.asarray(v) for k, v in batch.items()}
+
+
+def _local_pred(pred: dict, host_batch: dict) -> dict:
+  """The host's own rows of a (global) prediction: on one process, all of them."""
+  if jax.process_count() == 1:
+    return pred
+  n = len(host_batch["sample_mask"])
+  start = jax.process_index() * n
+  return jax.tree.map(lambda a: a[start:start + n], pred)
+
+
+# --------------------------------------------------------------------------------------------------
+# Tables
+
+
+COLUMN_NAMES = {
+    "abs_rel": "AbsRel ↓", "sq_rel": "SqRel ↓", "rmse": "RMSE ↓", "log_rmse": "RMSE_log ↓",
+    "delta_1.25": "δ<1.25 ↑", "delta_1.25^2": "δ<1.25² ↑", "delta_1.25^3": "δ<1.25³ ↑",
+    "acc_mean": "Acc. mean ↓", "acc_median": "Acc. med. ↓", "comp_mean": "Comp. mean ↓",
+    "comp_median": "Comp. med. ↓", "nc_mean": "N.C. mean ↑", "nc_median": "N.C. med. ↑",
+    "position_mean": "Loc. mean (m) ↓", "position_median": "Loc. med. (m) ↓",
+    "lateral_mean": "Lat. mean ↓", "lateral_median": "Lat. med. ↓",
+    "longitudinal_mean": "Long. mean ↓", "longitudinal_median": "Long. med. ↓",
+    "yaw_mean": "Yaw mean (°) ↓", "yaw_median": "Yaw med. (°) ↓",
+    "position_within_1m": "R@1m ↑", "position_within_3m": "R@3m ↑", "position_within_5m": "R@5m ↑",
+    "yaw_within_1deg": "R@1° ↑", "yaw_within_3deg": "R@3° ↑", "yaw_within_5deg": "R@5° ↑",
+}
+PERCENT = ("delta", "within")
+
+
+def markdown_table(protocol: str, results: dict[str, dict[str, dict[str, float]]]) -> str:
+  """The paper's layout: one block per source, rows as methods, the protocol's columns."""
+  columns = PROTOCOLS[protocol].columns
+  lines = [f"# {protocol}", ""]
+  for source, rows in results.items():
+    lines += [f"## {source}", "", "| | " + " | ".join(COLUMN_NAMES.get(c, c) for c in columns) +
+              " |", "|---" * (len(columns) + 1) + "|"]
+    for row, values in rows.items():
+      if row == "scale error" or "most confident" in row or not any(c in values for c in columns):
+        continue
+      cells = []
+      for c in columns:
+        v = values.get(c, math.nan)
+        cells.append("–" if not math.isfinite(v) else f"{100 * v:.2f}" if any(
+            p in c for p in PERCENT) else f"{v:.4f}")
+      lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    if "scale error" in rows:
+      lines += ["", "Scale error, median |β/β̂ − 1|: " + ", ".join(
+          f"{k} {v:.4f}" for k, v in rows["scale error"].items())]
+    extra = [r for r in rows if "most confident" in r]
+    if extra:
+      lines += ["", "| recall by confidence | Loc. med. (m) | R@1m | R@3m | R@5m | min conf. |",
+                "|---|---|---|---|---|---|"]
+      for r in extra:
+        v = rows[r]
+        lines.append(f"| {r} | {v['position_median']:.3f} | {100 * v['position_within_1m']:.1f} "
+                     f"| {100 * v['position_within_3m']:.1f} | {100 * v['position_within_5m']:.1f}"
+                     f" | {v['confidence_min']:.3f} |")
+    lines.append("")
+  lines.append("Deltas and recalls in %; distances in metres.")
+  return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------------------------------
+# Pictures
+
+
+def draw_pictures(folder: str, config, batch: dict, pred: dict, count: int = 4) -> None:
+  """The localisation overlay (paper Fig. 1C / 5), depth panels, correlation maps and a point
+  cloud (PLY + preview) of the first `count` samples of a batch."""
+  os.makedirs(folder, exist_ok=True)
+  m = float(config.data.meters_per_pixel)
+  n = min(count, int(np.sum(batch["sample_mask"])))
+  search = None
+  if "corr" in pred:
+    _, search = objective.bev_search(_objective_config(config), batch["satellite"].shape[1])
+  for b in range(n):
+    views = np.asarray(batch["view_mask"][b])
+    pts = pred["points_sat"][b][views]
+    cols = np.asarray(batch["images"][b])[views]
+    est = np.concatenate([pred["position_corr"][b], pred["pose"][b, 2:]]) if search else pred[
+        "pose"][b]
+    fig = viz.localization_figure(np.asarray(batch["images"][b, 0]), np.asarray(batch["satellite"][b]),
+                                  m, pts, cols, true_pose=np.asarray(batch["gps_true"][b]),
+                                  est_pose=est, gps_pose=np.asarray(batch["gps_noisy"][b]),
+                                  z_band=(config.objective.bev_z_min, config.objective.bev_z_max))
+    viz.save_png(os.path.join(folder, f"sample{b}_localization.png"), fig)
+    metric = pred["beta"][b] * (pred["local_points"][b, 0] + pred["delta_points"][b, 0])[..., 2]
+    viz.save_png(os.path.join(folder, f"sample{b}_depth.png"), viz.depth_panel(
+        np.asarray(batch["images"][b, 0]), metric, np.asarray(batch["depth"][b, 0])))
+    if search is not None:
+      viz.save_png(os.path.join(folder, f"sample{b}_correlation.png"), viz.correlation_image(
+          pred["corr"][b], search, np.asarray(batch["gps_true"][b, :2]), pred["position_corr"][b]))
+    flat_pts, flat_cols = pts.reshape(-1, 3), cols.reshape(-1, 3)
+    ok = np.isfinite(flat_pts).all(-1) & (np.linalg.norm(flat_pts[:, :2] - est[:2], axis=-1) < 60)
+    viz.write_ply(os.path.join(folder, f"sample{b}_points.ply"), flat_pts[ok], flat_cols[ok])
+    viz.save_png(os.path.join(folder, f"sample{b}_points.png"),
+                 viz.render_points(flat_pts[ok], flat_cols[ok]))
+
+
+def result_line(results: dict, wall_s: float) -> str:
+  """One line of the headline numbers, from the first source's depth and localisation results:
+  `RESULT scale_err_sat=... scale_err_nosat=... absrel_sat=... absrel_nosat=... absrel_gtscale=...
+  loc_median_m=... yaw_median_deg=... wall_s=...` (nan where a protocol or row did not run)."""
+  depth = results.get("video_depth") or results.get("mono_depth") or {}
+  rows = next(iter(depth.values()), {})
+  loc = next(iter(results.get("localization", {}).values()), {}).get("Ours", {})
+  get = lambda row, key: rows.get(row, {}).get(key, math.nan)
+  values = {"scale_err_sat": get("scale error", "Ours"), "scale_err_nosat": get("scale error", "w/o Sat"),
+            "absrel_sat": get("Ours", "abs_rel"), "absrel_nosat": get("w/o Sat", "abs_rel"),
+            "absrel_gtscale": get("Ours, GT scale", "abs_rel"),
+            "loc_median_m": loc.get("position_median", math.nan),
+            "yaw_median_deg": loc.get("yaw_median", math.nan), "wall_s": wall_s}
+  return "RESULT " + " ".join(f"{k}={v:.4f}" for k, v in values.items())
