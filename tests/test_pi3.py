@@ -49,7 +49,10 @@ def test_views_permute_outputs_and_padded_views_change_nothing(fixture_model):
   # A padded view is as good as no view: the real views get what they get without it.
   two_views = forward(config, params, images[:, :2], np.ones((2, 2), bool))
   for name in OUTPUTS:
-    np.testing.assert_allclose(padded[name][:, :2], two_views[name], rtol=1e-5, atol=1e-5,
+    # 1e-5, but `points` (the pose applied to x exp(z), y exp(z), exp(z)) amplifies the float32
+    # rounding of the attention sums, which sum in another order with a third (masked) key set.
+    tol = 1e-4 if name == "points" else 1e-5
+    np.testing.assert_allclose(padded[name][:, :2], two_views[name], rtol=tol, atol=1e-5,
                                err_msg=name)
   assert np.abs(two_views["points"] - base["points"][:, :2]).max() > 1e-2  # view 2 did matter
 

@@ -299,9 +299,11 @@ def test_query_view_padded_views_and_the_set_of_other_views(model):
   o = _rows(forward(params, batch, s, prior, mask), slice(None))
   per_view = ("delta_points", "metric_local_points", "conf", "f_ground", "metric_camera_poses",
               "points_sat", "local_points")
-  # 1e-5, but points_sat is metres around a prior up to 20 m away: 1e-5 is a few float32 ulps there.
+  # 1e-5 of each output's magnitude: metric points reach ~20 m (points_sat: around a prior up to
+  # 20 m away), where 1e-5 absolute is a few float32 ulps; a small coordinate in such an array
+  # carries the array's rounding, not its own.
   close = lambda a, b, err_msg="": np.testing.assert_allclose(
-      a, b, rtol=1e-5, atol=1e-4 if err_msg == "points_sat" else 1e-5, err_msg=err_msg)
+      a, b, rtol=1e-5, atol=1e-5 * max(1.0, float(np.abs(b).max())), err_msg=err_msg)
 
   C = lambda o, i: np.concatenate([o["C_r"][i].ravel(), o["C_t"][i]])
   base_C = lambda o, i: np.concatenate([o["baseline"]["C_r"][i].ravel(), o["baseline"]["C_t"][i]])
