@@ -1,0 +1,82 @@
+"""The embedded synthetic world: the whole method on this CPU, no downloads (docs/synthetic.md).
+
+  python train.py --config=configs/synthetic.py --workdir=runs/synthetic
+
+trains stages 1 and 2 on top of the shipped base (checkpoints/synthetic_base), printing a progress
+line every 50 steps, then evaluates on test_cross_area and prints the tables and one RESULT line.
+  :base       trains that base (stage 0: the tiny Pi3 with Pi3's own loss) into <workdir>/pi3
+  :smoke      a few steps of everything at the smallest sizes (what the tests run); :base,smoke
+  ablation=nosat|nocorrection   the paper's Table 6 switches
+"""
+
+from configs import common
+from satjax.models import satmetric
+
+BASE_CHECKPOINT = "checkpoints/synthetic_base"
+
+
+def get_config(arg=None):
+  arg = common.parse_arg(arg, variant="metric", smoke=False, ablation="")
+  model = satmetric.SatMetricConfig.tiny(satellite_input_size=126, beta_prior=1.0,
+                                         ground_only_baseline=True)
+  c = common.skeleton(model)
+  common.ablate(c, arg.ablation)
+  c.data.image_size = (112, 224)
+  c.data.satellite_size = 128
+  c.data.meters_per_pixel = 0.8
+  c.data.num_views = 3
+  c.data.min_views = 1
+  c.data.batch_size = 8
+  c.train_data.synthetic = dict(kind="synthetic", weight=1.0, args=dict(
+      split="train", num_samples=2000, seed=0, noise="train", epochs=1))
+  c.eval_data.test_cross_area = dict(kind="synthetic", args=dict(
+      split="test_cross_area", num_samples=64, seed=0, noise="eval"))
+  c.init.pi3_checkpoint = BASE_CHECKPOINT
+  c.eval.protocols = ("video_depth", "mono_depth", "localization", "pointcloud", "ablation")
+  c.eval.max_depth = 0.0  # the world's depth is exact to its horizon
+  c.eval.icp_threshold = 1.0
+  c.eval.pointcloud_max_points = 8000
+  c.eval.result_line = True
+  c.total_steps = 1000
+  c.log_every_steps = 50
+  c.checkpoint.every_steps = 500
+  if arg.variant == "base":
+    c.task = "base"
+    c.init.pi3_checkpoint = ""
+    c.optim.stages = (("base", 1.0),)
+    c.optim.param_groups = ((r"^ground/", "base"),)
+    c.optim.groups = {"base": dict(stage="base", learning_rate=1e-3, warmup_fraction=0.05,
+                                   final_lr_fraction=0.05, weight_decay=0.05)}
+    c.data.min_views = 2
+    c.eval.protocols = ()
+  elif arg.variant != "metric":
+    raise ValueError(f"unknown synthetic variant {arg.variant!r}; known: metric, base")
+  if arg.smoke:
+    shrink_to_smoke(c)
+  return c
+
+
+def shrink_to_smoke(c) -> None:
+  """A few steps of everything at the smallest sizes: the smallest Pi3 that has every part."""
+  c.init.pi3_checkpoint = ""
+  c.model.pi3.encoder.depth = 1
+  c.model.pi3.dec_depth = 2
+  for head in ("point_decoder", "conf_decoder", "camera_decoder"):
+    c.model.pi3[head].depth = 1
+  c.model.align_blocks, c.model.align_scales = (0,), (1.0,)
+  c.model.fusion_layers = 1
+  c.model.satellite_input_size = 28
+  c.data.image_size = (28, 56)
+  c.data.satellite_size = 32
+  c.data.meters_per_pixel = 3.2
+  c.data.batch_size = 2
+  settings = dict(image_hw=(28, 56), sat_size=32, meters_per_pixel=3.2)
+  c.train_data.synthetic.args.num_samples = 16
+  c.train_data.synthetic.args.settings = settings
+  c.eval_data.test_cross_area.args.num_samples = 4
+  c.eval.batch_size = 2
+  c.eval.pointcloud_max_points = 500
+  c.eval_data.test_cross_area.args.settings = settings
+  c.total_steps = 4
+  c.log_every_steps = 1
+  c.checkpoint.every_steps = 2

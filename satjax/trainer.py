@@ -1,0 +1,455 @@
+"""Training: `train_and_evaluate(config, workdir)`, what `python train.py` runs.
+
+    sources -> pipeline -> global batches (every host its shard) -> train_step -> checkpoints, logs
+
+Two tasks share this loop:
+  "metric"  the satellite-guided metric model (paper): the ground Pi3 frozen, stage 1 trains the
+            satellite clone, fusion, beta and C heads and the alignment FPN, stage 2 the correction
+  "base"    the Pi3 base alone, with Pi3's own scale-invariant loss (the embedded synthetic world has
+            no pretrained Pi3, so its demo trains one first: stage 0)
+Which parameters train when is data (`config.optim`, see satjax.optim).
+
+The train step is pure: `train_step(state, frozen, batch) -> (state, metrics)`, jitted with explicit
+shardings over a (data, fsdp) mesh, the state donated, the frozen params an undonated argument. One
+executable per stage (the stage's live groups are static: idle groups are not differentiated), all
+compiled before the first step. A non-finite loss or gradient leaves the state as it was and is
+recorded in it; the loop stops with the step and the terms at the next check (log or checkpoint).
+"""
+
+import dataclasses
+import functools
+import json
+import logging
+import math
+import os
+import time
+from typing import Any, Callable
+
+import flax
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+
+from satjax import (checkpoint, evaluate, geometry, losses, objective, optim, sharding,
+                    static_config, viz, writer)
+from satjax.data import pipeline, sources as data_sources
+from satjax.models import convert, satmetric
+from satjax.models.pi3 import Pi3
+
+TASKS = ("metric", "base")
+
+
+@flax.struct.dataclass
+class TrainState:
+  step: jax.Array        # () int32: the next step to run
+  params: Any            # the trainable parameters (every group but "frozen")
+  opt_state: Any
+  rng: jax.Array         # () uint32 key data; each step uses fold_in(rng, step)
+  bad_step: jax.Array    # () int32: first step whose loss or gradient was not finite, -1 if none
+  bad_terms: jax.Array   # (T,) bool: which loss terms were not finite at bad_step
+
+
+# --------------------------------------------------------------------------------------------------
+# Tasks: the loss and the initial parameters
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+  """What is trained: its loss over the full params and the names of the terms it returns."""
+  kind: str
+  model: satmetric.SatMetricConfig
+  objective: objective.ObjectiveConfig
+  terms: tuple[str, ...]
+
+  def loss(self, params: Any, batch: dict[str, jax.Array], rng: jax.Array):
+    del rng  # no stochastic layers yet; the step still derives one per step
+    if self.kind == "metric":
+      pred = objective.predict(self.model, self.objective, params, batch)
+      return objective.loss(self.model, self.objective, pred, objective.targets(batch))
+    return base_loss(self.model.pi3, params, batch)
+
+
+def base_loss(pi3_config, params: Any, batch: dict[str, jax.Array]):
+  """Pi3's own training loss on the ground Pi3 (`params["ground"]`), terms as (value, 1) pairs."""
+  tgt = objective.targets(batch)
+  out = Pi3(pi3_config).apply({"params": params["ground"]}, batch["images"], tgt["view_mask"][:, :])
+  world = geometry.transform_points(tgt["gt_poses"], tgt["gt_local_points"])
+  normal = jnp.ones(world.shape[0], bool)  # the synthetic world's depth is exact everywhere
+  total, d = losses.pi3_loss(out["local_points"], out["camera_poses"], world, tgt["point_mask"],
+                             tgt["gt_poses"], normal, view_mask=tgt["view_mask"])
+  one = jnp.ones((), jnp.float32)
+  return total, {k: (d[k] * one, one) for k in BASE_TERMS}
+
+
+BASE_TERMS = ("local_pts_loss", "normal_loss", "trans_loss", "rot_loss")
+
+
+def make_task(config: ml_collections.ConfigDict) -> Task:
+  if config.task not in TASKS:
+    raise ValueError(f"config.task must be one of {TASKS}, got {config.task!r}")
+  model = static_config.to_dataclass(satmetric.SatMetricConfig, config.model)
+  obj = static_config.to_dataclass(objective.ObjectiveConfig, config.objective)
+  if not math.isclose(obj.meters_per_pixel, config.data.meters_per_pixel):
+    raise ValueError(f"config.objective.meters_per_pixel ({obj.meters_per_pixel}) must equal "
+                     f"config.data.meters_per_pixel ({config.data.meters_per_pixel}): the BEV grid "
+                     "is the satellite patch's")
+  if config.task == "base":
+    terms = BASE_TERMS
+  else:
+    terms = objective.TERMS[:3] + (("triplet",) if model.use_satellite else ()) + ("points",)
+    terms += objective.BASELINE_TERMS if model.ground_only_baseline else ()
+  return Task(config.task, model, obj, terms)
+
+
+def _pi3_init(task: Task):
+  p = task.model.pi3.encoder.patch_size
+  return lambda r: Pi3(task.model.pi3).init(r, jnp.zeros((1, 1, p, p, 3)))["params"]
+
+
+def _build_params(task: Task):
+  """(rng, pi3 params) -> the full params of the task."""
+  if task.kind == "base":
+    return lambda r, pi3: {"ground": pi3}
+  return lambda r, pi3: satmetric.init_params(r, task.model, pi3)
+
+
+@dataclasses.dataclass(frozen=True)
+class Setup:
+  """Everything about a run that follows from its config, before any array exists."""
+  task: Task
+  optim: optim.OptimConfig
+  total_steps: int
+  mesh: jax.sharding.Mesh
+  labels: dict[str, str]                 # param path -> group
+  tx: optax.GradientTransformation
+  param_shapes: Any                      # ShapeDtypeStructs (with shardings) of all params
+  state_shapes: TrainState               # ShapeDtypeStructs (with shardings), trainable part
+  frozen_shapes: Any
+
+  @property
+  def trainable_groups(self) -> tuple[str, ...]:
+    return tuple(g for g, _ in self.optim.groups)
+
+
+def make_setup(config: ml_collections.ConfigDict, total_steps: int,
+               mesh: jax.sharding.Mesh | None = None) -> Setup:
+  task = make_task(config)
+  optim_config = optim.from_config(config.optim)
+  mesh = sharding.make_mesh(tuple(config.mesh_shape)) if mesh is None else mesh
+  rules = tuple(tuple(r) for r in config.sharding_rules)
+  rng = jax.random.key(config.seed)
+  shapes = jax.eval_shape(_build_params(task), rng, jax.eval_shape(_pi3_init(task), rng))
+  shardings = sharding.param_shardings(mesh, shapes, rules)
+  with_sh = lambda t, sh: jax.tree.map(
+      lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), t, sh)
+  param_shapes = with_sh(shapes, shardings)
+  labels = optim.group_labels(optim_config, shapes)
+  trainable, frozen = optim.split(param_shapes, labels, [g for g, _ in optim_config.groups])
+  tx = optim.make_optimizer(optim_config, labels, total_steps)
+  opt_shapes = jax.eval_shape(tx.init, trainable)
+  opt_sh = sharding.opt_state_shardings(mesh, tx, opt_shapes, optim.split(
+      shardings, labels, [g for g, _ in optim_config.groups])[0])
+  rep = sharding.replicated(mesh)
+  scalar = lambda dtype, shape=(): jax.ShapeDtypeStruct(shape, dtype, sharding=rep)
+  state_shapes = TrainState(
+      step=scalar(jnp.int32), params=trainable, opt_state=with_sh(opt_shapes, opt_sh),
+      rng=scalar(jnp.uint32, jax.random.key_data(rng).shape), bad_step=scalar(jnp.int32),
+      bad_terms=scalar(jnp.bool_, (len(task.terms),)))
+  return Setup(task, optim_config, total_steps, mesh, labels, tx, param_shapes, state_shapes,
+               frozen)
+
+
+def _shardings(shapes: Any) -> Any:
+  return jax.tree.map(lambda s: s.sharding, shapes)
+
+
+def init_params(setup: Setup, config: ml_collections.ConfigDict) -> tuple[Any, Any]:
+  """(trainable, frozen) initial parameters, created already sharded: the base Pi3 from
+  config.init.pi3_checkpoint (random without one), the rest from the config's seed."""
+  task = setup.task
+  rng = jax.random.key(config.seed)
+  ground_sh = _shardings(setup.param_shapes["ground"])
+  pi3_dir = config.init.pi3_checkpoint
+  if pi3_dir:
+    convert.check_converted_config(pi3_dir, task.model.pi3)
+    pi3 = checkpoint.restore_params(os.path.join(pi3_dir, "params"), setup.param_shapes["ground"])
+  else:
+    pi3 = jax.jit(_pi3_init(task), out_shardings=ground_sh)(rng)
+  params = jax.jit(_build_params(task), out_shardings=_shardings(setup.param_shapes))(rng, pi3)
+  return optim.split(params, setup.labels, setup.trainable_groups)
+
+
+def init_state(setup: Setup, config: ml_collections.ConfigDict) -> tuple[TrainState, Any]:
+  """(the initial train state, the frozen params), created already sharded."""
+  task = setup.task
+  rng = jax.random.key(config.seed)
+  trainable, frozen = init_params(setup, config)
+  opt_state = jax.jit(setup.tx.init, out_shardings=_shardings(setup.state_shapes.opt_state))(
+      trainable)
+  state = TrainState(step=jnp.zeros((), jnp.int32), params=trainable, opt_state=opt_state,
+                     rng=jax.random.key_data(rng), bad_step=jnp.full((), -1, jnp.int32),
+                     bad_terms=jnp.zeros((len(task.terms),), bool))
+  return jax.device_put(state, _shardings(setup.state_shapes)), frozen
+
+
+def jit_train_step(setup: Setup, stage: str, batch_shapes: dict[str, Any]):
+  """The jitted train step of `stage` (its groups live), shardings explicit, the state donated."""
+  fn = functools.partial(train_step, task=setup.task, tx=setup.tx, labels=setup.labels,
+                         live=optim.live_groups(setup.optim, stage), optim_config=setup.optim,
+                         total_steps=setup.total_steps)
+  return jax.jit(fn, in_shardings=(_shardings(setup.state_shapes), _shardings(setup.frozen_shapes),
+                                   _shardings(batch_shapes)),
+                 out_shardings=(_shardings(setup.state_shapes), sharding.replicated(setup.mesh)),
+                 donate_argnums=(0,))
+
+
+def lower_train_step(config: ml_collections.ConfigDict, stage: str | None = None,
+                     mesh: jax.sharding.Mesh | None = None, total_steps: int = 1000):
+  """The train step of `stage` (default: the first) lowered on abstract arrays: no parameter or
+  batch is allocated, so any preset can be inspected on any machine (`.cost_analysis()`, or
+  `.compile().memory_analysis()` for the per-device memory)."""
+  setup = make_setup(config, total_steps, mesh)
+  batch = pipeline.batch_shapes(config.data, sharding.batch_sharding(setup.mesh))
+  stage = stage or setup.optim.stages[0][0]
+  return jit_train_step(setup, stage, batch).lower(setup.state_shapes, setup.frozen_shapes, batch)
+
+
+# --------------------------------------------------------------------------------------------------
+# The train step
+
+
+def train_step(state: TrainState, frozen: Any, batch: dict[str, jax.Array], *, task: Task,
+               tx: optax.GradientTransformation, labels: dict[str, str], live: tuple[str, ...],
+               optim_config: optim.OptimConfig, total_steps: int):
+  """One update of the live groups; everything else in `state` passes through."""
+  live_params, idle_params = optim.split(state.params, labels, live)
+  rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
+
+  def loss_fn(lp):
+    return task.loss(optim.merge(lp, idle_params, frozen), batch, rng)
+
+  (total, terms), live_grads = jax.value_and_grad(loss_fn, has_aux=True)(live_params)
+  grads = optim.merge(live_grads, jax.tree.map(jnp.zeros_like, idle_params))
+  grad_norm = optax.tree.norm(grads)
+  updates, opt_state = tx.update(grads, state.opt_state, state.params)
+  params = optax.apply_updates(state.params, updates)
+
+  term_ok = jnp.stack([jnp.isfinite(terms[k][0]) for k in task.terms])
+  ok = jnp.isfinite(total) & jnp.isfinite(grad_norm) & term_ok.all()
+  keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
+  first_bad = (state.bad_step < 0) & ~ok
+  state = state.replace(
+      step=state.step + 1, params=keep(params, state.params),
+      opt_state=keep(opt_state, state.opt_state),
+      bad_step=jnp.where(first_bad, state.step, state.bad_step),
+      bad_terms=jnp.where(first_bad, ~term_ok, state.bad_terms))
+  metrics = {"loss": total, "grad_norm": grad_norm,
+             **{k: s / jnp.maximum(c, 1.0) for k, (s, c) in terms.items()},
+             **{f"lr/{g}": lr for g, lr in
+                optim.learning_rates(optim_config, total_steps, state.step - 1).items()}}
+  return state, metrics
+
+
+# --------------------------------------------------------------------------------------------------
+# The loop
+
+
+def initialize_distributed(coordinator_address: str | None = None, num_processes: int | None = None,
+                           process_id: int | None = None) -> None:
+  """jax.distributed.initialize, with CPU collectives over gloo (so CPU hosts can train together).
+
+  Without arguments JAX finds the cluster itself (SLURM, TPU pods, ...)."""
+  if jax.config.jax_platforms in (None, "", "cpu"):
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+  jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes,
+                             process_id=process_id)
+
+
+def _log_row(metrics: dict, stage: str, rate: float, eta_s: float) -> dict:
+  return {"stage": stage, **{k: float(v) for k, v in metrics.items()}, "steps_per_s": rate,
+          "eta_s": eta_s}
+
+
+def _progress(step: int, total: int, row: dict, terms: tuple[str, ...]) -> str:
+  eta = row["eta_s"]
+  eta_s = f"{int(eta // 3600)}:{int(eta % 3600 // 60):02d}:{int(eta % 60):02d}" if math.isfinite(
+      eta) else "?"
+  parts = " ".join(f"{k}={row[k]:.4g}" for k in terms if k in row)
+  return (f"step {step}/{total} [{row['stage']}] {row['steps_per_s']:.2f} steps/s ETA {eta_s} "
+          f"loss={row['loss']:.4g} {parts} |g|={row['grad_norm']:.3g}")
+
+
+class _QuietLibraries(logging.Filter):
+  """Keeps the INFO chatter of Orbax and grain out of the training log (warnings still pass)."""
+
+  def filter(self, record: logging.LogRecord) -> bool:
+    return record.levelno >= logging.WARNING or not any(
+        f"{os.sep}{lib}{os.sep}" in record.pathname for lib in ("orbax", "grain", "jax"))
+
+
+def quiet_library_logs() -> None:
+  for handler in logging.getLogger().handlers + logging.getLogger("absl").handlers:
+    if not any(isinstance(f, _QuietLibraries) for f in handler.filters):
+      handler.addFilter(_QuietLibraries())
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
+                       stop_after: int | None = None) -> dict[str, Any]:
+  """Trains `config` in `workdir`, resuming from its latest checkpoint; returns the last metrics.
+
+  stop_after: end this run after that many steps (with a checkpoint), as a preempted job would;
+  the next call resumes there. The schedule is always the one of the full `total_steps`.
+  """
+  quiet_library_logs()
+  t_start = time.perf_counter()
+  workdir = os.path.abspath(workdir)
+  data_sources.check_paths(config)  # missing data or checkpoints stop here, before compiling
+  train, weights = data_sources.train_sources(config)
+  total_steps = int(config.total_steps)
+  if total_steps < 0:  # one pass over the training sources, their noise epochs included
+    total_steps = sum(len(s) for s in train.values()) // config.data.batch_size
+  setup = make_setup(config, total_steps)
+  task = setup.task
+  log = writer.MetricWriter(workdir)
+  log.write_config(config)
+  logging.info("parameter groups:\n%s", optim.describe(setup.param_shapes, setup.labels))
+
+  state, frozen = init_state(setup, config)
+  data_it = iter(pipeline.build_dataset(train, config.data,
+                                        weights=weights if len(train) > 1 else None))
+  bounds = optim.stage_bounds(setup.optim, total_steps)
+  ckpt = checkpoint.Checkpointer(os.path.join(workdir, "checkpoints"), config.checkpoint.keep,
+                                 keep_steps=[end for _, end in bounds.values()][:-1])
+  pi3_dir = config.init.pi3_checkpoint
+  meta = {"config": config.to_json_best_effort(), "task": task.kind,
+          "pi3_checkpoint": os.path.abspath(pi3_dir) if pi3_dir else None,
+          "pi3_hash": checkpoint.directory_hash(pi3_dir) if pi3_dir else None}
+  start = ckpt.latest_step()
+  if start is not None:
+    params, opt_state, train_item, _ = ckpt.restore(start, state.params, state.opt_state,
+                                                    _train_item(state), data_it)
+    state = state.replace(params=params, opt_state=opt_state, **train_item)
+    _truncate_log(os.path.join(workdir, "metrics.jsonl"), start)
+    logging.info("resumed from step %d", start)
+  start = int(start or 0)
+  end = total_steps if stop_after is None else min(total_steps, int(stop_after))
+
+  batch_sh = sharding.batch_sharding(setup.mesh)
+  next_batch = lambda: pipeline.make_global_batch(next(data_it), batch_sh)
+  batch = next_batch() if start < end else None
+  steps = {}  # every stage still to run, compiled before the first step
+  for stage, (first, last) in bounds.items():
+    if start < end and last > max(first, start) and first < end:
+      shapes = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding),
+                            {k: v for k, v in batch.items() if k != pipeline.STATS_KEY})
+      steps[stage] = jit_train_step(setup, stage, shapes).lower(
+          setup.state_shapes, setup.frozen_shapes, shapes).compile()
+
+  skipped, t_log, step_log, metrics = 0, time.perf_counter(), start, None
+  for step in range(start, end):
+    stage = optim.stage_at(setup.optim, total_steps, step)
+    stats = batch.pop(pipeline.STATS_KEY)
+    state, metrics = steps[stage](state, frozen, batch)
+    skipped += int(stats["num_skipped"])
+    done = step + 1
+    finish = done == end
+    if done % config.log_every_steps == 0 or finish:
+      _check_finite(state, task, ckpt)
+      now = time.perf_counter()
+      rate = (done - step_log) / max(now - t_log, 1e-9)
+      row = _log_row(jax.device_get(metrics), stage, rate, (total_steps - done) / rate)
+      row["num_skipped"] = data_sources.sum_over_hosts(skipped)
+      log.write(done, row)
+      logging.info(_progress(done, total_steps, row, task.terms))
+      t_log, step_log = now, done
+    if done % config.checkpoint.every_steps == 0 or finish or done in [e for _, e in bounds.values()]:
+      _check_finite(state, task, ckpt)
+      ckpt.save(done, state.params, state.opt_state, _train_item(state), data_it,
+                {**meta, "step": done, "stage": stage})
+    if not finish:
+      batch = next_batch()
+    if config.eval_every_steps and done % config.eval_every_steps == 0 and not finish:
+      _evaluate(config, workdir, optim.merge(state.params, frozen), done, setup.mesh, log)
+  ckpt.wait()
+  ckpt.close()
+  final = end == total_steps
+  if jax.process_index() == 0 and os.path.exists(os.path.join(workdir, "metrics.jsonl")):
+    viz.plot_curves(os.path.join(workdir, "metrics.jsonl"), os.path.join(workdir, "curves.png"))
+  if task.kind == "base" and final:
+    export_base(os.path.join(workdir, "pi3"), task, optim.merge(state.params, frozen))
+  results = {}
+  if final and task.kind == "metric" and config.eval.protocols:
+    results = _evaluate(config, workdir, optim.merge(state.params, frozen), end, setup.mesh, log)
+    for name in config.eval.protocols:
+      print(evaluate.markdown_table(name, results[name]))
+    if config.eval.result_line:
+      print(evaluate.result_line(results, time.perf_counter() - t_start))
+  log.close()
+  last = {} if metrics is None else {k: float(v) for k, v in jax.device_get(metrics).items()}
+  return {"train": last, "eval": results}
+
+
+def _evaluate(config, workdir, params, step, mesh, log) -> dict:
+  results = evaluate.evaluate(config, params, workdir, step=step, mesh=mesh)
+  flat = {f"{p}/{src}/{row}/{k}": v for p, by_src in results.items() for src, rows in by_src.items()
+          for row, vals in rows.items() for k, v in vals.items()}
+  log.write(step, flat, "eval_metrics.jsonl")
+  return results
+
+
+def restore_for_eval(config: ml_collections.ConfigDict, workdir: str, step: int | None = None,
+                     ) -> tuple[Any, int, Setup]:
+  """(the full params of `step` (default: the latest) of the run in workdir, step, setup): the
+  trainable ones from its checkpoint, the frozen ones from where the config takes them."""
+  ckpt = checkpoint.Checkpointer(os.path.join(os.path.abspath(workdir), "checkpoints"))
+  step = ckpt.latest_step() if step is None else int(step)
+  if step is None:
+    raise FileNotFoundError(f"no checkpoint under {workdir}/checkpoints: train first "
+                            "(python train.py --config=... --workdir=...)")
+  if step not in ckpt.all_steps():
+    raise FileNotFoundError(f"no checkpoint of step {step} under {workdir}/checkpoints; there are "
+                            f"{ckpt.all_steps()}")
+  setup = make_setup(config, max(step, 1))
+  data_sources.check_paths(config)
+  _, frozen = init_params(setup, config)
+  trainable, _ = ckpt.restore_params(step, setup.state_shapes.params)
+  ckpt.close()
+  return optim.merge(trainable, frozen), step, setup
+
+
+def _train_item(state: TrainState) -> dict[str, jax.Array]:
+  return {"step": state.step, "rng": state.rng, "bad_step": state.bad_step,
+          "bad_terms": state.bad_terms}
+
+
+def _check_finite(state: TrainState, task: Task, ckpt: checkpoint.Checkpointer) -> None:
+  bad = int(state.bad_step)
+  if bad < 0:
+    return
+  terms = [t for t, b in zip(task.terms, np.asarray(state.bad_terms)) if b] or ["the gradient"]
+  ckpt.wait()
+  last = ckpt.latest_step()
+  raise FloatingPointError(
+      f"non-finite loss at step {bad}: {', '.join(terms)}. Training stopped; the parameters were "
+      f"not updated from that step on, and the last checkpoint (step {last}) is intact.")
+
+
+def _truncate_log(path: str, step: int) -> None:
+  """Drops the metrics.jsonl rows written after `step` by a run that died before its next save."""
+  if jax.process_index() != 0 or not os.path.exists(path):
+    return
+  rows = [r for r in writer.read_metrics(path) if r["step"] <= step]
+  with open(path, "w") as f:
+    f.writelines(json.dumps(r) + "\n" for r in rows)
+
+
+
+
+def export_base(directory: str, task: Task, params: Any) -> None:
+  """A trained base as a converted-Pi3 folder (params + pi3_config.json), what
+  config.init.pi3_checkpoint of a metric run takes."""
+  if jax.process_index() == 0:
+    os.makedirs(directory, exist_ok=True)
+  convert.save_converted(directory, task.model.pi3, params["ground"], overwrite=True)
