@@ -17,7 +17,7 @@ BASE_CHECKPOINT = "checkpoints/synthetic_base"
 
 def get_config(arg=None):
   arg = common.parse_arg(arg, variant="metric", smoke=False, ablation="")
-  model = satmetric.SatMetricConfig.tiny(satellite_input_size=126, beta_prior=1.0,
+  model = satmetric.SatMetricConfig.tiny(satellite_input_size=126, beta_prior=9.4,
                                          ground_only_baseline=True)
   c = common.skeleton(model)
   common.ablate(c, arg.ablation)
@@ -27,8 +27,9 @@ def get_config(arg=None):
   c.data.num_views = 3
   c.data.min_views = 1
   c.data.batch_size = 8
+  # 1000 scenes rendered once each (cache), fresh GPS noise on every pass.
   c.train_data.synthetic = dict(kind="synthetic", weight=1.0, args=dict(
-      split="train", num_samples=2000, seed=0, noise="train", epochs=1))
+      split="train", num_samples=1000, seed=0, noise="train", epochs=20, cache=True))
   c.eval_data.test_cross_area = dict(kind="synthetic", args=dict(
       split="test_cross_area", num_samples=64, seed=0, noise="eval"))
   c.init.pi3_checkpoint = BASE_CHECKPOINT

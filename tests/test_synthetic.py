@@ -302,3 +302,28 @@ def test_source_protocol_and_errors():
   with pytest.raises(BadSampleError, match="outside"):
     for index in range(20):
       syn.sample("train", index, settings=tiny)
+
+
+def test_cached_source_is_the_same_world_rendered_once(monkeypatch):
+  # cache=True renders each scene once with a patch wide enough for any prior; after the
+  # pipeline's frame the sample is the one of the uncached source (up to one more resampling).
+  from satjax.data import pipeline
+  st = syn.SyntheticSettings(image_hw=(28, 56), num_frames=2)
+  plain = syn.SyntheticSource("train", 3, settings=st, epochs=2)
+  cached = syn.SyntheticSource("train", 3, settings=st, epochs=2, cache=True)
+  calls = []
+  real = syn.render
+  monkeypatch.setattr(syn, "render", lambda *a, **k: (calls.append(1), real(*a, **k))[1])
+  for i in (1, 4):  # record 1, draws 0 and 1
+    a, b = plain[i], cached[i]
+    np.testing.assert_array_equal(a["noise"], b["noise"])
+    ca, cb = (pipeline.canonicalize(s, 128, 0.8) for s in (a, b))
+    for key in ("gps_noisy", "gps_true", "cam_to_world"):
+      np.testing.assert_allclose(ca[key], cb[key], atol=1e-4, err_msg=key)
+    np.testing.assert_allclose(b["images"] / 255.0, a["images"], atol=1 / 255)
+    yy, xx = np.mgrid[:128, :128]
+    disc = (xx - 64) ** 2 + (yy - 64) ** 2 < 50 ** 2  # the uncached patch has no black corner here
+    diff = np.abs(ca["satellite"] - cb["satellite"] / 255.0).mean(-1)[disc]
+    assert diff.mean() < 0.02, diff.mean()
+  assert len(calls) == 3  # the uncached source rendered both items, the cached one its scene once
+  assert not np.array_equal(cached[1]["gps_noisy"], cached[4]["gps_noisy"])  # fresh noise per epoch

@@ -752,23 +752,41 @@ def sample(split: str, index: int, seed: int = 0, settings: SyntheticSettings = 
   return render(scene, s if scale is None else scale, gps_noise, settings, REFERENCE_LAT_LON[split])
 
 
+def _noise_only(split: str, index: int, seed: int, settings: SyntheticSettings, noise: str,
+                draw: int) -> np.ndarray:
+  """The GPS noise (3,) that `draw_scene` gives, without building the scene."""
+  if noise == "none":
+    return np.zeros(3)
+  sid = _SPLIT_IDS[split]
+  key = [seed, sid, index, _STREAM_TRAIN_NOISE, draw] if noise == "train" else [
+      seed, sid, index, _STREAM_EVAL_NOISE]
+  return draw_noise(np.random.default_rng(key), settings)
+
+
 class SyntheticSource:
   """Random-access source for grain: item i is scene i % num_samples with noise draw
   i // num_samples, for `epochs` passes (train noise only; the other modes are fixed per sample).
 
   `settings.num_frames` is its number of views and `settings.sat_size` its satellite size.
+
+  cache=True renders each scene once, noise-free, with a satellite patch wide enough for any prior
+  (centred on the true camera 0, `settings.max_shift_m` sqrt 2 of margin), and keeps it in memory
+  (images as uint8); every item then only draws its noise into `gps_noisy`, and the pipeline cuts
+  the model's patch around that prior. The same distribution as rendering every item (the patch is
+  resampled once more), at the cost of one render per scene: what makes many epochs cheap.
   """
 
   def __init__(self, split: str, num_samples: int = 1000, seed: int = 0,
                settings: SyntheticSettings = SyntheticSettings(), noise: str | None = None,
-               epochs: int = 1):
+               epochs: int = 1, cache: bool = False):
     self.noise = default_noise(split) if noise is None else noise
     if self.noise not in NOISE_MODES:
       raise ValueError(f"noise must be one of {NOISE_MODES}, got {self.noise!r}")
     if self.noise != "train" and epochs != 1:
       raise ValueError(f"noise={self.noise!r} is fixed per sample; epochs must be 1, got {epochs}")
     self.split, self.num_samples, self.seed = split, num_samples, seed
-    self.settings, self.epochs = settings, epochs
+    self.settings, self.epochs, self.cache = settings, epochs, bool(cache)
+    self._renders: dict[int, dict] = {}
 
   def __len__(self) -> int:
     return self.num_samples * self.epochs
@@ -777,9 +795,30 @@ class SyntheticSource:
     index = int(index)
     if not 0 <= index < len(self):
       raise IndexError(f"index {index} out of range for a source of length {len(self)}")
-    return sample(self.split, index % self.num_samples, self.seed, self.settings, noise=self.noise,
-                  draw=index // self.num_samples)
+    record, draw = index % self.num_samples, index // self.num_samples
+    if not self.cache:
+      return sample(self.split, record, self.seed, self.settings, noise=self.noise, draw=draw)
+    base = self._renders.get(record)
+    if base is None:  # threads may race here: the loser only repeats the work
+      base = self._renders[record] = self._render_wide(record)
+    noise = _noise_only(self.split, record, self.seed, self.settings, self.noise, draw)
+    x, y, yaw = base["gps_true"].astype(np.float64)
+    c, s = math.cos(yaw), math.sin(yaw)
+    prior = [x + noise[0] * c - noise[1] * s, y + noise[0] * s + noise[1] * c,
+             geo.wrap_angle(yaw + noise[2])]
+    return {**base, "gps_noisy": np.array(prior, np.float32), "noise": noise.astype(np.float32)}
+
+  def _render_wide(self, record: int) -> dict:
+    st = self.settings
+    margin = math.ceil(st.max_shift_m * math.sqrt(2.0) / st.meters_per_pixel) + 1
+    wide = dataclasses.replace(st, sat_size=st.sat_size + 2 * margin)
+    # The scene of the plain settings (its objects are placed for every prior the noise allows);
+    # only the satellite render is wider.
+    scene, s, _ = draw_scene(self.split, record, self.seed, st, noise="none")
+    out = render(scene, s, np.zeros(3), wide, REFERENCE_LAT_LON[self.split])
+    to_u8 = lambda a: np.round(np.clip(a, 0.0, 1.0) * 255).astype(np.uint8)
+    return {**out, "images": to_u8(out["images"]), "satellite": to_u8(out["satellite"])}
 
   def __repr__(self) -> str:
     return (f"SyntheticSource(split={self.split!r}, num_samples={self.num_samples}, "
-            f"seed={self.seed}, noise={self.noise!r}, epochs={self.epochs})")
+            f"seed={self.seed}, noise={self.noise!r}, epochs={self.epochs}, cache={self.cache})")

@@ -1,0 +1,171 @@
+"""The train step: steps/s, examples/s, compile time, peak RSS, % of the matmul peak; per-device memory.
+
+  python bench/train_step.py                       # every row, a fresh process each
+  python bench/train_step.py --rows=synthetic,memory_large_8x1 --steps=5
+
+Timed rows run `satjax.trainer`'s real train step (the jitted, donated, sharded one `train.py`
+runs: forward, loss, backward of the live groups, AdamW) on one device, on batches from the synthetic
+world at the row's sizes, stage 1 (the paper's frozen ground Pi3 is not differentiated). The FLOPs
+are those of the compiled step (XLA's cost analysis); the matmul peak is a 2048x2048 float32 matmul
+timed in the same process, so "% of peak" compares like with like on any machine.
+
+Memory rows lower and compile the large preset's step on 8 fake CPU devices without allocating it
+(`trainer.lower_train_step`) and read the per-device memory from `memory_analysis()` for a data-
+parallel (8, 1) and a fully sharded (1, 8) mesh: what one device of an 8-GPU or TPU host needs.
+"""
+
+import json
+import os
+import resource
+import sys
+import time
+
+from absl import app, flags
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root
+from bench import timing  # noqa: E402
+
+# name: (model preset, batch, views, (H, W), satellite px, remat)
+TIMED = {
+    "synthetic": ("synthetic", 8, 3, (112, 224), 128, False),
+    "large_224_n1": ("large", 1, 1, (224, 224), 224, False),
+    "large_224_n1_remat": ("large", 1, 1, (224, 224), 224, True),
+    "large_224_n2_remat": ("large", 1, 2, (224, 224), 224, True),
+    "large_224_n3_remat": ("large", 1, 3, (224, 224), 224, True),
+}
+MEMORY = {"memory_large_8x1": (8, 1), "memory_large_1x8": (1, 8)}
+DEFAULT_ROWS = list(TIMED) + list(MEMORY)
+_ROWS = flags.DEFINE_list("rows", DEFAULT_ROWS, "rows to run")
+_STEPS = flags.DEFINE_integer("steps", 5, "timed steps per row (after one warm-up)")
+_ONE = flags.DEFINE_string("one", None, "internal: run one row in this process")
+
+
+def _config(preset: str, batch: int, views: int, hw, sat: int, remat: bool):
+  from configs import kitti, synthetic
+  if preset == "synthetic":
+    c = synthetic.get_config()
+    c.init.pi3_checkpoint = ""  # random weights: speed does not depend on them
+  else:
+    c = kitti.get_config()
+    c.init.pi3_checkpoint = ""
+    c.model.pi3.compute_dtype = "float32"  # the CPU has no fast bfloat16 path
+    c.model.pi3.remat = remat
+    c.model.satellite_input_size = sat
+    c.data.meters_per_pixel = 0.8
+    c.train_data = {"synthetic": dict(kind="synthetic", args=dict(split="train", num_samples=64))}
+  c.data.batch_size, c.data.num_views, c.data.min_views = batch, views, views
+  c.data.image_size, c.data.satellite_size = hw, sat
+  settings = dict(image_hw=hw, num_frames=max(views, 1), sat_size=sat,
+                  meters_per_pixel=c.data.meters_per_pixel)
+  c.train_data = {"synthetic": dict(kind="synthetic", args=dict(split="train", num_samples=64,
+                                                                settings=settings))}
+  c.mesh_shape = (1, 1)
+  return c
+
+
+def matmul_peak_gflops() -> float:
+  import jax
+  import jax.numpy as jnp
+  a = jax.random.normal(jax.random.key(0), (2048, 2048))
+  f = jax.jit(lambda x: x @ x)
+  s = timing.median_seconds(lambda: f(a).block_until_ready(), 5)
+  return 2 * 2048 ** 3 / s / 1e9
+
+
+def run_timed(name: str, steps: int) -> dict:
+  import jax
+  from satjax import trainer
+  from satjax.data import pipeline
+  from satjax.data import sources as data_sources
+  from satjax import sharding
+
+  preset, batch, views, hw, sat, remat = TIMED[name]
+  c = _config(preset, batch, views, hw, sat, remat)
+  setup = trainer.make_setup(c, 1000)
+  state, frozen = trainer.init_state(setup, c)
+  train, _ = data_sources.train_sources(c)
+  host = next(iter(pipeline.build_dataset(train, c.data)))
+  host.pop(pipeline.STATS_KEY)
+  batch_arrays = pipeline.make_global_batch(host, sharding.batch_sharding(setup.mesh))
+  shapes = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding),
+                        batch_arrays)
+  t = time.perf_counter()
+  compiled = trainer.jit_train_step(setup, setup.optim.stages[0][0], shapes).lower(
+      setup.state_shapes, setup.frozen_shapes, shapes).compile()
+  compile_s = time.perf_counter() - t
+  flops = float(compiled.cost_analysis().get("flops", float("nan")))
+  holder = [state]
+
+  def step():
+    holder[0], metrics = compiled(holder[0], frozen, batch_arrays)
+    jax.block_until_ready(metrics)
+
+  seconds = timing.median_seconds(step, steps)
+  peak = matmul_peak_gflops()
+  n = lambda tree: sum(x.size for x in jax.tree.leaves(tree)) / 1e6
+  return dict(row=name, B=batch, N=views, HxW=f"{hw[0]}x{hw[1]}", S=sat, remat=remat,
+              compile_s=compile_s, step_s=seconds, steps_per_s=1 / seconds,
+              examples_per_s=batch / seconds, gflop=flops / 1e9,
+              pct_peak=100 * flops / seconds / 1e9 / peak, peak_gflops=peak,
+              trainable_m=n(state.params), frozen_m=n(frozen),
+              peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20)
+
+
+def run_memory(name: str) -> dict:
+  import jax
+  from satjax import sharding, trainer
+  mesh_shape = MEMORY[name]
+  c = _config("large", 8, 3, (224, 224), 224, True)
+  c.mesh_shape = mesh_shape
+  mesh = sharding.make_mesh(mesh_shape)
+  t = time.perf_counter()
+  compiled = trainer.lower_train_step(c, mesh=mesh).compile()
+  m = compiled.memory_analysis()
+  gib = lambda b: b / 2 ** 30
+  return dict(row=name, mesh=list(mesh_shape), compile_s=time.perf_counter() - t,
+              argument_gib=gib(m.argument_size_in_bytes), output_gib=gib(m.output_size_in_bytes),
+              temp_gib=gib(m.temp_size_in_bytes), alias_gib=gib(m.alias_size_in_bytes),
+              total_gib=gib(m.argument_size_in_bytes + m.output_size_in_bytes
+                            + m.temp_size_in_bytes - m.alias_size_in_bytes),
+              devices=jax.device_count())
+
+
+def main(argv):
+  del argv
+  if _ONE.value:
+    row = _ONE.value
+    print(json.dumps(run_memory(row) if row in MEMORY else run_timed(row, _STEPS.value)))
+    return
+  load = os.getloadavg()[0]
+  timed = [r for r in _ROWS.value if r in TIMED]
+  if timed:
+    print("| row | B | N | HxW | sat px | remat | compile s | step s | steps/s | examples/s | "
+          "GFLOP/step | % of matmul peak | peak RSS GiB |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+  for row in timed:
+    r = timing.run_isolated(__file__, [f"--one={row}", f"--steps={_STEPS.value}"])
+    if isinstance(r, str):
+      print(f"| {row} | failed: {r} |", flush=True)
+      continue
+    print(f"| {row} | {r['B']} | {r['N']} | {r['HxW']} | {r['S']} | {r['remat']} | "
+          f"{r['compile_s']:.1f} | {r['step_s']:.3f} | {r['steps_per_s']:.2f} | "
+          f"{r['examples_per_s']:.1f} | {r['gflop']:.1f} | {r['pct_peak']:.0f}% "
+          f"(of {r['peak_gflops']:.0f}) | {r['peak_rss_gib']:.2f} |", flush=True)
+  memory = [r for r in _ROWS.value if r in MEMORY]
+  if memory:
+    print("\n| large step, B = 8, N = 3, 224 px, remat | mesh (data, fsdp) | per-device GiB "
+          "(args + out + temp - aliased) | args | temp | compile s |")
+    print("|---|---|---|---|---|---|")
+  for row in memory:
+    r = timing.run_isolated(__file__, [f"--one={row}"],
+                            xla_flags="--xla_force_host_platform_device_count=8")
+    if isinstance(r, str):
+      print(f"| {row} | failed: {r} |", flush=True)
+      continue
+    print(f"| {row} | {tuple(r['mesh'])} | {r['total_gib']:.2f} | {r['argument_gib']:.2f} | "
+          f"{r['temp_gib']:.2f} | {r['compile_s']:.1f} |", flush=True)
+  print(f"load average at start: {load:.2f}")
+
+
+if __name__ == "__main__":
+  app.run(main)
