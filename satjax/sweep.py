@@ -1,0 +1,290 @@
+"""Sweeps: several training runs from one file, what `python -m satjax.sweep` runs.
+
+  python -m satjax.sweep --sweep=configs/sweeps/ablation.py[:ARG] --workdir=DIR [--print_commands]
+      [-- --config.total_steps=500 ...]
+
+A sweep file defines `get_sweep(arg=None) -> list[dict]`, one dict per run:
+  name       its folder under DIR (letters, digits, '.', '_', '-')
+  config     the config file and its argument, as --config takes them: "configs/synthetic.py:smoke"
+  overrides  optional {dotted key: value}, each becoming --config.KEY=VALUE: a str as typed on a
+             command line, any other value as its repr (so tuples stay tuples)
+Flags after `--` are appended to every run's command line (the last value of a key wins).
+
+Every run is a `python train.py` command line, and the sweep builds every run's config from it with
+train.py's own parser (config file, overrides, lock) before the first run starts, so a typo in any
+run fails at once, and a command printed for a cluster makes the config the sweep would have run.
+
+Default: the runs in turn (train, then the evaluation that train_and_evaluate ends with) into
+DIR/<name>; a run whose workdir holds its final checkpoint and every protocol's results is skipped,
+so a resumed sweep redoes nothing. Then DIR/summary.md and summary.json compare the runs: one table
+per protocol and eval source, a row per run, its headline row (HEADLINE_ROWS).
+--print_commands: prints each run's train.py command line (shell-quoted) and runs nothing.
+"""
+
+import dataclasses
+import importlib.util
+import json
+import os
+import re
+import shlex
+from typing import Any
+
+import ml_collections
+from absl import app, flags, logging
+from ml_collections import config_flags
+
+from satjax import checkpoint, evaluate, trainer
+from satjax.data import sources as data_sources
+
+RUN_KEYS = ("name", "config", "overrides")
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+# A run's own model is its "Ours" row; without a satellite, localisation has only the regression C.
+HEADLINE_ROWS = ("Ours", "Ours (regression C)")
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+  name: str
+  argv: tuple[str, ...]                # train.py's flags: --config=, --workdir=, --config.KEY=...
+  config: ml_collections.ConfigDict    # what train.py builds from argv, locked
+  workdir: str
+
+  @property
+  def command(self) -> str:
+    return shlex.join(("python", "train.py") + self.argv)
+
+
+# --------------------------------------------------------------------------------------------------
+# Building the runs
+
+
+def load_sweep(spec: str) -> list[dict[str, Any]]:
+  """The runs of a sweep file `path[:arg]`: its get_sweep(arg), each checked for its keys."""
+  path, _, arg = spec.partition(":")
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f"sweep file {path!r} not found")
+  module_spec = importlib.util.spec_from_file_location("satjax_sweep_file", path)
+  module = importlib.util.module_from_spec(module_spec)
+  module_spec.loader.exec_module(module)
+  if not hasattr(module, "get_sweep"):
+    raise AttributeError(f"sweep file {path} defines no get_sweep(arg=None)")
+  runs = module.get_sweep(arg or None)
+  if not runs:
+    raise ValueError(f"{path}: get_sweep({arg!r}) returned no runs")
+  names = set()
+  for i, run in enumerate(runs):
+    unknown = set(run) - set(RUN_KEYS)
+    if unknown or "name" not in run or "config" not in run:
+      raise ValueError(f"{path}: run {i} is {run!r}; a run is a dict with 'name', 'config' and "
+                       f"optionally 'overrides' (unknown: {sorted(unknown)})")
+    if not NAME.fullmatch(run["name"]) or run["name"] in names:
+      raise ValueError(f"{path}: run {i} has the name {run['name']!r}; names are unique folder "
+                       "names of letters, digits, '.', '_' and '-'")
+    names.add(run["name"])
+  return runs
+
+
+def override_flag(key: str, value: Any) -> str:
+  return f"--config.{key}={value if isinstance(value, str) else repr(value)}"
+
+
+def parse_train_flags(argv: list[str]) -> tuple[ml_collections.ConfigDict, str]:
+  """(config, workdir) as train.py parses its flags `argv` (without the program name)."""
+  argv = ["train.py", *argv]
+  values = flags.FlagValues()
+  config_flags.DEFINE_config_file("config", None, "the training config file", flag_values=values,
+                                  lock_config=True, sys_argv=argv)
+  flags.DEFINE_string("workdir", None, "where checkpoints, logs and results go",
+                      flag_values=values)
+  values(argv)
+  return values.config, values.workdir
+
+
+def build_runs(entries: list[dict[str, Any]], workdir: str, extra_flags: tuple[str, ...] = (),
+               check_paths: bool = True) -> list[Run]:
+  """Every run's command line and config; the first bad one raises, naming its run.
+  check_paths: its data and checkpoints must exist here (not for commands run elsewhere)."""
+  bad = [f for f in extra_flags if not f.startswith("--config.")]
+  if bad:
+    raise ValueError(f"flags for every run must be --config.KEY=VALUE overrides, got {bad}")
+  runs = []
+  for entry in entries:
+    name, run_dir = entry["name"], os.path.join(workdir, entry["name"])
+    argv = (f"--config={entry['config']}", f"--workdir={run_dir}",
+            *(override_flag(k, v) for k, v in (entry.get("overrides") or {}).items()), *extra_flags)
+    try:
+      config_file = entry["config"].partition(":")[0]
+      if not os.path.isfile(config_file):
+        raise FileNotFoundError(f"config file {config_file!r} not found")
+      config, _ = parse_train_flags(list(argv))
+      if not isinstance(config, ml_collections.ConfigDict):
+        raise TypeError(f"{config_file}: get_config() returned {type(config).__name__}, "
+                        "not a ConfigDict")
+      check_config(config)
+      if check_paths:
+        data_sources.check_paths(config)
+    except Exception as e:  # the message names the run; the cause stays chained
+      raise ValueError(f"sweep run {name!r} ({shlex.join(argv)}):\n{_message(e)}") from e
+    runs.append(Run(name, argv, config, run_dir))
+  return runs
+
+
+def _message(error: BaseException) -> str:
+  """The text of an error, unwrapped from config_flags' layers (an AttributeError holding a
+  KeyError holding the did-you-mean text)."""
+  while len(error.args) == 1 and isinstance(error.args[0], BaseException):
+    error = error.args[0]
+  text = error.args[0] if len(error.args) == 1 and isinstance(error.args[0], str) else str(error)
+  return f"no such config field {text}" if isinstance(error, KeyError) else text
+
+
+def check_config(config: ml_collections.ConfigDict) -> None:
+  """What the trainer would reject only later (protocols: after training): the task, the model
+  and objective fields, the evaluation protocols."""
+  trainer.make_task(config)
+  unknown = [p for p in config.eval.protocols if p not in evaluate.PROTOCOLS]
+  if unknown:
+    raise ValueError(f"config.eval.protocols: unknown {unknown}; "
+                     f"known: {sorted(evaluate.PROTOCOLS)}")
+
+
+# --------------------------------------------------------------------------------------------------
+# Finished runs and their results
+
+
+def protocols_run(config: ml_collections.ConfigDict) -> tuple[str, ...]:
+  """The protocols train_and_evaluate evaluates at its end (the metric task only)."""
+  return tuple(config.eval.protocols) if config.task == "metric" else ()
+
+
+def total_steps(config: ml_collections.ConfigDict) -> int:
+  """The run's length as the trainer resolves it (-1: one pass over the training sources)."""
+  if int(config.total_steps) >= 0:
+    return int(config.total_steps)
+  train, _ = data_sources.train_sources(config)
+  return sum(len(s) for s in train.values()) // config.data.batch_size
+
+
+def read_results(run: Run) -> dict[str, dict[str, Any]] | None:
+  """{protocol: {"step": ..., "results": {source: {row: {metric: value}}}}} from DIR/<name>/eval,
+  or None where a protocol has none yet."""
+  out = {}
+  for protocol in protocols_run(run.config):
+    path = os.path.join(run.workdir, "eval", f"{protocol}.json")
+    if not os.path.exists(path):
+      return None
+    with open(path) as f:
+      out[protocol] = json.load(f)
+  return out
+
+
+def is_finished(run: Run) -> bool:
+  """The final checkpoint exists, and so do the run's results: every protocol's of that step (an
+  evaluation every eval_every_steps writes the same files earlier), a base run's exported Pi3."""
+  directory = os.path.join(run.workdir, "checkpoints")
+  if not os.path.isdir(directory):
+    return False
+  ckpt = checkpoint.Checkpointer(directory)
+  step = ckpt.latest_step()
+  ckpt.close()
+  final = total_steps(run.config)
+  results = read_results(run)
+  exported = run.config.task != "base" or os.path.isdir(os.path.join(run.workdir, "pi3"))
+  return step == final and exported and results is not None and all(
+      r["step"] == final for r in results.values())
+
+
+# --------------------------------------------------------------------------------------------------
+# The summary
+
+
+def headline(rows: dict[str, dict[str, float]]) -> dict[str, Any] | None:
+  """A run's own model in one table: {"row": its name, **its values, "scale_error" where the
+  protocol has one}, or None where the table has no such row."""
+  row = next((r for r in HEADLINE_ROWS if r in rows), None)
+  if row is None:
+    return None
+  scale = rows.get("scale error", {}).get("Ours")
+  return {"row": row, **rows[row], **({} if scale is None else {"scale_error": scale})}
+
+
+def summarize(runs: list[Run], sweep: str, workdir: str) -> tuple[dict[str, Any], str]:
+  """Writes DIR/summary.json and summary.md; returns both.
+
+  summary.json: {"sweep", "runs": {name: {command, workdir, step, results: {protocol: {source:
+  {row: {metric: value}}}}}}, "headline": {protocol: {source: {name: headline(...)}}}}.
+  """
+  summary = {"sweep": sweep, "runs": {}, "headline": {}}
+  for run in runs:
+    results = read_results(run) or {}
+    summary["runs"][run.name] = {
+        "command": run.command, "workdir": run.workdir,
+        "step": next((r["step"] for r in results.values()), None),
+        "results": {p: r["results"] for p, r in results.items()}}
+    for protocol, r in results.items():
+      for source, rows in r["results"].items():
+        if (own := headline(rows)) is not None:
+          summary["headline"].setdefault(protocol, {}).setdefault(source, {})[run.name] = own
+  markdown = summary_markdown(summary, runs)
+  os.makedirs(workdir, exist_ok=True)
+  with open(os.path.join(workdir, "summary.json"), "w") as f:
+    json.dump(summary, f, indent=2)
+  with open(os.path.join(workdir, "summary.md"), "w") as f:
+    f.write(markdown)
+  return summary, markdown
+
+
+def summary_markdown(summary: dict[str, Any], runs: list[Run]) -> str:
+  """The runs and their flags, then per protocol and eval source one table, a row per run (named
+  with its row where that is not "Ours"), in satjax.evaluate's layout."""
+  lines = [f"# Sweep {summary['sweep']}", "", "| run | step | train.py flags |", "|---|---|---|"]
+  for run in runs:
+    flags_shown = " ".join(a for a in run.argv if not a.startswith("--workdir="))
+    lines.append(f"| {run.name} | {summary['runs'][run.name]['step']} | `{flags_shown}` |")
+  lines += ["", "Each table below: a row per run, its own model (the protocol's \"Ours\" row).", ""]
+  for protocol, by_source in summary["headline"].items():
+    tables = {}
+    for source, by_run in by_source.items():
+      rows = {name if own["row"] == "Ours" else f"{name}: {own['row']}": own
+              for name, own in by_run.items()}
+      scale = {name: own["scale_error"] for name, own in by_run.items() if "scale_error" in own}
+      tables[source] = {**rows, **({"scale error": scale} if scale else {})}
+    lines.append(evaluate.markdown_table(protocol, tables))
+  return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------------
+# Running
+
+
+def run_sweep(sweep: str, workdir: str, extra_flags: tuple[str, ...] = (),
+              print_commands: bool = False) -> list[Run]:
+  """Builds every run, then prints their commands or runs the unfinished ones and summarizes."""
+  runs = build_runs(load_sweep(sweep), workdir, tuple(extra_flags), check_paths=not print_commands)
+  if print_commands:
+    for run in runs:
+      print(run.command)
+    return runs
+  for i, run in enumerate(runs):
+    if is_finished(run):
+      logging.info("sweep run %d/%d %s: finished before, skipped", i + 1, len(runs), run.name)
+      continue
+    logging.info("sweep run %d/%d %s: %s", i + 1, len(runs), run.name, run.command)
+    trainer.train_and_evaluate(run.config, run.workdir)
+  print(summarize(runs, sweep, workdir)[1])
+  return runs
+
+
+def main(argv: list[str]) -> None:
+  logging.set_verbosity(logging.INFO)
+  trainer.quiet_library_logs()
+  run_sweep(FLAGS.sweep, FLAGS.workdir, tuple(argv[1:]), FLAGS.print_commands)
+
+
+if __name__ == "__main__":
+  flags.DEFINE_string("sweep", None, "the sweep file, path[:arg]")
+  flags.DEFINE_string("workdir", None, "the sweep's folder: a workdir per run, the summary")
+  flags.DEFINE_bool("print_commands", False, "print every run's train.py command and run nothing")
+  flags.mark_flags_as_required(["sweep", "workdir"])
+  FLAGS = flags.FLAGS
+  app.run(main)

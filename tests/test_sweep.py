@@ -1,0 +1,160 @@
+"""satjax.sweep: every run's config fails early, printed commands rebuild the same configs, and a
+tiny real sweep trains, summarizes and, run again, redoes nothing.
+
+The real sweep trains two runs of the synthetic smoke config that differ only in their seed, two
+steps each (stage 1 alone), so the second run reuses the compiled programs of the first.
+"""
+
+import json
+import os
+import pathlib
+import shlex
+import subprocess
+import sys
+
+import pytest
+from absl import flags
+from ml_collections import config_flags
+
+from satjax import sweep, trainer
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(autouse=True)
+def in_repo(monkeypatch):
+  monkeypatch.chdir(REPO)  # config paths are relative to the repo, as for train.py
+
+
+def write_sweep(path, runs) -> str:
+  path.write_text(f"def get_sweep(arg=None):\n  return {runs!r}\n")
+  return str(path)
+
+
+def no_training(monkeypatch):
+  """Records the runs train_and_evaluate is called for, training none."""
+  calls = []
+  monkeypatch.setattr(trainer, "train_and_evaluate", lambda config, workdir: calls.append(workdir))
+  return calls
+
+
+@pytest.mark.parametrize("third, error", [
+    (dict(config="configs/synthetic.py:smoke", overrides={"totl_steps": 5}),
+     r"sweep run 'third'.*\n.*'totl_steps'\nDid you mean \"total_steps\""),
+    (dict(config="configs/synthetic.py:smoke", overrides={"eval.protocols": ("localisation",)}),
+     r"sweep run 'third'.*\nconfig.eval.protocols: unknown \['localisation'\]"),
+    (dict(config="configs/synthetic.py:smoke,ablation=nosatt"),
+     r"sweep run 'third'.*\n(.*\n)*.*unknown ablation 'nosatt'"),
+    (dict(config="configs/synthetic.py:smoke", overrides={"init.pi3_checkpoint": "nowhere"}),
+     r"sweep run 'third'.*\nconfig.init.pi3_checkpoint = 'nowhere' does not exist"),
+])
+def test_a_bad_third_run_fails_before_the_first_trains(tmp_path, monkeypatch, third, error):
+  calls = no_training(monkeypatch)
+  spec = write_sweep(tmp_path / "sweep.py", [
+      dict(name="first", config="configs/synthetic.py:smoke"),
+      dict(name="second", config="configs/synthetic.py:smoke,ablation=nocorrection"),
+      dict(name="third", **third)])
+  with pytest.raises(ValueError, match=error):
+    sweep.run_sweep(spec, str(tmp_path / "runs"))
+  assert calls == [] and not (tmp_path / "runs").exists()
+
+
+def test_sweep_files_are_checked(tmp_path):
+  with pytest.raises(ValueError, match="run 1 has the name 'a'; names are unique"):
+    sweep.load_sweep(write_sweep(tmp_path / "s.py", [dict(name="a", config="c"),
+                                                      dict(name="a", config="c")]))
+  with pytest.raises(ValueError, match=r"run 0 is .*unknown: \['override'\]"):
+    sweep.load_sweep(write_sweep(tmp_path / "s.py", [dict(name="a", config="c", override={})]))
+  with pytest.raises(ValueError, match="run 0 has the name '../up'"):
+    sweep.load_sweep(write_sweep(tmp_path / "s.py", [dict(name="../up", config="c")]))
+
+
+def parse_like_train_py(argv):
+  """(config, workdir) from a train.py command line, parsed as train.py defines its flags."""
+  values = flags.FlagValues()
+  config_flags.DEFINE_config_file("config", None, "", flag_values=values, lock_config=True,
+                                  sys_argv=argv)
+  flags.DEFINE_string("workdir", None, "", flag_values=values)
+  values(argv)
+  return values.config, values.workdir
+
+
+def test_overrides_of_every_type_survive_the_command_line():
+  overrides = {"seed": 3, "eval.result_line": False, "optim.groups.metric.learning_rate": 3e-4,
+               "data.meters_per_pixel": 2, "data.image_size": (28, 56), "init.pi3_checkpoint": "",
+               "eval.protocols": ("localization",), "eval.baselines": {"m": "a b.npz"}}
+  run, = sweep.build_runs([dict(name="a", config="configs/synthetic.py:smoke",
+                                overrides=overrides)], "out", check_paths=False)
+  config, _ = parse_like_train_py(shlex.split(run.command)[1:])
+  assert config.to_dict() == run.config.to_dict()
+  for key, value in overrides.items():
+    node = config
+    for name in key.split("."):
+      node = node[name]
+    assert (node.to_dict() if hasattr(node, "to_dict") else node) == value, key
+  assert type(config.data.meters_per_pixel) is float  # parsed by the field's type
+  assert config.objective.meters_per_pixel == 2.0  # a FieldReference follows its source
+
+
+def test_printed_commands_parse_back_to_the_sweeps_configs(tmp_path):
+  from configs import synthetic
+  workdir = tmp_path / "a sweep"  # a space: the commands must quote
+  out = subprocess.run(
+      [sys.executable, "-m", "satjax.sweep", "--sweep=configs/sweeps/ablation.py",
+       f"--workdir={workdir}", "--print_commands", "--", "--config.total_steps=500",
+       "--config.eval.protocols=('localization', 'ablation')"],
+      cwd=REPO, capture_output=True, text=True, check=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+  lines = out.stdout.strip().splitlines()
+  assert len(lines) == 3, out.stdout
+  for line, (name, arg) in zip(lines, [("full", None), ("nosat", "ablation=nosat"),
+                                       ("nocorrection", "ablation=nocorrection")]):
+    argv = shlex.split(line)
+    assert argv[:2] == ["python", "train.py"]
+    config, run_dir = parse_like_train_py(argv[1:])
+    expected = synthetic.get_config(arg)
+    expected.total_steps = 500
+    expected.eval.protocols = ("localization", "ablation")
+    assert config.to_dict() == expected.to_dict(), name
+    assert run_dir == str(workdir / name)
+  assert lines[1].count("ablation=nosat") == 1 and "nosat" not in lines[0]
+  assert not workdir.exists()  # printing runs nothing
+
+
+def test_the_ablation_sweep_takes_another_base_config():
+  runs = sweep.build_runs(sweep.load_sweep("configs/sweeps/ablation.py:config=configs/nuscenes.py"
+                                           ":variant=tiny"), "out", check_paths=False)
+  assert [r.name for r in runs] == ["full", "nosat", "nocorrection"]
+  assert [r.config.model.use_satellite for r in runs] == [True, False, True]
+  assert [r.config.model.use_correction for r in runs] == [True, True, False]
+  assert all(r.config.data.image_size == (56, 98) for r in runs)  # nuScenes' tiny variant
+
+
+def test_a_tiny_sweep_trains_summarizes_and_resumes_without_redoing(tmp_path, monkeypatch):
+  common = {"eval.protocols": ("localization",), "mesh_shape": (1, 1), "total_steps": 2}
+  spec = write_sweep(tmp_path / "sweep.py", [
+      dict(name="a", config="configs/synthetic.py:smoke", overrides=common),
+      dict(name="b", config="configs/synthetic.py:smoke", overrides={**common, "seed": 1})])
+  workdir = tmp_path / "runs"
+  sweep.run_sweep(spec, str(workdir))
+
+  summary = json.loads((workdir / "summary.json").read_text())
+  table = summary["headline"]["localization"]["test_cross_area"]
+  assert list(table) == ["a", "b"]
+  for name in "ab":
+    own = json.loads((workdir / name / "eval" / "localization.json").read_text())
+    assert own["step"] == summary["runs"][name]["step"] == 2
+    assert table[name] == {"row": "Ours", **own["results"]["test_cross_area"]["Ours"]}
+  assert table["a"]["position_mean"] != table["b"]["position_mean"]  # two seeds, two models
+  markdown = (workdir / "summary.md").read_text()
+  rows = [line for line in markdown.splitlines() if line.startswith(("| a |", "| b |"))]
+  assert len(rows) == 4  # the run list and the localisation table
+  assert f"{table['b']['position_mean']:.4f}" in rows[-1]
+
+  calls = no_training(monkeypatch)
+  sweep.run_sweep(spec, str(workdir))
+  assert calls == []  # both finished: nothing trains or evaluates again
+  assert (workdir / "summary.md").read_text() == markdown
+
+  (workdir / "b" / "eval" / "localization.json").unlink()  # b lost its results: b alone reruns
+  sweep.run_sweep(spec, str(workdir))
+  assert calls == [str(workdir / "b")]
