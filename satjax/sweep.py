@@ -139,13 +139,8 @@ def _message(error: BaseException) -> str:
 
 
 def check_config(config: ml_collections.ConfigDict) -> None:
-  """What the trainer would reject only later (protocols: after training): the task, the model
-  and objective fields, the evaluation protocols."""
+  """What the trainer checks before training: the task, model, objective and protocols."""
   trainer.make_task(config)
-  unknown = [p for p in config.eval.protocols if p not in evaluate.PROTOCOLS]
-  if unknown:
-    raise ValueError(f"config.eval.protocols: unknown {unknown}; "
-                     f"known: {sorted(evaluate.PROTOCOLS)}")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -155,14 +150,6 @@ def check_config(config: ml_collections.ConfigDict) -> None:
 def protocols_run(config: ml_collections.ConfigDict) -> tuple[str, ...]:
   """The protocols train_and_evaluate evaluates at its end (the metric task only)."""
   return tuple(config.eval.protocols) if config.task == "metric" else ()
-
-
-def total_steps(config: ml_collections.ConfigDict) -> int:
-  """The run's length as the trainer resolves it (-1: one pass over the training sources)."""
-  if int(config.total_steps) >= 0:
-    return int(config.total_steps)
-  train, _ = data_sources.train_sources(config)
-  return sum(len(s) for s in train.values()) // config.data.batch_size
 
 
 def read_results(run: Run) -> dict[str, dict[str, Any]] | None:
@@ -187,7 +174,7 @@ def is_finished(run: Run) -> bool:
   ckpt = checkpoint.Checkpointer(directory)
   step = ckpt.latest_step()
   ckpt.close()
-  final = total_steps(run.config)
+  final = trainer.resolve_total_steps(run.config)
   results = read_results(run)
   exported = run.config.task != "base" or os.path.isdir(os.path.join(run.workdir, "pi3"))
   return step == final and exported and results is not None and all(

@@ -95,6 +95,9 @@ def make_task(config: ml_collections.ConfigDict) -> Task:
     raise ValueError(f"config.objective.meters_per_pixel ({obj.meters_per_pixel}) must equal "
                      f"config.data.meters_per_pixel ({config.data.meters_per_pixel}): the BEV grid "
                      "is the satellite patch's")
+  unknown = [p for p in config.eval.protocols if p not in evaluate.PROTOCOLS]
+  if unknown:  # found now, not after training
+    raise ValueError(f"config.eval.protocols: unknown {unknown}; known: {sorted(evaluate.PROTOCOLS)}")
   if config.task == "base":
     terms = BASE_TERMS
   else:
@@ -295,6 +298,15 @@ def quiet_library_logs() -> None:
       handler.addFilter(_QuietLibraries())
 
 
+def resolve_total_steps(config: ml_collections.ConfigDict, train: dict | None = None) -> int:
+  """config.total_steps, or for -1 one pass over the training sources (their noise epochs
+  included)."""
+  if int(config.total_steps) >= 0:
+    return int(config.total_steps)
+  train = data_sources.train_sources(config)[0] if train is None else train
+  return sum(len(s) for s in train.values()) // config.data.batch_size
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
                        stop_after: int | None = None) -> dict[str, Any]:
   """Trains `config` in `workdir`, resuming from its latest checkpoint; returns the last metrics.
@@ -307,9 +319,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   workdir = os.path.abspath(workdir)
   data_sources.check_paths(config)  # missing data or checkpoints stop here, before compiling
   train, weights = data_sources.train_sources(config)
-  total_steps = int(config.total_steps)
-  if total_steps < 0:  # one pass over the training sources, their noise epochs included
-    total_steps = sum(len(s) for s in train.values()) // config.data.batch_size
+  total_steps = resolve_total_steps(config, train)
   setup = make_setup(config, total_steps)
   task = setup.task
   log = writer.MetricWriter(workdir)

@@ -7,6 +7,7 @@ event files come from tensorboardX, which needs no TensorFlow.
 import json
 import math
 import os
+import re
 from typing import Any
 
 import jax
@@ -57,7 +58,7 @@ class MetricWriter:
       prefix = "" if filename == "metrics.jsonl" else os.path.splitext(filename)[0] + "/"
       for key, value in row.items():
         if key != "step" and isinstance(value, (int, float)) and not isinstance(value, bool):
-          self._tb.add_scalar(prefix + key, value, int(step))
+          self._tb.add_scalar(tag(prefix + key), value, int(step))
 
   def flush(self) -> None:
     if self._tb is not None:
@@ -67,6 +68,11 @@ class MetricWriter:
     if self._tb is not None:
       self._tb.close()
       self._tb = None
+
+
+def tag(name: str) -> str:
+  """A TensorBoard tag: letters, digits and . _ - / only (rows like "Start (GPS prior)" have more)."""
+  return re.sub(r"[^A-Za-z0-9._/-]+", "_", name).strip("_")
 
 
 def read_metrics(path: str | os.PathLike) -> list[dict[str, Any]]:
