@@ -10,6 +10,7 @@ from absl import app, flags, logging
 from ml_collections import config_flags
 
 from satjax import evaluate, trainer
+from satjax.data import sources as data_sources
 
 config_flags.DEFINE_config_file("config", None, "the run's config file", lock_config=True)
 flags.DEFINE_string("workdir", None, "the run's workdir (checkpoints/ inside)")
@@ -26,6 +27,7 @@ def main(argv):
   trainer.quiet_library_logs()
   if FLAGS.multihost:
     trainer.initialize_distributed()
+  data_sources.check_paths(FLAGS.config, data=("eval_data",))
   params, step, setup = trainer.restore_for_eval(FLAGS.config, FLAGS.workdir,
                                                  FLAGS.checkpoint_step)
   protocols = tuple(FLAGS.protocol or FLAGS.config.eval.protocols)

@@ -270,15 +270,6 @@ def write_outputs(out_dir: str, inputs: Inputs, results: dict[str, Any], meta: d
   return poses
 
 
-def _without_datasets(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-  """The config without its training and evaluation data: predicting reads none, and
-  restore_for_eval would otherwise insist that every dataset root the config names exists."""
-  config = config.copy_and_resolve_references()
-  with config.unlocked():
-    config.train_data, config.eval_data = ml_collections.ConfigDict(), ml_collections.ConfigDict()
-  return config
-
-
 def run(config: ml_collections.ConfigDict, workdir: str, images: Sequence[str], satellite: str,
         meters_per_pixel: float | None, prior, out: str, *, intrinsics=None, fov_deg=None,
         checkpoint_step: int | None = None, min_confidence: float = MIN_CONFIDENCE
@@ -292,8 +283,7 @@ def run(config: ml_collections.ConfigDict, workdir: str, images: Sequence[str], 
     raise ValueError(f"--config: predict needs the metric model, this config trains "
                      f"task={config.task!r}")
   inputs = load_inputs(config, images, satellite, meters_per_pixel, prior, intrinsics, fov_deg)
-  params, step, setup = trainer.restore_for_eval(_without_datasets(config), workdir,
-                                                 checkpoint_step)
+  params, step, setup = trainer.restore_for_eval(config, workdir, checkpoint_step)
   obj = setup.task.objective
   batch = jax.device_put(inputs.batch, sharding.replicated(setup.mesh))
   pred = jax.device_get(_predict(setup.task.model, obj, params, batch))

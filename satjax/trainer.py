@@ -422,7 +422,7 @@ def restore_for_eval(config: ml_collections.ConfigDict, workdir: str, step: int 
     raise FileNotFoundError(f"no checkpoint of step {step} under {workdir}/checkpoints; there are "
                             f"{ckpt.all_steps()}")
   setup = make_setup(config, max(step, 1))
-  data_sources.check_paths(config)
+  data_sources.check_paths(config, data=())  # the base checkpoint only: predict reads no dataset
   _, frozen = init_params(setup, config)
   trainable, _ = ckpt.restore_params(step, setup.state_shapes.params)
   ckpt.close()

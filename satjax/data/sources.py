@@ -76,15 +76,17 @@ def _blocks(config: ml_collections.ConfigDict, key: str) -> dict[str, Any]:
   return dict(blocks)
 
 
-def check_paths(config: ml_collections.ConfigDict) -> None:
-  """Every dataset root and checkpoint a config names must exist; the error says what to get."""
-  for key in ("train_data", "eval_data"):
+def check_paths(config: ml_collections.ConfigDict,
+                data: tuple[str, ...] = ("train_data", "eval_data")) -> None:
+  """Every dataset root (of the `data` blocks) and checkpoint a config names must exist; the error
+  says what to get."""
+  for key in data:
     for name, block in _blocks(config, key).items():
       root = block.get("args", {}).get("root")
       if block["kind"] != "synthetic" and (not root or not os.path.exists(root)):
         raise FileNotFoundError(
-            f"config.{key}.{name}.args.root = {root!r} does not exist. Get {WHERE_TO_GET[block['kind']]}, "
-            f"then pass --config.{key}.{name}.args.root=<root>.")
+            f"config.{key}.{name}.args.root = {root!r} does not exist. Get "
+            f"{WHERE_TO_GET[block['kind']]}, then pass --config.{key}.{name}.args.root=<root>.")
   init = config.get("init", {})
   path = init.get("pi3_checkpoint")
   if path and not os.path.isdir(path):
