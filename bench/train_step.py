@@ -65,7 +65,6 @@ def _config(preset: str, batch: int, views: int, hw, sat: int, remat: bool):
 
 def matmul_peak_gflops() -> float:
   import jax
-  import jax.numpy as jnp
   a = jax.random.normal(jax.random.key(0), (2048, 2048))
   f = jax.jit(lambda x: x @ x)
   s = timing.median_seconds(lambda: f(a).block_until_ready(), 5)

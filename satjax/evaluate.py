@@ -22,10 +22,7 @@ Rows of the depth tables: "Ours" (beta (X + dX)), "Ours, GT scale" (beta_hat (X 
 |beta / beta_hat - 1|, beta_hat its L1-optimal scale (the scale loss's target).
 """
 
-import dataclasses
-import functools
 import json
-import logging
 import math
 import os
 from typing import Any, Callable
@@ -35,7 +32,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from satjax import bev, geometry, losses, metrics, objective, viz
+from satjax import bev, losses, metrics, objective, viz
 from satjax.data import pipeline
 from satjax.models import satmetric
 

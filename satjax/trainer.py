@@ -23,7 +23,7 @@ import logging
 import math
 import os
 import time
-from typing import Any, Callable
+from typing import Any
 
 import flax
 import jax

@@ -19,7 +19,6 @@ from satjax import geometry
 from satjax.data.geo import level_camera_to_world
 from satjax.models import convert, satmetric
 from satjax.models.heads import OffsetHead, ScaleHead, masked_mean
-from satjax.models.pi3 import Pi3
 from satjax.models.satmetric import SatMetricConfig
 
 B, N, H, W, S = 4, 3, 28, 42, 42
