@@ -1,13 +1,13 @@
 """Evaluation: the paper's protocols on a trained model, what `python eval.py` runs.
 
     eval sources -> pipeline (every sample once, padded last batch) -> one jitted predict
-    -> each protocol's per-batch stats (satjax.metrics: exact (sum, count) pairs, per-sample medians)
-    -> gathered over hosts -> DIR/eval/<protocol>.json, a Markdown table, pictures
+    -> each protocol's per-batch stats (satjax.metrics: exact (sum, count) pairs, per-sample
+       medians) -> gathered over hosts -> DIR/eval/<protocol>.json, a Markdown table, pictures
 
 Protocols (an explicit table, `PROTOCOLS`):
   mono_depth    paper Table 1: the model on view 0 alone (the others masked out), metric depth
-  video_depth   Table 2: every view; rows "GT scale" (one scale per sequence, the L1-optimal beta_hat)
-                and "Pred" (metric as predicted)
+  video_depth   Table 2: every view; rows "GT scale" (one scale per sequence, the L1-optimal
+                beta_hat) and "Pred" (metric as predicted)
   pointcloud    Table 3: Accuracy / Completion / Normal Consistency of the satellite-frame point
                 cloud; "GT scale" rows align by Sim(3), "Pred" rows rigidly (scale errors show)
   localization  Tables 4-5: position, lateral, longitudinal, yaw errors and recalls from the prior,
@@ -22,10 +22,8 @@ Rows of the depth tables: "Ours" (beta (X + dX)), "Ours, GT scale" (beta_hat (X 
 |beta / beta_hat - 1|, beta_hat its L1-optimal scale (the scale loss's target).
 """
 
-import dataclasses
 import functools
 import json
-import logging
 import math
 import os
 from typing import Any, Callable
@@ -35,7 +33,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from satjax import bev, geometry, losses, metrics, objective, viz
+from satjax import bev, losses, metrics, objective, viz
 from satjax.data import pipeline
 from satjax.models import satmetric
 
@@ -51,10 +49,13 @@ def eval_data_config(config: ml_collections.ConfigDict) -> ml_collections.Config
   return d
 
 
-def make_predict(model: satmetric.SatMetricConfig, obj: objective.ObjectiveConfig) -> Callable:
-  """(params, batch) -> everything the protocols read, on device; jit once per run."""
+@functools.lru_cache(maxsize=8)
+def make_predict(model: satmetric.SatMetricConfig, obj: objective.ObjectiveConfig,
+                 sharding: jax.sharding.Sharding | None = None) -> Callable:
+  """(params, batch) -> everything the protocols read, every output split over the batch like
+  `sharding`. Built once per (model, objective, sharding): the evaluations of a run share one
+  executable per batch shape."""
 
-  @jax.jit
   def predict(params, batch):
     pred = objective.predict(model, obj, params, batch)
     tgt = objective.targets(batch)
@@ -76,7 +77,7 @@ def make_predict(model: satmetric.SatMetricConfig, obj: objective.ObjectiveConfi
                                                  -1)}
     return out
 
-  return predict
+  return jax.jit(predict, out_shardings=sharding)
 
 
 def _heading(R: jax.Array) -> jax.Array:
@@ -95,13 +96,13 @@ def only_view_0(batch: dict[str, Any]) -> dict[str, Any]:
 # Protocols: update(batch, pred) per batch (host numpy), then stats; rows -> {metric: value}
 
 
-def _depth_rows(pred: dict, with_baseline: bool) -> dict[str, np.ndarray]:
+def _depth_rows(pred: dict) -> dict[str, np.ndarray]:
   """{row: (B, N, H, W) depth}: the model's metric prediction and the GT-scale rows."""
   X, dX = pred["local_points"], pred["delta_points"]
   beta, bh = pred["beta"][:, None, None, None], pred["beta_hat"][:, None, None, None]
   rows = {"Ours": beta * (X + dX)[..., 2], "Ours, GT scale": bh * (X + dX)[..., 2],
           "Pi3, GT scale": bh * X[..., 2]}
-  if with_baseline and "baseline" in pred:
+  if "baseline" in pred:
     rows["w/o Sat"] = pred["baseline"]["beta"][:, None, None, None] * X[..., 2]
   return rows
 
@@ -128,16 +129,27 @@ class MonoDepth(_Protocol):
 
   def update(self, batch, pred):
     sample = np.asarray(batch["sample_mask"])
-    gt = np.asarray(batch["depth"])[:, :1]
-    max_depth = self.config.eval.max_depth or None
-    for row, depth in {**_depth_rows(pred, True), **_file_rows(self.extra, batch, "depth")}.items():
-      m = metrics.depth_metrics(depth[:, :1], gt, "metric", max_depth=max_depth)
+    gt = np.asarray(batch["depth"])[:, :1]  # (B, 1, H, W)
+    for row, depth in self.rows(batch, pred).items():
+      m = metrics.depth_metrics(depth[:, :1], gt, "metric", max_depth=self.max_depth)
       self.add(row, metrics.depth_stats(m, sample[:, None]))
+    self.add_scale_error(sample, pred)
+
+  @property
+  def max_depth(self) -> float | None:
+    return self.config.eval.max_depth or None
+
+  def rows(self, batch, pred) -> dict[str, np.ndarray]:
+    return {**_depth_rows(pred), **_file_rows(self.extra, batch, "depth")}
+
+  def add_scale_error(self, sample: np.ndarray, pred: dict) -> None:
+    """|beta / beta_hat - 1| of the model and the baseline, a median over samples with GT depth."""
     valid = sample & (pred["beta_hat"] > 0)
-    self.add("scale error", {"Ours": metrics.Median(
-        np.abs(pred["beta"] / np.where(valid, pred["beta_hat"], 1) - 1), valid), **(
-        {"w/o Sat": metrics.Median(np.abs(pred["baseline"]["beta"] / np.where(
-            valid, pred["beta_hat"], 1) - 1), valid)} if "baseline" in pred else {})})
+    beta_hat = np.where(valid, pred["beta_hat"], 1)
+    betas = {"Ours": pred["beta"], **(
+        {"w/o Sat": pred["baseline"]["beta"]} if "baseline" in pred else {})}
+    self.add("scale error", {k: metrics.Median(np.abs(b / beta_hat - 1), valid)
+                             for k, b in betas.items()})
 
 
 class VideoDepth(MonoDepth):
@@ -146,15 +158,12 @@ class VideoDepth(MonoDepth):
 
   def update(self, batch, pred):
     sample = np.asarray(batch["sample_mask"])
-    gt = np.where(np.asarray(pred["view_mask"])[..., None, None], np.asarray(batch["depth"]), 0)
-    for row, depth in {**_depth_rows(pred, True), **_file_rows(self.extra, batch, "depth")}.items():
-      m = metrics.depth_metrics(depth, gt, "metric", max_depth=self.config.eval.max_depth or None,
-                                pooled_ndim=3)
+    view_mask = np.asarray(pred["view_mask"])  # real views of real samples
+    gt = np.where(view_mask[..., None, None], np.asarray(batch["depth"]), 0)  # (B, N, H, W)
+    for row, depth in self.rows(batch, pred).items():  # one unit per sequence
+      m = metrics.depth_metrics(depth, gt, "metric", max_depth=self.max_depth, pooled_ndim=3)
       self.add(row, metrics.depth_stats(m, sample))
-    valid = sample & (pred["beta_hat"] > 0)
-    err = lambda beta: metrics.Median(np.abs(beta / np.where(valid, pred["beta_hat"], 1) - 1), valid)
-    self.add("scale error", {"Ours": err(pred["beta"]), **(
-        {"w/o Sat": err(pred["baseline"]["beta"])} if "baseline" in pred else {})})
+    self.add_scale_error(sample, pred)
 
 
 def _world_points(pred: dict, which: str) -> np.ndarray:
@@ -168,6 +177,11 @@ def _world_points(pred: dict, which: str) -> np.ndarray:
     return np.einsum("bnij,bnhwj->bnhwi", T[..., :3, :3], metric) + T[:, :, None, None, :3, 3]
   rel = pred["relative_poses"]
   return np.einsum("bnij,bnhwj->bnhwi", rel[..., :3, :3], X) + rel[:, :, None, None, :3, 3]
+
+
+RECONSTRUCTION_KEYS = tuple(f"{m}_{s}" for m in ("acc", "comp", "nc1", "nc2", "nc")
+                            for s in ("mean", "median"))
+MIN_SCENE_POINTS = 32  # fewer valid GT points give no meaningful normals (k = 30 neighbours)
 
 
 class PointCloud(_Protocol):
@@ -193,19 +207,20 @@ class PointCloud(_Protocol):
                                           with_scale=with_scale)
 
   def rows(self, pred):
-    return {row: (_world_points(pred, which), scale) for row, (which, scale) in self.rows_of.items()}
+    return {row: (_world_points(pred, which), scale)
+            for row, (which, scale) in self.rows_of.items()}
 
   def update(self, batch, pred):
     gt, masks = self._gt(batch, pred), np.asarray(pred["point_mask"])
     sample, index = np.asarray(batch["sample_mask"]), np.asarray(batch["index"])
+    # Scenes with enough valid GT points count; every row is added on every host and batch (a
+    # row with no scene yet is a zero count), so the hosts' gathers stay in step.
+    ok = sample & (masks.reshape(len(sample), -1).sum(-1) >= MIN_SCENE_POINTS)
     for row, (points, with_scale) in self.rows(pred).items():
-      per = [self._scene(points[b], gt[b], masks[b], with_scale, int(index[b]))
-             if sample[b] and masks[b].sum() >= 32 else None for b in range(len(sample))]
-      if not any(p is not None for p in per):
-        continue
-      keys = next(p for p in per if p is not None).keys()
-      values = {k: np.array([p[k] if p is not None else 0.0 for p in per]) for k in keys}
-      self.add(row, metrics.sample_stats(values, np.array([p is not None for p in per])))
+      per = [self._scene(points[b], gt[b], masks[b], with_scale, int(index[b])) if ok[b] else {}
+             for b in range(len(sample))]
+      values = {k: np.array([p.get(k, 0.0) for p in per]) for k in RECONSTRUCTION_KEYS}
+      self.add(row, metrics.sample_stats(values, ok))
 
 
 class Ablation(PointCloud):
@@ -255,9 +270,8 @@ class Localization(_Protocol):
 
   def result(self):
     out = super().result()
-    if self.confidence:
-      conf, err = np.concatenate(_gather_list(self.confidence)), np.concatenate(
-          _gather_list(self.errors))
+    conf, err = _gather_list(self.confidence), _gather_list(self.errors)
+    if len(err):
       order = np.argsort(-conf)
       for f in self.confidence_fractions:
         top = err[order[:max(1, int(round(f * len(err))))]]
@@ -298,32 +312,70 @@ PROTOCOLS = {p.name: p for p in (MonoDepth, VideoDepth, PointCloud, Localization
 def load_prediction_files(config: ml_collections.ConfigDict) -> dict[str, dict[str, Any]]:
   """{method: {source: {index: {depth?, pose?}}}} from config.eval.baselines = {method: path}.
 
-  A file is an .npz with `source` (M,) names of config.eval_data entries, `index` (M,) record
+  A file is an .npz with `source` (M,) str names of config.eval_data entries, `index` (M,) record
   indices of that source, and `depth` (M, N, H, W) metric depth at the eval resolution and/or
   `pose` (M, 3) the query camera's (x, y, yaw) in the pipeline's satellite frame
   (docs/evaluation.md).
   """
+  known = sorted((config.get("eval_data") or {}).keys())
   out = {}
   for method, path in (config.eval.get("baselines") or {}).items():
     with np.load(path) as z:
-      if "index" not in z or "source" not in z:
-        raise ValueError(f"{path}: a prediction file needs 'source' and 'index' arrays")
-      keys = [k for k in ("depth", "pose") if k in z]
-      if not keys:
-        raise ValueError(f"{path}: a prediction file needs 'depth' and/or 'pose'")
-      table = {}
-      for j, (src, idx) in enumerate(zip(z["source"], z["index"])):
-        table.setdefault(str(src), {})[int(idx)] = {k: z[k][j] for k in keys}
+      arrays = {k: np.asarray(z[k]) for k in z.files}  # read once: NpzFile reloads on every z[k]
+    if "index" not in arrays or "source" not in arrays:
+      raise ValueError(f"{path}: a prediction file needs 'source' and 'index' arrays")
+    keys = [k for k in ("depth", "pose") if k in arrays]
+    if not keys:
+      raise ValueError(f"{path}: a prediction file needs 'depth' and/or 'pose'")
+    m = len(arrays["index"])
+    want = {"source": (m,), "index": (m,), "depth": (m, None, None, None), "pose": (m, 3)}
+    for k, shape in want.items():
+      got = arrays.get(k)
+      if got is not None and (got.ndim != len(shape) or any(
+          w is not None and w != g for w, g in zip(shape, got.shape))):
+        raise ValueError(f"{path}: '{k}' must be {shape} (None: any), got {got.shape}")
+    unknown = sorted(set(map(str, arrays["source"])) - set(known))
+    if unknown:
+      raise ValueError(f"{path}: sources {unknown} are not in config.eval_data ({known})")
+    table = {}
+    for j, (src, idx) in enumerate(zip(arrays["source"], arrays["index"])):
+      by_index = table.setdefault(str(src), {})
+      if int(idx) in by_index:
+        raise ValueError(f"{path}: record {int(idx)} of {str(src)!r} appears twice")
+      by_index[int(idx)] = {k: arrays[k][j] for k in keys}
     out[method] = table
   return out
 
 
+def _predictions_for(files: dict, config, source_name: str, num_records: int) -> dict:
+  """{method: {index: entry}} of one source; a method that has this source must cover every
+  record evaluated, at the eval resolution (a row over a subset would not compare)."""
+  data = config.data
+  want = {"depth": (int(data.num_views), *map(int, data.image_size)), "pose": (3,)}
+  extra = {}
+  for method, table in files.items():
+    by_index = table.get(source_name)
+    if not by_index:
+      continue
+    path = config.eval.baselines[method]
+    missing = sorted(set(range(num_records)) - set(by_index))
+    if missing:
+      raise ValueError(f"{path}: no prediction of {source_name!r} records {missing[:10]}"
+                       f"{' ...' if len(missing) > 10 else ''} ({len(missing)} missing)")
+    for key, value in next(iter(by_index.values())).items():
+      if value.shape != want[key]:
+        raise ValueError(f"{path}: each '{key}' must be {want[key]} (data.num_views, "
+                         f"data.image_size), got {value.shape}")
+    extra[method] = by_index
+  return extra
+
+
 def _file_rows(extra: dict, batch: dict, key: str) -> dict[str, np.ndarray]:
+  """{"<method> (Pred)": (B, ...) its `key` for the batch's records}, methods that have `key`."""
   rows = {}
   for method, by_index in extra.items():
-    entries = [by_index.get(int(i)) for i in np.asarray(batch["index"])]
-    if all(e is not None and key in e for e in entries):
-      rows[f"{method} (Pred)"] = np.stack([e[key] for e in entries])
+    if key in next(iter(by_index.values())):
+      rows[f"{method} (Pred)"] = np.stack([by_index[int(i)][key] for i in batch["index"]])
   return rows
 
 
@@ -339,16 +391,17 @@ def _gather(stats: dict) -> dict:
   return multihost_utils.process_allgather(stats)
 
 
-def _gather_list(arrays: list[np.ndarray]) -> list[np.ndarray]:
-  if jax.process_count() == 1:
-    return arrays
-  from jax.experimental import multihost_utils
+def _gather_list(arrays: list[np.ndarray]) -> np.ndarray:
+  """Every host's 1-D values, concatenated in host order (values of unequal count per host)."""
   flat = np.concatenate(arrays) if arrays else np.zeros((0,))
-  n = int(np.max(multihost_utils.process_allgather(np.int64(flat.size))))
-  padded = np.full(n, np.nan)
+  if jax.process_count() == 1:
+    return flat
+  from jax.experimental import multihost_utils
+  sizes = np.asarray(multihost_utils.process_allgather(np.int64(flat.size))).reshape(-1)
+  padded = np.zeros(int(sizes.max()))
   padded[:flat.size] = flat
-  got = np.asarray(multihost_utils.process_allgather(padded)).reshape(-1)
-  return [got[np.isfinite(got)]]
+  got = np.asarray(multihost_utils.process_allgather(padded))  # (hosts, max size)
+  return np.concatenate([g[:n] for g, n in zip(got, sizes)])
 
 
 # --------------------------------------------------------------------------------------------------
@@ -366,8 +419,8 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
   """Runs `protocols` (default config.eval.protocols) on every config.eval_data source.
 
   params: the full parameters (trainable and frozen). Writes DIR/eval/<protocol>.json (every
-  number, per source and row) and <protocol>.md (the table), and pictures under DIR/eval/pictures.
-  Returns {protocol: {source: {row: {metric: value}}}}.
+  number, per source and row; null where a number is not defined) and <protocol>.md (the table),
+  and pictures under DIR/eval/pictures. Returns {protocol: {source: {row: {metric: value}}}}.
   """
   from satjax import sharding, static_config
   from satjax.data import sources as data_sources
@@ -378,30 +431,31 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
   model = static_config.to_dataclass(satmetric.SatMetricConfig, config.model)
   obj = _objective_config(config)
   mesh = sharding.make_mesh(tuple(config.mesh_shape)) if mesh is None else mesh
+  if config.eval.batch_size % mesh.devices.size:
+    raise ValueError(f"config.eval.batch_size ({config.eval.batch_size}) must be divisible by the "
+                     f"{mesh.devices.size} devices of the mesh {dict(mesh.shape)}")
   batch_sh = sharding.batch_sharding(mesh)
-  predict = make_predict(model, obj)
+  predict = make_predict(model, obj, batch_sh)
   files = load_prediction_files(config)
   data_config = eval_data_config(config)
+  max_samples = int(config.eval.get("max_samples", -1))
   out_dir = os.path.join(workdir, "eval")
   results: dict[str, dict[str, Any]] = {p: {} for p in protocols}
   for source_name, source in data_sources.eval_sources(config).items():
-    extra = {m: t.get(source_name, {}) for m, t in files.items()}
+    if max_samples > 0:
+      source = _First(source, max_samples)
+    extra = _predictions_for(files, config, source_name, len(source))
     runs = {p: PROTOCOLS[p](config, extra) for p in protocols}
-    max_samples = int(config.eval.get("max_samples", -1))
-    seen, pictures = 0, None
-    for host_batch in pipeline.build_dataset(source, data_config):
-      host_batch.pop(pipeline.STATS_KEY)
-      outs = {}
+    pictures = None
+    for host_batch in _host_batches(source_name, source, data_config):
+      outs = {}  # view0_only -> this host's rows of the prediction
       for view0 in sorted({r.view0_only for r in runs.values()}):
         b = only_view_0(host_batch) if view0 else host_batch
-        outs[view0] = jax.device_get(predict(params, pipeline.make_global_batch(b, batch_sh)))
+        outs[view0] = _host_rows(predict(params, pipeline.make_global_batch(b, batch_sh)))
       for run in runs.values():
-        run.update(_local(host_batch), _local_pred(outs[run.view0_only], host_batch))
+        run.update(host_batch, outs[run.view0_only])
       if pictures is None:
-        pictures = (host_batch, outs[False])
-      seen += int(np.sum(host_batch["sample_mask"]))
-      if 0 < max_samples <= seen:
-        break
+        pictures = (host_batch, outs[min(outs)])  # all views where a protocol ran on them
     for name, run in runs.items():
       results[name][source_name] = run.result()
     if jax.process_index() == 0 and pictures is not None:
@@ -410,23 +464,61 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
     os.makedirs(out_dir, exist_ok=True)
     for name in protocols:
       with open(os.path.join(out_dir, f"{name}.json"), "w") as f:
-        json.dump({"step": step, "results": results[name]}, f, indent=2)
+        json.dump({"step": step, "results": _finite_or_none(results[name])}, f, indent=2,
+                  allow_nan=False)
       with open(os.path.join(out_dir, f"{name}.md"), "w") as f:
         f.write(markdown_table(name, results[name]))
   return results
 
 
-def _local(batch: dict) -> dict:
-  return {k: np.asarray(v) for k, v in batch.items()}
+class _First:
+  """The first n records of a source (config.eval.max_samples)."""
+
+  def __init__(self, source, n: int):
+    self.source, self.n = source, min(int(n), len(source))
+
+  def __len__(self) -> int:
+    return self.n
+
+  def __getitem__(self, index: int):
+    if not 0 <= index < self.n:
+      raise IndexError(f"record {index} of the first {self.n}")
+    return self.source[index]
 
 
-def _local_pred(pred: dict, host_batch: dict) -> dict:
-  """The host's own rows of a (global) prediction: on one process, all of them."""
-  if jax.process_count() == 1:
-    return pred
-  n = len(host_batch["sample_mask"])
-  start = jax.process_index() * n
-  return jax.tree.map(lambda a: a[start:start + n], pred)
+def _host_batches(name: str, source, data_config):
+  """This host's batches of `source` (numpy), every record once, then all-padding batches
+  (sample_mask False) up to the count of the host with the most: the sharded predict and the
+  stats gathers need every host at every batch."""
+  hosts = jax.process_count()
+  per_host = -(-len(source) // hosts)  # host 0 has the most records
+  count = -(-per_host // (data_config.batch_size // hosts))
+  batches, last = iter(pipeline.build_dataset(source, data_config)), None
+  for _ in range(count):
+    batch = next(batches, None)
+    if batch is None:
+      if last is None:
+        raise ValueError(f"eval source {name!r}: no readable sample on host {jax.process_index()}")
+      batch = {**last, "sample_mask": np.zeros_like(last["sample_mask"])}
+    batch.pop(pipeline.STATS_KEY, None)
+    last = batch = {k: np.asarray(v) for k, v in batch.items()}
+    yield batch
+
+
+def _host_rows(pred: dict) -> dict:
+  """This host's rows of a batch-sharded prediction as numpy, in its batch's order (on one
+  process: all of them)."""
+  def rows(x):
+    shards = {s.index[0].start or 0: s.data for s in x.addressable_shards}
+    return np.concatenate([np.asarray(shards[k]) for k in sorted(shards)])
+  return jax.tree.map(rows, pred)
+
+
+def _finite_or_none(tree):
+  """Results for JSON: nan / inf (nothing counted) become null."""
+  if isinstance(tree, dict):
+    return {k: _finite_or_none(v) for k, v in tree.items()}
+  return tree if math.isfinite(tree) else None
 
 
 # --------------------------------------------------------------------------------------------------
@@ -498,11 +590,13 @@ def draw_pictures(folder: str, config, batch: dict, pred: dict, count: int = 4) 
     views = np.asarray(batch["view_mask"][b])
     pts = pred["points_sat"][b][views]
     cols = np.asarray(batch["images"][b])[views]
-    est = np.concatenate([pred["position_corr"][b], pred["pose"][b, 2:]]) if search else pred[
-        "pose"][b]
-    fig = viz.localization_figure(np.asarray(batch["images"][b, 0]), np.asarray(batch["satellite"][b]),
-                                  m, pts, cols, true_pose=np.asarray(batch["gps_true"][b]),
-                                  est_pose=est, gps_pose=np.asarray(batch["gps_noisy"][b]),
+    est = pred["pose"][b]
+    if search is not None:  # the correlation's position, the regression's yaw
+      est = np.concatenate([pred["position_corr"][b], est[2:]])
+    fig = viz.localization_figure(np.asarray(batch["images"][b, 0]),
+                                  np.asarray(batch["satellite"][b]), m, pts, cols,
+                                  true_pose=np.asarray(batch["gps_true"][b]), est_pose=est,
+                                  gps_pose=np.asarray(batch["gps_noisy"][b]),
                                   z_band=(config.objective.bev_z_min, config.objective.bev_z_max))
     viz.save_png(os.path.join(folder, f"sample{b}_localization.png"), fig)
     metric = pred["beta"][b] * (pred["local_points"][b, 0] + pred["delta_points"][b, 0])[..., 2]
@@ -521,12 +615,15 @@ def draw_pictures(folder: str, config, batch: dict, pred: dict, count: int = 4) 
 def result_line(results: dict, wall_s: float) -> str:
   """One line of the headline numbers, from the first source's depth and localisation results:
   `RESULT scale_err_sat=... scale_err_nosat=... absrel_sat=... absrel_nosat=... absrel_gtscale=...
-  loc_median_m=... yaw_median_deg=... wall_s=...` (nan where a protocol or row did not run)."""
+  loc_median_m=... yaw_median_deg=... wall_s=...` (nan where a protocol or row did not run; the
+  localisation of a model without the satellite is its regression C)."""
   depth = results.get("video_depth") or results.get("mono_depth") or {}
   rows = next(iter(depth.values()), {})
-  loc = next(iter(results.get("localization", {}).values()), {}).get("Ours", {})
+  loc_rows = next(iter(results.get("localization", {}).values()), {})
+  loc = loc_rows.get("Ours") or loc_rows.get("Ours (regression C)", {})  # no satellite: regression
   get = lambda row, key: rows.get(row, {}).get(key, math.nan)
-  values = {"scale_err_sat": get("scale error", "Ours"), "scale_err_nosat": get("scale error", "w/o Sat"),
+  values = {"scale_err_sat": get("scale error", "Ours"),
+            "scale_err_nosat": get("scale error", "w/o Sat"),
             "absrel_sat": get("Ours", "abs_rel"), "absrel_nosat": get("w/o Sat", "abs_rel"),
             "absrel_gtscale": get("Ours, GT scale", "abs_rel"),
             "loc_median_m": loc.get("position_median", math.nan),
