@@ -3,13 +3,19 @@
 
 Restores the trainable parameters of the latest (or the given) checkpoint and the frozen base the
 config names, runs the protocols (default: the config's eval.protocols) on every eval source,
-writes DIR/eval/<protocol>.json and .md and pictures, and prints the tables.
+writes DIR/eval/<protocol>.json and .md and pictures, and prints the tables (and the RESULT line
+when the config asks for it). docs/evaluation.md describes every number.
 """
+
+import os
+import sys
+import time
 
 from absl import app, flags, logging
 from ml_collections import config_flags
 
 from satjax import evaluate, trainer
+from satjax.data import sources
 
 config_flags.DEFINE_config_file("config", None, "the run's config file", lock_config=True)
 flags.DEFINE_string("workdir", None, "the run's workdir (checkpoints/ inside)")
@@ -22,16 +28,39 @@ FLAGS = flags.FLAGS
 
 def main(argv):
   del argv
+  start = time.perf_counter()
   logging.set_verbosity(logging.INFO)
   trainer.quiet_library_logs()
+  config = FLAGS.config
+  protocols = tuple(FLAGS.protocol or config.eval.protocols)
+  unknown = [p for p in protocols if p not in evaluate.PROTOCOLS]
+  if unknown:
+    sys.exit(f"eval.py: unknown --protocol {unknown}; known: {sorted(evaluate.PROTOCOLS)}")
   if FLAGS.multihost:
     trainer.initialize_distributed()
-  params, step, setup = trainer.restore_for_eval(FLAGS.config, FLAGS.workdir,
-                                                 FLAGS.checkpoint_step)
-  protocols = tuple(FLAGS.protocol or FLAGS.config.eval.protocols)
-  results = evaluate.evaluate(FLAGS.config, params, FLAGS.workdir, protocols, step, setup.mesh)
+  # What restoring needs, checked first: a message and exit 1, not a traceback. Without opening
+  # the checkpoints: Orbax would create a missing folder, and its clean-up thread, still running
+  # at an early exit, prints one.
+  folder = os.path.join(FLAGS.workdir, "checkpoints")
+  if not os.path.isdir(folder):
+    sys.exit(f"eval.py: {FLAGS.workdir} holds no run ({folder} does not exist): train first "
+             "(python train.py --config=... --workdir=...)")
+  steps = sorted(int(d) for d in os.listdir(folder) if d.isdigit())  # the committed steps
+  if not steps:
+    sys.exit(f"eval.py: no checkpoint under {folder}: train first")
+  if FLAGS.checkpoint_step is not None and FLAGS.checkpoint_step not in steps:
+    sys.exit(f"eval.py: no checkpoint of step {FLAGS.checkpoint_step} under {folder}; there are "
+             f"{steps}")
+  try:
+    sources.check_paths(config)  # the eval data and the frozen base the config names
+  except FileNotFoundError as e:
+    sys.exit(f"eval.py: {e}")
+  params, step, setup = trainer.restore_for_eval(config, FLAGS.workdir, FLAGS.checkpoint_step)
+  results = evaluate.evaluate(config, params, FLAGS.workdir, protocols, step, setup.mesh)
   for name in protocols:
     print(evaluate.markdown_table(name, results[name]))
+  if config.eval.result_line:
+    print(evaluate.result_line(results, time.perf_counter() - start))
 
 
 if __name__ == "__main__":
