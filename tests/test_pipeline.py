@@ -141,8 +141,8 @@ def test_resize_crop_keeps_projection_on_content(in_hw, out_hw):
     point = np.array([rng.uniform(-0.15, 0.15), rng.uniform(-0.1, 0.1), 1.0]) * rng.uniform(2, 20)
     image = _blob(K_, point, in_hw, sigma)
     depth = np.full(in_hw, 7.0, np.float32)
-    out, K_out, (out_depth,) = pipeline.resize_and_crop(image, K_, out_hw,
-                                                        None if trial == 0 else rng, [depth])
+    out, K_out, _, out_depth = pipeline.resize_and_crop(image, K_, out_hw,
+                                                        None if trial == 0 else rng, depth=depth)
     assert out.shape == (*out_hw, 3) and out_depth.shape == out_hw
     np.testing.assert_allclose(_centroid(out), _project(K_out, point), atol=0.1)
     np.testing.assert_array_equal(out_depth, 7.0)
@@ -656,3 +656,22 @@ def test_every_source_without_noise_gives_the_prior_at_the_truth(name, alignment
                                    atol=1e-3)
       seen += 1
   assert seen == len(src)
+
+
+def test_shrinking_keeps_sparse_depth_points():
+  # Lidar depth covers a few % of the pixels: a nearest resize would sample almost none of them.
+  rng = np.random.default_rng(3)
+  h, w = 90, 160
+  depth = np.zeros((h, w), np.float32)
+  rows, cols = rng.integers(0, h, 60), rng.integers(0, w, 60)
+  depth[rows, cols] = rng.uniform(2, 50, 60)
+  image = rng.random((h, w, 3), dtype=np.float32)
+  _, K_out, _, out = pipeline.resize_and_crop(image, np.eye(3), (18, 32), depth=depth)
+  kept = out > 0
+  assert kept.sum() >= 0.8 * np.count_nonzero(depth)  # only points sharing an output pixel merge
+  # Each output pixel holds the nearest point that falls in it.
+  for r, c in zip(*np.nonzero(depth)):
+    u, v = (K_out @ [c + 0.5, r + 0.5, 1.0])[:2]
+    assert 0 < out[int(v), int(u)] <= depth[r, c]
+  nearest = cv2.resize(depth, (32, 18), interpolation=cv2.INTER_NEAREST_EXACT)
+  assert np.count_nonzero(nearest) < 0.2 * np.count_nonzero(depth)  # what was lost before

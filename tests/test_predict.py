@@ -99,7 +99,7 @@ def test_outputs_agree_with_each_other_in_the_tile_frame(trained, user_files, tm
   valid = depths[0] > 0
   # The PNG rounds to 1/256 m; the points went through float32 poses at ~100 m (1e-5 relative).
   np.testing.assert_allclose(in_camera[:, 2], depths[0][valid], rtol=1e-5, atol=1 / 512 + 1e-4)
-  image0, _, _ = pipeline.resize_and_crop(pipeline.load_image(user_files["images"][0]),
+  image0, _, _, _ = pipeline.resize_and_crop(pipeline.load_image(user_files["images"][0]),
                                           np.eye(3), (28, 56))
   np.testing.assert_array_equal(colors[:counts[0]], np.round(image0[valid] * 255))
 

@@ -30,6 +30,7 @@ import numpy as np
 
 from satjax.data import BadSampleError
 from satjax.data import geo, imageio
+from satjax.data.depth import resize_depth, splat_depth
 
 KITTI_REF_LAT_DEG = 49.015          # the peers' single latitude for tile resolution and Mercator scale
 SATMAP_ZOOM, SATMAP_SCALE = 18, 2   # Google tiles at zoom 18, fetched at scale 2
@@ -192,29 +193,6 @@ def project_points(points_xyz, projection) -> tuple[np.ndarray, np.ndarray]:
   with np.errstate(divide="ignore", invalid="ignore"):
     uv = x[:, :2] / depth[:, None]
   return uv, depth
-
-
-def splat_depth(uv, depth, image_hw, scale_xy=(1.0, 1.0), min_depth=1e-3) -> np.ndarray:
-  """Nearest point per pixel: (P, 2) pixel-index uv at full size, scaled by scale_xy into an
-  image_hw grid (pixel = floor(u * sx), as the KITTI depth maps store floor(u)). (H, W) float32, 0 = none."""
-  h, w = image_hw
-  col = np.floor(uv[:, 0] * scale_xy[0])
-  row = np.floor(uv[:, 1] * scale_xy[1])
-  ok = (depth > min_depth) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
-  idx = row[ok].astype(np.int64) * w + col[ok].astype(np.int64)
-  flat = np.full(h * w, np.inf)
-  np.minimum.at(flat, idx, depth[ok])
-  flat[np.isinf(flat)] = 0.0
-  return flat.reshape(h, w).astype(np.float32)
-
-
-def resize_sparse_depth(depth, out_hw) -> np.ndarray:
-  """Resize a sparse depth map without mixing valid and invalid pixels: each valid pixel moves to the
-  output pixel containing its centre; nearest (smallest) depth wins."""
-  h, w = depth.shape
-  rows, cols = np.nonzero(depth > 0)
-  uv = np.stack([cols + 0.5, rows + 0.5], 1)
-  return splat_depth(uv, depth[rows, cols], out_hw, (out_hw[1] / w, out_hw[0] / h))
 
 
 def local_position_m(oxts) -> np.ndarray:
@@ -406,7 +384,7 @@ class CrossViewKitti:
         p = (self.root / "depth" / "data_depth_annotated" / sub / e.drive / "proj_depth" /
              "groundtruth" / "image_02" / f"{frame:010d}.png")
         if p.is_file():
-          return resize_sparse_depth(read_depth_png(p), out_hw), "png"
+          return resize_depth(read_depth_png(p), out_hw), "png"
       if self.depth == "png":
         return np.zeros(out_hw, np.float32), "none"
     if self.depth in ("auto", "velodyne"):

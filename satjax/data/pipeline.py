@@ -53,6 +53,7 @@ import ml_collections
 import numpy as np
 
 from satjax.data import BadSampleError, geo
+from satjax.data.depth import resize_depth
 from satjax.data.imageio import decode_image
 
 Array = np.ndarray
@@ -141,22 +142,25 @@ def load_depth(item, what: str = "depth", png_scale: float = 256.0) -> Array:
 
 
 def resize_and_crop(image: Array, intrinsics: Array, size: Sequence[int],
-                    rng: np.random.Generator | None = None, nearest: Sequence[Array] = ()
-                    ) -> tuple[Array, Array, list[Array]]:
+                    rng: np.random.Generator | None = None, nearest: Sequence[Array] = (),
+                    depth: Array | None = None
+                    ) -> tuple[Array, Array, list[Array], Array | None]:
   """Resizes so the image covers `size` = (H', W') keeping its aspect, then crops to it.
 
-  Returns (image, intrinsics, nearest maps), the maps (depth, labels: (H, W) each) resized and
-  cropped alike. The crop is centred, or uniformly random with `rng`. Pixel convention: continuous, as
+  Returns (image, intrinsics, nearest maps, depth), the maps (labels: (H, W) each) and the depth
+  resized and cropped alike (depth None when none is given). The crop is centred, or uniformly random with `rng`. Pixel convention: continuous, as
   everywhere in satjax (docs/conventions.md, the synthetic world): K maps to coordinates in which
   pixel (row i, column j) spans [j, j+1) x [i, i+1), so its centre is (j + 0.5, i + 0.5). cv2.resize
   maps pixel centres onto pixel centres, which in these coordinates is exactly x' = sx x, y' = sy y;
   the crop subtracts its offset. So K' = T S K with S = diag(sx, sy, 1) (sx, sy from the rounded new
   size) and T the crop shift. The image uses INTER_AREA to shrink and INTER_LINEAR to grow; the maps
-  use INTER_NEAREST_EXACT (no blending across edges, labels or with depth 0 = invalid).
+  use INTER_NEAREST_EXACT (no blending across edges or labels); a sparse depth keeps every valid
+  point when it shrinks (`depth.resize_depth`: lidar would otherwise be lost), a dense one is
+  resampled like the maps; neither blends with the invalid 0s.
   """
   out_h, out_w = int(size[0]), int(size[1])
   h, w = image.shape[:2]
-  for m in nearest:
+  for m in list(nearest) + ([] if depth is None else [depth]):
     if m.shape[:2] != (h, w):
       raise BadSampleError(f"a depth/label map of shape {m.shape} differs from the image's {(h, w)}")
   scale = max(out_h / h, out_w / w)
@@ -166,6 +170,8 @@ def resize_and_crop(image: Array, intrinsics: Array, size: Sequence[int],
     interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
     image = cv2.resize(image, (new_w, new_h), interpolation=interp)
     nearest = [cv2.resize(m, (new_w, new_h), interpolation=cv2.INTER_NEAREST_EXACT) for m in nearest]
+    if depth is not None:
+      depth = resize_depth(depth, (new_h, new_w))
   sx, sy = new_w / w, new_h / h
   if rng is None:
     y0, x0 = (new_h - out_h) // 2, (new_w - out_w) // 2
@@ -175,7 +181,8 @@ def resize_and_crop(image: Array, intrinsics: Array, size: Sequence[int],
   pixel_map = np.array([[sx, 0.0, -x0], [0.0, sy, -y0], [0.0, 0.0, 1.0]])
   intrinsics = (pixel_map @ np.asarray(intrinsics, np.float64)).astype(np.float32)
   return (np.ascontiguousarray(image[crop]), intrinsics,
-          [np.ascontiguousarray(m[crop]) for m in nearest])
+          [np.ascontiguousarray(m[crop]) for m in nearest],
+          None if depth is None else np.ascontiguousarray(depth[crop]))
 
 
 ALIGNMENTS = ("heading", "none")
@@ -384,11 +391,10 @@ class _Transform(grain.transforms.Map):
       check_range(image, f"images[{v}]", 1.0)
       depth = load_depth(depths[v], f"{name} depth {v}", png_scale)
       check_range(depth, f"depth[{v}]")
-      maps = [depth] + [np.asarray(sample[key][v]) for key in self._extra_view_keys]
-      out_images[v], out_k[v], maps = resize_and_crop(
-          image, sample["intrinsics"][v], self._size, crop_rng, maps)
-      out_depth[v] = maps[0]
-      for key, m in zip(self._extra_view_keys, maps[1:]):
+      maps = [np.asarray(sample[key][v]) for key in self._extra_view_keys]
+      out_images[v], out_k[v], maps, out_depth[v] = resize_and_crop(
+          image, sample["intrinsics"][v], self._size, crop_rng, maps, depth)
+      for key, m in zip(self._extra_view_keys, maps):
         out_maps[key][v] = m
       out_pose[v] = sample["cam_to_world"][v]
     out_k[n:], out_pose[n:] = out_k[n - 1], out_pose[n - 1]
