@@ -66,12 +66,14 @@ class Checkpointer:
   """
 
   def __init__(self, directory: str | os.PathLike, keep: int = 2, keep_steps: Sequence[int] = (),
-               async_save: bool = True):
+               async_save: bool = True, read_only: bool = False):
+    """read_only: for evaluation: writes nothing, not even a missing folder."""
     policy = pp.AnyPreservationPolicy([pp.LatestN(max(int(keep), 1)),
                                        pp.CustomSteps([int(s) for s in keep_steps])])
     options = ocp.CheckpointManagerOptions(preservation_policy=policy,
                                            enable_async_checkpointing=async_save,
-                                           cleanup_tmp_directories=True)
+                                           cleanup_tmp_directories=not read_only,
+                                           read_only=read_only, create=not read_only)
     self.directory = os.path.abspath(directory)
     self._manager = ocp.CheckpointManager(self.directory, options=options)
 

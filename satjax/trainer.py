@@ -413,19 +413,23 @@ def restore_for_eval(config: ml_collections.ConfigDict, workdir: str, step: int 
                      ) -> tuple[Any, int, Setup]:
   """(the full params of `step` (default: the latest) of the run in workdir, step, setup): the
   trainable ones from its checkpoint, the frozen ones from where the config takes them."""
-  ckpt = checkpoint.Checkpointer(os.path.join(os.path.abspath(workdir), "checkpoints"))
-  step = ckpt.latest_step() if step is None else int(step)
-  if step is None:
-    raise FileNotFoundError(f"no checkpoint under {workdir}/checkpoints: train first "
+  folder = os.path.join(os.path.abspath(workdir), "checkpoints")
+  if not os.path.isdir(folder):
+    raise FileNotFoundError(f"no checkpoint under {folder}: train first "
                             "(python train.py --config=... --workdir=...)")
-  if step not in ckpt.all_steps():
-    raise FileNotFoundError(f"no checkpoint of step {step} under {workdir}/checkpoints; there are "
-                            f"{ckpt.all_steps()}")
-  setup = make_setup(config, max(step, 1))
   data_sources.check_paths(config, data=())  # the base checkpoint only: predict reads no dataset
-  _, frozen = init_params(setup, config)
-  trainable, _ = ckpt.restore_params(step, setup.state_shapes.params)
-  ckpt.close()
+  ckpt = checkpoint.Checkpointer(folder, read_only=True)
+  try:
+    step = ckpt.latest_step() if step is None else int(step)
+    if step is None or step not in ckpt.all_steps():
+      raise FileNotFoundError(f"no checkpoint of step {step} under {folder}; there are "
+                              f"{ckpt.all_steps()}" if step is not None else
+                              f"no checkpoint under {folder}: train first")
+    setup = make_setup(config, max(step, 1))
+    _, frozen = init_params(setup, config)
+    trainable, _ = ckpt.restore_params(step, setup.state_shapes.params)
+  finally:
+    ckpt.close()
   return optim.merge(trainable, frozen), step, setup
 
 
