@@ -30,6 +30,7 @@ def main(argv):
   del argv
   start = time.perf_counter()
   logging.set_verbosity(logging.INFO)
+  trainer.use_compilation_cache()
   trainer.quiet_library_logs()
   config = FLAGS.config
   protocols = tuple(FLAGS.protocol or config.eval.protocols)

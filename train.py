@@ -23,6 +23,7 @@ FLAGS = flags.FLAGS
 def main(argv):
   del argv
   logging.set_verbosity(logging.INFO)
+  trainer.use_compilation_cache()
   if FLAGS.multihost or FLAGS.coordinator_address:
     trainer.initialize_distributed(FLAGS.coordinator_address, FLAGS.num_processes, FLAGS.process_id)
   trainer.train_and_evaluate(FLAGS.config, FLAGS.workdir)

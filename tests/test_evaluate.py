@@ -526,23 +526,32 @@ def trained(tmp_path_factory):
   return workdir
 
 
-def run_eval_py(*args):
+def run_eval_py(*args, home=None):
   env = {**os.environ, "PYTHONPATH": str(REPO), "XLA_FLAGS": " ".join(
       f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f)}
+  if home is not None:  # eval.py's own default compilation cache, under this home
+    env["HOME"] = str(home)
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
   return subprocess.run([sys.executable, str(REPO / "eval.py"), f"--config={SMOKE}", *args],
                         env=env, capture_output=True, text=True, timeout=600, cwd=REPO)
 
 
 @pytest.fixture(scope="module")
-def eval_py(trained):
+def eval_py(trained, tmp_path_factory):
+  home = tmp_path_factory.mktemp("home")
   run = run_eval_py(f"--workdir={trained}", "--protocol=mono_depth", "--protocol=localization",
-                    "--checkpoint_step=3")
+                    "--checkpoint_step=3", home=home)
   assert run.returncode == 0, run.stderr[-3000:]
-  return run, trained
+  return run, trained, home
+
+
+def test_eval_py_keeps_its_compiled_programs_for_the_next_run(eval_py):
+  _, _, home = eval_py
+  assert list((home / ".cache" / "satjax" / "jax").iterdir())
 
 
 def test_eval_py_prints_and_writes_the_tables_of_the_step_it_was_given(eval_py):
-  run, workdir = eval_py
+  run, workdir, _ = eval_py
   out = run.stdout
   assert "# mono_depth" in out and "# localization" in out and "# video_depth" not in out
   for name in ("mono_depth", "localization"):
@@ -577,7 +586,7 @@ def restored(trained):
 
 def test_in_process_evaluation_matches_eval_py_and_scores_a_prediction_file(eval_py, restored,
                                                                             tmp_path):
-  _, workdir = eval_py
+  _, workdir, _ = eval_py
   params, step, mesh = restored
   config = smoke_config()
   # A prediction file from the ground truth the pipeline gives: depth 0.9 x GT, poses 2 m left.

@@ -46,7 +46,9 @@ for i, code in enumerate(json.load(open(sys.argv[1]))):
 
 
 def _env():
-  return {**os.environ, "PYTHONPATH": str(REPO)}
+  """The user's environment: the repo importable, and one CPU device (not the suite's 8 fake ones)."""
+  flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f]
+  return {**os.environ, "PYTHONPATH": str(REPO), "XLA_FLAGS": " ".join(flags)}
 
 
 def test_the_install_commands_are_marked():
