@@ -4,7 +4,8 @@
 
 trains stages 1 and 2 on top of the shipped base (checkpoints/synthetic_base), printing a progress
 line every 50 steps, then evaluates on test_cross_area and prints the tables and one RESULT line.
-  :base       trains that base (stage 0: the tiny Pi3 with Pi3's own loss) into <workdir>/pi3
+  :base       trains that base (stage 0: the tiny Pi3 with Pi3's own loss) into <workdir>/pi3;
+              `--config=configs/synthetic.py:base --workdir=runs/base` reproduces the shipped one
   :smoke      a few steps of everything at the smallest sizes (what the tests run); :base,smoke
   ablation=nosat|nocorrection   the paper's Table 6 switches
 """
@@ -24,7 +25,7 @@ def get_config(arg=None):
   c.data.image_size = (112, 224)
   c.data.satellite_size = 128
   c.data.meters_per_pixel = 0.8
-  c.data.num_views = 3
+  c.data.num_views = 2  # N in [1, 2]: a third view costs a third more per step and adds little here
   c.data.min_views = 1
   c.data.batch_size = 8
   # 1000 scenes rendered once each (cache), fresh GPS noise on every pass.
@@ -38,7 +39,12 @@ def get_config(arg=None):
   c.eval.icp_threshold = 1.0
   c.eval.pointcloud_max_points = 8000
   c.eval.result_line = True
-  c.total_steps = 1000
+  # Heads trained from scratch on a tiny model take 10x the paper's fine-tuning rates; the
+  # translation regression's Huber (metres, ~6 at the start) would otherwise outweigh the scale term.
+  c.optim.groups.metric.learning_rate = 1e-3
+  c.optim.groups.clone.learning_rate = 1e-4
+  c.objective.weights.trans = 0.1
+  c.total_steps = 800
   c.log_every_steps = 50
   c.checkpoint.every_steps = 500
   if arg.variant == "base":
@@ -48,7 +54,9 @@ def get_config(arg=None):
     c.optim.param_groups = ((r"^ground/", "base"),)
     c.optim.groups = {"base": dict(stage="base", learning_rate=1e-3, warmup_fraction=0.05,
                                    final_lr_fraction=0.05, weight_decay=0.05)}
-    c.data.min_views = 2
+    c.data.num_views, c.data.min_views = 3, 2
+    c.data.batch_size = 4
+    c.total_steps = 3000  # what made checkpoints/synthetic_base (about 35 min on 2 cores)
     c.eval.protocols = ()
   elif arg.variant != "metric":
     raise ValueError(f"unknown synthetic variant {arg.variant!r}; known: metric, base")
