@@ -41,7 +41,7 @@ def smoke_config():
 
 def hand_config(**eval_overrides):
   c = smoke_config()
-  c.data.image_size = (H, W)
+  c.data.image_size, c.data.num_views = (H, W), N
   c.eval.max_depth = 9.0  # the hand-made depth reaches 10 m: the cap must drop some pixels
   c.eval.pointcloud_max_points = 0
   c.eval.update(eval_overrides)
@@ -504,7 +504,7 @@ def test_prediction_files_that_do_not_fit_are_rejected_naming_the_file(tmp_path)
            ({"index": np.array([1, 1])}, "record 1 of 'test_cross_area' appears twice"),
            ({"pose": np.zeros((2, 2))}, "'pose' must be"),
            ({"index": np.array([0, 2])}, r"no prediction of 'test_cross_area' records \[1\]"),
-           ({"depth": dense[:2, :, :4]}, r"each 'depth' must be \(3, 8, 8\)")]
+           ({"depth": dense[:2, :, :4]}, rf"each 'depth' must be \({N}, {H}, {W}\)")]
   for k, (change, message) in enumerate(cases):
     arrays = {key: v for key, v in {**good, **change}.items() if v is not None}
     path = write_predictions(tmp_path / f"bad{k}.npz", **arrays)

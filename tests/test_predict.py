@@ -182,8 +182,8 @@ BAD_INPUTS = {
     "prior not numbers": (lambda f: {"prior": "a,b,c"}, r"--prior must be 3 finite numbers"),
     "prior off the tile": (lambda f: {"prior": (60.0, 0.0, 0.0)},
                            r"--prior \(60, 0\) m lies outside the tile.*\+-51.2 m"),
-    "too many images": (lambda f: {"images": f["images"] * 2},
-                        r"--images names 4 images, .*num_views = 3"),
+    "too many images": (lambda f: {"images": f["images"] * 2},  # 4 > the smoke config's N
+                        rf"--images names 4 images, .*num_views = {smoke_config().data.num_views}"),
     "intrinsics and fov": (lambda f: {"intrinsics": "30,30,32,24"}, r"--intrinsics or --fov_deg"),
     "no checkpoint": (lambda f: {"workdir": f["folder"]}, r"no checkpoint under .*user"),
 }
