@@ -39,7 +39,7 @@ def get_config(arg=None):
   c.eval.icp_threshold = 1.0
   c.eval.pointcloud_max_points = 8000
   c.eval.result_line = True
-  # Heads trained from scratch on a tiny model take 10x the paper's fine-tuning rates; the
+  # Heads trained from scratch on a tiny model take 10x satjax.optim's default rates; the
   # translation regression's Huber (metres, ~6 at the start) would otherwise outweigh the scale term.
   c.optim.groups.metric.learning_rate = 1e-3
   c.optim.groups.clone.learning_rate = 1e-4

@@ -292,11 +292,11 @@ class _QuietLibraries(logging.Filter):
         f"{os.sep}{lib}{os.sep}" in record.pathname for lib in ("orbax", "grain", "jax"))
 
 
-def use_compilation_cache(path: str | None = None) -> None:
+def use_compilation_cache() -> None:
   """Turns on JAX's persistent compilation cache (default ~/.cache/satjax/jax, or
   $JAX_COMPILATION_CACHE_DIR), so a second run of the same program compiles nothing it compiled
   before. train.py and eval.py call it first thing."""
-  path = path or os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.path.join(
+  path = os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.path.join(
       os.path.expanduser("~"), ".cache", "satjax", "jax")
   jax.config.update("jax_compilation_cache_dir", path)
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
