@@ -83,6 +83,17 @@ def pytest_generate_tests(metafunc):
     metafunc.parametrize("dataset_fixtures", roots, ids=[r.name for r in roots], scope="session")
 
 
+# The modules that take minutes (several trainings, subprocesses) start first, so that the workers
+# (pyproject's `-n 2`, one module at a time) finish together rather than one waiting on the last.
+SLOW_MODULES = ("test_trainer.py", "test_evaluate.py", "test_readme.py")
+
+
+def pytest_collection_modifyitems(items):
+  rank = lambda item: (SLOW_MODULES.index(item.path.name) if item.path.name in SLOW_MODULES
+                       else len(SLOW_MODULES))
+  items.sort(key=rank)  # stable: the order within a module, and among the others, is kept
+
+
 FIXTURE_SOURCES = ("synthetic", "kitti", "oxford", "nuscenes")
 
 
