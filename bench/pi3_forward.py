@@ -21,12 +21,7 @@ from absl import app, flags
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root
 from bench import timing  # noqa: E402
 
-ROWS = {  # name: (preset, B, N, H, W)
-    "tiny": ("tiny", 1, 2, 56, 84),
-    "large_224_n1": ("large", 1, 1, 224, 224),
-    "large_224_n2": ("large", 1, 2, 224, 224),
-    "large_280x504_n1": ("large", 1, 1, 280, 504),
-}
+ROWS = timing.PI3_ROWS  # name: (preset, B, N, H, W)
 _ROWS = flags.DEFINE_list("rows", list(ROWS), "rows to run")
 _DTYPES = flags.DEFINE_list("dtypes", ["float32"], "compute dtypes")
 _RUNS = flags.DEFINE_integer("runs", 5, "timed forwards per row (after one warm-up)")
@@ -70,20 +65,24 @@ def run_one(row: str, dtype: str, runs: int) -> dict:
 
   preset, B, N, H, W = ROWS[row]
   cfg = getattr(Pi3Config, preset)(compute_dtype=dtype)
-  model = Pi3(cfg)
   images = jax.random.uniform(jax.random.key(101), (B, N, H, W, 3))
+  t = time.perf_counter()  # build: the model and its random weights, in memory
+  model = Pi3(cfg)
   # Random weights leaf by leaf: `jit(model.init)` of the large model peaks at 2.4x the weights.
   shapes = param_shapes(cfg)
   keys = jax.tree.unflatten(jax.tree.structure(shapes),
                             jax.random.split(jax.random.key(0), len(jax.tree.leaves(shapes))))
   params = jax.tree.map(lambda s, k: 0.02 * jax.random.normal(k, s.shape, s.dtype), shapes, keys)
+  jax.block_until_ready(params)
+  build_s = time.perf_counter() - t
   forward = jax.jit(lambda params, x: model.apply({"params": params}, x)["points"])
   t = time.perf_counter()
   compiled = forward.lower(params, images).compile()
   compile_s = time.perf_counter() - t
   seconds = timing.median_seconds(lambda: compiled(params, images).block_until_ready(), runs)
   gflop = pi3_flops(cfg, B, N, H, W) / 1e9
-  return dict(row=row, dtype=dtype, preset=preset, N=N, HxW=f"{H}x{W}", compile_s=compile_s,
+  return dict(row=row, dtype=dtype, preset=preset, N=N, HxW=f"{H}x{W}", build_s=build_s,
+              n_params=sum(s.size for s in jax.tree.leaves(shapes)), compile_s=compile_s,
               forward_s=seconds, gflop=gflop, gflops=gflop / seconds, peak_gflops=peak,
               peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20,
               device=str(jax.devices()[0].device_kind))

@@ -1,4 +1,7 @@
-"""What the benchmark scripts share: a median timer and a fresh process per row."""
+"""What the benchmark scripts share: a median timer, a fresh process per row, the Pi3 forward rows.
+
+Only the standard library: bench/_torch_pi3_row.py imports it in a torch environment too.
+"""
 
 import json
 import os
@@ -6,6 +9,13 @@ import statistics
 import subprocess
 import sys
 import time
+
+PI3_ROWS = {  # name: (preset, B, N, H, W); bench/pi3_forward.py and bench/pi3_vs_torch.py
+    "tiny": ("tiny", 1, 2, 56, 84),
+    "large_224_n1": ("large", 1, 1, 224, 224),
+    "large_224_n2": ("large", 1, 2, 224, 224),
+    "large_280x504_n1": ("large", 1, 1, 280, 504),
+}
 
 
 def median_seconds(fn, runs: int) -> float:
@@ -19,13 +29,17 @@ def median_seconds(fn, runs: int) -> float:
   return statistics.median(times)
 
 
-def run_isolated(script: str, args: list[str], xla_flags: str = "") -> dict | str:
-  """Runs `script args` in a fresh process (so compile caches and peak RSS do not leak between
-  rows) and returns the JSON dict it prints last, or the last line of its error output."""
+def run_isolated(script: str, args: list[str], xla_flags: str = "", python: str = sys.executable,
+                 cpus: list[int] | None = None) -> dict | str:
+  """Runs `python script args` in a fresh process (so compile caches and peak RSS do not leak
+  between rows) and returns the JSON dict it prints last, or the last line of its error output.
+  `cpus` pins the process to those cores (its CPU affinity, set before it starts)."""
   env = dict(os.environ)
   if xla_flags:
     env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {xla_flags}".strip()
-  out = subprocess.run([sys.executable, script, *args], capture_output=True, text=True, env=env)
+  pin = None if cpus is None else lambda: os.sched_setaffinity(0, cpus)
+  out = subprocess.run([python, script, *args], capture_output=True, text=True, env=env,
+                       preexec_fn=pin)
   if out.returncode:
     return (out.stderr.strip().splitlines() or [f"exit {out.returncode}"])[-1][:200]
   return json.loads(out.stdout.strip().splitlines()[-1])
