@@ -22,6 +22,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 from bench import timing  # noqa: E402
 
 ROWS = timing.PI3_ROWS  # name: (preset, B, N, H, W)
+UPSTREAM_OUTPUTS = ("points", "local_points", "conf", "camera_poses")  # what upstream returns
 _ROWS = flags.DEFINE_list("rows", list(ROWS), "rows to run")
 _DTYPES = flags.DEFINE_list("dtypes", ["float32"], "compute dtypes")
 _RUNS = flags.DEFINE_integer("runs", 5, "timed forwards per row (after one warm-up)")
@@ -75,11 +76,14 @@ def run_one(row: str, dtype: str, runs: int) -> dict:
   params = jax.tree.map(lambda s, k: 0.02 * jax.random.normal(k, s.shape, s.dtype), shapes, keys)
   jax.block_until_ready(params)
   build_s = time.perf_counter() - t
-  forward = jax.jit(lambda params, x: model.apply({"params": params}, x)["points"])
+  # All four outputs upstream's forward returns: returning "points" alone let XLA drop the conf
+  # decoder and head (6.9 % of the FLOPs at 224x224), which upstream always computes.
+  forward = jax.jit(lambda params, x: {k: v for k, v in model.apply({"params": params}, x).items()
+                                       if k in UPSTREAM_OUTPUTS})
   t = time.perf_counter()
   compiled = forward.lower(params, images).compile()
   compile_s = time.perf_counter() - t
-  seconds = timing.median_seconds(lambda: compiled(params, images).block_until_ready(), runs)
+  seconds = timing.median_seconds(lambda: jax.block_until_ready(compiled(params, images)), runs)
   gflop = pi3_flops(cfg, B, N, H, W) / 1e9
   return dict(row=row, dtype=dtype, preset=preset, N=N, HxW=f"{H}x{W}", build_s=build_s,
               n_params=sum(s.size for s in jax.tree.leaves(shapes)), compile_s=compile_s,
