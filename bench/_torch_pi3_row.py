@@ -1,0 +1,109 @@
+"""One row of bench/pi3_vs_torch.py on upstream PyTorch Pi3, run by a python that has torch.
+
+  /path/to/torch/python bench/_torch_pi3_row.py '{"row": "large_224_n1", "B": 1, "N": 1, "H": 224,
+      "W": 224, "runs": 5, "threads": 2, "upstream_dir": "/path/to/Pi3", "dims": null}'
+
+bench/pi3_vs_torch.py runs it, one fresh process per measurement; it prints one JSON line last. It
+needs torch, numpy and huggingface_hub (what `pi3.models.pi3` imports) and an upstream checkout
+(yyfz/Pi3), which goes on sys.path; satjax is not imported here, and jax need not be installed.
+
+"dims": null builds upstream's `Pi3()` as it is (Pi3-large, upstream's own random init). The
+upstream constructor has no size arguments, so for the tiny row "dims" (Pi3Config.tiny's sizes) is
+applied the way tests/fixtures/pi3/config.json "how_built" did for the parity fixture: the real
+`Pi3.__init__` runs while five factory names in `pi3.models.pi3` call the same upstream classes
+with the smaller sizes; then the decoder list is cut to its depth and the register token remade at
+the trunk width. `forward()` is upstream's, untouched.
+"""
+
+import json
+import os
+import resource
+import sys
+import time
+from functools import partial
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root
+from bench import timing  # noqa: E402  (standard library only)
+
+
+def build_tiny(pi3_module, dims: dict):
+  """Upstream `Pi3()` at `dims` (see the module docstring): upstream classes, smaller sizes."""
+  import torch
+  from pi3.models.dinov2.models import vision_transformer as vits
+
+  enc, heads = dims["encoder"], dims["heads"]
+  if heads["conf_decoder"] != heads["point_decoder"]:  # upstream's conf decoder is a deepcopy
+    raise ValueError("upstream's conf decoder copies the point decoder; the dims differ")
+  by_out = {1024: heads["point_decoder"], 512: heads["camera_decoder"]}  # upstream's out_dims
+
+  def encoder(pretrained):  # dinov2_vitl14_reg(pretrained=False), at enc's sizes
+    assert not pretrained
+    return vits.DinoVisionTransformer(
+        img_size=enc["patch_size"] * enc["pos_grid"], patch_size=enc["patch_size"],
+        embed_dim=enc["width"], depth=enc["depth"], num_heads=enc["num_heads"],
+        mlp_ratio=enc["mlp_ratio"], block_fn=partial(vits.Block, attn_class=vits.MemEffAttention),
+        num_register_tokens=enc["num_registers"], init_values=1.0, ffn_layer="mlp", block_chunks=0,
+        interpolate_antialias=True, interpolate_offset=0.0)
+
+  def block(**kw):
+    return original["BlockRope"](**{**kw, "dim": dims["dec_width"], "num_heads": dims["dec_heads"],
+                                    "mlp_ratio": dims["dec_mlp_ratio"]})
+
+  def decoder(**kw):
+    h = by_out[kw["out_dim"]]
+    return original["TransformerDecoder"](**{
+        **kw, "in_dim": 2 * dims["dec_width"], "dec_embed_dim": h["width"], "depth": h["depth"],
+        "dec_num_heads": h["num_heads"], "mlp_ratio": h["mlp_ratio"], "out_dim": h["out_dim"]})
+
+  def linear_pts3d(**kw):
+    return original["LinearPts3d"](**{**kw, "dec_embed_dim": heads["point_decoder"]["out_dim"]})
+
+  def camera_head(**kw):
+    return original["CameraHead"](**{**kw, "dim": heads["camera_decoder"]["out_dim"]})
+
+  names = {"dinov2_vitl14_reg": encoder, "BlockRope": block, "TransformerDecoder": decoder,
+           "LinearPts3d": linear_pts3d, "CameraHead": camera_head}
+  original = {n: getattr(pi3_module, n) for n in names}
+  try:
+    for n, f in names.items():
+      setattr(pi3_module, n, f)
+    model = pi3_module.Pi3()
+  finally:
+    for n, f in original.items():
+      setattr(pi3_module, n, f)
+  model.decoder = torch.nn.ModuleList(list(model.decoder)[:dims["dec_depth"]])
+  model.dec_embed_dim = dims["dec_width"]
+  model.register_token = torch.nn.Parameter(
+      torch.randn(1, 1, model.patch_start_idx, dims["dec_width"]))
+  torch.nn.init.normal_(model.register_token, std=1e-6)  # upstream's init of it
+  return model
+
+
+def run(spec: dict) -> dict:
+  threads = spec["threads"]
+  import torch
+  torch.set_num_threads(threads)
+  sys.path.insert(0, spec["upstream_dir"])
+  import pi3.models.pi3 as pi3_module
+
+  a = torch.ones(2048, 2048)
+  peak = 2 * 2048 ** 3 / timing.median_seconds(lambda: a @ a, 10) / 1e9
+
+  torch.manual_seed(0)
+  images = torch.rand(spec["B"], spec["N"], 3, spec["H"], spec["W"],
+                      generator=torch.Generator().manual_seed(101))
+  t = time.perf_counter()  # build: the model and its random weights, in memory
+  model = pi3_module.Pi3() if spec["dims"] is None else build_tiny(pi3_module, spec["dims"])
+  model = model.float().eval()
+  build_s = time.perf_counter() - t
+  with torch.inference_mode():  # no_grad, and no version counters either (as TIMINGS.md)
+    seconds = timing.median_seconds(lambda: model(images), spec["runs"])
+  return dict(row=spec["row"], build_s=build_s, n_params=sum(p.numel() for p in model.parameters()),
+              forward_s=seconds, peak_gflops=peak,
+              peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20,
+              threads=torch.get_num_threads(), cpus=len(os.sched_getaffinity(0)),
+              torch=torch.__version__)
+
+
+if __name__ == "__main__":
+  print(json.dumps(run(json.loads(sys.argv[1]))))

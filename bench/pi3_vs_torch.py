@@ -1,0 +1,183 @@
+"""Pi3 forward, satjax against upstream PyTorch Pi3 (yyfz/Pi3) in the same run, row by row.
+
+  python bench/pi3_vs_torch.py --torch_python=/path/to/torchenv/bin/python \\
+      --upstream_dir=/path/to/Pi3                     # the three large rows, 2 alternations
+  python bench/pi3_vs_torch.py --torch_python=... --upstream_dir=... \
+      --rows=tiny --alternations=1 --runs=2         # a quick check, both sides
+  python bench/pi3_vs_torch.py --rows=tiny            # no torch python: the satjax side only
+
+Every measurement is a fresh process: in each alternation, each row runs upstream torch
+(bench/_torch_pi3_row.py under --torch_python, the upstream checkout on its sys.path), then satjax
+(bench/pi3_forward.py --one), and the alternation repeats --alternations times, so slow spells of a
+shared machine fall on both sides. torch is never imported in this process nor in satjax's.
+
+Each process builds the model with random weights in float32 (torch: upstream's `Pi3()`, its own
+init, `eval()` under `inference_mode`; the tiny row: upstream's classes at Pi3Config.tiny's sizes,
+see bench/_torch_pi3_row.py), times a 2048x2048 float32 matmul in the same process (GFLOP/s), the
+build (model construction and weights in memory; satjax's compile is its own column), then one
+untimed warm-up forward and the median of --runs forwards (satjax returns the four outputs upstream
+returns), and reports its peak RSS (ru_maxrss, the whole process, weights included). satjax's build
+is Pi3(cfg), its parameter shapes and a threefry normal per leaf, and so includes XLA compiling that
+RNG once per distinct leaf shape: most of it on the tiny model (re-drawing the weights takes 27 ms).
+
+Threads: both processes are pinned (CPU affinity, set before they start) to the same first
+--threads cores of this one's; torch also gets `torch.set_num_threads(--threads)`, and XLA:CPU
+sizes its thread pool from the affinity mask (one tf_XLAEigen thread per allowed core). With
+--threads equal to the machine's core count both see every core. torch's OpenMP threads suffer far
+more than XLA's pool from a core that other work holds: on a busy 2-core VM (load 3) the tiny
+forward went from ~15 ms at --threads=1 to ~1 s at --threads=2. Run the large rows on a quiet
+machine; the table says the load.
+"""
+
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+from absl import app, flags
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root
+from bench import timing  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROWS = timing.PI3_ROWS  # name: (preset, B, N, H, W), as bench/pi3_forward.py
+_TORCH_PYTHON = flags.DEFINE_string("torch_python", None, "a python with torch (and numpy, "
+                                    "huggingface_hub); unset: the satjax side only")
+_UPSTREAM_DIR = flags.DEFINE_string("upstream_dir", None, "an upstream Pi3 checkout (yyfz/Pi3)")
+_ROWS = flags.DEFINE_list("rows", ["large_224_n1", "large_224_n2", "large_280x504_n1"],
+                          f"rows to run, of {list(ROWS)}")
+_ALTERNATIONS = flags.DEFINE_integer("alternations", 2, "times the whole torch/satjax round runs")
+_RUNS = flags.DEFINE_integer("runs", 5, "timed forwards per process (after one warm-up)")
+_THREADS = flags.DEFINE_integer("threads", 2, "cores both processes are pinned to")
+
+
+def upstream_dims(preset: str) -> dict | None:
+  """What bench/_torch_pi3_row.py needs to build upstream Pi3 at the preset's sizes; None for
+  "large", which is upstream's `Pi3()` as it is."""
+  if preset == "large":
+    return None
+  from satjax.models.pi3 import HEAD_DECODERS, Pi3Config
+  cfg = getattr(Pi3Config, preset)()
+  enc = cfg.encoder
+
+  def ratio(mlp_dim: int, width: int) -> int:
+    if mlp_dim % width:
+      raise ValueError(f"upstream takes an integer mlp_ratio; {mlp_dim} / {width} is not one")
+    return mlp_dim // width
+
+  fixed = dict(patch_size=(enc.patch_size, 14), dec_registers=(cfg.dec_registers, 5),
+               rope_base=(cfg.rope_base, 100.0))  # upstream's constructor fixes these
+  if any(ours != theirs for ours, theirs in fixed.values()):
+    raise ValueError(f"upstream Pi3 fixes (ours, upstream's) {fixed}")
+  heads = {k: dict(width=h.width, depth=h.depth, num_heads=h.num_heads,
+                   mlp_ratio=ratio(h.mlp_dim, h.width), out_dim=h.out_dim)
+           for k in HEAD_DECODERS for h in [getattr(cfg, k)]}
+  return dict(encoder=dict(width=enc.width, depth=enc.depth, num_heads=enc.num_heads,
+                           mlp_ratio=ratio(enc.mlp_dim, enc.width), pos_grid=enc.pos_grid,
+                           num_registers=enc.num_registers, patch_size=enc.patch_size),
+              dec_width=cfg.dec_width, dec_depth=cfg.dec_depth, dec_heads=cfg.dec_heads,
+              dec_mlp_ratio=ratio(cfg.dec_mlp_dim, cfg.dec_width), heads=heads)
+
+
+def measure(side: str, row: str, cpus: list[int], dims: dict | None) -> dict | str:
+  """One fresh process of `side` ("torch" or "satjax") on `row`, with its wall time."""
+  t = time.perf_counter()
+  if side == "torch":
+    _, B, N, H, W = ROWS[row]
+    spec = dict(row=row, B=B, N=N, H=H, W=W, runs=_RUNS.value, threads=_THREADS.value,
+                upstream_dir=os.path.abspath(_UPSTREAM_DIR.value), dims=dims)
+    r = timing.run_isolated(os.path.join(HERE, "_torch_pi3_row.py"), [json.dumps(spec)],
+                            python=_TORCH_PYTHON.value, cpus=cpus)
+  else:
+    r = timing.run_isolated(os.path.join(HERE, "pi3_forward.py"),
+                            [f"--one={row}:float32", f"--runs={_RUNS.value}"], cpus=cpus)
+  if isinstance(r, dict):
+    r["process_s"] = time.perf_counter() - t
+  return r
+
+
+def fmt(r: dict | str | None, key: str, spec: str) -> str:
+  return format(r[key], spec) if isinstance(r, dict) else "-"
+
+
+def git_commit(path: str) -> str:
+  out = subprocess.run(["git", "-C", path, "rev-parse", "--short", "HEAD"], capture_output=True,
+                       text=True)
+  return out.stdout.strip() or "?"
+
+
+def main(argv):
+  del argv
+  unknown = [r for r in _ROWS.value if r not in ROWS]
+  if unknown:
+    raise app.UsageError(f"unknown rows {unknown}; the rows are {list(ROWS)}")
+  if _TORCH_PYTHON.value and not _UPSTREAM_DIR.value:
+    raise app.UsageError("--torch_python needs --upstream_dir, an upstream Pi3 checkout")
+  available = sorted(os.sched_getaffinity(0))
+  if not 1 <= _THREADS.value <= len(available):
+    raise app.UsageError(f"--threads={_THREADS.value}: this process may use {len(available)} cores")
+  cpus = available[:_THREADS.value]
+  dims = {row: upstream_dims(ROWS[row][0]) for row in _ROWS.value} if _TORCH_PYTHON.value else {}
+
+  load = os.getloadavg()  # other work on the machine skews every number: say so
+  print(f"load average at start: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; both sides pinned to "
+        f"cores {cpus} (--threads={_THREADS.value}); "
+        f"XLA_FLAGS: '{os.environ.get('XLA_FLAGS', '')}'")
+  if _TORCH_PYTHON.value:
+    print(f"torch: {_TORCH_PYTHON.value}; upstream: {_UPSTREAM_DIR.value} at "
+          f"{git_commit(_UPSTREAM_DIR.value)}")
+  else:
+    print("no --torch_python: the torch columns stay empty")
+  print()
+  print("| row | alt | torch s | satjax s | satjax/torch | torch matmul GFLOP/s | "
+        "satjax matmul GFLOP/s | torch RSS GiB | satjax RSS GiB | torch build s | satjax build s | "
+        "satjax compile s | torch process s | satjax process s |")
+  print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+  results = {row: [] for row in _ROWS.value}  # (torch, satjax) per alternation
+  failures = []
+  for alt in range(1, _ALTERNATIONS.value + 1):
+    for row in _ROWS.value:
+      t = measure("torch", row, cpus, dims[row]) if _TORCH_PYTHON.value else None
+      s = measure("satjax", row, cpus, None)
+      for side, r in (("torch", t), ("satjax", s)):
+        if isinstance(r, str):
+          failures.append(f"{row} alt {alt} {side} failed: {r}")
+      results[row].append((t, s))
+      ratio = (f"{s['forward_s'] / t['forward_s']:.3f}"
+               if isinstance(t, dict) and isinstance(s, dict) else "-")
+      print(f"| {row} | {alt} | {fmt(t, 'forward_s', '.4f')} | {fmt(s, 'forward_s', '.4f')} | "
+            f"{ratio} | {fmt(t, 'peak_gflops', '.0f')} | {fmt(s, 'peak_gflops', '.0f')} | "
+            f"{fmt(t, 'peak_rss_gib', '.2f')} | {fmt(s, 'peak_rss_gib', '.2f')} | "
+            f"{fmt(t, 'build_s', '.2f')} | {fmt(s, 'build_s', '.2f')} | "
+            f"{fmt(s, 'compile_s', '.2f')} | {fmt(t, 'process_s', '.1f')} | "
+            f"{fmt(s, 'process_s', '.1f')} |", flush=True)
+
+  print()
+  print("| row | params torch / satjax | median torch s | median satjax s | "
+        "RSS satjax/torch (medians) | satjax/torch (ratio of medians) |")
+  print("|---|---|---|---|---|---|")
+  for row, pairs in results.items():
+    t = [p[0] for p in pairs if isinstance(p[0], dict)]
+    s = [p[1] for p in pairs if isinstance(p[1], dict)]
+    med = lambda rs, key: statistics.median(r[key] for r in rs) if rs else None
+    tf, sf, tr, sr = (med(t, "forward_s"), med(s, "forward_s"), med(t, "peak_rss_gib"),
+                      med(s, "peak_rss_gib"))
+    params = f"{t[0]['n_params'] if t else '-'} / {s[0]['n_params'] if s else '-'}"
+    both = tf is not None and sf is not None
+    print(f"| {row} | {params} | {'-' if tf is None else f'{tf:.4f}'} | "
+          f"{'-' if sf is None else f'{sf:.4f}'} | {f'{sr / tr:.2f}' if both else '-'} | "
+          f"{f'**{sf / tf:.3f}**' if both else '-'} |")
+  torch_version = next((p[0]["torch"] for ps in results.values() for p in ps
+                        if isinstance(p[0], dict)), None)
+  print()
+  print(f"torch {torch_version or '-'}; load average at end: {os.getloadavg()[0]:.2f}")
+  for f in failures:
+    print(f)
+  if failures:
+    sys.exit(1)
+
+
+if __name__ == "__main__":
+  app.run(main)
