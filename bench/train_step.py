@@ -11,7 +11,9 @@ timed in the same process, so "% of peak" compares like with like on any machine
 
 Memory rows lower and compile the large preset's step on 8 fake CPU devices without allocating it
 (`trainer.lower_train_step`) and read the per-device memory from `memory_analysis()` for a data-
-parallel (8, 1) and a fully sharded (1, 8) mesh: what one device of an 8-GPU or TPU host needs.
+parallel (8, 1) and a fully sharded (1, 8) mesh: what one device of an 8-GPU or TPU host needs; and
+for the smallest step (B = 1, N = 1) on one device, with and without remat: what a single card (or
+this machine, before a timed large row is worth trying) needs.
 """
 
 import json
@@ -33,7 +35,13 @@ TIMED = {
     "large_224_n2_remat": ("large", 1, 2, (224, 224), 224, True),
     "large_224_n3_remat": ("large", 1, 3, (224, 224), 224, True),
 }
-MEMORY = {"memory_large_8x1": (8, 1), "memory_large_1x8": (1, 8)}
+# name: (mesh (data, fsdp), batch, views, remat); the large preset at 224 px
+MEMORY = {
+    "memory_large_8x1": ((8, 1), 8, 3, True),
+    "memory_large_1x8": ((1, 8), 8, 3, True),
+    "memory_large_1x1_n1": ((1, 1), 1, 1, False),
+    "memory_large_1x1_n1_remat": ((1, 1), 1, 1, True),
+}
 DEFAULT_ROWS = list(TIMED) + list(MEMORY)
 _ROWS = flags.DEFINE_list("rows", DEFAULT_ROWS, "rows to run")
 _STEPS = flags.DEFINE_integer("steps", 5, "timed steps per row (after one warm-up)")
@@ -113,15 +121,16 @@ def run_timed(name: str, steps: int) -> dict:
 def run_memory(name: str) -> dict:
   import jax
   from satjax import sharding, trainer
-  mesh_shape = MEMORY[name]
-  c = _config("large", 8, 3, (224, 224), 224, True)
+  mesh_shape, batch, views, remat = MEMORY[name]
+  c = _config("large", batch, views, (224, 224), 224, remat)
   c.mesh_shape = mesh_shape
   mesh = sharding.make_mesh(mesh_shape)
   t = time.perf_counter()
   compiled = trainer.lower_train_step(c, mesh=mesh).compile()
   m = compiled.memory_analysis()
   gib = lambda b: b / 2 ** 30
-  return dict(row=name, mesh=list(mesh_shape), compile_s=time.perf_counter() - t,
+  return dict(row=name, mesh=list(mesh_shape), B=batch, N=views, remat=remat,
+              compile_s=time.perf_counter() - t,
               argument_gib=gib(m.argument_size_in_bytes), output_gib=gib(m.output_size_in_bytes),
               temp_gib=gib(m.temp_size_in_bytes), alias_gib=gib(m.alias_size_in_bytes),
               total_gib=gib(m.argument_size_in_bytes + m.output_size_in_bytes
@@ -152,16 +161,17 @@ def main(argv):
           f"(of {r['peak_gflops']:.0f}) | {r['peak_rss_gib']:.2f} |", flush=True)
   memory = [r for r in _ROWS.value if r in MEMORY]
   if memory:
-    print("\n| large step, B = 8, N = 3, 224 px, remat | mesh (data, fsdp) | per-device GiB "
+    print("\n| large step, 224 px | mesh (data, fsdp) | B | N | remat | per-device GiB "
           "(args + out + temp - aliased) | args | temp | compile s |")
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
   for row in memory:
     r = timing.run_isolated(__file__, [f"--one={row}"],
                             xla_flags="--xla_force_host_platform_device_count=8")
     if isinstance(r, str):
       print(f"| {row} | failed: {r} |", flush=True)
       continue
-    print(f"| {row} | {tuple(r['mesh'])} | {r['total_gib']:.2f} | {r['argument_gib']:.2f} | "
+    print(f"| {row} | {tuple(r['mesh'])} | {r['B']} | {r['N']} | {r['remat']} | "
+          f"{r['total_gib']:.2f} | {r['argument_gib']:.2f} | "
           f"{r['temp_gib']:.2f} | {r['compile_s']:.1f} |", flush=True)
   print(f"load average at start: {load:.2f}")
 
