@@ -8,8 +8,8 @@ when the machine is shared), and samples/s from the median wall time; then the s
 default sample (3 frames of 112x224 + a 128 px satellite) against its 50 ms budget
 (docs/synthetic.md, Rendering).
 Then the real loaders on the dataset fixtures, the full grain pipeline with and without worker
-processes, and what a tiny SatMetric forward+backward consumes, to say by how much the input outruns
-the train step.
+processes, and what the synthetic config's real train step consumes, to say by how much the input
+outruns it.
 """
 
 import argparse
@@ -112,34 +112,13 @@ def pipeline_rate(workers: int, samples: int, batch_size: int) -> dict:
   return {"median_ms": wall, "p90_ms": float("nan"), "cpu_ms": cpu, "per_s": 1e3 / wall}
 
 
-def train_step_rate(batch_size: int = 8) -> float:
-  """Samples/s that a tiny SatMetric forward+backward consumes at the pipeline's default shapes
-  (B x 3 x 112x224 ground, 128 px satellite): the demand the input pipeline must exceed. The
-  training loop adds an optimizer update on top, so the real demand is lower still."""
-  import jax
-  import jax.numpy as jnp
-  from satjax.models import satmetric
-  from satjax.models.pi3 import Pi3, Pi3Config
-
-  config = satmetric.SatMetricConfig.tiny(satellite_input_size=126)
-  pi3 = Pi3(Pi3Config.tiny()).init(jax.random.key(0), jnp.zeros((1, 1, 14, 14, 3)))["params"]
-  params = satmetric.init_params(jax.random.key(1), config, pi3)
-  frozen = {"ground": params.pop("ground")}  # the paper's training differentiates the rest
-  trainable = params
-  images = jax.random.uniform(jax.random.key(2), (batch_size, 3, 112, 224, 3))
-  sat = jax.random.uniform(jax.random.key(3), (batch_size, 128, 128, 3))
-  prior, view_mask = jnp.zeros((batch_size, 3)), jnp.ones((batch_size, 3), bool)
-
-  def loss(trainable):
-    out = satmetric.forward(config, {**frozen, **trainable}, images, sat, prior, view_mask)
-    return jnp.abs(out["points_sat"]).mean() + jnp.abs(out["f_sat"]).mean()
-
-  step = jax.jit(jax.value_and_grad(loss))
-  jax.block_until_ready(step(trainable))
-  t0 = time.perf_counter()
-  for _ in range(3):
-    jax.block_until_ready(step(trainable))
-  return 3 * batch_size / (time.perf_counter() - t0)
+def train_step_rate() -> float:
+  """Samples/s that the synthetic config's real train step consumes at the pipeline's shapes
+  (B = 8, 3 x 112x224 ground, 128 px satellite; bench/train_step.py's `synthetic` row: the jitted,
+  donated step train.py runs, with the BEV splat, correlation, every loss term and AdamW): the
+  demand the input pipeline must exceed."""
+  from bench import train_step
+  return train_step.run_timed("synthetic", steps=3)["examples_per_s"]
 
 
 def main() -> None:
@@ -171,7 +150,7 @@ def main() -> None:
     print(f"\ntrain step: {step.get('error', 'no pipeline row to compare with')}")
   else:
     best = max(pipelines)
-    print(f"\ntrain step (tiny SatMetric fwd+bwd, B=8, 3x112x224 + sat 128): {step['per_s']:.1f} "
+    print(f"\ntrain step (configs/synthetic.py, B=8, 3x112x224 + sat 128): {step['per_s']:.1f} "
           f"samples/s; the pipeline delivers {best:.1f} samples/s = {best / step['per_s']:.1f}x "
           "what it consumes")
   default = rows[0][1]
