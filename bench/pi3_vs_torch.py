@@ -2,7 +2,7 @@
 
   python bench/pi3_vs_torch.py --torch_python=/path/to/torchenv/bin/python \\
       --upstream_dir=/path/to/Pi3                     # the three large rows, 2 alternations
-  python bench/pi3_vs_torch.py --torch_python=... --upstream_dir=... \
+  python bench/pi3_vs_torch.py --torch_python=... --upstream_dir=... \\
       --rows=tiny --alternations=1 --runs=2         # a quick check, both sides
   python bench/pi3_vs_torch.py --rows=tiny            # no torch python: the satjax side only
 
