@@ -280,3 +280,39 @@ def decode(d: jax.Array, search: Search, subcell: bool = True) -> jax.Array:
     step = -jnp.stack([h_cc * g[:, 0] - h_rc * g[:, 1], h_rr * g[:, 1] - h_rc * g[:, 0]], -1) / safe[:, None]
     rc = rc + jnp.where(ok[:, None], jnp.clip(step, -1.0, 1.0), 0.0)
   return search.cell_to_translation(rc)
+
+
+def turn(points: jax.Array, angle: jax.Array) -> jax.Array:
+  """(B, ..., 3) points turned counter-clockwise (seen from above) by (B,) angles about z."""
+  c, s = jnp.cos(angle), jnp.sin(angle)
+  c, s = (a.reshape(a.shape + (1,) * (points.ndim - 2)) for a in (c, s))
+  x, y = points[..., 0], points[..., 1]
+  return jnp.stack([c * x - s * y, s * x + c * y, points[..., 2]], axis=-1)
+
+
+def search_yaw(features: jax.Array, points: jax.Array, weights: jax.Array | None, sat: jax.Array,
+               grid: BevGrid, search: Search, offsets: jax.Array
+               ) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """Translation and heading: the correlation of the BEV turned by each of `offsets` about 0.
+
+  Args:
+    features, points, weights: as for `splat`, the points centred on the camera (see the module
+      docstring), so a turn about the origin is a turn of the camera's heading.
+    sat, search: as for `correlate`; grid: the BEV grid.
+    offsets: (K,) angles in radians to try, e.g. evenly within the prior's heading noise.
+
+  Returns:
+    corr (B, map, map): the distance map of each sample's best angle (the lowest distance),
+    position (B, 2): `decode` of it, metres, and turn (B,): that angle. No gradient.
+  """
+  B = points.shape[0]
+
+  def one(angle):  # (B, map, map)
+    feats, occupancy = splat(features, turn(points, jnp.full((B,), angle)), weights, grid)
+    return correlate(feats, sat, jnp.minimum(occupancy, 1.0), search)
+
+  # One angle at a time: K BEVs of the whole batch are never held at once.
+  corrs = jax.lax.map(one, jnp.asarray(offsets, jnp.float32))  # (K, B, map, map)
+  best = jnp.argmin(jnp.min(corrs, axis=(2, 3)), axis=0)  # (B,)
+  corr = jax.lax.stop_gradient(jnp.take_along_axis(corrs, best[None, :, None, None], axis=0)[0])
+  return corr, decode(corr, search), jnp.asarray(offsets, jnp.float32)[best]

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from satjax import bev, losses, metrics, objective, viz
+from satjax import bev, geometry, losses, metrics, objective, viz
 from satjax.data import pipeline
 from satjax.models import satmetric
 
@@ -57,7 +57,7 @@ def make_predict(model: satmetric.SatMetricConfig, obj: objective.ObjectiveConfi
   executable per batch shape."""
 
   def predict(params, batch):
-    pred = objective.predict(model, obj, params, batch)
+    pred = objective.predict(model, obj, params, batch, localize=True)
     tgt = objective.targets(batch)
     X = pred["local_points"]
     fit = lambda p: jax.vmap(losses.beta_hat)(p, tgt["gt_local_points"], None, tgt["point_mask"])
@@ -65,24 +65,20 @@ def make_predict(model: satmetric.SatMetricConfig, obj: objective.ObjectiveConfi
                                 "metric_camera_poses", "relative_poses", "points_sat")}
     out.update(beta_hat=fit(X), gt_local_points=tgt["gt_local_points"],
                point_mask=tgt["point_mask"], view_mask=tgt["view_mask"],
-               pose=jnp.concatenate([pred["C_t"][:, :2], _heading(pred["C_r"])[:, None]], -1))
+               pose=jnp.concatenate([pred["C_t"][:, :2], geometry.heading(pred["C_r"])[:, None]],
+                                    -1))
     if "corr" in pred:
-      out.update(corr=pred["corr"], position_corr=pred["position_corr"])
+      out.update(corr=pred["corr"], position_corr=pred["position_corr"], yaw_corr=pred["yaw_corr"])
     if "baseline" in pred:  # the ground-only beta and C, placing the uncorrected points
       b = pred["baseline"]
       placed = satmetric.compose_metric(X, pred["relative_poses"], jnp.zeros_like(X), b["beta"],
                                         b["C_r"], b["C_t"], model.pose_composition)
       out["baseline"] = {"beta": b["beta"], "points_sat": placed["points_sat"],
-                         "pose": jnp.concatenate([b["C_t"][:, :2], _heading(b["C_r"])[:, None]],
-                                                 -1)}
+                         "pose": jnp.concatenate([b["C_t"][:, :2],
+                                                  geometry.heading(b["C_r"])[:, None]], -1)}
     return out
 
   return jax.jit(predict, out_shardings=sharding)
-
-
-def _heading(R: jax.Array) -> jax.Array:
-  """(B, 3, 3) camera -> satellite rotations -> (B,) yaw of the optical axis (CCW from +x)."""
-  return jnp.arctan2(R[:, 1, 2], R[:, 0, 2])
 
 
 def only_view_0(batch: dict[str, Any]) -> dict[str, Any]:
@@ -251,7 +247,8 @@ class Localization(_Protocol):
     prior = np.asarray(batch["gps_noisy"])
     rows = {"Ours (regression C)": pred["pose"]}
     if "position_corr" in pred:
-      rows = {"Ours": np.concatenate([pred["position_corr"], pred["pose"][:, 2:]], -1), **rows}
+      ours = np.concatenate([pred["position_corr"], pred["yaw_corr"][:, None]], -1)
+      rows = {"Ours": ours, **rows}
     if "baseline" in pred:
       rows["w/o Sat (regression C)"] = pred["baseline"]["pose"]
     rows.update(_file_rows(self.extra, batch, "pose"))
@@ -591,8 +588,8 @@ def draw_pictures(folder: str, config, batch: dict, pred: dict, count: int = 4) 
     pts = pred["points_sat"][b][views]
     cols = np.asarray(batch["images"][b])[views]
     est = pred["pose"][b]
-    if search is not None:  # the correlation's position, the regression's yaw
-      est = np.concatenate([pred["position_corr"][b], est[2:]])
+    if search is not None:  # the correlation's pose
+      est = np.append(pred["position_corr"][b], pred["yaw_corr"][b])
     fig = viz.localization_figure(np.asarray(batch["images"][b, 0]),
                                   np.asarray(batch["satellite"][b]), m, pts, cols,
                                   true_pose=np.asarray(batch["gps_true"][b]), est_pose=est,

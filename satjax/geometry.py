@@ -25,6 +25,11 @@ def yaw_rotation(yaw: jax.Array) -> jax.Array:
   return jnp.stack(rows, axis=-2)  # (..., 3, 3)
 
 
+def heading(R: jax.Array) -> jax.Array:
+  """(..., 3, 3) camera -> satellite rotations -> (...,) yaw of the optical axis (CCW from +x)."""
+  return jnp.arctan2(R[..., 1, 2], R[..., 0, 2])
+
+
 def rotation_from_6d(x: jax.Array) -> jax.Array:
   """(..., 6) -> (..., 3, 3): Gram-Schmidt on two 3-vectors a1 = x[:3], a2 = x[3:] (Zhou et al. 2019).
 

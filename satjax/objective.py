@@ -63,6 +63,13 @@ class ObjectiveConfig:
   huber_delta: float = 1.0           # metres
   triplet_alpha: float = 10.0
   triplet_include_positive: bool = False  # False: the paper's sum over (u, v) != positive
+  # Localisation (predict(localize=True), not the loss): the correlation searched over
+  # yaw_search_steps headings evenly within +-yaw_search_deg of the predicted one; 1 = C_r's only.
+  # Off by default: it pays only with features that pin the position down (bench/
+  # localization_ceiling.py: 21 steps bring ideal features from 2.3 m to 1.1 m); with the demo's it
+  # finds more wrong peaks (bench/RESULTS.md).
+  yaw_search_deg: float = 10.0
+  yaw_search_steps: int = 1
   weights: LossWeights = dataclasses.field(default_factory=LossWeights)
 
 
@@ -123,13 +130,28 @@ def bev_search(config: ObjectiveConfig, satellite_size: int) -> tuple[bev.BevGri
   return grid, bev.make_search(grid, satellite_size, config.search_radius_m)
 
 
+def yaw_offsets(config: ObjectiveConfig) -> jax.Array:
+  """(K,) radians: the headings `localize` tries around the predicted one, 0 included for odd K."""
+  if config.yaw_search_steps < 1 or config.yaw_search_deg < 0:
+    raise ValueError(f"objective: yaw_search_steps must be >= 1 and yaw_search_deg >= 0, got "
+                     f"{config.yaw_search_steps} and {config.yaw_search_deg}")
+  half = math.radians(config.yaw_search_deg) if config.yaw_search_steps > 1 else 0.0
+  return jnp.linspace(-half, half, config.yaw_search_steps)
+
+
 def predict(model_config: satmetric.SatMetricConfig, config: ObjectiveConfig, params: Any,
-            batch: dict[str, jax.Array]) -> dict[str, Any]:
+            batch: dict[str, jax.Array], localize: bool = False) -> dict[str, Any]:
   """The model's outputs (satmetric.forward) plus, with the satellite branch:
 
     bev (B, S, S, a), bev_occupancy (B, S, S)   ground features splatted around the camera 0
     corr (B, M, M)                              d = 2 - 2 NCC over translations of camera 0
     position_corr (B, 2)                        decode(corr): camera 0's (x, y), metres, no gradient
+
+  With `localize` (evaluation, inference) the BEV is splatted at every heading of `yaw_offsets`
+  around camera 0 instead (`bev.search_yaw`, no bev output) and each sample keeps the heading whose
+  map reaches the lowest distance: corr and position_corr are that heading's, and yaw_corr (B,) is
+  camera 0's yaw, radians. A heading off by a few degrees smears far facades by metres in the BEV,
+  and the regressed C_r alone barely improves on the prior's.
   """
   out = satmetric.forward(model_config, params, batch["images"], batch["satellite"],
                           batch["gps_noisy"], batch.get("view_mask"))
@@ -141,10 +163,17 @@ def predict(model_config: satmetric.SatMetricConfig, config: ObjectiveConfig, pa
       [out["C_t"][:, :2], jnp.zeros((B, 1))], axis=-1)[:, None, None, None]  # camera 0 at (0, 0)
   view_mask = batch.get("view_mask", jnp.ones((B, N), bool))
   weights = jnp.broadcast_to(view_mask[:, :, None, None], centred.shape[:-1]).astype(jnp.float32)
-  feats, occupancy = bev.splat(out["f_ground"], centred, weights, grid)
-  corr = bev.correlate(feats, out["f_sat"], jnp.minimum(occupancy, 1.0), search)
-  return {**out, "bev": feats, "bev_occupancy": occupancy, "corr": corr,
-          "position_corr": jax.lax.stop_gradient(bev.decode(corr, search))}
+  if not localize:
+    feats, occupancy = bev.splat(out["f_ground"], centred, weights, grid)
+    corr = bev.correlate(feats, out["f_sat"], jnp.minimum(occupancy, 1.0), search)
+    return {**out, "bev": feats, "bev_occupancy": occupancy, "corr": corr,
+            "position_corr": jax.lax.stop_gradient(bev.decode(corr, search))}
+  offsets = yaw_offsets(config)
+  corr, position, turn = bev.search_yaw(out["f_ground"], centred, weights, out["f_sat"], grid,
+                                        search, offsets)
+  yaw = geometry.heading(out["C_r"]) + turn
+  return {**out, "corr": corr, "position_corr": position,
+          "yaw_corr": jnp.arctan2(jnp.sin(yaw), jnp.cos(yaw))}
 
 
 def triplet_positive(config: ObjectiveConfig, satellite_size: int, gps_true: jax.Array

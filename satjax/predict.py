@@ -29,7 +29,7 @@ confidence sigmoid(conf) >= --min_confidence, by default Pi3's own threshold):
   poses.json           per camera its pose (4x4 camera -> tile, OpenCV camera axes) and x, y, yaw,
                        the pixel map from its file to the model's input, the input's intrinsics and
                        the count of valid pixels; beta (metres per Pi3 unit); the correlation's
-                       position of camera 0 and its confidence; the estimate; the prior
+                       pose (x, y, yaw) of camera 0 and its confidence; the estimate; the prior
   overlay.png          viz.localization_figure on the tile: the points seen from above, the
                        estimate (red) and the prior (yellow)
   depth_<i>.png        view i's metric depth at the model's input size, a 16-bit PNG of metres *
@@ -177,13 +177,13 @@ def load_inputs(config: ml_collections.ConfigDict, images: Sequence[str], satell
 
 
 _OUTPUTS = ("beta", "metric_camera_poses", "metric_local_points", "points_sat", "conf", "corr",
-            "position_corr")
+            "position_corr", "yaw_corr")
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _predict(model: satmetric.SatMetricConfig, obj: objective.ObjectiveConfig, params: Any,
              batch: dict[str, jax.Array]) -> dict[str, jax.Array]:
-  pred = objective.predict(model, obj, params, batch)
+  pred = objective.predict(model, obj, params, batch, localize=True)
   return {k: pred[k] for k in _OUTPUTS if k in pred}
 
 
@@ -203,7 +203,7 @@ def tile_frame_results(inputs: Inputs, pred: dict[str, np.ndarray], obj: objecti
 
   Returns cam_to_tile (N, 4, 4), points (N, H, W, 3) metres, depth (N, H, W) metres, valid
   (N, H, W) bool, beta, the localisation estimate (x, y, yaw) of camera 0, and the correlation's
-  position estimate and confidence (None without the satellite branch).
+  pose and confidence (None without the satellite branch).
   """
   M = inputs.canonical_to_tile
   cam_to_tile = M @ np.asarray(pred["metric_camera_poses"][0], np.float64)  # (N, 4, 4)
@@ -219,8 +219,10 @@ def tile_frame_results(inputs: Inputs, pred: dict[str, np.ndarray], obj: objecti
     _, search = objective.bev_search(obj, inputs.batch["satellite"].shape[1])
     cx, cy, _ = to_tile(M, np.append(pred["position_corr"][0], 0.0))
     score = evaluate.correlation_confidence(np.asarray(pred["corr"]), search, obj.triplet_alpha)
-    out["correlation"] = {"x": float(cx), "y": float(cy), "confidence": float(score[0])}
-    out["estimate"] = _pose(cx, cy, yaw)  # the evaluation's "Ours": correlation position, C's yaw
+    cyaw = float(pred["yaw_corr"][0]) + np.arctan2(M[1, 0], M[0, 0])
+    out["correlation"] = {"x": float(cx), "y": float(cy), "yaw": float(geo.wrap_angle(cyaw)),
+                          "confidence": float(score[0])}
+    out["estimate"] = _pose(cx, cy, cyaw)  # the evaluation's "Ours": the correlation's pose
   return out
 
 

@@ -223,6 +223,40 @@ def test_splat_then_correlate_recovers_a_subcell_camera_position():
   assert np.abs(np.asarray(fine) - cams).max() < 0.08 * m, np.asarray(fine)
 
 
+def test_search_yaw_recovers_the_heading_and_the_position():
+  # The points come with a heading error: the local lattice seen around camera c, turned by -a.
+  # search_yaw over a grid of angles that holds a must find a and then c, as if the heading were
+  # right.
+  m, S_s, S_b = 0.5, 72, 40
+  sat_grid, grid = bev.BevGrid(S_s, m), bev.BevGrid(S_b, m)
+  search = bev.make_search(grid, S_s, 8.0)
+  cams = np.array([[3.3, -5.15], [-6.4, 2.8], [0.0, 0.0], [1.5, 0.25]])
+  offsets = np.radians(np.linspace(-10.0, 10.0, 11))  # 2 degree steps
+  truth = offsets[[8, 3, 5, 10]]  # +6, -4, 0, +10 degrees
+  s = np.arange(-9.0, 9.0, 0.2)
+  X = np.stack(np.meshgrid(s, s), -1).reshape(-1, 2)  # (P, 2) local, true heading
+  feats = np.stack([_field(X + c) for c in cams])
+  P = np.stack([np.concatenate([X, np.zeros((len(X), 1))], -1) @ _yaw(-a).T for a in truth])
+  sat = jnp.asarray(np.stack([_field(np.asarray(bev.cell_centers(sat_grid)))] * len(cams)))
+  fn = jax.jit(lambda f, p: bev.search_yaw(f, p, None, sat, grid, search, jnp.asarray(offsets)))
+  corr, position, turn = fn(jnp.asarray(feats), jnp.asarray(P, jnp.float32))
+  assert corr.shape == (len(cams), search.map_size, search.map_size)
+  np.testing.assert_allclose(turn, truth, atol=1e-6)
+  assert np.abs(np.asarray(position) - cams).max() < 0.1 * m, np.asarray(position)
+  # The kept map is the best angle's: it fits better than the map of the unturned points wherever
+  # the heading was wrong, and equals it where it was right.
+  at_zero, _, _ = bev.search_yaw(jnp.asarray(feats), jnp.asarray(P, jnp.float32), None, sat, grid,
+                                 search, jnp.zeros(1))
+  best, unturned = np.asarray(corr).min((1, 2)), np.asarray(at_zero).min((1, 2))
+  assert np.all(best[[0, 1, 3]] < unturned[[0, 1, 3]] - 1e-3) and abs(best[2] - unturned[2]) < 1e-5
+
+
+def test_turn_is_a_counter_clockwise_rotation_about_z():
+  p = jnp.asarray([[[1.0, 0.0, 2.0], [0.0, 3.0, -1.0]]])  # (1, 2, 3)
+  out = bev.turn(p, jnp.asarray([np.pi / 2]))
+  np.testing.assert_allclose(out, [[[0.0, 1.0, 2.0], [-3.0, 0.0, -1.0]]], atol=1e-6)
+
+
 def test_translation_cell_roundtrip():
   search = bev.make_search(bev.BevGrid(101, 0.5), 128, 12.0)
   t = jnp.array([[1.25, -3.0], [-12.0, 12.0]])

@@ -3,6 +3,7 @@
 One compiled forward serves every source (the pipeline gives them all the same shapes).
 """
 
+import dataclasses
 import functools
 
 import jax
@@ -11,7 +12,7 @@ import numpy as np
 import pytest
 
 from conftest import FIXTURE_SOURCES
-from satjax import objective
+from satjax import geometry, objective
 from satjax.data import geo, pipeline
 from satjax.models import satmetric
 from satjax.models.pi3 import Pi3
@@ -62,3 +63,24 @@ def test_initial_model_pose_is_the_query_camera_without_noise(name, fixture_sour
   assert float(terms["rot"][1]) == real_views
   has_depth = bool((batch["depth"] > 0).any())
   assert float(terms["scale"][1]) == float(has_depth)
+
+
+def test_localize_searches_headings_around_c_r_and_reduces_to_the_plain_map(fixture_source):
+  params, run = _model()
+  batch = _batch(fixture_source("synthetic", "train"))
+  plain, _ = run(params, batch)
+  obj = objective.ObjectiveConfig(meters_per_pixel=3.2, search_radius_m=20.0)
+  searched = dataclasses.replace(obj, yaw_search_steps=5, yaw_search_deg=8.0)
+  localize = jax.jit(lambda o, p, b: objective.predict(MODEL, o, p, b, localize=True),
+                     static_argnums=0)
+  one, five = localize(obj, params, batch), localize(searched, params, batch)
+  heading = np.asarray(geometry.heading(plain["C_r"]))
+  # One step is C_r's heading alone: the plain map, its position, C_r's yaw.
+  np.testing.assert_allclose(one["corr"], plain["corr"], atol=1e-5)
+  np.testing.assert_allclose(one["position_corr"], plain["position_corr"], atol=1e-5)
+  np.testing.assert_allclose(one["yaw_corr"], heading, atol=1e-6)
+  # Five steps: the yaw is C_r's turned by one of them, and its map is the best of the five,
+  # so at least as low as the unturned one.
+  turned = np.degrees(np.asarray(five["yaw_corr"]) - heading)
+  assert np.min(np.abs(turned[:, None] - np.linspace(-8, 8, 5)[None]), axis=1).max() < 1e-3
+  assert np.all(np.asarray(five["corr"]).min((1, 2)) <= np.asarray(plain["corr"]).min((1, 2)) + 1e-6)

@@ -135,6 +135,7 @@ def hand_pred(config, batch, dense, beta=S0, dx=0.0, rigid=np.eye(4), garbage=50
           "view_mask": tgt["view_mask"], "corr": corr,
           "position_corr": np.concatenate([offset(true[:1], 0, 0.5), offset(true[1:2], 6, 0),
                                            offset(true[2:], 0, 500)])[:, :2],
+          "yaw_corr": true[:, 2] + np.radians([1.0, -3.0, 0.0]),  # the correlation's heading
           "baseline": {"beta": np.array([3.0, 3.0, 1e4]), "points_sat": 1.3 * world,
                        "pose": offset(true, 7, 0)}}
 
@@ -301,10 +302,10 @@ def test_localization_rows_split_errors_along_and_across_the_true_heading():
           "yaw_within_1deg": 0.5, "yaw_within_3deg": 1.0}
   for k, v in want.items():
     np.testing.assert_allclose(got["Ours (regression C)"][k], v, rtol=1e-4, atol=1e-5, err_msg=k)
-  # The correlation's position (0.5 m left; 6 m along) with the regression's yaw.
+  # The correlation's pose: 0.5 m left, 6 m along; 1 and 3 degrees off.
   np.testing.assert_allclose(got["Ours"]["position_mean"], 3.25, rtol=1e-5)
   np.testing.assert_allclose(got["Ours"]["lateral_mean"], 0.25, rtol=1e-5)
-  np.testing.assert_allclose(got["Ours"]["yaw_mean"], 1.25, rtol=1e-4)
+  np.testing.assert_allclose(got["Ours"]["yaw_mean"], 2.0, rtol=1e-4)
   # The prior: 10 m (6 along, 8 left) and 2 m (to the right).
   np.testing.assert_allclose(got["Start (GPS prior)"]["position_mean"], 6.0, rtol=1e-5)
   np.testing.assert_allclose(got["Start (GPS prior)"]["lateral_median"], 5.0, rtol=1e-5)

@@ -107,7 +107,8 @@ def test_outputs_agree_with_each_other_in_the_tile_frame(trained, user_files, tm
   corr, estimate, cam0 = poses["correlation"], poses["estimate"], poses["cameras"][0]
   assert np.isfinite([corr["x"], corr["y"], cam0["x"], cam0["y"], cam0["yaw"]]).all()
   assert 0 <= corr["confidence"] <= 1
-  assert (estimate["x"], estimate["y"], estimate["yaw"]) == (corr["x"], corr["y"], cam0["yaw"])
+  assert (estimate["x"], estimate["y"], estimate["yaw"]) == (corr["x"], corr["y"], corr["yaw"])
+  assert corr["yaw"] == pytest.approx(cam0["yaw"], abs=1e-5)  # no yaw search by default: C_r's
   # --fov_deg on the 48x64 originals gives the K of a 28x56 synthetic camera of that field of view.
   want = synthetic.SyntheticSettings(image_hw=(28, 56), hfov_deg=FOV_DEG).intrinsics()
   np.testing.assert_allclose(cam0["intrinsics"], want, rtol=1e-6)
