@@ -459,3 +459,26 @@ def test_check_input_values_names_the_bad_argument(arg, index, value, message):
   args[arg][index] = value
   with pytest.raises(ValueError, match=message):
     satmetric.check_input_values(*args)
+
+
+def test_alignment_features_resolve_single_pixels(model):
+  # The pixel level of AlignmentFPN: what it adds to the change of the features when one ground
+  # and one satellite pixel change is that pixel's 3x3 neighbourhood exactly (a 3x3 conv, then
+  # 1x1 maps), nonzero there; the encoder levels' share is the same with and without it.
+  config, params, forward = model
+  images, satellite, prior, view_mask = inputs(batch=1)
+  moved = images.at[0, 1, 10, 20].add(0.4), satellite.at[0, 17, 9].add(0.4)
+  no_pixels = {**params, "align": {**params["align"], "pixels_proj": {
+      **params["align"]["pixels_proj"],
+      "kernel": jnp.zeros_like(params["align"]["pixels_proj"]["kernel"])}}}
+
+  def change(p):
+    a, b = forward(p, images, satellite, prior, view_mask), forward(p, *moved, prior, view_mask)
+    return (np.asarray(b["f_ground"] - a["f_ground"])[0, 1], np.asarray(b["f_sat"] - a["f_sat"])[0])
+
+  for with_, without, (i, j) in zip(change(params), change(no_pixels), ((10, 20), (17, 9))):
+    size = np.linalg.norm(with_ - without, axis=-1)  # (H, W)
+    assert size[i, j] > 1e-2
+    outside = size.copy()
+    outside[i - 1:i + 2, j - 1:j + 2] = 0
+    assert outside.max() < 1e-5 * size[i, j] + 1e-6, outside.max()

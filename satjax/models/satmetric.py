@@ -160,17 +160,23 @@ class Fusion(nn.Module):
 
 
 class AlignmentFPN(nn.Module):
-  """FPN-style merge of several encoder blocks into one feature map of width `dim`.
+  """FPN-style merge of several encoder blocks and the image itself into one feature map of width
+  `dim` at the image's resolution.
 
   Level i (a block's (B, h, w, C) patch tokens) is normalised, projected to `dim` and resampled to
   `scales[i]` times the patch grid; then top-down from the coarsest level: upsample, add the next
-  finer level, 3x3 conv + GELU. Output (B, h*max(scales), w*max(scales), dim), shared by both views.
+  finer level, 3x3 conv + GELU. The result is upsampled to the image and added to a pixel level
+  (3x3 conv + GELU + 1x1 on the image), then projected. The pixel level is what lets a splatted
+  feature belong to its own pixel: the coarsest encoder grid is 14 pixels, metres on a facade, and
+  a feature blurred across a depth edge lands in the BEV where the other side's point fell.
+  Shared by both views.
   """
   dim: int
   scales: tuple[float, ...]
 
   @nn.compact
-  def __call__(self, levels: list[jax.Array]) -> jax.Array:
+  def __call__(self, levels: list[jax.Array], image: jax.Array) -> jax.Array:
+    """levels: (B, h, w, C) each; image (B, H, W, 3) in [0, 1] -> (B, H, W, dim)."""
     B, h, w, _ = levels[0].shape
     feats = []
     for i, (x, s) in enumerate(zip(levels, self.scales)):
@@ -182,6 +188,9 @@ class AlignmentFPN(nn.Module):
     for i in order[1:]:
       y = jax.image.resize(y, feats[i].shape, "linear") + feats[i]
       y = gelu(nn.Conv(self.dim, (3, 3), name=f"smooth_{i}")(y))
+    pixels = gelu(nn.Conv(self.dim, (3, 3), name="pixels_conv")(image.astype(jnp.float32) - 0.5))
+    pixels = nn.Dense(self.dim, name="pixels_proj")(pixels)
+    y = jax.image.resize(y, (*image.shape[:3], self.dim), "linear") + pixels
     return nn.Dense(self.dim, name="out")(y)
 
 
@@ -213,7 +222,8 @@ def _init_new_modules(rng: jax.Array, config: SatMetricConfig) -> dict[str, Any]
   def init(mods, use_satellite, rng):
     args = {"fusion": (ground, view_mask, sat if use_satellite else None), "beta_head": (fused,),
             "offset_head": (fused, prior), "correction_head": (fused, 1, 2, 2),
-            "align": ([jnp.zeros((1, 2, 2, C))] * len(config.align_blocks),)}
+            "align": ([jnp.zeros((1, 2, 2, C))] * len(config.align_blocks),
+                      jnp.zeros((1, 4, 4, 3)))}
     rngs = jax.random.split(rng, len(mods))
     return {name: mod.init(r, *args[name])["params"] for (name, mod), r in zip(mods.items(), rngs)}
 
@@ -377,11 +387,11 @@ def forward(config: SatMetricConfig, params: dict[str, Any], images: jax.Array,
     metric_local_points (B, N, H, W, 3)      X' = beta (X + dX), metres, camera frames
     metric_camera_poses (B, N, 4, 4)         T', camera i -> satellite frame
     points_sat (B, N, H, W, 3)               T' X', metres, satellite frame (what the BEV splats)
-    f_ground (B, N, H, W, align_dim)         per-pixel alignment features (FPN output upsampled
-                                             bilinearly from max(align_scales) x the patch grid)
+    f_ground (B, N, H, W, align_dim)         per-pixel alignment features (AlignmentFPN: the
+                                             encoder levels and the image's own pixels)
     f_sat (B, S, S, align_dim)               satellite alignment features at the input patch's
-                                             resolution (same upsampling), so its metres per pixel
-                                             hold; absent with use_satellite=False
+                                             resolution (its pixels are the pixel level), so its
+                                             metres per pixel hold; absent with use_satellite=False
     pi3                                      the raw ground Pi3 outputs
     baseline                                 {beta, C_r, C_t} of the ground-only baseline, when on
   At init C is the prior: the level camera at (x, y, height_prior) looking along yaw.
@@ -425,8 +435,8 @@ def forward(config: SatMetricConfig, params: dict[str, Any], images: jax.Array,
 
   # Alignment features: the frozen ground encoder (params["ground"]["encoder"], no third copy) on
   # both views, merged by the shared trainable FPN.
-  align = lambda levels: mods["align"].apply({"params": params["align"]}, levels)
-  f_ground = jax.image.resize(align(ground_levels), (B * N, H, W, cfg.align_dim), "linear")
+  align = lambda levels, image: mods["align"].apply({"params": params["align"]}, levels, image)
+  f_ground = align(ground_levels, images.reshape(B * N, H, W, 3))  # (B N, H, W, align_dim)
   out = {"local_points": pi3["local_points"], "relative_poses": relative, "conf": pi3["conf"],
          "beta": beta, "C_r": C_r, "C_t": C_t, "delta_points": delta, **metric,
          "f_ground": f_ground.reshape(B, N, H, W, cfg.align_dim)}
@@ -435,7 +445,7 @@ def forward(config: SatMetricConfig, params: dict[str, Any], images: jax.Array,
                                             normalize_images(sat_image), mutable="intermediates")
     sat_levels = _encoder_levels(flat_intermediates(sat_state), cfg.align_blocks, enc, s // p,
                                  s // p)
-    out["f_sat"] = jax.image.resize(align(sat_levels), (B, S, S, cfg.align_dim), "linear")
+    out["f_sat"] = align(sat_levels, satellite)  # (B, S, S, align_dim)
   out["pi3"] = pi3
 
   if cfg.ground_only_baseline:  # "w/o Sat" on the same frozen tokens; its loss trains only it
