@@ -64,12 +64,10 @@ class ObjectiveConfig:
   triplet_alpha: float = 10.0
   triplet_include_positive: bool = False  # False: the paper's sum over (u, v) != positive
   # Localisation (predict(localize=True), not the loss): the correlation searched over
-  # yaw_search_steps headings evenly within +-yaw_search_deg of the predicted one; 1 = C_r's only.
-  # Off by default: it pays only with features that pin the position down (bench/
-  # localization_ceiling.py: 21 steps bring ideal features from 2.3 m to 1.1 m); with the demo's it
-  # finds more wrong peaks (bench/RESULTS.md).
+  # yaw_search_steps headings evenly within +-yaw_search_deg of the predicted one (1: C_r's only).
+  # The default covers the +-10 degree noise protocol at 1 degree steps.
   yaw_search_deg: float = 10.0
-  yaw_search_steps: int = 1
+  yaw_search_steps: int = 21
   weights: LossWeights = dataclasses.field(default_factory=LossWeights)
 
 

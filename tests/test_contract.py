@@ -69,7 +69,7 @@ def test_localize_searches_headings_around_c_r_and_reduces_to_the_plain_map(fixt
   params, run = _model()
   batch = _batch(fixture_source("synthetic", "train"))
   plain, _ = run(params, batch)
-  obj = objective.ObjectiveConfig(meters_per_pixel=3.2, search_radius_m=20.0)
+  obj = objective.ObjectiveConfig(meters_per_pixel=3.2, search_radius_m=20.0, yaw_search_steps=1)
   searched = dataclasses.replace(obj, yaw_search_steps=5, yaw_search_deg=8.0)
   localize = jax.jit(lambda o, p, b: objective.predict(MODEL, o, p, b, localize=True),
                      static_argnums=0)

@@ -108,7 +108,9 @@ def test_outputs_agree_with_each_other_in_the_tile_frame(trained, user_files, tm
   assert np.isfinite([corr["x"], corr["y"], cam0["x"], cam0["y"], cam0["yaw"]]).all()
   assert 0 <= corr["confidence"] <= 1
   assert (estimate["x"], estimate["y"], estimate["yaw"]) == (corr["x"], corr["y"], corr["yaw"])
-  assert corr["yaw"] == pytest.approx(cam0["yaw"], abs=1e-5)  # no yaw search by default: C_r's
+  # The yaw search turns C_r's heading by one of its steps (1 degree within +-10 by default).
+  turned = np.degrees(geo.wrap_angle(corr["yaw"] - cam0["yaw"]))
+  assert abs(turned) <= 10 + 1e-4 and abs(turned - round(turned)) < 1e-3, turned
   # --fov_deg on the 48x64 originals gives the K of a 28x56 synthetic camera of that field of view.
   want = synthetic.SyntheticSettings(image_hw=(28, 56), hfov_deg=FOV_DEG).intrinsics()
   np.testing.assert_allclose(cam0["intrinsics"], want, rtol=1e-6)
