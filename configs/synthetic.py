@@ -44,6 +44,10 @@ def get_config(arg=None):
   c.optim.groups.metric.learning_rate = 1e-3
   c.optim.groups.clone.learning_rate = 1e-4
   c.objective.weights.trans = 0.1
+  # The BEV keeps the facades (the splat puts them on the outlines the satellite sees as roofs): the
+  # ground band [-0.5, 3] m alone cannot fix the position along a straight road
+  # (bench/localization_ceiling.py). The real datasets keep the default 3 m.
+  c.objective.bev_z_max = 12.0
   c.total_steps = 800
   c.log_every_steps = 50
   c.checkpoint.every_steps = 500
