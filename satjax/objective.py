@@ -129,7 +129,7 @@ def bev_search(config: ObjectiveConfig, satellite_size: int) -> tuple[bev.BevGri
 
 
 def yaw_offsets(config: ObjectiveConfig) -> jax.Array:
-  """(K,) radians: the headings `localize` tries around the predicted one, 0 included for odd K."""
+  """(K,) radians: the turns predict(localize=True) tries around C_r's heading (0 for odd K)."""
   if config.yaw_search_steps < 1 or config.yaw_search_deg < 0:
     raise ValueError(f"objective: yaw_search_steps must be >= 1 and yaw_search_deg >= 0, got "
                      f"{config.yaw_search_steps} and {config.yaw_search_deg}")

@@ -167,8 +167,8 @@ class AlignmentFPN(nn.Module):
   `scales[i]` times the patch grid; then top-down from the coarsest level: upsample, add the next
   finer level, 3x3 conv + GELU. The result is upsampled to the image and added to a pixel level
   (3x3 conv + GELU + 1x1 on the image), then projected. The pixel level is what lets a splatted
-  feature belong to its own pixel: the coarsest encoder grid is 14 pixels, metres on a facade, and
-  a feature blurred across a depth edge lands in the BEV where the other side's point fell.
+  feature belong to its own pixel: the encoder's grid is 14 pixels a cell (metres on a facade),
+  and a feature blurred across a depth edge lands in the BEV where the other side's point fell.
   Shared by both views.
   """
   dim: int
