@@ -1,7 +1,9 @@
-"""What the synthetic world allows: localisation from the true geometry and ideal features.
+"""What the synthetic world allows: localisation from the true geometry and ideal features, and,
+with --workdir, how far a trained model's features and geometry fall short of it.
 
   python bench/localization_ceiling.py                 # 64 test_cross_area scenes, about a minute
   python bench/localization_ceiling.py --samples=16 --split=test_same_area
+  python bench/localization_ceiling.py --workdir=runs/synthetic --config=configs/synthetic.py
 
 No model: every ground pixel is placed at its true metric point (depth and camera), splatted into
 the BEV exactly as the objective does (satjax.bev, camera 0 at the origin) and correlated with the
@@ -12,6 +14,11 @@ heading is the truth's, the GPS prior's (what the model's C_r is close to) or se
 `--yaw_steps` angles within +-10 degrees of the prior (bev.search_yaw, what evaluation does).
 Rows differ by the BEV's height band: [-0.5, 3] m keeps the ground; a higher top adds the facades,
 which the splat puts on the footprints' outlines, where the satellite sees the roofs.
+
+With --workdir the second table crosses the run's own pieces with the ideal ones, on the same
+scenes through the config's pipeline and the run's band: its learned features (f_ground, f_sat) or
+the colours, on its predicted geometry (beta, C_r, the points; camera 0 at the decoded origin, as
+the objective splats) or on the true points, and the predicted shape at the true scale beta_hat.
 """
 
 import functools
@@ -22,16 +29,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
+from ml_collections import config_flags
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # run as a script from anywhere
-from satjax import bev  # noqa: E402
-from satjax.data import synthetic  # noqa: E402
+REPO = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # run as a script from anywhere
+from satjax import bev, evaluate, losses, objective, static_config, trainer  # noqa: E402
+from satjax.data import pipeline, sources, synthetic  # noqa: E402
+from satjax.models import satmetric  # noqa: E402
 
 _SAMPLES = flags.DEFINE_integer("samples", 64, "scenes of the split")
 _SPLIT = flags.DEFINE_enum("split", "test_cross_area", list(synthetic.SPLITS), "synthetic split")
 _VIEWS = flags.DEFINE_integer("views", 2, "ground frames per scene (the demo's N)")
 _TOPS = flags.DEFINE_list("z_max", ["3", "12"], "tops of the BEV height band, metres")
 _YAW_STEPS = flags.DEFINE_integer("yaw_steps", 21, "headings of the yaw search")
+_WORKDIR = flags.DEFINE_string("workdir", None, "a trained run: add the rows of its model")
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", str(REPO / "configs" / "synthetic.py"), "the run's config file and overrides, as it "
+    "was trained (--workdir)")
 
 
 def _true_points(s: dict) -> np.ndarray:
@@ -54,9 +68,9 @@ def _features(s: dict, kind: str) -> tuple[np.ndarray, np.ndarray]:
   return s["images"] - mean, s["satellite"] - mean
 
 
-@functools.partial(jax.jit, static_argnums=(4, 5))
-def _search(f_ground, points, f_sat, offsets, grid, search):
-  return bev.search_yaw(f_ground, points, None, f_sat, grid, search, offsets)
+@functools.partial(jax.jit, static_argnums=(5, 6))
+def _search(f_ground, points, weights, f_sat, offsets, grid, search):
+  return bev.search_yaw(f_ground, points, weights, f_sat, grid, search, offsets)
 
 
 def localise(samples: list[dict], kind: str, z_max: float, heading: str, yaw_steps: int) -> dict:
@@ -72,8 +86,9 @@ def localise(samples: list[dict], kind: str, z_max: float, heading: str, yaw_ste
     error = 0.0 if heading == "true" else float(s["gps_noisy"][2]) - yaw  # start heading - truth
     points = bev.turn(jnp.asarray(centred, jnp.float32)[None], jnp.asarray([error]))
     offsets = np.zeros(1) if heading != "search" else np.radians(np.linspace(-10, 10, yaw_steps))
-    _, position, turn = _search(jnp.asarray(f_ground)[None], points, jnp.asarray(f_sat)[None],
-                                jnp.asarray(offsets, jnp.float32), grid, search)
+    _, position, turn = _search(jnp.asarray(f_ground)[None], points, None,
+                                jnp.asarray(f_sat)[None], jnp.asarray(offsets, jnp.float32), grid,
+                                search)
     d = np.asarray(position[0], np.float64) - (x, y)
     forward = np.array([np.cos(yaw), np.sin(yaw)])
     errors["position"].append(np.hypot(*d))
@@ -83,6 +98,69 @@ def localise(samples: list[dict], kind: str, z_max: float, heading: str, yaw_ste
   out = {k: float(np.median(v)) for k, v in errors.items()}
   out["within_3m"] = float(np.mean(np.asarray(errors["position"]) < 3.0))
   return out
+
+
+def model_rows(workdir: str, config, num_samples: int, split: str, yaw_steps: int) -> dict:
+  """The run's features and geometry against the ideal ones: {row: (median error, R@3m)}."""
+  entry = config.eval_data[next(iter(config.eval_data))]
+  if entry.kind != "synthetic":
+    raise ValueError(f"--workdir: the config's first eval source is {entry.kind!r}; this bench "
+                     "needs a run of the synthetic world")
+  entry.args.update(split=split, num_samples=num_samples)
+  params, _, _ = trainer.restore_for_eval(config, workdir)
+  model = static_config.to_dataclass(satmetric.SatMetricConfig, config.model)
+  obj = static_config.to_dataclass(objective.ObjectiveConfig, config.objective)
+
+  @jax.jit
+  def forward(params, batch):
+    out = satmetric.forward(model, params, batch["images"], batch["satellite"], batch["gps_noisy"],
+                            batch["view_mask"])
+    tgt = objective.targets(batch)
+    out["beta_hat"] = jax.vmap(losses.beta_hat)(out["local_points"], tgt["gt_local_points"], None,
+                                                tgt["point_mask"])
+    return out, tgt
+
+  keys = ("images", "satellite", "gps_noisy", "gps_true", "view_mask", "sample_mask", "depth",
+          "intrinsics", "cam_to_world")
+  errors: dict[str, list] = {}
+  data = evaluate.eval_data_config(config)
+  for batch in pipeline.build_dataset(next(iter(sources.eval_sources(config).values())), data):
+    b = {k: jnp.asarray(batch[k]) for k in keys}
+    out, tgt = forward(params, b)
+    B = b["images"].shape[0]
+    S = b["satellite"].shape[1]
+    grid, search = objective.bev_search(obj, S)
+    true = b["gps_true"]
+    origin = lambda xy: jnp.concatenate([xy, jnp.zeros((B, 1))], -1)[:, None, None, None]
+    poses = tgt["gt_poses"]
+    place = lambda local: (jnp.einsum("bnij,bnhwj->bnhwi", poses[..., :3, :3], local)
+                           + poses[:, :, None, None, :3, 3] - origin(true[:, :2]))
+    true_points = jnp.where(tgt["point_mask"][..., None], place(tgt["gt_local_points"]), jnp.nan)
+    predicted = out["points_sat"] - origin(out["C_t"][:, :2])
+    at_true_scale = place(out["beta_hat"][:, None, None, None, None] * out["local_points"])
+    real = jnp.broadcast_to(b["view_mask"][:, :, None, None], predicted.shape[:-1])
+    no_sky = real & tgt["point_mask"]
+    mean = b["satellite"].mean((1, 2))
+    colours = (b["images"] - mean[:, None, None, None], b["satellite"] - mean[:, None, None])
+    learned = (out["f_ground"], out["f_sat"])
+    one = jnp.zeros(1)
+    search_all = jnp.asarray(np.radians(np.linspace(-10, 10, yaw_steps)), jnp.float32)
+    rows = {
+        "learned | predicted": (learned, predicted, real, one),
+        "learned | predicted, yaw search": (learned, predicted, real, search_all),
+        "learned | true points, true heading": (learned, true_points, real, one),
+        "colours | predicted": (colours, predicted, real, one),
+        "colours | predicted, sky removed (true depth mask)": (colours, predicted, no_sky, one),
+        "colours | predicted shape at beta_hat, true poses": (colours, at_true_scale, real, one),
+    }
+    keep = np.asarray(b["sample_mask"])
+    for row, ((f_ground, f_sat), points, weights, offsets) in rows.items():
+      _, position, _ = _search(f_ground, points, weights.astype(jnp.float32), f_sat,
+                                        offsets, grid, search)
+      e = np.linalg.norm(np.asarray(position) - np.asarray(true[:, :2]), axis=-1)[keep]
+      errors.setdefault(row, []).extend(e.tolist())
+  return {row: (float(np.median(e)), float(np.mean(np.asarray(e) < 3.0)))
+          for row, e in errors.items()}
 
 
 def main(argv):
@@ -101,6 +179,13 @@ def main(argv):
         cells = [r[k] for k in ("position", "lateral", "longitudinal", "within_3m", "yaw")]
         print(f"| {kind} | [-0.5, {top:g}] | {heading} | "
               + " | ".join(f"{v:.2f}" for v in cells) + " |", flush=True)
+  if _WORKDIR.value:
+    print(f"\nThe run in {_WORKDIR.value}, the same scenes through its pipeline:\n")
+    print("| features | geometry | position (m) | R@3m |")
+    print("|---|---|---|---|")
+    for row, (median, within) in model_rows(_WORKDIR.value, _CONFIG.value, _SAMPLES.value,
+                                            _SPLIT.value, _YAW_STEPS.value).items():
+      print(f"| {row} | {median:.2f} | {within:.2f} |", flush=True)
 
 
 if __name__ == "__main__":
