@@ -48,23 +48,26 @@ _CONFIG = config_flags.DEFINE_config_file(
     "was trained (--workdir)")
 
 
-def _true_points(s: dict) -> np.ndarray:
-  """(N, H, W, 3) metric points in the satellite frame, NaN where the depth is unknown."""
-  N, H, W = s["depth"].shape
-  K = s["intrinsics"][0]
-  u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-  rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
-  cam = rays[None] * s["depth"][..., None]
-  c2w = s["cam_to_world"]
-  world = np.einsum("nij,nhwj->nhwi", c2w[:, :3, :3], cam) + c2w[:, None, None, :3, 3]
-  return np.where((s["depth"] > 0)[..., None], world, np.nan)
+def _placed(tgt: dict, local: jax.Array, origin_xy: jax.Array) -> jax.Array:
+  """(B, N, H, W, 3) camera-frame points at the true poses, less (B, 2) origin_xy: camera 0 at 0."""
+  poses = tgt["gt_poses"]
+  world = (jnp.einsum("bnij,bnhwj->bnhwi", poses[..., :3, :3], local)
+           + poses[:, :, None, None, :3, 3])
+  return world - jnp.concatenate([origin_xy, jnp.zeros_like(origin_xy[:, :1])], -1)[
+      :, None, None, None]
+
+
+def _true_points(tgt: dict) -> jax.Array:
+  """The true points, camera 0 at the origin, NaN where the depth is unknown (the splat skips)."""
+  placed = _placed(tgt, tgt["gt_local_points"], tgt["gps_true"][:, :2])
+  return jnp.where(tgt["point_mask"][..., None], placed, jnp.nan)
 
 
 def _features(s: dict, kind: str) -> tuple[np.ndarray, np.ndarray]:
   if kind == "labels":
     eye = np.eye(int(synthetic.TREE) + 1, dtype=np.float32)
     return eye[s["semantic"]], eye[s["satellite_semantic"]]
-  mean = s["satellite"].mean((0, 1))  # no mean removal, NCC would see the brightness only
+  mean = s["satellite"].mean((0, 1))  # without it, NCC would see the brightness only
   return s["images"] - mean, s["satellite"] - mean
 
 
@@ -82,9 +85,10 @@ def localise(samples: list[dict], kind: str, z_max: float, heading: str, yaw_ste
     grid = bev.BevGrid(S, float(s["meters_per_pixel"]), -0.5, z_max)
     search = bev.make_search(grid, S)
     x, y, yaw = (float(v) for v in s["gps_true"])
-    centred = _true_points(s) - np.array([x, y, 0.0])
+    tgt = objective.targets({k: jnp.asarray(s[k])[None] for k in (
+        "depth", "intrinsics", "cam_to_world", "gps_true")})
     error = 0.0 if heading == "true" else float(s["gps_noisy"][2]) - yaw  # start heading - truth
-    points = bev.turn(jnp.asarray(centred, jnp.float32)[None], jnp.asarray([error]))
+    points = bev.turn(_true_points(tgt), jnp.asarray([error]))
     offsets = np.zeros(1) if heading != "search" else np.radians(np.linspace(-10, 10, yaw_steps))
     _, position, turn = _search(jnp.asarray(f_ground)[None], points, None,
                                 jnp.asarray(f_sat)[None], jnp.asarray(offsets, jnp.float32), grid,
@@ -131,13 +135,11 @@ def model_rows(workdir: str, config, num_samples: int, split: str, yaw_steps: in
     S = b["satellite"].shape[1]
     grid, search = objective.bev_search(obj, S)
     true = b["gps_true"]
-    origin = lambda xy: jnp.concatenate([xy, jnp.zeros((B, 1))], -1)[:, None, None, None]
-    poses = tgt["gt_poses"]
-    place = lambda local: (jnp.einsum("bnij,bnhwj->bnhwi", poses[..., :3, :3], local)
-                           + poses[:, :, None, None, :3, 3] - origin(true[:, :2]))
-    true_points = jnp.where(tgt["point_mask"][..., None], place(tgt["gt_local_points"]), jnp.nan)
-    predicted = out["points_sat"] - origin(out["C_t"][:, :2])
-    at_true_scale = place(out["beta_hat"][:, None, None, None, None] * out["local_points"])
+    true_points = _true_points(tgt)
+    predicted = out["points_sat"] - jnp.concatenate(
+        [out["C_t"][:, :2], jnp.zeros((B, 1))], -1)[:, None, None, None]  # as objective.predict
+    at_true_scale = _placed(tgt, out["beta_hat"][:, None, None, None, None] * out["local_points"],
+                            true[:, :2])
     real = jnp.broadcast_to(b["view_mask"][:, :, None, None], predicted.shape[:-1])
     no_sky = real & tgt["point_mask"]
     mean = b["satellite"].mean((1, 2))
