@@ -33,7 +33,8 @@ from ml_collections import config_flags
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # run as a script from anywhere
-from satjax import bev, evaluate, losses, objective, static_config, trainer  # noqa: E402
+from satjax import (bev, evaluate, geometry, losses, objective, static_config,  # noqa: E402
+                    trainer)
 from satjax.data import pipeline, sources, synthetic  # noqa: E402
 from satjax.models import satmetric  # noqa: E402
 
@@ -50,9 +51,7 @@ _CONFIG = config_flags.DEFINE_config_file(
 
 def _placed(tgt: dict, local: jax.Array, origin_xy: jax.Array) -> jax.Array:
   """(B, N, H, W, 3) camera-frame points at the true poses, less (B, 2) origin_xy: camera 0 at 0."""
-  poses = tgt["gt_poses"]
-  world = (jnp.einsum("bnij,bnhwj->bnhwi", poses[..., :3, :3], local)
-           + poses[:, :, None, None, :3, 3])
+  world = geometry.transform_points(tgt["gt_poses"], local)
   return world - jnp.concatenate([origin_xy, jnp.zeros_like(origin_xy[:, :1])], -1)[
       :, None, None, None]
 

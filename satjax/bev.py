@@ -23,6 +23,8 @@ import math
 import jax
 import jax.numpy as jnp
 
+from satjax import geometry
+
 
 @dataclasses.dataclass(frozen=True)
 class BevGrid:
@@ -284,10 +286,7 @@ def decode(d: jax.Array, search: Search, subcell: bool = True) -> jax.Array:
 
 def turn(points: jax.Array, angle: jax.Array) -> jax.Array:
   """(B, ..., 3) points turned counter-clockwise (seen from above) by (B,) angles about z."""
-  c, s = jnp.cos(angle), jnp.sin(angle)
-  c, s = (a.reshape(a.shape + (1,) * (points.ndim - 2)) for a in (c, s))
-  x, y = points[..., 0], points[..., 1]
-  return jnp.stack([c * x - s * y, s * x + c * y, points[..., 2]], axis=-1)
+  return jnp.einsum("bij,b...j->b...i", geometry.yaw_rotation(angle), points)
 
 
 def search_yaw(features: jax.Array, points: jax.Array, weights: jax.Array | None, sat: jax.Array,

@@ -169,9 +169,8 @@ def predict(model_config: satmetric.SatMetricConfig, config: ObjectiveConfig, pa
   offsets = yaw_offsets(config)
   corr, position, turn = bev.search_yaw(out["f_ground"], centred, weights, out["f_sat"], grid,
                                         search, offsets)
-  yaw = geometry.heading(out["C_r"]) + turn
   return {**out, "corr": corr, "position_corr": position,
-          "yaw_corr": jnp.arctan2(jnp.sin(yaw), jnp.cos(yaw))}
+          "yaw_corr": geometry.heading(geometry.yaw_rotation(turn) @ out["C_r"])}
 
 
 def triplet_positive(config: ObjectiveConfig, satellite_size: int, gps_true: jax.Array
