@@ -7,7 +7,8 @@ Pure jnp functions, jit-able, no parameters:
 * `geodesic_angle` / `rotation_loss`: the angle of R1^T R2, with finite gradients at 0 and pi.
 * `huber` / `translation_loss`: torch `huber_loss` semantics on beta_hat * T_t + C_t - P_t.
 * `triplet_loss`: Boosting's soft-margin triplet over a correlation map (distance or similarity).
-* `pi3_loss`: Pi3's own training loss (points, normals, relative cameras), with padded views masked.
+* `pi3_loss`: Pi3's own training loss (points, normals, relative cameras, and with the confidence
+  logits its confidence term), with padded views masked.
 
 The objective (`satjax.objective`) combines them into the training loss. The reference values and
 their conventions are in the metric fixtures (tests/fixtures/metrics/README.md, section 6).
@@ -18,6 +19,7 @@ from typing import Optional
 
 import jax
 import jax.numpy as jnp
+import optax
 
 from satjax import geometry
 
@@ -308,7 +310,9 @@ def _normal_loss(pts: jnp.ndarray, gt: jnp.ndarray, mask: jnp.ndarray) -> jnp.nd
 
 def pi3_loss(pred_local_points: jnp.ndarray, pred_c2w: jnp.ndarray, gt_world_points: jnp.ndarray,
              gt_valid: jnp.ndarray, gt_c2w: jnp.ndarray, normal_samples: jnp.ndarray,
-             align_res: int = 4096, view_mask: Optional[jnp.ndarray] = None):
+             align_res: int = 4096, view_mask: Optional[jnp.ndarray] = None,
+             conf: Optional[jnp.ndarray] = None, sky: Optional[jnp.ndarray] = None,
+             conf_threshold: float = 0.02):
   """Pi3's training loss (local point loss + normal loss + 0.1 camera loss), re-derived in jnp.
 
   GT is moved into camera 0's frame and divided by the mean norm of its valid points; the
@@ -316,6 +320,12 @@ def pi3_loss(pred_local_points: jnp.ndarray, pred_c2w: jnp.ndarray, gt_world_poi
   (`beta_hat` on `align_res` nearest-resampled valid points, weights 1 / max(z, 0.1 mean z)) aligns
   the prediction; the camera term compares all ordered relative poses inv(P_i) P_j (i != j), with
   predicted translations times S: 100 Huber_0.1(t) + mean clamped geodesic(R).
+
+  With `conf` (the confidence logits), Pi3's confidence term joins the total with weight 0.05:
+  binary cross-entropy towards "this pixel's weighted point error is below `conf_threshold`" on
+  the valid pixels, plus cross-entropy towards 0 on the `sky` pixels (a sky pixel that is also valid
+  counts as valid), each a mean over its pixels. Pi3 finds its sky with a segmentation network;
+  the caller says where it is.
 
   Args:
     pred_local_points: (B, N, H, W, 3) predicted points in each camera's frame.
@@ -327,10 +337,13 @@ def pi3_loss(pred_local_points: jnp.ndarray, pred_c2w: jnp.ndarray, gt_world_poi
     view_mask: optional (B, N) bool, False on padded views: their pixels and every camera pair
       that involves them are left out. View 0 must be real (the GT frame is camera 0's). With a
       single real view there is no pair and the camera loss is 0.
+    conf: optional (B, N, H, W, 1) predicted confidence logits.
+    sky: optional (B, N, H, W) bool, with `conf`: the pixels that see no surface.
 
   Returns:
     (total, details): details holds 'point_loss', 'camera_loss', 'local_pts_loss',
-    'normal_loss', 'trans_loss', 'rot_loss' and 'S_opt_local' (B,).
+    'normal_loss', 'trans_loss', 'rot_loss' and 'S_opt_local' (B,); with `conf` also 'conf_loss'
+    and 'conf_positive' (the fraction of valid pixels whose target is 1).
   """
   b, n, h, w, _ = pred_local_points.shape
   dt = pred_local_points.dtype
@@ -387,4 +400,13 @@ def pi3_loss(pred_local_points: jnp.ndarray, pred_c2w: jnp.ndarray, gt_world_poi
   camera_loss = 100 * trans_loss + rot_loss
   details = dict(point_loss=point_loss, camera_loss=camera_loss, local_pts_loss=local_pts_loss,
                  normal_loss=normal_loss, trans_loss=trans_loss, rot_loss=rot_loss, S_opt_local=s)
-  return point_loss + 0.1 * camera_loss, details
+  total = point_loss + 0.1 * camera_loss
+  if conf is None:
+    return total, details
+  good = jax.lax.stop_gradient(err.mean(-1)) < conf_threshold  # (B, N, H, W)
+  bce = optax.sigmoid_binary_cross_entropy(conf[..., 0].astype(dt), good.astype(dt))
+  mean_over = lambda m: jnp.where(m, bce, 0).sum() / jnp.maximum(m.sum(), 1).astype(dt)
+  sky = jnp.zeros_like(gt_valid) if sky is None else sky & view_mask[:, :, None, None] & ~gt_valid
+  details["conf_loss"] = mean_over(gt_valid) + mean_over(sky)
+  details["conf_positive"] = jnp.where(gt_valid, good, False).sum() / count
+  return total + 0.05 * details["conf_loss"], details

@@ -76,14 +76,18 @@ def base_loss(pi3_config, params: Any, batch: dict[str, jax.Array]):
   tgt = objective.targets(batch)
   out = Pi3(pi3_config).apply({"params": params["ground"]}, batch["images"], tgt["view_mask"][:, :])
   world = geometry.transform_points(tgt["gt_poses"], tgt["gt_local_points"])
-  normal = jnp.ones(world.shape[0], bool)  # the synthetic world's depth is exact everywhere
+  # The synthetic world's depth is exact wherever there is a surface: every sample gets the normal
+  # term, and a pixel without depth sees the sky (Pi3's confidence term pushes it to 0 there).
+  normal = jnp.ones(world.shape[0], bool)
   total, d = losses.pi3_loss(out["local_points"], out["camera_poses"], world, tgt["point_mask"],
-                             tgt["gt_poses"], normal, view_mask=tgt["view_mask"])
+                             tgt["gt_poses"], normal, view_mask=tgt["view_mask"],
+                             conf=out["conf"], sky=~tgt["point_mask"])
   one = jnp.ones((), jnp.float32)
   return total, {k: (d[k] * one, one) for k in BASE_TERMS}
 
 
-BASE_TERMS = ("local_pts_loss", "normal_loss", "trans_loss", "rot_loss")
+BASE_TERMS = ("local_pts_loss", "normal_loss", "trans_loss", "rot_loss", "conf_loss",
+              "conf_positive")
 
 
 def make_task(config: ml_collections.ConfigDict) -> Task:
