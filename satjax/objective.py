@@ -26,8 +26,8 @@ beyond the triplet's. It compares the corrected points at the ground-truth scale
 translation term, so the correction learns shape and not scale; weighted by 1/z_gt like Pi3's local
 point loss, so near and far points count alike.
 
-The BEV (docs/conventions.md): ground features f_ground are splatted at points_sat with the
-predicted camera 0 moved to the origin, on the satellite's own grid (satellite_size cells of
+The BEV (docs/conventions.md): ground features f_ground are splatted at points_sat, each weighted by
+the sigmoid of Pi3's confidence, with the predicted camera 0 moved to the origin, on the satellite's own grid (satellite_size cells of
 meters_per_pixel); the correlation map then scores every translation of camera 0, so the positive is
 the true camera position `gps_true[:2]`, and `decode` of the map is a position estimate.
 """
@@ -68,6 +68,9 @@ class ObjectiveConfig:
   # The default covers the +-10 degree noise protocol at 1 degree steps.
   yaw_search_deg: float = 10.0
   yaw_search_steps: int = 21
+  # Each splatted point weighs sigmoid(Pi3's confidence logit): the sky and what Pi3 doubts fade
+  # from the BEV (False: every point of a real view weighs 1).
+  bev_confidence: bool = True
   weights: LossWeights = dataclasses.field(default_factory=LossWeights)
 
 
@@ -161,6 +164,8 @@ def predict(model_config: satmetric.SatMetricConfig, config: ObjectiveConfig, pa
       [out["C_t"][:, :2], jnp.zeros((B, 1))], axis=-1)[:, None, None, None]  # camera 0 at (0, 0)
   view_mask = batch.get("view_mask", jnp.ones((B, N), bool))
   weights = jnp.broadcast_to(view_mask[:, :, None, None], centred.shape[:-1]).astype(jnp.float32)
+  if config.bev_confidence:
+    weights = weights * jax.nn.sigmoid(out["conf"][..., 0])
   if not localize:
     feats, occupancy = bev.splat(out["f_ground"], centred, weights, grid)
     corr = bev.correlate(feats, out["f_sat"], jnp.minimum(occupancy, 1.0), search)

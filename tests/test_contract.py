@@ -84,3 +84,25 @@ def test_localize_searches_headings_around_c_r_and_reduces_to_the_plain_map(fixt
   turned = np.degrees(np.asarray(five["yaw_corr"]) - heading)
   assert np.min(np.abs(turned[:, None] - np.linspace(-8, 8, 5)[None]), axis=1).max() < 1e-3
   assert np.all(np.asarray(five["corr"]).min((1, 2)) <= np.asarray(plain["corr"]).min((1, 2)) + 1e-6)
+
+
+def test_pi3_confidence_weights_the_splat(fixture_source):
+  # A uniform confidence cancels in the weight-normalised BEV and scales its occupancy by its
+  # sigmoid; switched off, every point weighs 1.
+  params, _ = _model()
+  batch = _batch(fixture_source("synthetic", "train"))
+  head = params["ground"]["conf_head"]["proj"]
+  logit = -1.5
+  uniform = {**params, "ground": {**params["ground"], "conf_head": {"proj": {
+      "kernel": jnp.zeros_like(head["kernel"]), "bias": jnp.full_like(head["bias"], logit)}}}}
+  obj = objective.ObjectiveConfig(meters_per_pixel=3.2, search_radius_m=20.0)
+  bev = jax.jit(lambda o, p: objective.predict(MODEL, o, p, batch), static_argnums=0)
+  weighted = bev(obj, uniform)
+  unweighted = bev(dataclasses.replace(obj, bev_confidence=False), uniform)
+  occupied = np.asarray(unweighted["bev_occupancy"]) > 1e-3
+  assert occupied.any()
+  np.testing.assert_allclose(np.asarray(weighted["bev"])[occupied],
+                             np.asarray(unweighted["bev"])[occupied], rtol=1e-4, atol=1e-5)
+  np.testing.assert_allclose(weighted["bev_occupancy"],
+                             jax.nn.sigmoid(logit) * unweighted["bev_occupancy"], rtol=1e-5,
+                             atol=1e-7)

@@ -414,3 +414,40 @@ def test_pi3_loss_gradients_are_finite_with_invalid_pixels(fx):
   for g in grads:
     assert np.all(np.isfinite(np.asarray(g)))
   assert float(jnp.abs(grads[0]).max()) > 0
+
+
+def test_pi3_confidence_term_targets_small_errors_and_the_sky(fx):
+  # Pi3's confidence term: BCE towards "weighted point error < threshold" on valid pixels and
+  # towards 0 on the sky; it adds 0.05 of itself to the total and no gradient to the points.
+  pred, pred_c2w, gt, valid, gt_c2w = _pi3_inputs(fx, jnp.float32)
+  normal = jnp.ones(pred.shape[0], bool)
+  plain_total, plain = losses.pi3_loss(pred, pred_c2w, gt, valid, gt_c2w, normal)
+  sky = ~valid
+  assert sky.any(), "the fixture needs invalid pixels for this test"
+  with_conf = lambda conf, thr: losses.pi3_loss(pred, pred_c2w, gt, valid, gt_c2w, normal,
+                                                conf=conf, sky=sky, conf_threshold=thr)
+  zero = jnp.zeros(pred.shape[:-1] + (1,))
+  _, d = with_conf(zero, 1e9)
+  assert float(d["conf_positive"]) == 1.0
+  np.testing.assert_allclose(float(d["conf_loss"]), 2 * np.log(2), rtol=1e-5)  # logit 0: log 2 each
+  thr = 0.05  # both targets occur on the fixture
+  total, d = with_conf(zero, thr)
+  frac = float(d["conf_positive"])
+  assert 0 < frac < 1, frac
+  close(float(total), float(plain_total) + 0.05 * float(d["conf_loss"]), rtol=1e-6)
+  grad_points = lambda loss: jax.grad(lambda p: loss(p)[0])(pred)
+  g_plain = grad_points(lambda p: losses.pi3_loss(p, pred_c2w, gt, valid, gt_c2w, normal))
+  g_conf = grad_points(lambda p: losses.pi3_loss(p, pred_c2w, gt, valid, gt_c2w, normal,
+                                                 conf=zero, sky=sky, conf_threshold=thr))
+  np.testing.assert_allclose(g_conf, g_plain, rtol=1e-6, atol=1e-9)
+  conf_grad = jax.grad(lambda c: with_conf(c, thr)[1]["conf_loss"])(zero)
+  # At logit 0 the BCE gradient is sigmoid(0) - target = 0.5 - target: its sign gives the target.
+  target = np.asarray(conf_grad[..., 0] < 0)
+  assert not target[np.asarray(sky)].any()  # the sky's target is 0
+  np.testing.assert_allclose(target[np.asarray(valid)].mean(), frac, rtol=1e-6)
+  # Logits at +-20 that agree with the targets make the term vanish; the sky at +20 costs 20.
+  agree = jnp.where(jnp.asarray(target)[..., None], 20.0, -20.0)
+  _, d = with_conf(agree, thr)
+  assert float(d["conf_loss"]) < 1e-7
+  _, d = with_conf(jnp.where(sky[..., None], 20.0, agree), thr)
+  np.testing.assert_allclose(float(d["conf_loss"]), 20.0, rtol=1e-6)
