@@ -29,7 +29,9 @@ confidence sigmoid(conf) >= --min_confidence, by default Pi3's own threshold):
   poses.json           per camera its pose (4x4 camera -> tile, OpenCV camera axes) and x, y, yaw,
                        the pixel map from its file to the model's input, the input's intrinsics and
                        the count of valid pixels; beta (metres per Pi3 unit); the correlation's
-                       pose (x, y, yaw) of camera 0 and its confidence; the estimate; the prior
+                       pose (x, y, yaw) of camera 0 and its confidence; C's own pose of camera 0
+                       (regression); the estimate (camera 0's pose above); the prior. With the
+                       satellite branch every pose and point is placed by the correlation
   overlay.png          viz.localization_figure on the tile: the points seen from above, the
                        estimate (red) and the prior (yellow)
   depth_<i>.png        view i's metric depth at the model's input size, a 16-bit PNG of metres *
@@ -201,29 +203,36 @@ def tile_frame_results(inputs: Inputs, pred: dict[str, np.ndarray], obj: objecti
                        min_confidence: float = MIN_CONFIDENCE) -> dict[str, Any]:
   """The prediction of one sample (host numpy, batch dim 1) in the tile's frame.
 
+  With the satellite branch the reconstruction is placed by the correlation (the evaluation's
+  "Ours"): the cameras and points of C's placement turned about camera 0 by the yaw search's turn
+  and moved to the correlation's position; `regression` keeps C's own pose of camera 0.
+
   Returns cam_to_tile (N, 4, 4), points (N, H, W, 3) metres, depth (N, H, W) metres, valid
-  (N, H, W) bool, beta, the localisation estimate (x, y, yaw) of camera 0, and the correlation's
-  pose and confidence (None without the satellite branch).
+  (N, H, W) bool, beta, the estimate (x, y, yaw) of camera 0, C's pose of it (`regression`), and
+  the correlation's pose and confidence (None without the satellite branch).
   """
   M = inputs.canonical_to_tile
-  cam_to_tile = M @ np.asarray(pred["metric_camera_poses"][0], np.float64)  # (N, 4, 4)
-  points = to_tile(M, pred["points_sat"][0])  # (N, H, W, 3)
+  poses = np.asarray(pred["metric_camera_poses"][0], np.float64)  # (N, 4, 4) canonical, C's
+  regression = _pose(*geo.ground_pose(M @ poses[0]))
+  place = np.eye(4)  # C's placement -> the correlation's, canonical frame
+  correlation = None
+  if "corr" in pred:
+    turn = float(pred["yaw_corr"][0]) - geo.ground_pose(poses[0])[2]
+    c, s = math.cos(turn), math.sin(turn)
+    place[:2, :2] = [[c, -s], [s, c]]
+    place[:2, 3] = np.asarray(pred["position_corr"][0], np.float64) - place[:2, :2] @ poses[0, :2, 3]
+    _, search = objective.bev_search(obj, inputs.batch["satellite"].shape[1])
+    score = evaluate.correlation_confidence(np.asarray(pred["corr"]), search, obj.triplet_alpha)
+    correlation = {**_pose(*geo.ground_pose(M @ place @ poses[0])), "confidence": float(score[0])}
+  cam_to_tile = M @ place @ poses
+  points = to_tile(M @ place, pred["points_sat"][0])  # (N, H, W, 3)
   depth = np.asarray(pred["metric_local_points"][0, ..., 2], np.float64)  # (N, H, W)
   confidence = 1 / (1 + np.exp(-np.asarray(pred["conf"][0, ..., 0], np.float64)))
   valid = (np.isfinite(points).all(-1) & np.isfinite(depth) & (depth > 0)
            & (confidence >= min_confidence))
-  x, y, yaw = geo.ground_pose(cam_to_tile[0])
-  out = {"cam_to_tile": cam_to_tile, "points": points, "depth": depth, "valid": valid,
-         "beta": float(pred["beta"][0]), "correlation": None, "estimate": _pose(x, y, yaw)}
-  if "corr" in pred:
-    _, search = objective.bev_search(obj, inputs.batch["satellite"].shape[1])
-    cx, cy, _ = to_tile(M, np.append(pred["position_corr"][0], 0.0))
-    score = evaluate.correlation_confidence(np.asarray(pred["corr"]), search, obj.triplet_alpha)
-    cyaw = float(pred["yaw_corr"][0]) + np.arctan2(M[1, 0], M[0, 0])
-    out["correlation"] = {"x": float(cx), "y": float(cy), "yaw": float(geo.wrap_angle(cyaw)),
-                          "confidence": float(score[0])}
-    out["estimate"] = _pose(cx, cy, cyaw)  # the evaluation's "Ours": the correlation's pose
-  return out
+  return {"cam_to_tile": cam_to_tile, "points": points, "depth": depth, "valid": valid,
+          "beta": float(pred["beta"][0]), "correlation": correlation, "regression": regression,
+          "estimate": _pose(*geo.ground_pose(cam_to_tile[0]))}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -260,7 +269,8 @@ def write_outputs(out_dir: str, inputs: Inputs, results: dict[str, Any], meta: d
       "tile": {"meters_per_pixel": inputs.tile_meters_per_pixel, "size_px": inputs.tile.shape[0]},
       "image_size": list(images.shape[1:3]),
       "prior": _pose(*inputs.prior), "beta": results["beta"], "cameras": cameras,
-      "correlation": results["correlation"], "estimate": results["estimate"]}
+      "correlation": results["correlation"], "regression": results["regression"],
+      "estimate": results["estimate"]}
   with open(os.path.join(out_dir, "poses.json"), "w") as f:
     json.dump(poses, f, indent=2)
   estimate = results["estimate"]

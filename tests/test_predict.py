@@ -105,11 +105,15 @@ def test_outputs_agree_with_each_other_in_the_tile_frame(trained, user_files, tm
 
   assert poses["prior"] == pytest.approx(dict(zip("x y yaw".split(), user_files["prior"])))
   corr, estimate, cam0 = poses["correlation"], poses["estimate"], poses["cameras"][0]
-  assert np.isfinite([corr["x"], corr["y"], cam0["x"], cam0["y"], cam0["yaw"]]).all()
+  regression = poses["regression"]
+  assert np.isfinite([corr["x"], corr["y"], regression["x"], regression["y"]]).all()
   assert 0 <= corr["confidence"] <= 1
-  assert (estimate["x"], estimate["y"], estimate["yaw"]) == (corr["x"], corr["y"], corr["yaw"])
+  # The correlation places the whole reconstruction: camera 0 is its pose, and the estimate.
+  pose = lambda p: np.array([p["x"], p["y"], p["yaw"]])
+  np.testing.assert_allclose(pose(cam0), pose(corr), atol=1e-9)
+  np.testing.assert_allclose(pose(estimate), pose(corr), atol=1e-9)
   # The yaw search turns C_r's heading by one of its steps (1 degree within +-10 by default).
-  turned = np.degrees(geo.wrap_angle(corr["yaw"] - cam0["yaw"]))
+  turned = np.degrees(geo.wrap_angle(corr["yaw"] - regression["yaw"]))
   assert abs(turned) <= 10 + 1e-4 and abs(turned - round(turned)) < 1e-3, turned
   # --fov_deg on the 48x64 originals gives the K of a 28x56 synthetic camera of that field of view.
   want = synthetic.SyntheticSettings(image_hw=(28, 56), hfov_deg=FOV_DEG).intrinsics()
@@ -127,10 +131,10 @@ def test_at_initialisation_camera_0_is_the_prior_in_the_tile_frame(alignment, at
   fx, cx, cy = user_files["K"][0, 0], user_files["K"][0, 2], user_files["K"][1, 2]
   poses = _run(at_init, user_files, tmp_path, config, fov_deg=None, min_confidence=0.0,
                intrinsics=f"{fx},{fx},{cx - 0.5},{cy - 0.5}")  # OpenCV's pixel centres
-  cam0 = poses["cameras"][0]
+  cam0, regression = poses["cameras"][0], poses["regression"]
   x, y, yaw = user_files["prior"]
-  assert abs(cam0["x"] - x) < 1e-3 and abs(cam0["y"] - y) < 1e-3
-  assert abs(geo.wrap_angle(cam0["yaw"] - yaw)) < 1e-3
+  assert abs(regression["x"] - x) < 1e-3 and abs(regression["y"] - y) < 1e-3
+  assert abs(geo.wrap_angle(regression["yaw"] - yaw)) < 1e-3
   assert cam0["height"] == pytest.approx(config.model.height_prior, abs=1e-3)
   assert poses["beta"] == pytest.approx(config.model.beta_prior, rel=1e-5)
   assert poses["checkpoint_step"] == 0
