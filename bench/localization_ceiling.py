@@ -17,8 +17,9 @@ which the splat puts on the footprints' outlines, where the satellite sees the r
 
 With --workdir the second table crosses the run's own pieces with the ideal ones, on the same
 scenes through the config's pipeline and the run's band: its learned features (f_ground, f_sat) or
-the colours, on its predicted geometry (beta, C_r, the points; camera 0 at the decoded origin, as
-the objective splats) or on the true points, and the predicted shape at the true scale beta_hat.
+the colours, on its predicted geometry (beta, C_r, the points; camera 0 at the decoded origin and
+each point weighted as the objective splats) or on the true points, and the predicted shape at the
+true scale beta_hat.
 """
 
 import functools
@@ -139,25 +140,28 @@ def model_rows(workdir: str, config, num_samples: int, split: str, yaw_steps: in
         [out["C_t"][:, :2], jnp.zeros((B, 1))], -1)[:, None, None, None]  # as objective.predict
     at_true_scale = _placed(tgt, out["beta_hat"][:, None, None, None, None] * out["local_points"],
                             true[:, :2])
-    real = jnp.broadcast_to(b["view_mask"][:, :, None, None], predicted.shape[:-1])
-    no_sky = real & tgt["point_mask"]
+    real = jnp.broadcast_to(b["view_mask"][:, :, None, None], predicted.shape[:-1]).astype(
+        jnp.float32)
+    no_sky = real * tgt["point_mask"]
+    confident = real * jax.nn.sigmoid(out["conf"][..., 0])  # Pi3's confidence as the weight
+    as_trained = confident if obj.bev_confidence else real  # the objective's splat weights
     mean = b["satellite"].mean((1, 2))
     colours = (b["images"] - mean[:, None, None, None], b["satellite"] - mean[:, None, None])
     learned = (out["f_ground"], out["f_sat"])
     one = jnp.zeros(1)
     search_all = jnp.asarray(np.radians(np.linspace(-10, 10, yaw_steps)), jnp.float32)
     rows = {
-        "learned | predicted": (learned, predicted, real, one),
-        "learned | predicted, yaw search": (learned, predicted, real, search_all),
+        "learned | predicted": (learned, predicted, as_trained, one),
+        "learned | predicted, yaw search": (learned, predicted, as_trained, search_all),
         "learned | true points, true heading": (learned, true_points, real, one),
         "colours | predicted": (colours, predicted, real, one),
+        "colours | predicted, weighted by Pi3's confidence": (colours, predicted, confident, one),
         "colours | predicted, sky removed (true depth mask)": (colours, predicted, no_sky, one),
         "colours | predicted shape at beta_hat, true poses": (colours, at_true_scale, real, one),
     }
     keep = np.asarray(b["sample_mask"])
     for row, ((f_ground, f_sat), points, weights, offsets) in rows.items():
-      _, position, _ = _search(f_ground, points, weights.astype(jnp.float32), f_sat,
-                                        offsets, grid, search)
+      _, position, _ = _search(f_ground, points, weights, f_sat, offsets, grid, search)
       e = np.linalg.norm(np.asarray(position) - np.asarray(true[:, :2]), axis=-1)[keep]
       errors.setdefault(row, []).extend(e.tolist())
   return {row: (float(np.median(e)), float(np.mean(np.asarray(e) < 3.0)))
