@@ -60,7 +60,7 @@ def get_config(arg=None):
                                    final_lr_fraction=0.05, weight_decay=0.05)}
     c.data.num_views, c.data.min_views = 3, 2
     c.data.batch_size = 4
-    c.total_steps = 3000  # what made checkpoints/synthetic_base (about 35 min on 2 cores)
+    c.total_steps = 3000  # what made checkpoints/synthetic_base (about 25 min on 2 cores)
     c.eval.protocols = ()
   elif arg.variant != "metric":
     raise ValueError(f"unknown synthetic variant {arg.variant!r}; known: metric, base")

@@ -289,6 +289,23 @@ def turn(points: jax.Array, angle: jax.Array) -> jax.Array:
   return jnp.einsum("bij,b...j->b...i", geometry.yaw_rotation(angle), points)
 
 
+def _best_of(features: jax.Array, points: jax.Array, weights: jax.Array | None, sat: jax.Array,
+             grid: BevGrid, search: Search, values: jax.Array, move
+             ) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """The correlation of the BEV of `move(points, value)` for each of `values`, each sample's best."""
+
+  def one(value):  # (B, map, map)
+    feats, occupancy = splat(features, move(points, value), weights, grid)
+    return correlate(feats, sat, jnp.minimum(occupancy, 1.0), search)
+
+  # One value at a time: K BEVs of the whole batch are never held at once.
+  values = jnp.asarray(values, jnp.float32)
+  corrs = jax.lax.map(one, values)  # (K, B, map, map)
+  best = jnp.argmin(jnp.min(corrs, axis=(2, 3)), axis=0)  # (B,)
+  corr = jax.lax.stop_gradient(jnp.take_along_axis(corrs, best[None, :, None, None], axis=0)[0])
+  return corr, decode(corr, search), values[best]
+
+
 def search_yaw(features: jax.Array, points: jax.Array, weights: jax.Array | None, sat: jax.Array,
                grid: BevGrid, search: Search, offsets: jax.Array
                ) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -305,13 +322,21 @@ def search_yaw(features: jax.Array, points: jax.Array, weights: jax.Array | None
     position (B, 2): `decode` of it, metres, and turn (B,): that angle. No gradient.
   """
   B = points.shape[0]
+  return _best_of(features, points, weights, sat, grid, search, offsets,
+                  lambda p, angle: turn(p, jnp.full((B,), angle)))
 
-  def one(angle):  # (B, map, map)
-    feats, occupancy = splat(features, turn(points, jnp.full((B,), angle)), weights, grid)
-    return correlate(feats, sat, jnp.minimum(occupancy, 1.0), search)
 
-  # One angle at a time: K BEVs of the whole batch are never held at once.
-  corrs = jax.lax.map(one, jnp.asarray(offsets, jnp.float32))  # (K, B, map, map)
-  best = jnp.argmin(jnp.min(corrs, axis=(2, 3)), axis=0)  # (B,)
-  corr = jax.lax.stop_gradient(jnp.take_along_axis(corrs, best[None, :, None, None], axis=0)[0])
-  return corr, decode(corr, search), jnp.asarray(offsets, jnp.float32)[best]
+def search_scale(features: jax.Array, points: jax.Array, weights: jax.Array | None,
+                 sat: jax.Array, grid: BevGrid, search: Search, factors: jax.Array,
+                 pivot: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """Translation and scale: the correlation of the BEV scaled by each of `factors` about `pivot`.
+
+  A metric scale off by a few percent stretches the BEV about the camera, shifting far facades by
+  metres; this finds the factor that fits the satellite best. Args as for `search_yaw`, with
+  factors (K,) and pivot (B, 3), the camera's position in the points' frame (its x, y at the
+  origin for `decode` to give the camera position). Returns corr, position as there and factor
+  (B,), each sample's best.
+  """
+  pivot = pivot.reshape((points.shape[0],) + (1,) * (points.ndim - 2) + (3,))
+  return _best_of(features, points, weights, sat, grid, search, factors,
+                  lambda p, f: pivot + f * (p - pivot))

@@ -68,7 +68,7 @@ def make_predict(model: satmetric.SatMetricConfig, obj: objective.ObjectiveConfi
                pose=jnp.concatenate([pred["C_t"][:, :2], geometry.heading(pred["C_r"])[:, None]],
                                     -1))
     if "corr" in pred:
-      out.update(corr=pred["corr"], position_corr=pred["position_corr"], yaw_corr=pred["yaw_corr"])
+      out.update({k: pred[k] for k in ("corr", "position_corr", "yaw_corr", "scale_corr")})
     if "baseline" in pred:  # the ground-only beta and C, placing the uncorrected points
       b = pred["baseline"]
       placed = satmetric.compose_metric(X, pred["relative_poses"], jnp.zeros_like(X), b["beta"],

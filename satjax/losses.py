@@ -404,7 +404,8 @@ def pi3_loss(pred_local_points: jnp.ndarray, pred_c2w: jnp.ndarray, gt_world_poi
   if conf is None:
     return total, details
   good = jax.lax.stop_gradient(err.mean(-1)) < conf_threshold  # (B, N, H, W)
-  bce = lambda target: optax.sigmoid_binary_cross_entropy(conf[..., 0].astype(dt), target.astype(dt))
+  logits = conf[..., 0].astype(dt)
+  bce = lambda target: optax.sigmoid_binary_cross_entropy(logits, target.astype(dt))
   mean_over = lambda x, m: jnp.where(m, x, 0).sum() / jnp.maximum(m.sum(), 1).astype(dt)
   sky = jnp.zeros_like(gt_valid) if sky is None else sky & view_mask[:, :, None, None] & ~gt_valid
   details["conf_loss"] = mean_over(bce(good), gt_valid) + mean_over(bce(jnp.zeros_like(good)), sky)

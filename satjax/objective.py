@@ -27,9 +27,10 @@ translation term, so the correction learns shape and not scale; weighted by 1/z_
 point loss, so near and far points count alike.
 
 The BEV (docs/conventions.md): ground features f_ground are splatted at points_sat, each weighted by
-the sigmoid of Pi3's confidence, with the predicted camera 0 moved to the origin, on the satellite's own grid (satellite_size cells of
-meters_per_pixel); the correlation map then scores every translation of camera 0, so the positive is
-the true camera position `gps_true[:2]`, and `decode` of the map is a position estimate.
+the sigmoid of Pi3's confidence, with the predicted camera 0 moved to the origin, on the
+satellite's own grid (satellite_size cells of meters_per_pixel); the correlation map then scores
+every translation of camera 0, so the positive is the true camera position `gps_true[:2]`, and
+`decode` of the map is a position estimate.
 """
 
 import dataclasses
@@ -68,6 +69,11 @@ class ObjectiveConfig:
   # The default covers the +-10 degree noise protocol at 1 degree steps.
   yaw_search_deg: float = 10.0
   yaw_search_steps: int = 21
+  # Then, at the found heading, the BEV scaled about camera 0 by scale_search_steps factors evenly
+  # within 1 +- scale_search (1: beta's only): a scale a few percent off stretches the far facades
+  # by metres along the road.
+  scale_search: float = 0.15
+  scale_search_steps: int = 7
   # Each splatted point weighs sigmoid(Pi3's confidence logit): the sky and what Pi3 doubts fade
   # from the BEV (False: every point of a real view weighs 1).
   bev_confidence: bool = True
@@ -140,6 +146,15 @@ def yaw_offsets(config: ObjectiveConfig) -> jax.Array:
   return jnp.linspace(-half, half, config.yaw_search_steps)
 
 
+def scale_factors(config: ObjectiveConfig) -> jax.Array:
+  """(L,) the factors predict(localize=True) tries on beta (1 among them for odd L)."""
+  if config.scale_search_steps < 1 or not 0 <= config.scale_search < 1:
+    raise ValueError("objective.scale_search_steps must be >= 1 and scale_search in [0, 1), got "
+                     f"{config.scale_search_steps} and {config.scale_search}")
+  half = config.scale_search if config.scale_search_steps > 1 else 0.0
+  return jnp.linspace(1 - half, 1 + half, config.scale_search_steps)
+
+
 def predict(model_config: satmetric.SatMetricConfig, config: ObjectiveConfig, params: Any,
             batch: dict[str, jax.Array], localize: bool = False) -> dict[str, Any]:
   """The model's outputs (satmetric.forward) plus, with the satellite branch:
@@ -150,9 +165,11 @@ def predict(model_config: satmetric.SatMetricConfig, config: ObjectiveConfig, pa
 
   With `localize` (evaluation, inference) the BEV is splatted at every heading of `yaw_offsets`
   around camera 0 instead (`bev.search_yaw`, no bev output) and each sample keeps the heading whose
-  map reaches the lowest distance: corr and position_corr are that heading's, and yaw_corr (B,) is
-  camera 0's yaw, radians. A heading off by a few degrees smears far facades by metres in the BEV,
-  and the regressed C_r alone barely improves on the prior's.
+  map reaches the lowest distance; at that heading, the BEV scaled about camera 0 by each of
+  `scale_factors` (`bev.search_scale`) likewise. corr and position_corr are the best map's, yaw_corr
+  (B,) is camera 0's yaw, radians, and scale_corr (B,) beta times the found factor. A heading off
+  by a few degrees, or a scale off by a few percent, moves far facades by metres in the BEV, and
+  the regressed C_r alone barely improves on the prior's.
   """
   out = satmetric.forward(model_config, params, batch["images"], batch["satellite"],
                           batch["gps_noisy"], batch.get("view_mask"))
@@ -171,11 +188,17 @@ def predict(model_config: satmetric.SatMetricConfig, config: ObjectiveConfig, pa
     corr = bev.correlate(feats, out["f_sat"], jnp.minimum(occupancy, 1.0), search)
     return {**out, "bev": feats, "bev_occupancy": occupancy, "corr": corr,
             "position_corr": jax.lax.stop_gradient(bev.decode(corr, search))}
-  offsets = yaw_offsets(config)
-  corr, position, turn = bev.search_yaw(out["f_ground"], centred, weights, out["f_sat"], grid,
-                                        search, offsets)
+  features, sat = out["f_ground"], out["f_sat"]
+  corr, position, turn = bev.search_yaw(features, centred, weights, sat, grid, search,
+                                        yaw_offsets(config))
+  factor = jnp.ones_like(turn)
+  if config.scale_search_steps > 1:
+    camera = jnp.concatenate([jnp.zeros((B, 2)), out["C_t"][:, 2:]], -1)  # camera 0, centred
+    corr, position, factor = bev.search_scale(features, bev.turn(centred, turn), weights, sat,
+                                              grid, search, scale_factors(config), camera)
   return {**out, "corr": corr, "position_corr": position,
-          "yaw_corr": geometry.heading(geometry.yaw_rotation(turn) @ out["C_r"])}
+          "yaw_corr": geometry.heading(geometry.yaw_rotation(turn) @ out["C_r"]),
+          "scale_corr": out["beta"] * factor}
 
 
 def triplet_positive(config: ObjectiveConfig, satellite_size: int, gps_true: jax.Array

@@ -29,7 +29,8 @@ confidence sigmoid(conf) >= --min_confidence, by default Pi3's own threshold):
   poses.json           per camera its pose (4x4 camera -> tile, OpenCV camera axes) and x, y, yaw,
                        the pixel map from its file to the model's input, the input's intrinsics and
                        the count of valid pixels; beta (metres per Pi3 unit); the correlation's
-                       pose (x, y, yaw) of camera 0 and its confidence; C's own pose of camera 0
+                       pose (x, y, yaw) of camera 0, its confidence and the beta it found
+                       (the points stay at the model's beta); C's own pose of camera 0
                        (regression); the estimate (camera 0's pose above); the prior. With the
                        satellite branch every pose and point is placed by the correlation
   overlay.png          viz.localization_figure on the tile: the points seen from above, the
@@ -179,7 +180,7 @@ def load_inputs(config: ml_collections.ConfigDict, images: Sequence[str], satell
 
 
 _OUTPUTS = ("beta", "metric_camera_poses", "metric_local_points", "points_sat", "conf", "corr",
-            "position_corr", "yaw_corr")
+            "position_corr", "yaw_corr", "scale_corr")
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
@@ -223,7 +224,8 @@ def tile_frame_results(inputs: Inputs, pred: dict[str, np.ndarray], obj: objecti
     place[:2, 3] = np.asarray(pred["position_corr"][0], np.float64) - place[:2, :2] @ poses[0, :2, 3]
     _, search = objective.bev_search(obj, inputs.batch["satellite"].shape[1])
     score = evaluate.correlation_confidence(np.asarray(pred["corr"]), search, obj.triplet_alpha)
-    correlation = {**_pose(*geo.ground_pose(M @ place @ poses[0])), "confidence": float(score[0])}
+    correlation = {**_pose(*geo.ground_pose(M @ place @ poses[0])), "confidence": float(score[0]),
+                   "beta": float(pred["scale_corr"][0])}
   cam_to_tile = M @ place @ poses
   points = to_tile(M @ place, pred["points_sat"][0])  # (N, H, W, 3)
   depth = np.asarray(pred["metric_local_points"][0, ..., 2], np.float64)  # (N, H, W)

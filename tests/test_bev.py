@@ -251,6 +251,30 @@ def test_search_yaw_recovers_the_heading_and_the_position():
   assert np.all(best[[0, 1, 3]] < unturned[[0, 1, 3]] - 1e-3) and abs(best[2] - unturned[2]) < 1e-5
 
 
+def test_search_scale_recovers_the_scale_and_the_position():
+  # The points come at a wrong scale: the local lattice around camera c (at height h), shrunk or
+  # stretched about the camera by 1/f. search_scale over factors that hold f must find f and c.
+  m, S_s, S_b = 0.5, 72, 40
+  sat_grid, grid = bev.BevGrid(S_s, m), bev.BevGrid(S_b, m)
+  search = bev.make_search(grid, S_s, 8.0)
+  cams = np.array([[3.3, -5.15], [-6.4, 2.8], [0.0, 0.0]])
+  factors = np.linspace(0.85, 1.15, 7)
+  truth = factors[[1, 6, 3]]  # 0.9, 1.15, 1
+  s = np.arange(-9.0, 9.0, 0.2)
+  X = np.stack(np.meshgrid(s, s), -1).reshape(-1, 2)  # (P, 2) local, true scale
+  feats = np.stack([_field(X + c) for c in cams])
+  h = 1.6
+  pivot = np.array([0.0, 0.0, h])
+  P = np.stack([pivot + (np.concatenate([X, np.zeros((len(X), 1))], -1) - pivot) / f for f in truth])
+  sat = jnp.asarray(np.stack([_field(np.asarray(bev.cell_centers(sat_grid)))] * len(cams)))
+  pivots = jnp.asarray(np.tile(pivot, (len(cams), 1)), jnp.float32)
+  corr, position, factor = jax.jit(lambda f, p: bev.search_scale(
+      f, p, None, sat, grid, search, jnp.asarray(factors), pivots))(jnp.asarray(feats),
+                                                                    jnp.asarray(P, jnp.float32))
+  np.testing.assert_allclose(factor, truth, atol=1e-6)
+  assert np.abs(np.asarray(position) - cams).max() < 0.1 * m, np.asarray(position)
+
+
 def test_turn_is_a_counter_clockwise_rotation_about_z():
   p = jnp.asarray([[[1.0, 0.0, 2.0], [0.0, 3.0, -1.0]]])  # (1, 2, 3)
   out = bev.turn(p, jnp.asarray([np.pi / 2]))

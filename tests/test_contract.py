@@ -69,21 +69,30 @@ def test_localize_searches_headings_around_c_r_and_reduces_to_the_plain_map(fixt
   params, run = _model()
   batch = _batch(fixture_source("synthetic", "train"))
   plain, _ = run(params, batch)
-  obj = objective.ObjectiveConfig(meters_per_pixel=3.2, search_radius_m=20.0, yaw_search_steps=1)
+  obj = objective.ObjectiveConfig(meters_per_pixel=3.2, search_radius_m=20.0, yaw_search_steps=1,
+                                  scale_search_steps=1)
   searched = dataclasses.replace(obj, yaw_search_steps=5, yaw_search_deg=8.0)
+  scaled = dataclasses.replace(searched, scale_search_steps=3, scale_search=0.2)
   localize = jax.jit(lambda o, p, b: objective.predict(MODEL, o, p, b, localize=True),
                      static_argnums=0)
-  one, five = localize(obj, params, batch), localize(searched, params, batch)
+  one, five, fifteen = (localize(o, params, batch) for o in (obj, searched, scaled))
   heading = np.asarray(geometry.heading(plain["C_r"]))
   # One step is C_r's heading alone: the plain map, its position, C_r's yaw.
   np.testing.assert_allclose(one["corr"], plain["corr"], atol=1e-5)
   np.testing.assert_allclose(one["position_corr"], plain["position_corr"], atol=1e-5)
   np.testing.assert_allclose(one["yaw_corr"], heading, atol=1e-6)
+  np.testing.assert_allclose(one["scale_corr"], plain["beta"], rtol=1e-6)
   # Five steps: the yaw is C_r's turned by one of them, and its map is the best of the five,
   # so at least as low as the unturned one.
   turned = np.degrees(np.asarray(five["yaw_corr"]) - heading)
   assert np.min(np.abs(turned[:, None] - np.linspace(-8, 8, 5)[None]), axis=1).max() < 1e-3
   assert np.all(np.asarray(five["corr"]).min((1, 2)) <= np.asarray(plain["corr"]).min((1, 2)) + 1e-6)
+  # Then three scales at the found heading: beta times one of them, the map no worse (1 is one).
+  np.testing.assert_allclose(fifteen["yaw_corr"], five["yaw_corr"], atol=1e-6)
+  factor = np.asarray(fifteen["scale_corr"]) / np.asarray(plain["beta"])
+  assert np.min(np.abs(factor[:, None] - np.array([0.8, 1.0, 1.2])[None]), axis=1).max() < 1e-5
+  assert np.all(np.asarray(fifteen["corr"]).min((1, 2))
+                <= np.asarray(five["corr"]).min((1, 2)) + 1e-6)
 
 
 def test_pi3_confidence_weights_the_splat(fixture_source):

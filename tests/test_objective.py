@@ -217,3 +217,16 @@ def test_search_covers_the_noise_square_in_any_rotation():
     t = corners @ np.array([[c, s], [-s, c]])
     cell = np.round(np.asarray(search.translation_to_cell(jnp.asarray(t))))
     assert np.all((cell >= 0) & (cell <= search.map_size - 1)), angle
+
+
+def test_localisation_searches_reject_empty_ranges():
+  # The heading and scale searches name the setting that is out of range.
+  for bad, match in ((dict(yaw_search_steps=0), "yaw_search_steps"),
+                     (dict(scale_search_steps=0), "scale_search_steps"),
+                     (dict(scale_search=1.0), "scale_search")):
+    config = objective.ObjectiveConfig(**bad)
+    search = objective.yaw_offsets if "yaw" in match else objective.scale_factors
+    with pytest.raises(ValueError, match=match):
+      search(config)
+  np.testing.assert_allclose(objective.scale_factors(objective.ObjectiveConfig()),
+                             np.linspace(0.85, 1.15, 7), atol=1e-6)
