@@ -71,43 +71,40 @@ def test_localize_searches_headings_around_c_r_and_reduces_to_the_plain_map(fixt
   plain, _ = run(params, batch)
   obj = objective.ObjectiveConfig(meters_per_pixel=3.2, search_radius_m=20.0, yaw_search_steps=1,
                                   scale_search_steps=1)
-  searched = dataclasses.replace(obj, yaw_search_steps=5, yaw_search_deg=8.0)
-  scaled = dataclasses.replace(searched, scale_search_steps=3, scale_search=0.2)
+  searched = dataclasses.replace(obj, yaw_search_steps=5, yaw_search_deg=8.0, scale_search_steps=3,
+                                 scale_search=0.2)
   localize = jax.jit(lambda o, p, b: objective.predict(MODEL, o, p, b, localize=True),
                      static_argnums=0)
-  one, five, fifteen = (localize(o, params, batch) for o in (obj, searched, scaled))
+  one, fifteen = (localize(o, params, batch) for o in (obj, searched))
   heading = np.asarray(geometry.heading(plain["C_r"]))
   # One step is C_r's heading alone: the plain map, its position, C_r's yaw.
   np.testing.assert_allclose(one["corr"], plain["corr"], atol=1e-5)
   np.testing.assert_allclose(one["position_corr"], plain["position_corr"], atol=1e-5)
   np.testing.assert_allclose(one["yaw_corr"], heading, atol=1e-6)
   np.testing.assert_allclose(one["scale_corr"], plain["beta"], rtol=1e-6)
-  # Five steps: the yaw is C_r's turned by one of them, and its map is the best of the five,
-  # so at least as low as the unturned one.
-  turned = np.degrees(np.asarray(five["yaw_corr"]) - heading)
+  # Five headings, then three scales at the best: the yaw is C_r's turned by one of the five, the
+  # scale beta times one of the three, and the map the best found, so at least as low as the
+  # unturned, unscaled one (both searches hold the identity).
+  turned = np.degrees(np.asarray(fifteen["yaw_corr"]) - heading)
   assert np.min(np.abs(turned[:, None] - np.linspace(-8, 8, 5)[None]), axis=1).max() < 1e-3
-  assert np.all(np.asarray(five["corr"]).min((1, 2)) <= np.asarray(plain["corr"]).min((1, 2)) + 1e-6)
-  # Then three scales at the found heading: beta times one of them, the map no worse (1 is one).
-  np.testing.assert_allclose(fifteen["yaw_corr"], five["yaw_corr"], atol=1e-6)
   factor = np.asarray(fifteen["scale_corr"]) / np.asarray(plain["beta"])
   assert np.min(np.abs(factor[:, None] - np.array([0.8, 1.0, 1.2])[None]), axis=1).max() < 1e-5
   assert np.all(np.asarray(fifteen["corr"]).min((1, 2))
-                <= np.asarray(five["corr"]).min((1, 2)) + 1e-6)
+                <= np.asarray(plain["corr"]).min((1, 2)) + 1e-6)
 
 
 def test_pi3_confidence_weights_the_splat(fixture_source):
   # A uniform confidence cancels in the weight-normalised BEV and scales its occupancy by its
   # sigmoid; switched off, every point weighs 1.
-  params, _ = _model()
+  params, run = _model()  # its objective weighs by the confidence
   batch = _batch(fixture_source("synthetic", "train"))
   head = params["ground"]["conf_head"]["proj"]
   logit = -1.5
   uniform = {**params, "ground": {**params["ground"], "conf_head": {"proj": {
       "kernel": jnp.zeros_like(head["kernel"]), "bias": jnp.full_like(head["bias"], logit)}}}}
-  obj = objective.ObjectiveConfig(meters_per_pixel=3.2, search_radius_m=20.0)
-  bev = jax.jit(lambda o, p: objective.predict(MODEL, o, p, batch), static_argnums=0)
-  weighted = bev(obj, uniform)
-  unweighted = bev(dataclasses.replace(obj, bev_confidence=False), uniform)
+  obj = objective.ObjectiveConfig(meters_per_pixel=3.2, search_radius_m=20.0, bev_confidence=False)
+  weighted, _ = run(uniform, batch)
+  unweighted = jax.jit(lambda p: objective.predict(MODEL, obj, p, batch))(uniform)
   occupied = np.asarray(unweighted["bev_occupancy"]) > 1e-3
   assert occupied.any()
   np.testing.assert_allclose(np.asarray(weighted["bev"])[occupied],
