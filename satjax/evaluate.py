@@ -17,7 +17,8 @@ Protocols (an explicit table, `PROTOCOLS`):
 Every table has the frozen base Pi3 aligned to the ground-truth scale, and other methods'
 predictions when the config names files of them (docs/evaluation.md has the format).
 
-Rows of the depth tables: "Ours" (beta (X + dX)), "Ours, GT scale" (beta_hat (X + dX)), "w/o Sat"
+Rows of the depth tables: "Ours" (beta (X + dX)), "Ours, the correlation's β" (scale_corr (X + dX):
+beta refined by the localisation's scale search), "Ours, GT scale" (beta_hat (X + dX)), "w/o Sat"
 (the baseline's beta X), "Pi3, GT scale" (beta_hat X). The scale error of a sample is
 |beta / beta_hat - 1|, beta_hat its L1-optimal scale (the scale loss's target).
 """
@@ -96,8 +97,10 @@ def _depth_rows(pred: dict) -> dict[str, np.ndarray]:
   """{row: (B, N, H, W) depth}: the model's metric prediction and the GT-scale rows."""
   X, dX = pred["local_points"], pred["delta_points"]
   beta, bh = pred["beta"][:, None, None, None], pred["beta_hat"][:, None, None, None]
-  rows = {"Ours": beta * (X + dX)[..., 2], "Ours, GT scale": bh * (X + dX)[..., 2],
-          "Pi3, GT scale": bh * X[..., 2]}
+  rows = {"Ours": beta * (X + dX)[..., 2]}
+  if "scale_corr" in pred:  # the localisation's scale search refines beta
+    rows["Ours, the correlation's β"] = pred["scale_corr"][:, None, None, None] * (X + dX)[..., 2]
+  rows.update({"Ours, GT scale": bh * (X + dX)[..., 2], "Pi3, GT scale": bh * X[..., 2]})
   if "baseline" in pred:
     rows["w/o Sat"] = pred["baseline"]["beta"][:, None, None, None] * X[..., 2]
   return rows
@@ -143,6 +146,7 @@ class MonoDepth(_Protocol):
     valid = sample & (pred["beta_hat"] > 0)
     beta_hat = np.where(valid, pred["beta_hat"], 1)
     betas = {"Ours": pred["beta"], **(
+        {"Ours, the correlation's β": pred["scale_corr"]} if "scale_corr" in pred else {}), **(
         {"w/o Sat": pred["baseline"]["beta"]} if "baseline" in pred else {})}
     self.add("scale error", {k: metrics.Median(np.abs(b / beta_hat - 1), valid)
                              for k, b in betas.items()})
@@ -554,7 +558,7 @@ def markdown_table(protocol: str, results: dict[str, dict[str, dict[str, float]]
             p in c for p in PERCENT) else f"{v:.4f}")
       lines.append(f"| {row} | " + " | ".join(cells) + " |")
     if "scale error" in rows:
-      lines += ["", "Scale error, median |β/β̂ − 1|: " + ", ".join(
+      lines += ["", "Scale error, median |β/β̂ − 1|: " + "; ".join(
           f"{k} {v:.4f}" for k, v in rows["scale error"].items())]
     extra = [r for r in rows if "most confident" in r]
     if extra:

@@ -136,6 +136,7 @@ def hand_pred(config, batch, dense, beta=S0, dx=0.0, rigid=np.eye(4), garbage=50
           "position_corr": np.concatenate([offset(true[:1], 0, 0.5), offset(true[1:2], 6, 0),
                                            offset(true[2:], 0, 500)])[:, :2],
           "yaw_corr": true[:, 2] + np.radians([1.0, -3.0, 0.0]),  # the correlation's heading
+          "scale_corr": np.array([1.05 * S0, 1.05 * S0, 100.0]),  # and its beta: 5 % too large
           "baseline": {"beta": np.array([3.0, 3.0, 1e4]), "points_sat": 1.3 * world,
                        "pose": offset(true, 7, 0)}}
 
@@ -181,7 +182,8 @@ def test_video_depth_rows_against_a_hand_computation():
   batch, dense = hand_batch()
   pred = hand_pred(config, batch, dense, beta=1.2 * S0)  # every metric prediction 1.2 x GT
   got = run_protocol("video_depth", config, [(batch, pred)])
-  assert set(got) == {"Ours", "Ours, GT scale", "Pi3, GT scale", "w/o Sat", "scale error"}
+  assert set(got) == {"Ours", "Ours, the correlation's β", "Ours, GT scale", "Pi3, GT scale",
+                      "w/o Sat", "scale error"}
   np.testing.assert_allclose(got["Ours"]["abs_rel"], 0.2, rtol=1e-5)
   np.testing.assert_allclose(got["Ours"]["log_rmse"], np.log(1.2), rtol=1e-5)
   assert got["Ours"]["delta_1.25"] == 1.0
@@ -190,11 +192,13 @@ def test_video_depth_rows_against_a_hand_computation():
   np.testing.assert_allclose(got["w/o Sat"]["abs_rel"], 3.0 / S0 - 1, rtol=1e-5)
   np.testing.assert_allclose(got["scale error"]["Ours"], 0.2, rtol=1e-6)
   np.testing.assert_allclose(got["scale error"]["w/o Sat"], 0.5, rtol=1e-6)
+  np.testing.assert_allclose(got["scale error"]["Ours, the correlation's β"], 0.05, rtol=1e-5)
   # Every column by hand: the two real samples, their real views, 0 < gt < max_depth.
   gt = batch["depth"][:2].reshape(2, -1)
   valid = ((gt > 0) & (gt < config.eval.max_depth)
            & np.repeat(batch["view_mask"][:2], H * W, axis=1))
   check_depth_rows(got, {"Ours": 1.2 * dense[:2].reshape(2, -1),
+                         "Ours, the correlation's β": 1.05 * dense[:2].reshape(2, -1),
                          "w/o Sat": 1.5 * dense[:2].reshape(2, -1)}, gt, valid)
 
 
@@ -429,7 +433,8 @@ def test_markdown_table_has_the_paper_columns_and_one_row_per_method(name):
   assert len(body) == 2 * (len(methods) + sum("most confident" in r for r in result))
   if name == "video_depth":  # deltas in %, the scale error under the table
     assert "| Ours | 0.2000 |" in table and "| 100.00 | 100.00 | 100.00 |" in table
-    assert "Scale error, median |β/β̂ − 1|: Ours 0.2000, w/o Sat 0.5000" in table
+    assert ("Scale error, median |β/β̂ − 1|: Ours 0.2000; Ours, the correlation's β 0.0500; "
+            "w/o Sat 0.5000") in table
 
 
 RESULT_KEYS = ["scale_err_sat", "scale_err_nosat", "absrel_sat", "absrel_nosat", "absrel_gtscale",
