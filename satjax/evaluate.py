@@ -38,6 +38,8 @@ from satjax import bev, geometry, losses, metrics, objective, viz
 from satjax.data import pipeline
 from satjax.models import satmetric
 
+MIN_CONFIDENCE = 0.1  # on sigmoid(conf): Pi3's own threshold for its point clouds
+
 # --------------------------------------------------------------------------------------------------
 # What every protocol reads: one jitted predict per run
 
@@ -64,6 +66,7 @@ def make_predict(model: satmetric.SatMetricConfig, obj: objective.ObjectiveConfi
     fit = lambda p: jax.vmap(losses.beta_hat)(p, tgt["gt_local_points"], None, tgt["point_mask"])
     out = {k: pred[k] for k in ("beta", "C_r", "C_t", "local_points", "delta_points",
                                 "metric_camera_poses", "relative_poses", "points_sat")}
+    out["conf"] = pred["conf"][..., 0]  # (B, N, H, W) logits
     out.update(beta_hat=fit(X), gt_local_points=tgt["gt_local_points"],
                point_mask=tgt["point_mask"], view_mask=tgt["view_mask"],
                pose=jnp.concatenate([pred["C_t"][:, :2], geometry.heading(pred["C_r"])[:, None]],
@@ -281,6 +284,18 @@ class Localization(_Protocol):
             **{f"position_within_{r}m": float(np.mean(top < r)) for r in (1, 3, 5)},
             "confidence_min": float(conf[order[max(1, int(round(f * len(err)))) - 1]])}
     return out
+
+
+def correlation_placement(camera0: np.ndarray, position: np.ndarray, yaw: float) -> np.ndarray:
+  """(4, 4) the rigid move, about z, of a reconstruction placed by C (camera 0's pose `camera0`)
+  to the correlation's placement: camera 0 at `position` (2,) with heading `yaw` (radians)."""
+  T = np.asarray(camera0, np.float64)
+  turn = yaw - math.atan2(T[1, 2], T[0, 2])  # the optical axis' heading, as geo.ground_pose
+  c, s = math.cos(turn), math.sin(turn)
+  place = np.eye(4)
+  place[:2, :2] = [[c, -s], [s, c]]
+  place[:2, 3] = np.asarray(position, np.float64) - place[:2, :2] @ T[:2, 3]
+  return place
 
 
 def correlation_confidence(corr: np.ndarray, search: bev.Search, alpha: float = 10.0,
@@ -589,11 +604,16 @@ def draw_pictures(folder: str, config, batch: dict, pred: dict, count: int = 4) 
     _, search = objective.bev_search(_objective_config(config), batch["satellite"].shape[1])
   for b in range(n):
     views = np.asarray(batch["view_mask"][b])
-    pts = pred["points_sat"][b][views]
-    cols = np.asarray(batch["images"][b])[views]
+    pts = np.asarray(pred["points_sat"][b], np.float64)
     est = pred["pose"][b]
-    if search is not None:  # the correlation's pose
+    if search is not None:  # the correlation's pose, and the points placed by it
       est = np.append(pred["position_corr"][b], pred["yaw_corr"][b])
+      place = correlation_placement(pred["metric_camera_poses"][b, 0], est[:2], est[2])
+      pts = pts @ place[:3, :3].T + place[:3, 3]
+    # What Pi3 trusts (its own threshold for point clouds): the sky and the doubtful points go.
+    trusted = views[:, None, None] & (1 / (1 + np.exp(-pred["conf"][b])) >= MIN_CONFIDENCE)
+    pts = np.where(trusted[..., None], pts, np.nan)[views]
+    cols = np.asarray(batch["images"][b])[views]
     fig = viz.localization_figure(np.asarray(batch["images"][b, 0]),
                                   np.asarray(batch["satellite"][b]), m, pts, cols,
                                   true_pose=np.asarray(batch["gps_true"][b]), est_pose=est,

@@ -57,7 +57,7 @@ from satjax import evaluate, objective, sharding, trainer, viz
 from satjax.data import geo, pipeline
 from satjax.models import satmetric
 
-MIN_CONFIDENCE = 0.1  # on sigmoid(conf): Pi3's own threshold for its point clouds
+MIN_CONFIDENCE = evaluate.MIN_CONFIDENCE  # on sigmoid(conf): Pi3's own threshold
 DEPTH_PNG_SCALE = 256.0  # KITTI's: uint16 value = metres * 256
 FRAME = ("the tile's satellite frame: metres, origin on the ground under the tile centre, x along "
          "its columns (right), y against its rows (up), z up; yaw in radians counter-clockwise "
@@ -218,10 +218,8 @@ def tile_frame_results(inputs: Inputs, pred: dict[str, np.ndarray], obj: objecti
   place = np.eye(4)  # C's placement -> the correlation's, canonical frame
   correlation = None
   if "corr" in pred:
-    turn = float(pred["yaw_corr"][0]) - geo.ground_pose(poses[0])[2]
-    c, s = math.cos(turn), math.sin(turn)
-    place[:2, :2] = [[c, -s], [s, c]]
-    place[:2, 3] = np.asarray(pred["position_corr"][0], np.float64) - place[:2, :2] @ poses[0, :2, 3]
+    place = evaluate.correlation_placement(poses[0], pred["position_corr"][0],
+                                           float(pred["yaw_corr"][0]))
     _, search = objective.bev_search(obj, inputs.batch["satellite"].shape[1])
     score = evaluate.correlation_confidence(np.asarray(pred["corr"]), search, obj.triplet_alpha)
     correlation = {**_pose(*geo.ground_pose(M @ place @ poses[0])), "confidence": float(score[0]),

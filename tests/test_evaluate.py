@@ -701,3 +701,19 @@ def test_every_protocol_runs_on_the_dataset_fixtures(dataset_fixtures, restored,
     assert (tmp_path / "eval" / f"{name}.md").read_text().count("## ") == 3
     if name == "pointcloud":
       assert data["results"]["oxford"]["Ours"]["acc_mean"] is None
+
+
+def test_correlation_placement_moves_camera_0_to_the_correlations_pose():
+  # A level camera at (3, -2) looking along 40 degrees, tilted down a little; the correlation says
+  # (-1.5, 4) at 55 degrees. The move is a rigid turn about z: camera 0 lands there, height and
+  # tilt kept, and distances between points unchanged.
+  camera = geo.level_camera_to_world(np.array([3.0, -2.0]), 1.6, np.radians(40.0))
+  tilt = np.eye(4)
+  tilt[1:3, 1:3] = [[np.cos(0.1), -np.sin(0.1)], [np.sin(0.1), np.cos(0.1)]]
+  camera = camera @ tilt
+  place = evaluate.correlation_placement(camera, np.array([-1.5, 4.0]), np.radians(55.0))
+  np.testing.assert_allclose(geo.ground_pose(place @ camera), [-1.5, 4.0, np.radians(55.0)],
+                             atol=1e-12)
+  np.testing.assert_allclose((place @ camera)[2], camera[2], atol=1e-12)
+  np.testing.assert_allclose(place[:3, :3] @ place[:3, :3].T, np.eye(3), atol=1e-12)
+  np.testing.assert_allclose(place[2], [0, 0, 1, 0], atol=1e-12)
