@@ -35,7 +35,7 @@ import ml_collections
 import numpy as np
 
 from satjax import bev, geometry, losses, metrics, objective, viz
-from satjax.data import pipeline
+from satjax.data import geo, pipeline
 from satjax.models import satmetric
 
 MIN_CONFIDENCE = 0.1  # on sigmoid(conf): Pi3's own threshold for its point clouds
@@ -290,7 +290,7 @@ def correlation_placement(camera0: np.ndarray, position: np.ndarray, yaw: float)
   """(4, 4) the rigid move, about z, of a reconstruction placed by C (camera 0's pose `camera0`)
   to the correlation's placement: camera 0 at `position` (2,) with heading `yaw` (radians)."""
   T = np.asarray(camera0, np.float64)
-  turn = yaw - math.atan2(T[1, 2], T[0, 2])  # the optical axis' heading, as geo.ground_pose
+  turn = yaw - geo.ground_pose(T)[2]
   c, s = math.cos(turn), math.sin(turn)
   place = np.eye(4)
   place[:2, :2] = [[c, -s], [s, c]]
