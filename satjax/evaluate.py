@@ -40,6 +40,11 @@ from satjax.models import satmetric
 
 MIN_CONFIDENCE = 0.1  # on sigmoid(conf): Pi3's own threshold for its point clouds
 
+
+def trusted(conf: np.ndarray, min_confidence: float = MIN_CONFIDENCE) -> np.ndarray:
+  """The pixels whose Pi3 confidence logits `conf` reach sigmoid(conf) >= min_confidence."""
+  return 1 / (1 + np.exp(-np.asarray(conf, np.float64))) >= min_confidence
+
 # --------------------------------------------------------------------------------------------------
 # What every protocol reads: one jitted predict per run
 
@@ -611,8 +616,8 @@ def draw_pictures(folder: str, config, batch: dict, pred: dict, count: int = 4) 
       place = correlation_placement(pred["metric_camera_poses"][b, 0], est[:2], est[2])
       pts = pts @ place[:3, :3].T + place[:3, 3]
     # What Pi3 trusts (its own threshold for point clouds): the sky and the doubtful points go.
-    trusted = views[:, None, None] & (1 / (1 + np.exp(-pred["conf"][b])) >= MIN_CONFIDENCE)
-    pts = np.where(trusted[..., None], pts, np.nan)[views]
+    keep = views[:, None, None] & trusted(pred["conf"][b])
+    pts = np.where(keep[..., None], pts, np.nan)[views]
     cols = np.asarray(batch["images"][b])[views]
     fig = viz.localization_figure(np.asarray(batch["images"][b, 0]),
                                   np.asarray(batch["satellite"][b]), m, pts, cols,

@@ -227,9 +227,8 @@ def tile_frame_results(inputs: Inputs, pred: dict[str, np.ndarray], obj: objecti
   cam_to_tile = M @ place @ poses
   points = to_tile(M @ place, pred["points_sat"][0])  # (N, H, W, 3)
   depth = np.asarray(pred["metric_local_points"][0, ..., 2], np.float64)  # (N, H, W)
-  confidence = 1 / (1 + np.exp(-np.asarray(pred["conf"][0, ..., 0], np.float64)))
   valid = (np.isfinite(points).all(-1) & np.isfinite(depth) & (depth > 0)
-           & (confidence >= min_confidence))
+           & evaluate.trusted(pred["conf"][0, ..., 0], min_confidence))
   return {"cam_to_tile": cam_to_tile, "points": points, "depth": depth, "valid": valid,
           "beta": float(pred["beta"][0]), "correlation": correlation, "regression": regression,
           "estimate": _pose(*geo.ground_pose(cam_to_tile[0]))}
