@@ -11,7 +11,8 @@ satellite patch; the decoded position is compared with the truth. Features are e
 semantic labels (one-hot, the same classes in both views: what an ideal learned feature could
 reach) or the raw colours (facades and roofs differ, so colour matches only the ground). The
 heading is the truth's, the GPS prior's (what the model's C_r is close to) or searched over
-`--yaw_steps` angles within +-10 degrees of the prior (bev.search_yaw, what evaluation does).
+`--yaw_steps` angles within +-10 degrees of the prior (bev.search_yaw, as evaluation does; the
+true points need no scale search, the run's rows below add it).
 Rows differ by the BEV's height band: [-0.5, 3] m keeps the ground; a higher top adds the facades,
 which the splat puts on the footprints' outlines, where the satellite sees the roofs.
 
@@ -74,6 +75,11 @@ def _features(s: dict, kind: str) -> tuple[np.ndarray, np.ndarray]:
 @functools.partial(jax.jit, static_argnums=(5, 6))
 def _search(f_ground, points, weights, f_sat, offsets, grid, search):
   return bev.search_yaw(f_ground, points, weights, f_sat, grid, search, offsets)
+
+
+@functools.partial(jax.jit, static_argnums=(5, 6))
+def _search_scale(f_ground, points, weights, f_sat, factors, grid, search, pivot):
+  return bev.search_scale(f_ground, points, weights, f_sat, grid, search, factors, pivot)
 
 
 def localise(samples: list[dict], kind: str, z_max: float, heading: str, yaw_steps: int) -> dict:
@@ -160,8 +166,15 @@ def model_rows(workdir: str, config, num_samples: int, split: str, yaw_steps: in
         "colours | predicted shape at beta_hat, true poses": (colours, at_true_scale, real, one),
     }
     keep = np.asarray(b["sample_mask"])
+    positions = {}
     for row, ((f_ground, f_sat), points, weights, offsets) in rows.items():
-      _, position, _ = _search(f_ground, points, weights, f_sat, offsets, grid, search)
+      _, positions[row], turn = _search(f_ground, points, weights, f_sat, offsets, grid, search)
+      if row == "learned | predicted, yaw search":  # then the scales, as evaluation does
+        camera = jnp.concatenate([jnp.zeros((B, 2)), out["C_t"][:, 2:]], -1)
+        _, positions["learned | predicted, yaw then scale search (evaluation)"], _ = _search_scale(
+            f_ground, bev.turn(points, turn), weights, f_sat, objective.scale_factors(obj), grid,
+            search, camera)
+    for row, position in positions.items():
       e = np.linalg.norm(np.asarray(position) - np.asarray(true[:, :2]), axis=-1)[keep]
       errors.setdefault(row, []).extend(e.tolist())
   return {row: (float(np.median(e)), float(np.mean(np.asarray(e) < 3.0)))
