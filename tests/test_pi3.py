@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from satjax.models import convert
+from satjax.models import attention
 from satjax.models.attention import dot_product_attention
 from satjax.models.pi3 import HEAD_DECODERS, Pi3, Pi3Config, check_image_shape
 
@@ -79,6 +80,20 @@ def test_masked_attention_is_attention_over_the_true_keys():
     weights = np.exp(logits - logits.max(-1, keepdims=True))
     alone = np.einsum("hqk,khd->qhd", weights / weights.sum(-1, keepdims=True), v[b][keep[b]])
     np.testing.assert_allclose(masked[b], alone, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("fit_heads, groups", [(2, 3), (4, 2), (1, 6)])
+def test_attention_in_head_groups_is_attention(monkeypatch, fit_heads, groups):
+  q, k, v = jax.random.normal(jax.random.key(5), (3, 2, 9, 6, 8))  # (B, T, heads=6, d)
+  keep = np.ones((2, 9), bool)
+  keep[0, 3] = keep[1, :7] = False
+  together = jax.jit(dot_product_attention)(q, k, v, keep)
+  # A budget of fit_heads heads' logits: equal groups of the largest divisor of 6 that fits.
+  monkeypatch.setattr(attention, "CPU_LOGITS_GROUP_BYTES", fit_heads * 4 * 2 * 9 * 9)
+  grouped = jax.jit(lambda *a: dot_product_attention(*a))  # a new function: traced afresh
+  if jax.default_backend() == "cpu":
+    assert grouped.lower(q, k, v, keep).compile().as_text().count(" dot(") == 2 * groups
+  np.testing.assert_allclose(grouped(q, k, v, keep), together, rtol=1e-6, atol=1e-7)
 
 
 @pytest.mark.parametrize("shape, nearest", [((1, 2, 50, 84, 3), "56x84"),

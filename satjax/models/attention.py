@@ -1,5 +1,6 @@
 """Attention layers. Parameter names mirror the PyTorch modules so the converter is a rename table."""
 
+import math
 from typing import Any
 
 import flax.linen as nn
@@ -18,15 +19,42 @@ def torch_linear_init():
   return nn.initializers.variance_scaling(1 / 3, "fan_in", "uniform")
 
 
+# On CPU, the logits of all heads of a long sequence at once (16 heads of Pi3-large at 224x224:
+# 4.4 MB) overflow the cache, and XLA:CPU's fused dot-softmax-dot over them runs far below its GEMM
+# speed. Heads therefore go through in equal groups whose float32 logits fit in this many bytes:
+# 4 groups of 4 on Pi3-large at 224x224 (the forward 1.15x faster), all heads at once on the small
+# models. Smaller groups cost compile time (each group is its own kernels) and gained nothing more
+# on Pi3-large; bench/RESULTS.md has the measurements.
+CPU_LOGITS_GROUP_BYTES = 2 ** 21
+
+
 def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array,
                           key_mask: jax.Array | None = None) -> jax.Array:
   """softmax(q k^T / sqrt(d)) v for q (..., Tq, heads, d) and k, v (..., Tk, heads, d).
 
   key_mask: bool, broadcastable to (..., Tk); False keys get exactly zero weight (their values must
-  still be finite: 0 * NaN is NaN). Heads go in front of the tokens first, so both products are
-  plain batched matmuls: on CPU that is about 2x faster than `jax.nn.dot_product_attention`'s
-  einsum layout (bench/RESULTS.md). Logits and softmax are float32 whatever the compute dtype.
+  still be finite: 0 * NaN is NaN). Logits and softmax are float32 whatever the compute dtype.
+  On CPU the heads run in groups of at most CPU_LOGITS_GROUP_BYTES of logits; elsewhere, together.
   """
+  heads = q.shape[-2]
+  head_bytes = 4 * math.prod(q.shape[:-3]) * q.shape[-3] * k.shape[-3]  # one head's logits
+  fit = max(1, CPU_LOGITS_GROUP_BYTES // head_bytes)
+  group = max(g for g in range(1, min(fit, heads) + 1) if heads % g == 0)  # equal groups
+  together = lambda: _attention(q, k, v, key_mask)
+  if group >= heads:
+    return together()
+
+  def in_groups():
+    part = lambda x, s: x[..., s:s + group, :]
+    return jnp.concatenate([_attention(part(q, s), part(k, s), part(v, s), key_mask)
+                            for s in range(0, heads, group)], axis=-2)
+
+  return jax.lax.platform_dependent(cpu=in_groups, default=together)
+
+
+def _attention(q: jax.Array, k: jax.Array, v: jax.Array, key_mask: jax.Array | None) -> jax.Array:
+  # Heads go in front of the tokens first, so both products are plain batched matmuls: on CPU that
+  # is about 2x faster than `jax.nn.dot_product_attention`'s einsum layout (bench/RESULTS.md).
   q, k, v = (jnp.swapaxes(x, -2, -3) for x in (q, k, v))  # (..., heads, T, d)
   logits = jnp.matmul(q, jnp.swapaxes(k, -1, -2), preferred_element_type=jnp.float32)
   logits = logits * q.shape[-1] ** -0.5  # (..., heads, Tq, Tk)
