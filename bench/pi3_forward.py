@@ -20,9 +20,9 @@ from absl import app, flags
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root
 from bench import timing  # noqa: E402
+from bench.pi3_model import UPSTREAM_OUTPUTS, build  # noqa: E402
 
 ROWS = timing.PI3_ROWS  # name: (preset, B, N, H, W)
-UPSTREAM_OUTPUTS = ("points", "local_points", "conf", "camera_poses")  # what upstream returns
 _ROWS = flags.DEFINE_list("rows", list(ROWS), "rows to run")
 _DTYPES = flags.DEFINE_list("dtypes", ["float32"], "compute dtypes")
 _RUNS = flags.DEFINE_integer("runs", 5, "timed forwards per row (after one warm-up)")
@@ -57,24 +57,13 @@ def pi3_flops(cfg, B: int, N: int, H: int, W: int) -> float:
 def run_one(row: str, dtype: str, runs: int) -> dict:
   import jax
   import jax.numpy as jnp
-  from satjax.models.convert import param_shapes
-  from satjax.models.pi3 import Pi3, Pi3Config
 
   a = jnp.ones((2048, 2048), jnp.float32)
   matmul = jax.jit(lambda x: x @ x)
   peak = 2 * 2048 ** 3 / timing.median_seconds(lambda: matmul(a).block_until_ready(), 10) / 1e9
 
-  preset, B, N, H, W = ROWS[row]
-  cfg = getattr(Pi3Config, preset)(compute_dtype=dtype)
-  images = jax.random.uniform(jax.random.key(101), (B, N, H, W, 3))
   t = time.perf_counter()  # build: the model and its random weights, in memory
-  model = Pi3(cfg)
-  # Random weights leaf by leaf: `jit(model.init)` of the large model peaks at 2.4x the weights.
-  shapes = param_shapes(cfg)
-  keys = jax.tree.unflatten(jax.tree.structure(shapes),
-                            jax.random.split(jax.random.key(0), len(jax.tree.leaves(shapes))))
-  params = jax.tree.map(lambda s, k: 0.02 * jax.random.normal(k, s.shape, s.dtype), shapes, keys)
-  jax.block_until_ready(params)
+  model, params, images = build(row, dtype)
   build_s = time.perf_counter() - t
   # All four outputs upstream's forward returns: returning "points" alone let XLA drop the conf
   # decoder and head (6.9 % of the FLOPs at 224x224), which upstream always computes.
@@ -84,9 +73,11 @@ def run_one(row: str, dtype: str, runs: int) -> dict:
   compiled = forward.lower(params, images).compile()
   compile_s = time.perf_counter() - t
   seconds = timing.median_seconds(lambda: jax.block_until_ready(compiled(params, images)), runs)
+  cfg = model.config
+  _, B, N, H, W = ROWS[row]
   gflop = pi3_flops(cfg, B, N, H, W) / 1e9
-  return dict(row=row, dtype=dtype, preset=preset, N=N, HxW=f"{H}x{W}", build_s=build_s,
-              n_params=sum(s.size for s in jax.tree.leaves(shapes)), compile_s=compile_s,
+  return dict(row=row, dtype=dtype, preset=ROWS[row][0], N=N, HxW=f"{H}x{W}", build_s=build_s,
+              n_params=sum(x.size for x in jax.tree.leaves(params)), compile_s=compile_s,
               forward_s=seconds, gflop=gflop, gflops=gflop / seconds, peak_gflops=peak,
               peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20,
               device=str(jax.devices()[0].device_kind))

@@ -1,0 +1,106 @@
+"""Where the Pi3 forward's time goes: XLA's own trace of the compiled forward, summed by kind of op.
+
+  python bench/pi3_profile.py                      # Pi3-large, 1x224x224, float32
+  python bench/pi3_profile.py --row=large_224_n2 --forwards=3
+  python bench/pi3_profile.py --cpu_logits_group_bytes=1099511627776   # attention's heads at once
+
+Builds the row of bench/pi3_forward.py (random weights), compiles the forward once, traces --forwards
+forwards with `jax.profiler`, and maps every executed XLA op (a fusion, a library GEMM, a copy) to
+the model scope its HLO metadata names (`Pi3/decoder_3/attn/qkv/dot_general`). The table sums op
+time per forward by kind. XLA:CPU runs independent ops side by side (the three head decoders), so
+the sum can exceed the forward's wall time; the last line gives both.
+"""
+
+import collections
+import glob
+import gzip
+import json
+import os
+import re
+import sys
+import tempfile
+import time
+
+from absl import app, flags
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root
+from bench import pi3_model, timing  # noqa: E402
+
+_ROW = flags.DEFINE_enum("row", "large_224_n1", list(timing.PI3_ROWS), "the forward to profile")
+_FORWARDS = flags.DEFINE_integer("forwards", 2, "traced forwards (after one untimed)")
+_GROUP_BYTES = flags.DEFINE_integer(
+    "cpu_logits_group_bytes", None, "attention.CPU_LOGITS_GROUP_BYTES for this run (unset: the "
+    "default); 1099511627776 runs all heads at once, as before head groups")
+
+DENSE = re.compile(r"/(qkv|proj|fc1|fc2|projects|linear_out|more_mlps_\d|res_conv\d|fc_t|fc_rot)/"
+                   r"(dot_general|conv)")
+KINDS = (  # (kind, does an op scope belong to it), the first that matches
+    ("dense layers (GEMM)", lambda s: bool(DENSE.search(s)) or "patch_embed" in s),
+    ("attention: q k^T, softmax, p v", lambda s: "/attn/" in s and re.search(
+        r"/attn/(dot_general|reduce_max|reduce_sum|exp|sub|div|add|mul)$", s) is not None),
+    ("q/k norms, RoPE, head layout", lambda s: "/attn/" in s),
+    ("layer norms", lambda s: re.search(r"/norm\d?/", s) is not None),
+    ("MLP activation", lambda s: "/mlp/" in s),
+    ("everything else (residuals, heads' reshapes)", lambda s: True),
+)
+
+
+def op_scopes(hlo_text: str) -> dict[str, str]:
+  """{instruction name: the model scope of its op_name} for the ops of the compiled module."""
+  scopes = {}
+  for m in re.finditer(r"%(\S+) = \S+ [\w-]+\(.*?metadata=\{op_name=\"([^\"]+)\"", hlo_text):
+    scope = m.group(2).split(";")[0]
+    scopes[m.group(1)] = scope.split("/", 1)[1] if "/" in scope else scope
+  return scopes
+
+
+def kind_of(scope: str) -> str:
+  scope = re.sub(r"/cond/branch_\d+_fun", "", scope)  # inside lax.platform_dependent's branch
+  return next(kind for kind, belongs in KINDS if belongs(scope))
+
+
+def profile(row: str, runs: int, group_bytes: int | None = None) -> dict:
+  """{row, wall_s, kinds: {kind: seconds per forward}, device} of `runs` traced forwards."""
+  import jax
+  from satjax.models import attention
+  if group_bytes is not None:
+    attention.CPU_LOGITS_GROUP_BYTES = group_bytes
+  model, params, images = pi3_model.build(row, "float32")
+  forward = jax.jit(lambda p, x: {k: v for k, v in model.apply({"params": p}, x).items()
+                                  if k in pi3_model.UPSTREAM_OUTPUTS})
+  compiled = forward.lower(params, images).compile()
+  scopes = op_scopes(compiled.as_text())
+  jax.block_until_ready(compiled(params, images))
+  with tempfile.TemporaryDirectory() as trace_dir:
+    jax.profiler.start_trace(trace_dir, create_perfetto_trace=True)
+    t = time.perf_counter()
+    for _ in range(runs):
+      jax.block_until_ready(compiled(params, images))
+    wall = (time.perf_counter() - t) / runs
+    jax.profiler.stop_trace()
+    trace, = glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True)
+    with gzip.open(trace) as f:
+      events = json.load(f)
+  events = events["traceEvents"] if isinstance(events, dict) else events
+  seconds = collections.Counter()
+  for e in events:
+    if e.get("ph") == "X" and e["name"] in scopes:
+      seconds[kind_of(scopes[e["name"]])] += e["dur"] / 1e6 / runs
+  return dict(row=row, wall_s=wall, kinds=dict(seconds), device=str(jax.devices()[0].device_kind))
+
+
+def main(argv):
+  del argv
+  r = profile(_ROW.value, _FORWARDS.value, _GROUP_BYTES.value)
+  total = sum(r["kinds"].values())
+  print(f"| {r['row']}: kind of op | s per forward | share |")
+  print("|---|---|---|")
+  for kind, _ in KINDS:
+    s = r["kinds"].get(kind, 0.0)
+    print(f"| {kind} | {s:.3f} | {100 * s / total:.0f}% |")
+  print(f"ops {total:.3f} s per forward, wall {r['wall_s']:.3f} s; device: {r['device']}; "
+        f"load average {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+  app.run(main)
