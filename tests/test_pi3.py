@@ -10,8 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from satjax.models import convert
-from satjax.models import attention
+from satjax.models import attention, convert
 from satjax.models.attention import dot_product_attention
 from satjax.models.pi3 import HEAD_DECODERS, Pi3, Pi3Config, check_image_shape
 
