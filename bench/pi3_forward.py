@@ -73,10 +73,9 @@ def run_one(row: str, dtype: str, runs: int) -> dict:
   compiled = forward.lower(params, images).compile()
   compile_s = time.perf_counter() - t
   seconds = timing.median_seconds(lambda: jax.block_until_ready(compiled(params, images)), runs)
-  cfg = model.config
-  _, B, N, H, W = ROWS[row]
-  gflop = pi3_flops(cfg, B, N, H, W) / 1e9
-  return dict(row=row, dtype=dtype, preset=ROWS[row][0], N=N, HxW=f"{H}x{W}", build_s=build_s,
+  preset, B, N, H, W = ROWS[row]
+  gflop = pi3_flops(model.config, B, N, H, W) / 1e9
+  return dict(row=row, dtype=dtype, preset=preset, N=N, HxW=f"{H}x{W}", build_s=build_s,
               n_params=sum(x.size for x in jax.tree.leaves(params)), compile_s=compile_s,
               forward_s=seconds, gflop=gflop, gflops=gflop / seconds, peak_gflops=peak,
               peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20,
