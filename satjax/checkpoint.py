@@ -29,9 +29,10 @@ def save_params(directory: str | os.PathLike, params, overwrite: bool = False) -
   directory = os.path.abspath(directory)
   if os.path.exists(directory) and not overwrite:
     raise FileExistsError(f"{directory} already exists; pass overwrite=True to replace it")
-  checkpointer = ocp.StandardCheckpointer()
-  checkpointer.save(directory, params, force=overwrite)
-  checkpointer.wait_until_finished()
+  # Uncompressed: float32 weights shrink by under a tenth with zstd, and decompressing them made
+  # restoring Pi3-large ~1.4x slower (bench/RESULTS.md).
+  with ocp.Checkpointer(ocp.PyTreeCheckpointHandler(use_compression=False)) as checkpointer:
+    checkpointer.save(directory, args=ocp.args.PyTreeSave(params), force=overwrite)
 
 
 def restore_params(directory: str | os.PathLike, target=None):

@@ -168,6 +168,27 @@ def test_half_precision_checkpoints_load_as_float32(fixture_tensors, fixture_con
     np.testing.assert_array_equal(a, b.astype(dtype).astype(np.float32))  # the stored values
 
 
+def test_integer_weights_are_refused_by_name(fixture_tensors, fixture_config, tmp_path):
+  _, tensors = fixture_tensors
+  key = next(k for k in tensors if k.endswith("qkv.weight"))
+  path = tmp_path / "int.safetensors"
+  save_file(dict(tensors, **{key: tensors[key].astype(np.int32)}), path)
+  with pytest.raises(ValueError, match=rf"not float32, float16 or bfloat16: 1 problems:\n  {key} is I32"):
+    convert.load_pi3(path, fixture_config)
+
+
+def test_loaded_params_are_jax_arrays_in_flax_layout(fixture_tensors, fixture_config):
+  path, tensors = fixture_tensors
+  _, params = convert.load_pi3(path, fixture_config)
+  table = convert.rename_table(fixture_config)
+  for key, (flax_path, _) in table.items():
+    leaf = params
+    for name in flax_path:
+      leaf = leaf[name]
+    assert isinstance(leaf, jax.Array), key
+    np.testing.assert_array_equal(leaf, convert.to_flax_layout(flax_path[-1], tensors[key]), key)
+
+
 def test_truncated_and_foreign_files_name_the_file(fixture_tensors, fixture_config, tmp_path):
   path, _ = fixture_tensors
   truncated = tmp_path / "truncated.safetensors"

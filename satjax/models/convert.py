@@ -12,6 +12,7 @@ config.json; without it the checkpoint must be the released model.
 """
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -58,7 +59,8 @@ def to_upstream_layout(leaf: str, x):
   return x if isinstance(x, np.ndarray) else tuple(x.shape)
 
 
-def to_flax_layout(leaf: str, x: np.ndarray) -> np.ndarray:
+def to_flax_layout(leaf: str, x):
+  """An upstream-layout array (numpy or jax) in Flax's layout."""
   if leaf == "kernel" and x.ndim == 2:
     return x.T
   if leaf == "kernel" and x.ndim == 4:
@@ -142,7 +144,8 @@ def _float_tolerance(dtype) -> float:
 
 
 def load_pi3(path: str | os.PathLike, config: Pi3Config | None = None):
-  """Reads an upstream Pi3 safetensors checkpoint. Returns (config, params), params float32.
+  """Reads an upstream Pi3 safetensors checkpoint. Returns (config, params): float32 jax arrays on
+  the default device, read one tensor at a time (the peak: the weights and one tensor).
 
   `config=None` takes the released model, `Pi3Config.large()`, after checking that the tensor
   shapes are the release's; any other checkpoint raises a ValueError that names the dims its
@@ -188,11 +191,59 @@ def load_pi3(path: str | os.PathLike, config: Pi3Config | None = None):
       if not np.allclose(stored.astype(np.float32).ravel(), value, atol=atol):
         raise ValueError(f"{path}: buffer {name} is {stored.ravel().tolist()} ({stored.dtype}), "
                          f"but Pi3 normalises with {list(value)}")
+    dtypes = {k: f.get_slice(k).get_dtype() for k in table}
+  bad = {k: d for k, d in dtypes.items() if d not in _FLOAT_DTYPES}
+  if bad:
+    raise ValueError(f"{path} holds weights that are not float32, float16 or bfloat16: "
+                     f"{_summary([f'{k} is {d}' for k, d in bad.items()])}")
+  return config, _read_params(path, table, dtypes)
+
+
+_FLOAT_DTYPES = {"F32": np.float32, "F16": np.float16, "BF16": ml_dtypes.bfloat16}
+
+
+def _read_params(path: str, table: dict, dtypes: dict[str, str]) -> dict:
+  """The checkpoint's tensors as float32 jax arrays in Flax's layout, one tensor in memory at a time.
+
+  safetensors' own reader maps the file, and every page it touches counts in the process's RSS
+  until the file closes: a second copy of the weights at the peak (7.4 GiB for Pi3-large's 3.6).
+  So the bytes are read with plain file reads. A float32 leaf other than a kernel goes straight
+  into a 64-byte-aligned buffer that jax on CPU adopts without a copy; a kernel (or any
+  half-precision leaf) is read into one reused buffer from which XLA writes its float32 copy in
+  Flax's layout (bench/RESULTS.md has the time and peak against torch's load).
+  """
+  on_cpu = jax.default_backend() == "cpu"
+  with open(path, "rb") as f:
+    header_bytes = int.from_bytes(f.read(8), "little")
+    header = json.loads(f.read(header_bytes))  # safe_open has checked it against the file
+    nbytes = lambda key: header[key]["data_offsets"][1] - header[key]["data_offsets"][0]
+    scratch = _aligned_bytes(max(nbytes(k) for k in table))
     params = {}
     for key, (flax_path, _) in table.items():
-      array = np.asarray(f.get_tensor(key), dtype=np.float32)
-      _set(params, flax_path, to_flax_layout(flax_path[-1], array))
-  return config, params
+      leaf, dtype = flax_path[-1], _FLOAT_DTYPES[dtypes[key]]
+      as_stored = leaf != "kernel" and dtype == np.float32
+      buf = _aligned_bytes(nbytes(key)) if as_stored else scratch[:nbytes(key)]
+      f.seek(8 + header_bytes + header[key]["data_offsets"][0])
+      f.readinto(buf)
+      host = buf.view(dtype).reshape(header[key]["shape"])
+      adopt = on_cpu and dtype == np.float32  # (numpy's DLPack has no bfloat16)
+      x = jax.dlpack.from_dlpack(host) if adopt else jax.device_put(host)
+      if not as_stored:  # XLA's copy is complete before the reused buffer is read into again
+        x = jax.block_until_ready(_to_flax_float32(leaf, x))
+      _set(params, flax_path, x)
+  return params
+
+
+def _aligned_bytes(n: int, align: int = 64) -> np.ndarray:
+  """n bytes at an address that XLA:CPU takes as its own buffer (it copies less aligned ones)."""
+  raw = np.empty(n + align, np.uint8)
+  offset = -raw.ctypes.data % align
+  return raw[offset:offset + n]
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _to_flax_float32(leaf: str, x: jax.Array) -> jax.Array:
+  return to_flax_layout(leaf, x.astype(jnp.float32))
 
 
 def config_from_fixture_json(path: str | os.PathLike) -> Pi3Config:
