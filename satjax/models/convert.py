@@ -12,9 +12,9 @@ config.json; without it the checkpoint must be the released model.
 """
 
 import dataclasses
-import functools
 import json
 import math
+import mmap
 import os
 import re
 import shutil
@@ -207,43 +207,52 @@ def _read_params(path: str, table: dict, dtypes: dict[str, str]) -> dict:
 
   safetensors' own reader maps the file, and every page it touches counts in the process's RSS
   until the file closes: a second copy of the weights at the peak (7.4 GiB for Pi3-large's 3.6).
-  So the bytes are read with plain file reads. A float32 leaf other than a kernel goes straight
-  into a 64-byte-aligned buffer that jax on CPU adopts without a copy; a kernel (or any
-  half-precision leaf) is read into one reused buffer from which XLA writes its float32 copy in
-  Flax's layout (bench/RESULTS.md has the time and peak against torch's load).
+  So the bytes are read with plain file reads, each tensor's into the buffer that jax on CPU then
+  adopts without a copy; a kernel (or a half-precision leaf) is read into one
+  reused buffer and written from there in Flax's layout, as float32 (bench/RESULTS.md has the
+  time and the peak against torch's load).
   """
   on_cpu = jax.default_backend() == "cpu"
   with open(path, "rb") as f:
     header_bytes = int.from_bytes(f.read(8), "little")
     header = json.loads(f.read(header_bytes))  # safe_open has checked it against the file
-    nbytes = lambda key: header[key]["data_offsets"][1] - header[key]["data_offsets"][0]
-    scratch = _aligned_bytes(max(nbytes(k) for k in table))
+    offsets = {k: header[k]["data_offsets"] for k in table}
+    scratch = _empty_pages((max(stop - start for start, stop in offsets.values()),), np.uint8)
     params = {}
     for key, (flax_path, _) in table.items():
-      leaf, dtype = flax_path[-1], _FLOAT_DTYPES[dtypes[key]]
+      leaf, dtype, shape = flax_path[-1], _FLOAT_DTYPES[dtypes[key]], header[key]["shape"]
+      start, stop = offsets[key]
       as_stored = leaf != "kernel" and dtype == np.float32
-      buf = _aligned_bytes(nbytes(key)) if as_stored else scratch[:nbytes(key)]
-      f.seek(8 + header_bytes + header[key]["data_offsets"][0])
-      f.readinto(buf)
-      host = buf.view(dtype).reshape(header[key]["shape"])
-      adopt = on_cpu and dtype == np.float32  # (numpy's DLPack has no bfloat16)
-      x = jax.dlpack.from_dlpack(host) if adopt else jax.device_put(host)
-      if not as_stored:  # XLA's copy is complete before the reused buffer is read into again
-        x = jax.block_until_ready(_to_flax_float32(leaf, x))
-      _set(params, flax_path, x)
+      stored = (_empty_pages(shape, np.float32) if as_stored
+                else scratch[:stop - start].view(dtype).reshape(shape))
+      f.seek(8 + header_bytes + start)
+      f.readinto(stored.reshape(-1).view(np.uint8))
+      array = stored if as_stored else _to_flax_float32(leaf, stored)
+      _set(params, flax_path, jax.dlpack.from_dlpack(array) if on_cpu else jax.device_put(array))
   return params
 
 
-def _aligned_bytes(n: int, align: int = 64) -> np.ndarray:
-  """n bytes at an address that XLA:CPU takes as its own buffer (it copies less aligned ones)."""
-  raw = np.empty(n + align, np.uint8)
-  offset = -raw.ctypes.data % align
-  return raw[offset:offset + n]
+def _empty_pages(shape, dtype) -> np.ndarray:
+  """np.empty on its own anonymous memory map. Page-aligned, so XLA:CPU adopts it without a copy;
+  and not marked for transparent huge pages, as numpy marks its large arrays: where the kernel
+  compacts memory for those on the fault (defrag=madvise), loading Pi3-large took 4x longer."""
+  count = math.prod(shape)
+  flags = mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | getattr(mmap, "MAP_POPULATE", 0)  # fault at once
+  pages = mmap.mmap(-1, max(1, count * np.dtype(dtype).itemsize), flags=flags)
+  return np.frombuffer(pages, dtype, count).reshape(shape)  # the array keeps the map alive
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _to_flax_float32(leaf: str, x: jax.Array) -> jax.Array:
-  return to_flax_layout(leaf, x.astype(jnp.float32))
+def _to_flax_float32(leaf: str, stored: np.ndarray) -> np.ndarray:
+  """to_flax_layout(leaf, stored) as a new float32 array on its own pages. A 2-D transpose goes 64 rows at a
+  time, which keeps both sides in cache: 2-3x numpy's one-pass copy of a transposed view."""
+  view = to_flax_layout(leaf, stored)
+  out = _empty_pages(view.shape, np.float32)
+  if view.ndim == 2 and leaf == "kernel":
+    for row in range(0, stored.shape[0], 64):
+      out[:, row:row + 64] = stored[row:row + 64].T
+  else:
+    out[...] = view
+  return out
 
 
 def config_from_fixture_json(path: str | os.PathLike) -> Pi3Config:
