@@ -6,6 +6,9 @@
 bench/pi3_vs_torch.py runs it, one fresh process per measurement; it prints one JSON line last. It
 needs torch, numpy and huggingface_hub (what `pi3.models.pi3` imports) and an upstream checkout
 (yyfz/Pi3), which goes on sys.path; satjax is not imported here, and jax need not be installed.
+"checkpoint": a model.safetensors path (bench/pi3_load.py) loads it into the built model with
+`safetensors.torch.load_model(model, path, strict=True)`, as upstream's `Pi3.from_pretrained`
+does once it has built `Pi3()` (that needs safetensors too); build_s then includes the load.
 
 "dims": null builds upstream's `Pi3()` as it is (Pi3-large, upstream's own random init). The
 upstream constructor has no size arguments, so for the tiny row "dims" (Pi3Config.tiny's sizes) is
@@ -94,11 +97,15 @@ def run(spec: dict) -> dict:
                       generator=torch.Generator().manual_seed(101))
   t = time.perf_counter()  # build: the model and its random weights, in memory
   model = pi3_module.Pi3() if spec["dims"] is None else build_tiny(pi3_module, spec["dims"])
+  if spec.get("checkpoint"):  # then the weights, as upstream's `Pi3.from_pretrained` reads them
+    import safetensors.torch
+    safetensors.torch.load_model(model, spec["checkpoint"], strict=True)
   model = model.float().eval()
   build_s = time.perf_counter() - t
+  build_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
   with torch.inference_mode():  # no_grad, and no version counters either (as TIMINGS.md)
     seconds = timing.median_seconds(lambda: model(images), spec["runs"])
-  return dict(row=spec["row"], build_s=build_s, n_params=sum(p.numel() for p in model.parameters()),
+  return dict(row=spec["row"], build_s=build_s, build_rss_gib=build_rss, n_params=sum(p.numel() for p in model.parameters()),
               forward_s=seconds, peak_gflops=peak,
               peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20,
               threads=torch.get_num_threads(), cpus=len(os.sched_getaffinity(0)),

@@ -20,7 +20,7 @@ from absl import app, flags
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root
 from bench import timing  # noqa: E402
-from bench.pi3_model import UPSTREAM_OUTPUTS, build  # noqa: E402
+from bench.pi3_model import build, upstream_forward  # noqa: E402
 
 ROWS = timing.PI3_ROWS  # name: (preset, B, N, H, W)
 _ROWS = flags.DEFINE_list("rows", list(ROWS), "rows to run")
@@ -65,10 +65,7 @@ def run_one(row: str, dtype: str, runs: int) -> dict:
   t = time.perf_counter()  # build: the model and its random weights, in memory
   model, params, images = build(row, dtype)
   build_s = time.perf_counter() - t
-  # All four outputs upstream's forward returns: returning "points" alone let XLA drop the conf
-  # decoder and head (6.9 % of the FLOPs at 224x224), which upstream always computes.
-  forward = jax.jit(lambda params, x: {k: v for k, v in model.apply({"params": params}, x).items()
-                                       if k in UPSTREAM_OUTPUTS})
+  forward = upstream_forward(model)
   t = time.perf_counter()
   compiled = forward.lower(params, images).compile()
   compile_s = time.perf_counter() - t

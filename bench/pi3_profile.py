@@ -66,8 +66,7 @@ def profile(row: str, runs: int, group_bytes: int | None = None) -> dict:
   if group_bytes is not None:
     attention.CPU_LOGITS_GROUP_BYTES = group_bytes
   model, params, images = pi3_model.build(row, "float32")
-  forward = jax.jit(lambda p, x: {k: v for k, v in model.apply({"params": p}, x).items()
-                                  if k in pi3_model.UPSTREAM_OUTPUTS})
+  forward = pi3_model.upstream_forward(model)
   compiled = forward.lower(params, images).compile()
   scopes = op_scopes(compiled.as_text())
   jax.block_until_ready(compiled(params, images))

@@ -32,7 +32,6 @@ machine; the table says the load.
 import json
 import os
 import statistics
-import subprocess
 import sys
 import time
 
@@ -40,6 +39,7 @@ from absl import app, flags
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root
 from bench import timing  # noqa: E402
+from bench.pi3_model import upstream_dims  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROWS = timing.PI3_ROWS  # name: (preset, B, N, H, W), as bench/pi3_forward.py
@@ -51,34 +51,6 @@ _ROWS = flags.DEFINE_list("rows", ["large_224_n1", "large_224_n2", "large_280x50
 _ALTERNATIONS = flags.DEFINE_integer("alternations", 2, "times the whole torch/satjax round runs")
 _RUNS = flags.DEFINE_integer("runs", 5, "timed forwards per process (after one warm-up)")
 _THREADS = flags.DEFINE_integer("threads", 2, "cores both processes are pinned to")
-
-
-def upstream_dims(preset: str) -> dict | None:
-  """What bench/_torch_pi3_row.py needs to build upstream Pi3 at the preset's sizes; None for
-  "large", which is upstream's `Pi3()` as it is."""
-  if preset == "large":
-    return None
-  from satjax.models.pi3 import HEAD_DECODERS, Pi3Config
-  cfg = getattr(Pi3Config, preset)()
-  enc = cfg.encoder
-
-  def ratio(mlp_dim: int, width: int) -> int:
-    if mlp_dim % width:
-      raise ValueError(f"upstream takes an integer mlp_ratio; {mlp_dim} / {width} is not one")
-    return mlp_dim // width
-
-  fixed = dict(patch_size=(enc.patch_size, 14), dec_registers=(cfg.dec_registers, 5),
-               rope_base=(cfg.rope_base, 100.0))  # upstream's constructor fixes these
-  if any(ours != theirs for ours, theirs in fixed.values()):
-    raise ValueError(f"upstream Pi3 fixes (ours, upstream's) {fixed}")
-  heads = {k: dict(width=h.width, depth=h.depth, num_heads=h.num_heads,
-                   mlp_ratio=ratio(h.mlp_dim, h.width), out_dim=h.out_dim)
-           for k in HEAD_DECODERS for h in [getattr(cfg, k)]}
-  return dict(encoder=dict(width=enc.width, depth=enc.depth, num_heads=enc.num_heads,
-                           mlp_ratio=ratio(enc.mlp_dim, enc.width), pos_grid=enc.pos_grid,
-                           num_registers=enc.num_registers, patch_size=enc.patch_size),
-              dec_width=cfg.dec_width, dec_depth=cfg.dec_depth, dec_heads=cfg.dec_heads,
-              dec_mlp_ratio=ratio(cfg.dec_mlp_dim, cfg.dec_width), heads=heads)
 
 
 def measure(side: str, row: str, cpus: list[int], dims: dict | None) -> dict | str:
@@ -102,12 +74,6 @@ def fmt(r: dict | str | None, key: str, spec: str) -> str:
   return format(r[key], spec) if isinstance(r, dict) else "-"
 
 
-def git_commit(path: str) -> str:
-  out = subprocess.run(["git", "-C", path, "rev-parse", "--short", "HEAD"], capture_output=True,
-                       text=True)
-  return out.stdout.strip() or "?"
-
-
 def main(argv):
   del argv
   unknown = [r for r in _ROWS.value if r not in ROWS]
@@ -127,7 +93,7 @@ def main(argv):
         f"XLA_FLAGS: '{os.environ.get('XLA_FLAGS', '')}'")
   if _TORCH_PYTHON.value:
     print(f"torch: {_TORCH_PYTHON.value}; upstream: {_UPSTREAM_DIR.value} at "
-          f"{git_commit(_UPSTREAM_DIR.value)}")
+          f"{timing.git_commit(_UPSTREAM_DIR.value)}")
   else:
     print("no --torch_python: the torch columns stay empty")
   print()

@@ -43,3 +43,10 @@ def run_isolated(script: str, args: list[str], xla_flags: str = "", python: str 
   if out.returncode:
     return (out.stderr.strip().splitlines() or [f"exit {out.returncode}"])[-1][:200]
   return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def git_commit(path: str) -> str:
+  """The short commit of the git checkout at path, or "?"."""
+  out = subprocess.run(["git", "-C", path, "rev-parse", "--short", "HEAD"], capture_output=True,
+                       text=True)
+  return out.stdout.strip() or "?"

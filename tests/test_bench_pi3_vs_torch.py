@@ -12,7 +12,7 @@ import sys
 
 import pytest
 
-from bench.pi3_vs_torch import upstream_dims
+from bench.pi3_model import upstream_dims
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "bench" / "pi3_vs_torch.py"
