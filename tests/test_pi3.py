@@ -66,24 +66,25 @@ def test_view_mask_must_be_batch_by_views_bool(fixture_model):
 
 
 def test_masked_attention_is_attention_over_the_true_keys():
-  q, k, v = jax.random.normal(jax.random.key(4), (3, 2, 7, 2, 8))  # (B, T, heads, d)
+  q, k, v = jax.random.normal(jax.random.key(4), (3, 2, 2, 7, 8))  # (B, heads, T, d)
   keep = np.array([[1, 0, 1, 1, 0, 1, 1], [0, 0, 1, 0, 0, 0, 0]], bool)
   attention = jax.jit(dot_product_attention)
   # Masked keys with logits far above the rest and huge values: they must still weigh exactly 0.
-  masked = attention(q, k.at[~keep].multiply(1e3), v.at[~keep].set(1e6), keep)
+  kept = keep[:, None, :, None]
+  masked = attention(q, jnp.where(kept, k, 1e3 * k), jnp.where(kept, v, 1e6), keep)
   none = attention(q, k, v, np.zeros((2, 7), bool))  # no key at all: finite, not NaN
   assert np.isfinite(none).all()
   q, k, v = (np.asarray(x, np.float64) for x in (q, k, v))
   for b in range(2):
-    logits = np.einsum("qhd,khd->hqk", q[b], k[b][keep[b]]) / np.sqrt(q.shape[-1])
+    logits = np.einsum("hqd,hkd->hqk", q[b], k[b][:, keep[b]]) / np.sqrt(q.shape[-1])
     weights = np.exp(logits - logits.max(-1, keepdims=True))
-    alone = np.einsum("hqk,khd->qhd", weights / weights.sum(-1, keepdims=True), v[b][keep[b]])
+    alone = np.einsum("hqk,hkd->hqd", weights / weights.sum(-1, keepdims=True), v[b][:, keep[b]])
     np.testing.assert_allclose(masked[b], alone, rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("fit_heads, groups", [(2, 3), (4, 2), (1, 6)])
 def test_attention_in_head_groups_is_attention(monkeypatch, fit_heads, groups):
-  q, k, v = jax.random.normal(jax.random.key(5), (3, 2, 9, 6, 8))  # (B, T, heads=6, d)
+  q, k, v = jax.random.normal(jax.random.key(5), (3, 2, 6, 9, 8))  # (B, heads=6, T, d)
   keep = np.ones((2, 9), bool)
   keep[0, 3] = keep[1, :7] = False
   together = jax.jit(dot_product_attention)(q, k, v, keep)

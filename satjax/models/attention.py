@@ -30,14 +30,16 @@ CPU_LOGITS_GROUP_BYTES = 2 ** 21
 
 def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array,
                           key_mask: jax.Array | None = None) -> jax.Array:
-  """softmax(q k^T / sqrt(d)) v for q (..., Tq, heads, d) and k, v (..., Tk, heads, d).
+  """softmax(q k^T / sqrt(d)) v for q (..., heads, Tq, d) and k, v (..., heads, Tk, d).
 
+  Head-major, so both products are plain batched matmuls (on CPU about 2x faster than
+  `jax.nn.dot_product_attention`'s token-major einsum layout, bench/RESULTS.md).
   key_mask: bool, broadcastable to (..., Tk); False keys get exactly zero weight (their values must
   still be finite: 0 * NaN is NaN). Logits and softmax are float32 whatever the compute dtype.
   On CPU the heads run in groups of at most CPU_LOGITS_GROUP_BYTES of logits; elsewhere, together.
   """
-  heads = q.shape[-2]
-  head_bytes = 4 * math.prod(q.shape[:-3]) * q.shape[-3] * k.shape[-3]  # one head's logits
+  heads = q.shape[-3]
+  head_bytes = 4 * math.prod(q.shape[:-3]) * q.shape[-2] * k.shape[-2]  # one head's logits
   fit = max(1, CPU_LOGITS_GROUP_BYTES // head_bytes)
   group = max(g for g in range(1, min(fit, heads) + 1) if heads % g == 0)  # equal groups
   together = lambda: _attention(q, k, v, key_mask)
@@ -45,23 +47,20 @@ def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array,
     return together()
 
   def in_groups():
-    part = lambda x, s: x[..., s:s + group, :]
+    part = lambda x, s: x[..., s:s + group, :, :]
     return jnp.concatenate([_attention(part(q, s), part(k, s), part(v, s), key_mask)
-                            for s in range(0, heads, group)], axis=-2)
+                            for s in range(0, heads, group)], axis=-3)
 
   return jax.lax.platform_dependent(cpu=in_groups, default=together)
 
 
 def _attention(q: jax.Array, k: jax.Array, v: jax.Array, key_mask: jax.Array | None) -> jax.Array:
-  # Heads go in front of the tokens first, so both products are plain batched matmuls: on CPU that
-  # is about 2x faster than `jax.nn.dot_product_attention`'s einsum layout (bench/RESULTS.md).
-  q, k, v = (jnp.swapaxes(x, -2, -3) for x in (q, k, v))  # (..., heads, T, d)
   logits = jnp.matmul(q, jnp.swapaxes(k, -1, -2), preferred_element_type=jnp.float32)
   logits = logits * q.shape[-1] ** -0.5  # (..., heads, Tq, Tk)
   if key_mask is not None:
     logits = logits + key_bias(key_mask)[..., None, None, :]
   probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-  return jnp.swapaxes(jnp.matmul(probs, v), -2, -3)  # (..., Tq, heads, d)
+  return jnp.matmul(probs, v)  # (..., heads, Tq, d)
 
 
 def key_bias(key_mask: jax.Array) -> jax.Array:
@@ -89,14 +88,15 @@ class Attention(nn.Module):
     hd = C // self.num_heads
     dense = lambda n, name: nn.Dense(n, dtype=self.dtype, kernel_init=self.kernel_init, name=name)
     qkv = dense(3 * C, "qkv")(x).reshape(*lead, T, 3, self.num_heads, hd)
-    q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]  # (..., T, heads, hd)
+    qkv = jnp.moveaxis(qkv, -4, -2)  # (..., 3, heads, T, hd): one transpose for all three
+    q, k, v = qkv[..., 0, :, :, :], qkv[..., 1, :, :, :], qkv[..., 2, :, :, :]
     if self.qk_norm:
       norm = lambda name: nn.LayerNorm(1e-5, dtype=self.dtype, use_fast_variance=False, name=name)
       q, k = norm("q_norm")(q), norm("k_norm")(k)
     if self.rope_base is not None:
       q = rope.apply_rope2d(q, pos, self.rope_base)
       k = rope.apply_rope2d(k, pos, self.rope_base)
-    out = dot_product_attention(q, k, v, key_mask)  # (..., T, heads, hd)
+    out = jnp.moveaxis(dot_product_attention(q, k, v, key_mask), -3, -2)  # (..., T, heads, hd)
     return dense(C, "proj")(out.reshape(*lead, T, C))
 
 
@@ -119,8 +119,7 @@ class CrossAttention(nn.Module):
     if hd * self.num_heads != C:
       raise ValueError(f"width {C} is not a multiple of num_heads={self.num_heads}")
     dense = lambda name: nn.Dense(C, dtype=self.dtype, kernel_init=self.kernel_init, name=name)
-    q = dense("q")(x).reshape(*lead, Tq, self.num_heads, hd)
-    k = dense("k")(context).reshape(*lead, Tk, self.num_heads, hd)
-    v = dense("v")(context).reshape(*lead, Tk, self.num_heads, hd)
-    out = dot_product_attention(q, k, v, key_mask)  # (..., Tq, heads, hd)
-    return dense("proj")(out.reshape(*lead, Tq, C))
+    heads = lambda y, name: jnp.swapaxes(dense(name)(y).reshape(*y.shape[:-1], self.num_heads, hd),
+                                         -2, -3)  # (..., heads, T, hd)
+    out = dot_product_attention(heads(x, "q"), heads(context, "k"), heads(context, "v"), key_mask)
+    return dense("proj")(jnp.swapaxes(out, -2, -3).reshape(*lead, Tq, C))

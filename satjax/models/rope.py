@@ -22,11 +22,11 @@ def grid_positions(h: int, w: int, num_registers: int) -> jnp.ndarray:
 
 
 def _rope_1d(x: jnp.ndarray, pos: jnp.ndarray, base: float) -> jnp.ndarray:
-  """Rotate x (..., T, heads, D) by integer positions pos (..., T)."""
+  """Rotate x (..., heads, T, D) by integer positions pos (..., T)."""
   d = x.shape[-1]
   inv_freq = 1.0 / (base ** (jnp.arange(0, d, 2, dtype=jnp.float32) / d))  # (D/2,)
   angle = pos.astype(jnp.float32)[..., None] * inv_freq  # (..., T, D/2)
-  angle = jnp.concatenate([angle, angle], axis=-1)[..., None, :]  # (..., T, 1, D)
+  angle = jnp.concatenate([angle, angle], axis=-1)[..., None, :, :]  # (..., 1, T, D)
   cos, sin = jnp.cos(angle).astype(x.dtype), jnp.sin(angle).astype(x.dtype)
   x1, x2 = jnp.split(x, 2, axis=-1)
   rotated = jnp.concatenate([-x2, x1], axis=-1)
@@ -37,7 +37,7 @@ def apply_rope2d(x: jnp.ndarray, pos: jnp.ndarray, base: float = 100.0) -> jnp.n
   """RoPE2D on queries or keys.
 
   Args:
-    x: (..., T, heads, head_dim), head_dim divisible by 4.
+    x: (..., heads, T, head_dim), head_dim divisible by 4.
     pos: (..., T, 2) integer (y, x) positions.
     base: the frequency base (Pi3's 'rope100' means 100).
   """
