@@ -208,9 +208,9 @@ def _read_params(path: str, table: dict, dtypes: dict[str, str]) -> dict:
   safetensors' own reader maps the file, and every page it touches counts in the process's RSS
   until the file closes: a second copy of the weights at the peak (7.4 GiB for Pi3-large's 3.6).
   So the bytes are read with plain file reads, each tensor's into the buffer that jax on CPU then
-  adopts without a copy; a kernel (or a half-precision leaf) is read into one
-  reused buffer and written from there in Flax's layout, as float32 (bench/RESULTS.md has the
-  time and the peak against torch's load).
+  adopts without a copy; a kernel (or a half-precision leaf) is read into one reused buffer and
+  written from there in Flax's layout, as float32 (bench/RESULTS.md has the time and the peak
+  against torch's load).
   """
   on_cpu = jax.default_backend() == "cpu"
   with open(path, "rb") as f:
@@ -243,8 +243,8 @@ def _empty_pages(shape, dtype) -> np.ndarray:
 
 
 def _to_flax_float32(leaf: str, stored: np.ndarray) -> np.ndarray:
-  """to_flax_layout(leaf, stored) as a new float32 array on its own pages. A 2-D transpose goes 64 rows at a
-  time, which keeps both sides in cache: 2-3x numpy's one-pass copy of a transposed view."""
+  """to_flax_layout(leaf, stored) as a new float32 array on its own pages. A 2-D transpose goes 64
+  rows at a time, which keeps both sides in cache: 2-3x numpy's one-pass copy of a transposed view."""
   view = to_flax_layout(leaf, stored)
   out = _empty_pages(view.shape, np.float32)
   if view.ndim == 2 and leaf == "kernel":
