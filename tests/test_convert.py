@@ -173,7 +173,8 @@ def test_integer_weights_are_refused_by_name(fixture_tensors, fixture_config, tm
   key = next(k for k in tensors if k.endswith("qkv.weight"))
   path = tmp_path / "int.safetensors"
   save_file(dict(tensors, **{key: tensors[key].astype(np.int32)}), path)
-  with pytest.raises(ValueError, match=rf"not float32, float16 or bfloat16: 1 problems:\n  {key} is I32"):
+  refusal = rf"{path} holds weights that are not float32, float16 or bfloat16: .*\n  {key} is I32"
+  with pytest.raises(ValueError, match=refusal):
     convert.load_pi3(path, fixture_config)
 
 

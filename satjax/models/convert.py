@@ -244,7 +244,8 @@ def _empty_pages(shape, dtype) -> np.ndarray:
 
 def _to_flax_float32(leaf: str, stored: np.ndarray) -> np.ndarray:
   """to_flax_layout(leaf, stored) as a new float32 array on its own pages. A 2-D transpose goes 64
-  rows at a time, which keeps both sides in cache: 2-3x numpy's one-pass copy of a transposed view."""
+  rows at a time, which keeps both sides in cache: 2-3x numpy's one-pass copy of a transposed
+  view."""
   view = to_flax_layout(leaf, stored)
   out = _empty_pages(view.shape, np.float32)
   if view.ndim == 2 and leaf == "kernel":
