@@ -105,8 +105,9 @@ def run(spec: dict) -> dict:
   build_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
   with torch.inference_mode():  # no_grad, and no version counters either (as TIMINGS.md)
     seconds = timing.median_seconds(lambda: model(images), spec["runs"])
-  return dict(row=spec["row"], build_s=build_s, build_rss_gib=build_rss, n_params=sum(p.numel() for p in model.parameters()),
-              forward_s=seconds, peak_gflops=peak,
+  return dict(row=spec["row"], build_s=build_s, build_rss_gib=build_rss,
+              n_params=sum(p.numel() for p in model.parameters()), forward_s=seconds,
+              peak_gflops=peak,
               peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20,
               threads=torch.get_num_threads(), cpus=len(os.sched_getaffinity(0)),
               torch=torch.__version__)
