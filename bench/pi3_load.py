@@ -138,10 +138,10 @@ def main(argv):
     return
   if _TORCH_PYTHON.value and not _UPSTREAM_DIR.value:
     raise app.UsageError("--torch_python needs --upstream_dir, an upstream Pi3 checkout")
-  available = sorted(os.sched_getaffinity(0))
-  if not 1 <= _THREADS.value <= len(available):
-    raise app.UsageError(f"--threads={_THREADS.value}: this process may use {len(available)} cores")
-  cpus = available[:_THREADS.value]
+  try:
+    cpus = timing.first_cores(_THREADS.value)
+  except ValueError as e:
+    raise app.UsageError(str(e)) from None
   # Written in a process of its own: this one imports no jax, so it forks its measurements safely.
   written = timing.run_isolated(__file__, ["--one=prepare", f"--workdir={_WORKDIR.value}",
                                            f"--row={_ROW.value}"])

@@ -81,10 +81,10 @@ def main(argv):
     raise app.UsageError(f"unknown rows {unknown}; the rows are {list(ROWS)}")
   if _TORCH_PYTHON.value and not _UPSTREAM_DIR.value:
     raise app.UsageError("--torch_python needs --upstream_dir, an upstream Pi3 checkout")
-  available = sorted(os.sched_getaffinity(0))
-  if not 1 <= _THREADS.value <= len(available):
-    raise app.UsageError(f"--threads={_THREADS.value}: this process may use {len(available)} cores")
-  cpus = available[:_THREADS.value]
+  try:
+    cpus = timing.first_cores(_THREADS.value)
+  except ValueError as e:
+    raise app.UsageError(str(e)) from None
   dims = {row: upstream_dims(ROWS[row][0]) for row in _ROWS.value} if _TORCH_PYTHON.value else {}
 
   load = os.getloadavg()  # other work on the machine skews every number: say so

@@ -50,3 +50,12 @@ def git_commit(path: str) -> str:
   out = subprocess.run(["git", "-C", path, "rev-parse", "--short", "HEAD"], capture_output=True,
                        text=True)
   return out.stdout.strip() or "?"
+
+
+def first_cores(n: int) -> list[int]:
+  """The first n cores this process may use, to pin the measured processes to; ValueError if it
+  may use fewer."""
+  available = sorted(os.sched_getaffinity(0))
+  if not 1 <= n <= len(available):
+    raise ValueError(f"--threads={n}: this process may use {len(available)} cores")
+  return available[:n]
