@@ -1,7 +1,8 @@
 """Cross-View KITTI, the paper's localisation setting (Table 4) with Pi3-large.
 
   python train.py --config=configs/kitti.py --workdir=runs/kitti \
-      --config.train_data.kitti.args.root=/data/KITTI --config.init.pi3_checkpoint=checkpoints/pi3_large
+      --config.train_data.kitti.args.root=/data/KITTI \
+      --config.init.pi3_checkpoint=checkpoints/model.safetensors
 
 prints a progress line every 50 steps (step, stage, steps/s, ETA, loss terms), writes checkpoints,
 metrics.jsonl and TensorBoard events under the workdir, and ends with the localisation table on
@@ -36,7 +37,7 @@ def get_config(arg=None):
                                                    noise="eval", depth="auto"))
   c.eval_data.test2 = dict(kind="kitti", args=dict(root=KITTI_ROOT, split="test2", num_views=3,
                                                    noise="eval", depth="auto"))
-  c.init.pi3_checkpoint = "checkpoints/pi3_large" if large else ""
+  c.init.pi3_checkpoint = "checkpoints/model.safetensors" if large else ""
   c.model.pi3.compute_dtype = "bfloat16" if large else "float32"
   c.model.pi3.remat = large
   c.eval.protocols = ("localization", "mono_depth", "video_depth")

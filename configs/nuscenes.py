@@ -1,7 +1,8 @@
 """nuScenes with satellite tiles, the paper's setting for Tables 3 and 6, with Pi3-large.
 
   python train.py --config=configs/nuscenes.py --workdir=runs/nuscenes \
-      --config.train_data.nuscenes.args.root=/data/nuscenes --config.init.pi3_checkpoint=checkpoints/pi3_large
+      --config.train_data.nuscenes.args.root=/data/nuscenes \
+      --config.init.pi3_checkpoint=checkpoints/model.safetensors
 
 prints a progress line every 50 steps (step, stage, steps/s, ETA, loss terms), writes checkpoints,
 metrics.jsonl and TensorBoard events under the workdir, and ends with the point-cloud and depth
@@ -34,7 +35,7 @@ def get_config(arg=None):
   c.train_data.nuscenes = dict(kind="nuscenes", weight=1.0, args=dict(
       common_args, split="train", noise="train", epochs=100))
   c.eval_data.val = dict(kind="nuscenes", args=dict(common_args, split="val", noise="eval"))
-  c.init.pi3_checkpoint = "checkpoints/pi3_large" if large else ""
+  c.init.pi3_checkpoint = "checkpoints/model.safetensors" if large else ""
   c.model.pi3.compute_dtype = "bfloat16" if large else "float32"
   c.model.pi3.remat = large
   c.eval.protocols = ("pointcloud", "video_depth", "mono_depth", "localization")

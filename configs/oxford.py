@@ -1,7 +1,8 @@
 """Cross-View Oxford RobotCar, the paper's Table 5 (orientation known), with Pi3-large.
 
   python train.py --config=configs/oxford.py --workdir=runs/oxford \
-      --config.train_data.oxford.args.root=/data/oxford --config.init.pi3_checkpoint=checkpoints/pi3_large
+      --config.train_data.oxford.args.root=/data/oxford \
+      --config.init.pi3_checkpoint=checkpoints/model.safetensors
 
 prints a progress line every 50 steps (step, stage, steps/s, ETA, loss terms), writes checkpoints,
 metrics.jsonl and TensorBoard events under the workdir, and ends with the localisation table on
@@ -32,7 +33,7 @@ def get_config(arg=None):
       root=OXFORD_ROOT, split="train", noise="train", epochs=100))
   for split in ("test1", "test2", "test3"):
     c.eval_data[split] = dict(kind="oxford", args=dict(root=OXFORD_ROOT, split=split, noise="eval"))
-  c.init.pi3_checkpoint = "checkpoints/pi3_large" if large else ""
+  c.init.pi3_checkpoint = "checkpoints/model.safetensors" if large else ""
   c.model.pi3.compute_dtype = "bfloat16" if large else "float32"
   c.model.pi3.remat = large
   c.eval.protocols = ("localization",)

@@ -47,13 +47,16 @@ def restore_params(directory: str | os.PathLike, target=None):
   return checkpointer.restore(directory, jax.tree.map(ocp.utils.to_shape_dtype_struct, target))
 
 
-def directory_hash(directory: str | os.PathLike) -> str:
-  """sha256 over the relative paths and bytes of every file under `directory`, in sorted order."""
-  root = pathlib.Path(directory)
+def content_hash(path: str | os.PathLike) -> str:
+  """sha256 of a file's bytes; of a folder, over the relative paths and bytes of every file under
+  it, in sorted order."""
+  root = pathlib.Path(path)
   h = hashlib.sha256()
-  for path in sorted(p for p in root.rglob("*") if p.is_file()):
-    h.update(str(path.relative_to(root)).encode())
-    with open(path, "rb") as f:
+  files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.is_file())
+  for file in files:
+    if file != root:
+      h.update(str(file.relative_to(root)).encode())
+    with open(file, "rb") as f:
       for chunk in iter(lambda: f.read(1 << 20), b""):
         h.update(chunk)
   return h.hexdigest()

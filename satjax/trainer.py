@@ -178,10 +178,9 @@ def init_params(setup: Setup, config: ml_collections.ConfigDict) -> tuple[Any, A
   task = setup.task
   rng = jax.random.key(config.seed)
   ground_sh = _shardings(setup.param_shapes["ground"])
-  pi3_dir = config.init.pi3_checkpoint
-  if pi3_dir:
-    convert.check_converted_config(pi3_dir, task.model.pi3)
-    pi3 = checkpoint.restore_params(os.path.join(pi3_dir, "params"), setup.param_shapes["ground"])
+  base = config.init.pi3_checkpoint
+  if base:
+    pi3 = convert.load_base(base, task.model.pi3, setup.param_shapes["ground"])
   else:
     pi3 = jax.jit(_pi3_init(task), out_shardings=ground_sh)(rng)
   params = jax.jit(_build_params(task), out_shardings=_shardings(setup.param_shapes))(rng, pi3)
@@ -346,10 +345,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   bounds = optim.stage_bounds(setup.optim, total_steps)
   ckpt = checkpoint.Checkpointer(os.path.join(workdir, "checkpoints"), config.checkpoint.keep,
                                  keep_steps=[end for _, end in bounds.values()][:-1])
-  pi3_dir = config.init.pi3_checkpoint
+  base = config.init.pi3_checkpoint
   meta = {"config": config.to_json_best_effort(), "task": task.kind,
-          "pi3_checkpoint": os.path.abspath(pi3_dir) if pi3_dir else None,
-          "pi3_hash": checkpoint.directory_hash(pi3_dir) if pi3_dir else None}
+          "pi3_checkpoint": os.path.abspath(base) if base else None,
+          "pi3_hash": checkpoint.content_hash(base) if base else None}
   start = ckpt.latest_step()
   if start is not None:
     params, opt_state, train_item, _ = ckpt.restore(start, state.params, state.opt_state,

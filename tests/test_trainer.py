@@ -292,3 +292,41 @@ def test_a_missing_dataset_root_stops_before_anything_compiles(tmp_path):
   config.eval_data = {}
   with pytest.raises(FileNotFoundError, match="huggingface.co/yyfz233/Pi3"):
     trainer.train_and_evaluate(config, str(tmp_path / "run"))
+
+
+def test_the_base_loads_from_model_safetensors_or_a_converted_folder(pi3_fixtures, tmp_path):
+  """init.pi3_checkpoint takes upstream's file as it is, or the folder the converter writes: the
+  same frozen Pi3 either way, placed with the mesh's shardings, and the run's meta hashes it."""
+  import hashlib
+
+  from satjax import static_config
+  from satjax.models import convert
+  checkpoint_file = pi3_fixtures / "model.safetensors"
+  pi3_config = convert.config_from_fixture_json(pi3_fixtures / "config.json")
+  _, expected = convert.load_pi3(checkpoint_file, pi3_config)
+  folder = tmp_path / "converted"
+  convert.save_converted(str(folder), pi3_config, expected)
+  for base in (checkpoint_file, folder):
+    config = smoke(**{"init.pi3_checkpoint": str(base), "mesh_shape": (4, 2)})
+    config.model.pi3 = static_config.to_config(pi3_config)
+    setup = trainer.make_setup(config, 4)
+    trainable, frozen = trainer.init_params(setup, config)
+    ground, clone = optim.merge(trainable, frozen)["ground"], trainable["satellite"]
+    targets = setup.param_shapes["ground"]
+    for got, want, target in zip(*map(jax.tree.leaves, (ground, expected, targets))):
+      assert got.sharding == target.sharding, base
+      np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    jax.tree.map(np.testing.assert_array_equal, clone, ground)  # the trainable clone starts equal
+  assert checkpoint.content_hash(checkpoint_file) == hashlib.sha256(
+      checkpoint_file.read_bytes()).hexdigest()
+  before = checkpoint.content_hash(folder)
+  (folder / "pi3_config.json").write_text("{}")
+  assert checkpoint.content_hash(folder) != before
+
+
+def test_a_base_of_other_dims_is_refused_naming_them(pi3_fixtures):
+  config = smoke(**{"init.pi3_checkpoint": str(pi3_fixtures / "model.safetensors")})
+  setup = trainer.make_setup(config, 4)  # the smoke Pi3 is not the fixture's
+  with pytest.raises(ValueError, match="(?s)model.safetensors does not match the Pi3 config.*"
+                     "Its shapes look like"):
+    trainer.init_params(setup, config)

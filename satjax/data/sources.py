@@ -89,12 +89,11 @@ def check_paths(config: ml_collections.ConfigDict,
             f"{WHERE_TO_GET[block['kind']]}, then pass --config.{key}.{name}.args.root=<root>.")
   init = config.get("init", {})
   path = init.get("pi3_checkpoint")
-  if path and not os.path.isdir(path):
+  if path and not os.path.exists(path):
     raise FileNotFoundError(
         f"config.init.pi3_checkpoint = {path!r} does not exist. Download model.safetensors from "
-        "https://huggingface.co/yyfz233/Pi3 (CC BY-NC 4.0), convert it once with "
-        f"`python -m satjax.models.convert model.safetensors {path}`, or pass "
-        "--config.init.pi3_checkpoint=<folder>.")
+        "https://huggingface.co/yyfz233/Pi3 (CC BY-NC 4.0) and pass "
+        "--config.init.pi3_checkpoint=<its path> (or a folder that satjax.models.convert wrote).")
 
 
 def train_sources(config: ml_collections.ConfigDict) -> tuple[dict[str, Any], dict[str, float]]:

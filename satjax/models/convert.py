@@ -8,10 +8,13 @@ weights to (kh, kw, in, out). Every upstream key must be used exactly once.
 
 writes an Orbax checkpoint of the params to out_dir/params and the model config to
 out_dir/pi3_config.json. --config_json takes that pi3_config.json or an upstream-fixture
-config.json; without it the checkpoint must be the released model.
+config.json; without it the checkpoint must be the released model. Training needs no conversion:
+a config's `init.pi3_checkpoint` takes model.safetensors itself as well as such a folder
+(`load_base`).
 """
 
 import dataclasses
+import functools
 import json
 import math
 import mmap
@@ -35,8 +38,10 @@ from satjax.models.vit import ViTConfig
 BUFFERS = {"image_mean": IMAGENET_MEAN, "image_std": IMAGENET_STD}
 
 
+@functools.cache  # tracing Pi3-large's init takes 1.5-3.7 s
 def param_shapes(config: Pi3Config) -> dict[str, Any]:
-  """The params pytree of `Pi3(config)` as ShapeDtypeStructs, without allocating anything."""
+  """The params pytree of `Pi3(config)` as ShapeDtypeStructs, without allocating anything (one
+  object per config: read it, do not change it)."""
   p = config.encoder.patch_size
   images = jax.ShapeDtypeStruct((1, 1, p, p, 3), jnp.float32)
   return jax.eval_shape(Pi3(config).init, jax.random.key(0), images)["params"]
@@ -143,9 +148,10 @@ def _float_tolerance(dtype) -> float:
   return max(1e-6, float(ml_dtypes.finfo(dtype).eps))
 
 
-def load_pi3(path: str | os.PathLike, config: Pi3Config | None = None):
+def load_pi3(path: str | os.PathLike, config: Pi3Config | None = None, shardings=None):
   """Reads an upstream Pi3 safetensors checkpoint. Returns (config, params): float32 jax arrays on
-  the default device, read one tensor at a time (the peak: the weights and one tensor).
+  the default device, or placed by `shardings` (a pytree of `jax.sharding.Sharding`s shaped like
+  the params), read one tensor at a time (the peak: the weights and one tensor).
 
   `config=None` takes the released model, `Pi3Config.large()`, after checking that the tensor
   shapes are the release's; any other checkpoint raises a ValueError that names the dims its
@@ -196,13 +202,13 @@ def load_pi3(path: str | os.PathLike, config: Pi3Config | None = None):
   if bad:
     raise ValueError(f"{path} holds weights that are not float32, float16 or bfloat16: "
                      f"{_summary([f'{k} is {d}' for k, d in bad.items()])}")
-  return config, _read_params(path, table, dtypes)
+  return config, _read_params(path, table, dtypes, shardings)
 
 
 _FLOAT_DTYPES = {"F32": np.float32, "F16": np.float16, "BF16": ml_dtypes.bfloat16}
 
 
-def _read_params(path: str, table: dict, dtypes: dict[str, str]) -> dict:
+def _read_params(path: str, table: dict, dtypes: dict[str, str], shardings=None) -> dict:
   """The checkpoint's tensors as float32 jax arrays in Flax's layout, one tensor in memory at a time.
 
   safetensors' own reader maps the file, and every page it touches counts in the process's RSS
@@ -212,27 +218,40 @@ def _read_params(path: str, table: dict, dtypes: dict[str, str]) -> dict:
   written from there in Flax's layout, as float32 (bench/RESULTS.md has the time and the peak
   against torch's load).
   """
-  on_cpu = jax.default_backend() == "cpu"
   with open(path, "rb") as f:
     header_bytes = int.from_bytes(f.read(8), "little")
     header = json.loads(f.read(header_bytes))  # safe_open has checked it against the file
     offsets = {k: header[k]["data_offsets"] for k in table}
-    scratch = _empty_pages((max(stop - start for start, stop in offsets.values()),), np.uint8)
+    scratch = empty_pages((max(stop - start for start, stop in offsets.values()),), np.uint8)
     params = {}
     for key, (flax_path, _) in table.items():
       leaf, dtype, shape = flax_path[-1], _FLOAT_DTYPES[dtypes[key]], header[key]["shape"]
       start, stop = offsets[key]
       as_stored = leaf != "kernel" and dtype == np.float32
-      stored = (_empty_pages(shape, np.float32) if as_stored
+      stored = (empty_pages(shape, np.float32) if as_stored
                 else scratch[:stop - start].view(dtype).reshape(shape))
       f.seek(8 + header_bytes + start)
       f.readinto(stored.reshape(-1).view(np.uint8))
       array = stored if as_stored else _to_flax_float32(leaf, stored)
-      _set(params, flax_path, jax.dlpack.from_dlpack(array) if on_cpu else jax.device_put(array))
+      _set(params, flax_path, _place(array, _get(shardings, flax_path)))
   return params
 
 
-def _empty_pages(shape, dtype) -> np.ndarray:
+def _get(tree, path: tuple[str, ...]):
+  for name in path if tree is not None else ():
+    tree = tree[name]
+  return tree
+
+
+def _place(array: np.ndarray, sharding) -> jax.Array:
+  """A host buffer as a jax array on the default device or with `sharding`. On CPU an aligned
+  buffer (`empty_pages`) becomes the array without a copy; elsewhere each device gets its shard."""
+  if sharding is None:
+    return jax.device_put(array)
+  return jax.make_array_from_callback(array.shape, sharding, lambda index: array[index])
+
+
+def empty_pages(shape, dtype) -> np.ndarray:
   """np.empty on its own anonymous memory map. Page-aligned, so XLA:CPU adopts it without a copy;
   and not marked for transparent huge pages, as numpy marks its large arrays: where the kernel
   compacts memory for those on the fault (defrag=madvise), loading Pi3-large took 4x longer."""
@@ -247,7 +266,7 @@ def _to_flax_float32(leaf: str, stored: np.ndarray) -> np.ndarray:
   rows at a time, which keeps both sides in cache: 2-3x numpy's one-pass copy of a transposed
   view."""
   view = to_flax_layout(leaf, stored)
-  out = _empty_pages(view.shape, np.float32)
+  out = empty_pages(view.shape, np.float32)
   if view.ndim == 2 and leaf == "kernel":
     for row in range(0, stored.shape[0], 64):
       out[:, row:row + 64] = stored[row:row + 64].T
@@ -348,6 +367,18 @@ def check_converted_config(out_dir: str, expected: Pi3Config) -> None:
   if stored != expected:
     raise ValueError(f"the Pi3 in {out_dir} is {stored}, but the model config expects {expected}; "
                      "set config.model.pi3 to the checkpoint's dims")
+
+
+def load_base(path: str, config: Pi3Config, target: Any) -> Any:
+  """The Pi3 params a training config's `init.pi3_checkpoint` names, placed as `target`
+  (ShapeDtypeStructs with shardings) says: an upstream model.safetensors as it is, or a folder
+  that `save_converted` wrote (a conversion, or a base trained by satjax)."""
+  from satjax import checkpoint as ckpt
+
+  if os.path.isdir(path):
+    check_converted_config(path, config)
+    return ckpt.restore_params(os.path.join(path, "params"), target)
+  return load_pi3(path, config, jax.tree.map(lambda s: s.sharding, target))[1]
 
 
 def load_converted(out_dir: str) -> tuple[Pi3Config, Any]:
