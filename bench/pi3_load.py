@@ -11,8 +11,9 @@ each for Pi3-large). Then every measurement is a fresh process, the three sides 
 
 * torch: upstream's model built and the file loaded into it (`Pi3()`, then
   `safetensors.torch.load_model`: what `Pi3.from_pretrained` does), via bench/_torch_pi3_row.py;
-* safetensors: `satjax.models.convert.load_pi3` on the same file;
-* orbax: `satjax.models.convert.load_converted` on the conversion (what training reads).
+* safetensors: satjax's training load (`satjax.models.convert.load_base`, onto one device) of the
+  same file, as `init.pi3_checkpoint=model.safetensors` reads it;
+* orbax: the same load of the conversion (`init.pi3_checkpoint=<folder>`: an Orbax restore).
 
 Each reports the load's wall time, its peak RSS (ru_maxrss: the whole process), and the peak after
 one warm-up and --runs forwards of the row's images (all four upstream outputs), so the last column
@@ -93,12 +94,11 @@ def run_one(side: str, folder: str, row: str, runs: int) -> dict:
   jax.devices()  # the client's own memory is no part of the load
   client_rss = rss()
   t = time.perf_counter()
-  if side == "safetensors":
-    cfg, params = convert.load_pi3(os.path.join(folder, "model.safetensors"),
-                                   config(ROWS[row][0]))
-  else:
-    cfg, params = convert.load_converted(os.path.join(folder, "converted"))
-  jax.block_until_ready(params)
+  cfg = config(ROWS[row][0])
+  one_device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+  target = jax.tree.map(lambda s: s.update(sharding=one_device), convert.param_shapes(cfg))
+  path = os.path.join(folder, "model.safetensors" if side == "safetensors" else "converted")
+  params = jax.block_until_ready(convert.load_base(path, cfg, target))
   load_s, load_rss = time.perf_counter() - t, rss()
   forward = pi3_model.upstream_forward(Pi3(cfg))
   images = pi3_model.images(row)

@@ -24,18 +24,24 @@ def images(row: str):
 def build(row: str, dtype: str):
   """The row's model, its random weights and images: (Pi3 module, params, (B, N, H, W, 3))."""
   import jax
-  from satjax.models.convert import param_shapes
+  import numpy as np
+  from satjax.models.convert import empty_pages, param_shapes
   from satjax.models.pi3 import Pi3, Pi3Config
 
   cfg = getattr(Pi3Config, ROWS[row][0])(compute_dtype=dtype)
-  # Random weights leaf by leaf (`jit(model.init)` of the large model peaks at 2.4x the weights),
-  # each drawn and scaled in one program: no temporary leaf-sized buffer is left to the allocator.
-  shapes = param_shapes(cfg)
-  keys = jax.tree.unflatten(jax.tree.structure(shapes),
-                            jax.random.split(jax.random.key(0), len(jax.tree.leaves(shapes))))
-  draw = jax.jit(lambda key, shape: 0.02 * jax.random.normal(key, shape), static_argnums=1)
-  params = jax.tree.map(lambda s, k: draw(k, s.shape), shapes, keys)
-  return Pi3(cfg), jax.block_until_ready(params), images(row)
+  rng = np.random.default_rng(0)
+
+  def draw(shape):  # uniform with std 0.02 (5x faster than numpy's normal), drawn into the buffer
+    leaf = empty_pages(shape.shape, np.float32)  # that the jax array then is, as loading does
+    rng.random(out=leaf.reshape(-1), dtype=np.float32)
+    leaf -= 0.5
+    leaf *= 0.02 * 12 ** 0.5
+    return jax.device_put(leaf)
+
+  # Leaf by leaf on the host: `jit(model.init)` of the large model peaks at 2.4x the weights, and a
+  # jitted normal per leaf compiles a program per distinct shape (18-22 s of the large build).
+  params = jax.tree.map(draw, param_shapes(cfg))
+  return Pi3(cfg), params, images(row)
 
 
 def upstream_dims(preset: str) -> dict | None:

@@ -17,8 +17,9 @@ see bench/_torch_pi3_row.py), times a 2048x2048 float32 matmul in the same proce
 build (model construction and weights in memory; satjax's compile is its own column), then one
 untimed warm-up forward and the median of --runs forwards (satjax returns the four outputs upstream
 returns), and reports its peak RSS (ru_maxrss, the whole process, weights included). satjax's build
-is Pi3(cfg), its parameter shapes and a threefry normal per leaf, and so includes XLA compiling that
-RNG once per distinct leaf shape: most of it on the tiny model (re-drawing the weights takes 27 ms).
+is Pi3(cfg), its parameter shapes (a trace of its init) and numpy's uniform RNG per leaf, drawn
+into the buffers the jax arrays then are (as the safetensors loader reads into them); torch's is
+upstream's eager init.
 
 Threads: both processes are pinned (CPU affinity, set before they start) to the same first
 --threads cores of this one's; torch also gets `torch.set_num_threads(--threads)`, and XLA:CPU
