@@ -1,4 +1,4 @@
-"""Checkpoints on disk. The only module that imports orbax.
+"""Checkpoints on disk, and Orbax's barrier across processes. The only module that imports orbax.
 
 Two kinds:
 * a params folder (`save_params` / `restore_params`): one pytree, e.g. a converted Pi3 or a trained
@@ -12,6 +12,7 @@ Two kinds:
 """
 
 import hashlib
+import itertools
 import os
 import pathlib
 from collections.abc import Sequence
@@ -60,6 +61,16 @@ def content_hash(path: str | os.PathLike) -> str:
       for chunk in iter(lambda: f.read(1 << 20), b""):
         h.update(chunk)
   return h.hexdigest()
+
+
+_BARRIERS = itertools.count()  # every process passes the same barriers in the same order
+
+
+def wait_for_every_process(timeout_s: int = 3600) -> None:
+  """Blocks until every process of the run gets here (a no-op in a single process). It waits on
+  the coordination service, not in a collective: a CPU collective over gloo fails when a peer is
+  30 s late, and one host may well compile 30 s longer than another."""
+  ocp.multihost.get_barrier_sync_fn()(key=f"satjax_{next(_BARRIERS)}", timeout_ms=timeout_s * 1000)
 
 
 class Checkpointer:

@@ -369,6 +369,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
                             {k: v for k, v in batch.items() if k != pipeline.STATS_KEY})
       steps[stage] = jit_train_step(setup, stage, shapes).lower(
           setup.state_shapes, setup.frozen_shapes, shapes).compile()
+  checkpoint.wait_for_every_process()  # the hosts start stepping together, whoever compiled slower
 
   skipped, t_log, step_log, metrics = 0, time.perf_counter(), start, None
   for step in range(start, end):

@@ -212,11 +212,15 @@ def test_one_step_is_the_same_on_every_mesh(mesh_shape, one_device_step, tmp_pat
 
 
 TWO_PROCESSES = textwrap.dedent("""
-    import os, sys
+    import os, sys, time
     os.environ["XLA_FLAGS"] += " --xla_force_host_platform_device_count=4"
     sys.path.insert(0, {repo!r})
+    import jax
     from satjax import trainer
     trainer.initialize_distributed("127.0.0.1:{port}", 2, int(sys.argv[1]))
+    if sys.argv[1] == "1":  # this host compiles 35 s slower (a gloo collective waits 30 s)
+      compile = jax.stages.Lowered.compile
+      jax.stages.Lowered.compile = lambda *a, **k: (compile(*a, **k), time.sleep(35))[0]
     from tests.test_trainer import base_config
     trainer.train_and_evaluate(base_config((8, 1)), sys.argv[2])
 """)

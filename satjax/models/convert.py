@@ -238,7 +238,9 @@ def _read_params(path: str, table: dict, dtypes: dict[str, str], shardings=None)
 
 
 def _get(tree, path: tuple[str, ...]):
-  for name in path if tree is not None else ():
+  if tree is None:
+    return None
+  for name in path:
     tree = tree[name]
   return tree
 
