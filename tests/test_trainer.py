@@ -300,7 +300,8 @@ def test_a_missing_dataset_root_stops_before_anything_compiles(tmp_path):
 
 def test_the_base_loads_from_model_safetensors_or_a_converted_folder(pi3_fixtures, tmp_path):
   """init.pi3_checkpoint takes upstream's file as it is, or the folder the converter writes: the
-  same frozen Pi3 either way, placed with the mesh's shardings, and the run's meta hashes it."""
+  same frozen Pi3 either way, placed with the mesh's shardings; content_hash (the run's meta)
+  hashes the file's bytes, and a folder's files."""
   import hashlib
 
   from satjax import static_config
