@@ -1,7 +1,7 @@
 """Where the Pi3 forward's time goes: XLA's own trace of the compiled forward, summed by kind of op.
 
   python bench/pi3_profile.py                      # Pi3-large, 1x224x224, float32
-  python bench/pi3_profile.py --row=large_224_n2 --forwards=3
+  python bench/pi3_profile.py --row=large_224_n2 --forwards=3 --dtype=bfloat16
   python bench/pi3_profile.py --cpu_logits_group_bytes=1099511627776   # attention's heads at once
 
 Builds the row of bench/pi3_forward.py (random weights), compiles the forward once, traces --forwards
@@ -28,6 +28,7 @@ from bench import pi3_model, timing  # noqa: E402
 
 _ROW = flags.DEFINE_enum("row", "large_224_n1", list(timing.PI3_ROWS), "the forward to profile")
 _FORWARDS = flags.DEFINE_integer("forwards", 2, "traced forwards (after one untimed)")
+_DTYPE = flags.DEFINE_enum("dtype", "float32", ["float32", "bfloat16"], "Pi3's compute dtype")
 _GROUP_BYTES = flags.DEFINE_integer(
     "cpu_logits_group_bytes", None, "attention.CPU_LOGITS_GROUP_BYTES for this run (unset: the "
     "default); 1099511627776 runs all heads at once, as before head groups")
@@ -38,6 +39,7 @@ KINDS = (  # (kind, does an op scope belong to it), the first that matches
     ("dense layers (GEMM)", lambda s: bool(DENSE.search(s)) or "patch_embed" in s),
     ("attention: q k^T, softmax, p v", lambda s: "/attn/" in s and re.search(
         r"/attn/(dot_general|reduce_max|reduce_sum|exp|sub|div|add|mul)$", s) is not None),
+    ("casts (weights to the compute dtype)", lambda s: s.endswith("/convert_element_type")),
     ("q/k norms, RoPE, head layout", lambda s: "/attn/" in s),
     ("layer norms", lambda s: re.search(r"/norm\d?/", s) is not None),
     ("MLP activation", lambda s: "/mlp/" in s),
@@ -59,13 +61,13 @@ def kind_of(scope: str) -> str:
   return next(kind for kind, belongs in KINDS if belongs(scope))
 
 
-def profile(row: str, runs: int, group_bytes: int | None = None) -> dict:
+def profile(row: str, runs: int, group_bytes: int | None = None, dtype: str = "float32") -> dict:
   """{row, wall_s, kinds: {kind: seconds per forward}, device} of `runs` traced forwards."""
   import jax
   from satjax.models import attention
   if group_bytes is not None:
     attention.CPU_LOGITS_GROUP_BYTES = group_bytes
-  model, params, images = pi3_model.build(row, "float32")
+  model, params, images = pi3_model.build(row, dtype)
   forward = pi3_model.upstream_forward(model)
   compiled = forward.lower(params, images).compile()
   scopes = op_scopes(compiled.as_text())
@@ -90,7 +92,7 @@ def profile(row: str, runs: int, group_bytes: int | None = None) -> dict:
 
 def main(argv):
   del argv
-  r = profile(_ROW.value, _FORWARDS.value, _GROUP_BYTES.value)
+  r = profile(_ROW.value, _FORWARDS.value, _GROUP_BYTES.value, _DTYPE.value)
   total = sum(r["kinds"].values())
   print(f"| {r['row']}: kind of op | s per forward | share |")
   print("|---|---|---|")

@@ -7,7 +7,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from satjax.models import rope
+from satjax.models import dense, rope
 
 # What a masked key adds to its logit: exp of it is 0, yet it is finite far below any real logit, so
 # a sum with one stays finite and a row of masked keys gets uniform weights, never NaN.
@@ -60,7 +60,7 @@ def _attention(q: jax.Array, k: jax.Array, v: jax.Array, key_mask: jax.Array | N
   if key_mask is not None:
     logits = logits + key_bias(key_mask)[..., None, None, :]
   probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-  return jnp.matmul(probs, v)  # (..., heads, Tq, d)
+  return dense.matmul(probs, v)  # (..., heads, Tq, d)
 
 
 def key_bias(key_mask: jax.Array) -> jax.Array:
@@ -86,8 +86,9 @@ class Attention(nn.Module):
     # x (..., T, C); key_mask bool, broadcastable to (..., T)
     *lead, T, C = x.shape
     hd = C // self.num_heads
-    dense = lambda n, name: nn.Dense(n, dtype=self.dtype, kernel_init=self.kernel_init, name=name)
-    qkv = dense(3 * C, "qkv")(x).reshape(*lead, T, 3, self.num_heads, hd)
+    linear = lambda n, name: dense.Dense(n, dtype=self.dtype, kernel_init=self.kernel_init,
+                                         name=name)
+    qkv = linear(3 * C, "qkv")(x).reshape(*lead, T, 3, self.num_heads, hd)
     qkv = jnp.moveaxis(qkv, -4, -2)  # (..., 3, heads, T, hd): one transpose for all three
     q, k, v = qkv[..., 0, :, :, :], qkv[..., 1, :, :, :], qkv[..., 2, :, :, :]
     if self.qk_norm:
@@ -97,7 +98,7 @@ class Attention(nn.Module):
       q = rope.apply_rope2d(q, pos, self.rope_base)
       k = rope.apply_rope2d(k, pos, self.rope_base)
     out = jnp.moveaxis(dot_product_attention(q, k, v, key_mask), -3, -2)  # (..., T, heads, hd)
-    return dense(C, "proj")(out.reshape(*lead, T, C))
+    return linear(C, "proj")(out.reshape(*lead, T, C))
 
 
 class CrossAttention(nn.Module):
@@ -118,8 +119,8 @@ class CrossAttention(nn.Module):
     hd = C // self.num_heads
     if hd * self.num_heads != C:
       raise ValueError(f"width {C} is not a multiple of num_heads={self.num_heads}")
-    dense = lambda name: nn.Dense(C, dtype=self.dtype, kernel_init=self.kernel_init, name=name)
-    heads = lambda y, name: jnp.swapaxes(dense(name)(y).reshape(*y.shape[:-1], self.num_heads, hd),
+    linear = lambda name: dense.Dense(C, dtype=self.dtype, kernel_init=self.kernel_init, name=name)
+    heads = lambda y, name: jnp.swapaxes(linear(name)(y).reshape(*y.shape[:-1], self.num_heads, hd),
                                          -2, -3)  # (..., heads, T, hd)
     out = dot_product_attention(heads(x, "q"), heads(context, "k"), heads(context, "v"), key_mask)
-    return dense("proj")(jnp.swapaxes(out, -2, -3).reshape(*lead, Tq, C))
+    return linear("proj")(jnp.swapaxes(out, -2, -3).reshape(*lead, Tq, C))

@@ -8,6 +8,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from satjax.models import dense
 from satjax.models.attention import Attention, CrossAttention, torch_linear_init
 
 # Upstream uses PyTorch's exact (erf) GELU; Flax's default is the tanh approximation.
@@ -27,8 +28,9 @@ class Mlp(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     C = x.shape[-1]
-    x = gelu(nn.Dense(self.hidden_dim, dtype=self.dtype, kernel_init=self.kernel_init, name="fc1")(x))
-    return nn.Dense(C, dtype=self.dtype, kernel_init=self.kernel_init, name="fc2")(x)
+    linear = lambda n, name: dense.Dense(n, dtype=self.dtype, kernel_init=self.kernel_init, name=name)
+    x = gelu(linear(self.hidden_dim, "fc1")(x))
+    return linear(C, "fc2")(x)
 
 
 class LayerScale(nn.Module):
