@@ -1,7 +1,8 @@
 """One row of bench/pi3_vs_torch.py on upstream PyTorch Pi3, run by a python that has torch.
 
   /path/to/torch/python bench/_torch_pi3_row.py '{"row": "large_224_n1", "B": 1, "N": 1, "H": 224,
-      "W": 224, "runs": 5, "threads": 2, "upstream_dir": "/path/to/Pi3", "dims": null}'
+      "W": 224, "runs": 5, "threads": 2, "upstream_dir": "/path/to/Pi3", "dims": null,
+      "dtype": "float32"}'
 
 bench/pi3_vs_torch.py runs it, one fresh process per measurement; it prints one JSON line last. It
 needs torch, numpy and huggingface_hub (what `pi3.models.pi3` imports) and an upstream checkout
@@ -15,7 +16,10 @@ upstream constructor has no size arguments, so for the tiny row "dims" (Pi3Confi
 applied the way tests/fixtures/pi3/config.json "how_built" did for the parity fixture: the real
 `Pi3.__init__` runs while five factory names in `pi3.models.pi3` call the same upstream classes
 with the smaller sizes; then the decoder list is cut to its depth and the register token remade at
-the trunk width. `forward()` is upstream's, untouched.
+the trunk width. `forward()` is upstream's, untouched. "dtype": "bfloat16" runs it under
+`torch.autocast("cpu", dtype=torch.bfloat16)` (the weights stay float32), with the three heads'
+modules under CPU autocast off: upstream turns autocast off for them with `device_type="cuda"`,
+which on CPU leaves it on (and the camera head's LU then fails: no bfloat16 kernel).
 """
 
 import json
@@ -103,11 +107,16 @@ def run(spec: dict) -> dict:
   model = model.float().eval()
   build_s = time.perf_counter() - t
   build_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
-  with torch.inference_mode():  # no_grad, and no version counters either (as TIMINGS.md)
+  bf16 = spec.get("dtype", "float32") == "bfloat16"
+  if bf16:
+    for head in (model.point_head, model.conf_head, model.camera_head):
+      head.forward = torch.autocast("cpu", enabled=False)(head.forward)
+  # inference_mode: no grad, and no version counters either (as TIMINGS.md)
+  with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
     seconds = timing.median_seconds(lambda: model(images), spec["runs"])
   return dict(row=spec["row"], build_s=build_s, build_rss_gib=build_rss,
               n_params=sum(p.numel() for p in model.parameters()), forward_s=seconds,
-              peak_gflops=peak,
+              peak_gflops=peak, dtype=spec.get("dtype", "float32"),
               peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20,
               threads=torch.get_num_threads(), cpus=len(os.sched_getaffinity(0)),
               torch=torch.__version__)

@@ -2,12 +2,14 @@
 
   python bench/pi3_forward.py                       # all rows, float32, a fresh process per row
   python bench/pi3_forward.py --dtypes=float32,bfloat16 --rows=large_224_n1
+  python bench/pi3_forward.py --dtypes=bfloat16 --hold_as_read   # bf16 weights, cast once
 
 FLOPs are the matmul/conv FLOPs of the analytic model in tests/fixtures/pi3/TIMINGS.md (2 per
 multiply-add; softmax, norms and elementwise work not counted), so GFLOP/s compares with the
 upstream PyTorch numbers there. The peak is a 2048x2048 float32 matmul timed in the same process.
 Rows use random weights (speed does not depend on their values); peak RSS is the whole process's,
-weights included, as in TIMINGS.md.
+weights included, as in TIMINGS.md. --hold_as_read holds the weights a 16-bit forward casts in that
+dtype (`satjax.models.precision.cast_as_read`, once, in the build), as inference may.
 """
 
 import json
@@ -28,6 +30,8 @@ _DTYPES = flags.DEFINE_list("dtypes", ["float32"], "compute dtypes")
 _RUNS = flags.DEFINE_integer("runs", 5, "timed forwards per row (after one warm-up)")
 _XLA_FLAGS = flags.DEFINE_string("xla_flags", "", "XLA_FLAGS for the row processes, e.g. "
                                   "--xla_cpu_use_xnnpack=true")
+_HOLD = flags.DEFINE_bool("hold_as_read", False, "hold the weights in the dtype the forward reads "
+                          "them in (precision.cast_as_read), not float32 cast on every forward")
 _ONE = flags.DEFINE_string("one", None, "internal: run one 'row:dtype' in this process")
 
 
@@ -54,7 +58,7 @@ def pi3_flops(cfg, B: int, N: int, H: int, W: int) -> float:
   return flops
 
 
-def run_one(row: str, dtype: str, runs: int) -> dict:
+def run_one(row: str, dtype: str, runs: int, hold_as_read: bool = False) -> dict:
   import jax
   import jax.numpy as jnp
 
@@ -64,6 +68,9 @@ def run_one(row: str, dtype: str, runs: int) -> dict:
 
   t = time.perf_counter()  # build: the model and its random weights, in memory
   model, params, images = build(row, dtype)
+  if hold_as_read:
+    from satjax.models import precision
+    params = precision.cast_as_read(lambda p, x: model.apply({"params": p}, x), params, images)
   build_s = time.perf_counter() - t
   forward = upstream_forward(model)
   t = time.perf_counter()
@@ -83,7 +90,7 @@ def main(argv):
   del argv
   if _ONE.value:
     row, dtype = _ONE.value.split(":")
-    print(json.dumps(run_one(row, dtype, _RUNS.value)))
+    print(json.dumps(run_one(row, dtype, _RUNS.value, _HOLD.value)))
     return
   load = os.getloadavg()  # other work on the machine skews every number: say so
   print("| preset | N | HxW | dtype | compile s | median fwd s | GFLOP | GFLOP/s | matmul peak GFLOP/s "
@@ -92,8 +99,8 @@ def main(argv):
   device = "?"
   for dtype in _DTYPES.value:
     for row in _ROWS.value:
-      r = timing.run_isolated(__file__, [f"--one={row}:{dtype}", f"--runs={_RUNS.value}"],
-                              _XLA_FLAGS.value)
+      r = timing.run_isolated(__file__, [f"--one={row}:{dtype}", f"--runs={_RUNS.value}",
+                                         f"--hold_as_read={_HOLD.value}"], _XLA_FLAGS.value)
       if isinstance(r, str):
         print(f"| {row} | {dtype} | failed: {r} |")
         continue
@@ -101,7 +108,7 @@ def main(argv):
       print(f"| {r['preset']} | {r['N']} | {r['HxW']} | {dtype} | {r['compile_s']:.1f} | "
             f"{r['forward_s']:.4f} | {r['gflop']:.1f} | {r['gflops']:.0f} | {r['peak_gflops']:.0f} | "
             f"{100 * r['gflops'] / r['peak_gflops']:.0f}% | {r['peak_rss_gib']:.2f} |", flush=True)
-  print(f"device: {device}; XLA_FLAGS: '{_XLA_FLAGS.value}'; "
+  print(f"device: {device}; XLA_FLAGS: '{_XLA_FLAGS.value}'; hold_as_read: {_HOLD.value}; "
         f"load average before: {load[0]:.2f}, after: {os.getloadavg()[0]:.2f}")
 
 

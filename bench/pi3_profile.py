@@ -34,7 +34,7 @@ _GROUP_BYTES = flags.DEFINE_integer(
     "default); 1099511627776 runs all heads at once, as before head groups")
 
 DENSE = re.compile(r"/(qkv|proj|fc1|fc2|projects|linear_out|more_mlps_\d|res_conv\d|fc_t|fc_rot)/"
-                   r"(dot_general|conv)")
+                   r"(dot_general|conv_general_dilated)")
 KINDS = (  # (kind, does an op scope belong to it), the first that matches
     ("dense layers (GEMM)", lambda s: bool(DENSE.search(s)) or "patch_embed" in s),
     ("attention: q k^T, softmax, p v", lambda s: "/attn/" in s and re.search(

@@ -5,6 +5,7 @@
   python bench/pi3_vs_torch.py --torch_python=... --upstream_dir=... \\
       --rows=tiny --alternations=1 --runs=2         # a quick check, both sides
   python bench/pi3_vs_torch.py --rows=tiny            # no torch python: the satjax side only
+  python bench/pi3_vs_torch.py --torch_python=... --upstream_dir=... --dtype=bfloat16
 
 Every measurement is a fresh process: in each alternation, each row runs upstream torch
 (bench/_torch_pi3_row.py under --torch_python, the upstream checkout on its sys.path), then satjax
@@ -20,6 +21,13 @@ returns), and reports its peak RSS (ru_maxrss, the whole process, weights includ
 is Pi3(cfg), its parameter shapes (a trace of its init) and numpy's uniform RNG per leaf, drawn
 into the buffers the jax arrays then are (as the safetensors loader reads into them); torch's is
 upstream's eager init.
+
+--dtype=bfloat16 computes in bfloat16 on both sides, weights kept in float32: satjax's
+`compute_dtype`, torch's `torch.autocast("cpu", dtype=torch.bfloat16)` around upstream's forward.
+Upstream turns autocast off for its heads with `device_type="cuda"`, which leaves CPU autocast on,
+so bench/_torch_pi3_row.py turns it off around the three heads' modules: float32 heads on both
+sides, as upstream runs them on GPU. With --hold_as_read satjax holds the weights its forward casts
+in bfloat16, cast once before timing (torch's autocast casts them on every forward).
 
 Threads: both processes are pinned (CPU affinity, set before they start) to the same first
 --threads cores of this one's; torch also gets `torch.set_num_threads(--threads)`, and XLA:CPU
@@ -52,6 +60,10 @@ _ROWS = flags.DEFINE_list("rows", ["large_224_n1", "large_224_n2", "large_280x50
 _ALTERNATIONS = flags.DEFINE_integer("alternations", 2, "times the whole torch/satjax round runs")
 _RUNS = flags.DEFINE_integer("runs", 5, "timed forwards per process (after one warm-up)")
 _THREADS = flags.DEFINE_integer("threads", 2, "cores both processes are pinned to")
+_DTYPE = flags.DEFINE_enum("dtype", "float32", ["float32", "bfloat16"],
+                           "compute dtype of both sides (weights stay float32)")
+_HOLD = flags.DEFINE_bool("hold_as_read", False, "satjax holds the weights in the dtype its "
+                          "forward reads them in (bench/pi3_forward.py --hold_as_read)")
 
 
 def measure(side: str, row: str, cpus: list[int], dims: dict | None) -> dict | str:
@@ -60,12 +72,13 @@ def measure(side: str, row: str, cpus: list[int], dims: dict | None) -> dict | s
   if side == "torch":
     _, B, N, H, W = ROWS[row]
     spec = dict(row=row, B=B, N=N, H=H, W=W, runs=_RUNS.value, threads=_THREADS.value,
-                upstream_dir=os.path.abspath(_UPSTREAM_DIR.value), dims=dims)
+                upstream_dir=os.path.abspath(_UPSTREAM_DIR.value), dims=dims, dtype=_DTYPE.value)
     r = timing.run_isolated(os.path.join(HERE, "_torch_pi3_row.py"), [json.dumps(spec)],
                             python=_TORCH_PYTHON.value, cpus=cpus)
   else:
     r = timing.run_isolated(os.path.join(HERE, "pi3_forward.py"),
-                            [f"--one={row}:float32", f"--runs={_RUNS.value}"], cpus=cpus)
+                            [f"--one={row}:{_DTYPE.value}", f"--runs={_RUNS.value}",
+                             f"--hold_as_read={_HOLD.value}"], cpus=cpus)
   if isinstance(r, dict):
     r["process_s"] = time.perf_counter() - t
   return r
@@ -90,7 +103,8 @@ def main(argv):
 
   load = os.getloadavg()  # other work on the machine skews every number: say so
   print(f"load average at start: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; both sides pinned to "
-        f"cores {cpus} (--threads={_THREADS.value}); "
+        f"cores {cpus} (--threads={_THREADS.value}); compute dtype {_DTYPE.value}; "
+        f"satjax weights held as read: {_HOLD.value}; "
         f"XLA_FLAGS: '{os.environ.get('XLA_FLAGS', '')}'")
   if _TORCH_PYTHON.value:
     print(f"torch: {_TORCH_PYTHON.value}; upstream: {_UPSTREAM_DIR.value} at "

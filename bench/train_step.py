@@ -56,7 +56,7 @@ def _config(preset: str, batch: int, views: int, hw, sat: int, remat: bool):
   else:
     c = kitti.get_config()
     c.init.pi3_checkpoint = ""
-    c.model.pi3.compute_dtype = "float32"  # the CPU has no fast bfloat16 path
+    c.model.pi3.compute_dtype = "float32"  # as bench/RESULTS.md's rows were measured
     c.model.pi3.remat = remat
     c.model.satellite_input_size = sat
     c.data.meters_per_pixel = 0.8

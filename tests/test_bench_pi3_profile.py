@@ -7,6 +7,8 @@ def test_scopes_fall_into_their_kinds():
   kind = pi3_profile.kind_of
   assert kind("Pi3/decoder_3/attn/qkv/dot_general") == "dense layers (GEMM)"
   assert kind("Pi3/encoder/patch_embed/proj/conv_general_dilated") == "dense layers (GEMM)"
+  assert kind("Pi3/decoder_3/mlp/fc1/cond/branch_0_fun/dot_general") == "dense layers (GEMM)"
+  assert kind("Pi3/decoder_3/mlp/fc1/convert_element_type") == "casts (weights to the compute dtype)"
   assert kind("Pi3/decoder_3/attn/dot_general") == "attention: q k^T, softmax, p v"
   assert kind("Pi3/decoder_3/attn/reduce_max") == "attention: q k^T, softmax, p v"
   assert kind("Pi3/decoder_3/attn/cond/branch_0_fun/dot_general") == "attention: q k^T, softmax, p v"

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from satjax.models import attention, convert
+from satjax.models import attention, convert, precision
 from satjax.models.attention import dot_product_attention
 from satjax.models.pi3 import HEAD_DECODERS, Pi3, Pi3Config, check_image_shape
 
@@ -128,6 +128,25 @@ def test_bfloat16_compute_keeps_float32_params_and_heads(fixture_model):
   assert rel < 0.05, rel
   assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(params))
 
+
+
+def test_bfloat16_weights_held_as_read_change_no_output(fixture_model):
+  """precision.cast_as_read on Pi3: the leaves the bfloat16 model casts are held in bfloat16 (the
+  float32 heads' stay), and the outputs are the same to the bit."""
+  config, params = fixture_model
+  p = config.encoder.patch_size
+  images = jax.random.uniform(jax.random.key(1), (1, 2, 2 * p, 2 * p, 3))
+  bf16_config = dataclasses.replace(config, compute_dtype="bfloat16")
+  held = precision.cast_as_read(lambda p, x: Pi3(bf16_config).apply({"params": p}, x), params,
+                                jax.ShapeDtypeStruct(images.shape, images.dtype))
+  dtypes = {"/".join(k.key for k in path): x.dtype
+            for path, x in jax.tree_util.tree_leaves_with_path(held)}
+  assert dtypes["decoder_0/attn/qkv/kernel"] == jnp.bfloat16
+  assert dtypes["camera_head/fc_t/kernel"] == jnp.float32  # upstream's float32 heads
+  assert sum(d == jnp.bfloat16 for d in dtypes.values()) > len(dtypes) // 2
+  ours, theirs = forward(bf16_config, held, images), forward(bf16_config, params, images)
+  for name in OUTPUTS:
+    np.testing.assert_array_equal(ours[name], theirs[name], err_msg=name)
 
 def test_remat_changes_nothing_but_memory():
   tiny = Pi3Config.tiny()

@@ -7,7 +7,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from satjax.models import dense, rope
+from satjax.models import precision, rope
 
 # What a masked key adds to its logit: exp of it is 0, yet it is finite far below any real logit, so
 # a sum with one stays finite and a row of masked keys gets uniform weights, never NaN.
@@ -60,7 +60,7 @@ def _attention(q: jax.Array, k: jax.Array, v: jax.Array, key_mask: jax.Array | N
   if key_mask is not None:
     logits = logits + key_bias(key_mask)[..., None, None, :]
   probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-  return dense.matmul(probs, v)  # (..., heads, Tq, d)
+  return precision.matmul(probs, v)  # (..., heads, Tq, d)
 
 
 def key_bias(key_mask: jax.Array) -> jax.Array:
@@ -86,7 +86,7 @@ class Attention(nn.Module):
     # x (..., T, C); key_mask bool, broadcastable to (..., T)
     *lead, T, C = x.shape
     hd = C // self.num_heads
-    linear = lambda n, name: dense.Dense(n, dtype=self.dtype, kernel_init=self.kernel_init,
+    linear = lambda n, name: precision.Dense(n, dtype=self.dtype, kernel_init=self.kernel_init,
                                          name=name)
     qkv = linear(3 * C, "qkv")(x).reshape(*lead, T, 3, self.num_heads, hd)
     qkv = jnp.moveaxis(qkv, -4, -2)  # (..., 3, heads, T, hd): one transpose for all three
@@ -119,7 +119,7 @@ class CrossAttention(nn.Module):
     hd = C // self.num_heads
     if hd * self.num_heads != C:
       raise ValueError(f"width {C} is not a multiple of num_heads={self.num_heads}")
-    linear = lambda name: dense.Dense(C, dtype=self.dtype, kernel_init=self.kernel_init, name=name)
+    linear = lambda name: precision.Dense(C, dtype=self.dtype, kernel_init=self.kernel_init, name=name)
     heads = lambda y, name: jnp.swapaxes(linear(name)(y).reshape(*y.shape[:-1], self.num_heads, hd),
                                          -2, -3)  # (..., heads, T, hd)
     out = dot_product_attention(heads(x, "q"), heads(context, "k"), heads(context, "v"), key_mask)

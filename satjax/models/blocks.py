@@ -8,7 +8,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from satjax.models import dense
+from satjax.models import precision
 from satjax.models.attention import Attention, CrossAttention, torch_linear_init
 
 # Upstream uses PyTorch's exact (erf) GELU; Flax's default is the tanh approximation.
@@ -28,7 +28,7 @@ class Mlp(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     C = x.shape[-1]
-    linear = lambda n, name: dense.Dense(n, dtype=self.dtype, kernel_init=self.kernel_init, name=name)
+    linear = lambda n, name: precision.Dense(n, dtype=self.dtype, kernel_init=self.kernel_init, name=name)
     x = gelu(linear(self.hidden_dim, "fc1")(x))
     return linear(C, "fc2")(x)
 

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from satjax import geometry
-from satjax.models import dense, rope
+from satjax.models import precision, rope
 from satjax.models.blocks import Block
 from satjax.models.vit import DinoV2, ViTConfig
 
@@ -105,12 +105,12 @@ class TransformerDecoder(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array, pos: jax.Array) -> jax.Array:
     cfg = self.config
-    x = dense.Dense(cfg.width, dtype=self.dtype, name="projects")(x)
+    x = precision.Dense(cfg.width, dtype=self.dtype, name="projects")(x)
     block = nn.remat(Block) if self.remat else Block
     for i in range(cfg.depth):
       x = block(cfg.num_heads, cfg.mlp_dim, rope_base=self.rope_base, dtype=self.dtype,
                 name=f"blocks_{i}")(x, pos)
-    return dense.Dense(cfg.out_dim, dtype=self.dtype, name="linear_out")(x)
+    return precision.Dense(cfg.out_dim, dtype=self.dtype, name="linear_out")(x)
 
 
 def unpatchify(x: jax.Array, N: int, h: int, w: int, channels: int, patch_size: int) -> jax.Array:

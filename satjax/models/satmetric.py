@@ -45,7 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from satjax import geometry
-from satjax.models import dense
+from satjax.models import precision
 from satjax.models.blocks import BidirectionalBlock, Block, gelu, layer_norm
 from satjax.models.heads import CorrectionHead, OffsetHead, ScaleHead
 from satjax.models.pi3 import (Pi3, Pi3Config, check_image_shape, flat_intermediates,
@@ -143,7 +143,7 @@ class Fusion(nn.Module):
     if (sat is not None) != self.use_satellite:
       raise ValueError(f"Fusion(use_satellite={self.use_satellite}) got sat={sat is not None}")
     B, N, P, _ = ground.shape
-    ground = dense.Dense(self.dim, dtype=self.dtype, name="ground_proj")(ground)  # (B, N, P, d)
+    ground = precision.Dense(self.dim, dtype=self.dtype, name="ground_proj")(ground)  # (B, N, P, d)
     # The fusion sees the ground tokens as one unordered set; C is view 0's pose, so mark view 0.
     query = self.param("query_view_embed", nn.initializers.normal(0.02), (self.dim,))
     ground = ground.at[:, 0].add(query.astype(ground.dtype)).reshape(B, N * P, self.dim)
@@ -153,7 +153,7 @@ class Fusion(nn.Module):
         ground = Block(self.num_heads, self.mlp_dim, dtype=self.dtype, name=f"layers_{i}")(
             ground, key_mask=mask)
       return None, layer_norm("ground_norm", self.dtype)(ground)
-    sat = dense.Dense(self.dim, dtype=self.dtype, name="sat_proj")(sat)  # (B, M, d)
+    sat = precision.Dense(self.dim, dtype=self.dtype, name="sat_proj")(sat)  # (B, M, d)
     for i in range(self.layers):
       sat, ground = BidirectionalBlock(self.num_heads, self.mlp_dim, self.dtype,
                                        name=f"layers_{i}")(sat, ground, mask)

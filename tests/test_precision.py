@@ -1,4 +1,5 @@
-"""satjax.models.dense: 16-bit products summed in float32 on CPU, lax's own dot elsewhere."""
+"""satjax.models.precision: 16-bit products summed in float32 on CPU (lax's own dot elsewhere), and
+weights held in the dtype a function reads them in (on Pi3: tests/test_pi3.py)."""
 
 import re
 
@@ -8,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from satjax.models import dense
+from satjax.models import precision
 
 DIMS = (((1,), (0,)), ((), ()))  # (M, K) x (K, N)
 
@@ -27,17 +28,17 @@ def dot_result_types(module_text: str) -> list[str]:
 @pytest.mark.parametrize("dtype", [jnp.bfloat16, jnp.float16])
 def test_a_16_bit_product_is_summed_in_float32_on_cpu_and_cast_back(dtype):
   a, b = operands(dtype)
-  out = jax.jit(lambda a, b: dense.dot_general(a, b, DIMS))(a, b)
+  out = jax.jit(lambda a, b: precision.dot_general(a, b, DIMS))(a, b)
   assert out.dtype == dtype
   summed = jax.lax.dot_general(a, b, DIMS, preferred_element_type=jnp.float32).astype(dtype)
   np.testing.assert_array_equal(np.asarray(out, np.float32), np.asarray(summed, np.float32))
-  cpu = jax.jit(lambda a, b: dense.dot_general(a, b, DIMS)).lower(a, b).as_text()
+  cpu = jax.jit(lambda a, b: precision.dot_general(a, b, DIMS)).lower(a, b).as_text()
   assert dot_result_types(cpu) == ["f32"]
 
 
 def test_elsewhere_the_dot_is_lax_own():
   a, b = operands(jnp.bfloat16)
-  exported = jax.export.export(jax.jit(lambda a, b: dense.dot_general(a, b, DIMS)),
+  exported = jax.export.export(jax.jit(lambda a, b: precision.dot_general(a, b, DIMS)),
                                platforms=["cuda", "tpu"])(a, b)
   # One dot per platform, each summing into bfloat16 as lax does: no float32 result, no cast.
   assert set(dot_result_types(exported.mlir_module())) == {"bf16"}
@@ -45,18 +46,18 @@ def test_elsewhere_the_dot_is_lax_own():
 
 def test_float32_is_untouched():
   a, b = operands(jnp.float32)
-  ours = jax.make_jaxpr(lambda a, b: dense.dot_general(a, b, DIMS))(a, b)
+  ours = jax.make_jaxpr(lambda a, b: precision.dot_general(a, b, DIMS))(a, b)
   lax = jax.make_jaxpr(lambda a, b: jax.lax.dot_general(a, b, DIMS))(a, b)
   assert str(ours) == str(lax)
   x = jnp.ones((2, 3, 5, 7))
-  assert str(jax.make_jaxpr(dense.matmul)(x, jnp.swapaxes(x, -1, -2))) == str(
+  assert str(jax.make_jaxpr(precision.matmul)(x, jnp.swapaxes(x, -1, -2))) == str(
       jax.make_jaxpr(jnp.matmul)(x, jnp.swapaxes(x, -1, -2)))
 
 
 def test_batched_matmul_broadcasts_as_jnp_matmul():
   probs = jax.random.uniform(jax.random.key(2), (2, 4, 9, 11)).astype(jnp.bfloat16)
   v = jax.random.normal(jax.random.key(3), (1, 4, 11, 8)).astype(jnp.bfloat16)
-  out = jax.jit(dense.matmul)(probs, v)
+  out = jax.jit(precision.matmul)(probs, v)
   assert out.shape == (2, 4, 9, 8) and out.dtype == jnp.bfloat16
   summed = jnp.matmul(probs, v, preferred_element_type=jnp.float32).astype(jnp.bfloat16)
   np.testing.assert_array_equal(np.asarray(out, np.float32), np.asarray(summed, np.float32))
@@ -64,7 +65,7 @@ def test_batched_matmul_broadcasts_as_jnp_matmul():
 
 def test_a_bfloat16_dense_layer_has_the_gradients_of_its_float32_sum():
   x = jax.random.normal(jax.random.key(4), (3, 16))
-  layer, plain = dense.Dense(8, dtype=jnp.bfloat16), nn.Dense(8, dtype=jnp.bfloat16)
+  layer, plain = precision.Dense(8, dtype=jnp.bfloat16), nn.Dense(8, dtype=jnp.bfloat16)
   params = layer.init(jax.random.key(5), x)
   assert jax.tree.map(jnp.shape, params) == jax.tree.map(jnp.shape, plain.init(jax.random.key(5), x))
   loss = lambda p, x: jnp.sum(layer.apply(p, x).astype(jnp.float32) ** 2)
@@ -78,3 +79,19 @@ def test_a_bfloat16_dense_layer_has_the_gradients_of_its_float32_sum():
   for g, r in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs)):
     assert g.dtype == jnp.float32 and np.isfinite(g).all()
     np.testing.assert_allclose(g, r, rtol=1e-6, atol=1e-6)
+
+
+def test_cast_as_read_keeps_a_leaf_read_any_other_way():
+  params = {"cast": jnp.ones(3), "both": jnp.ones(3), "plain": jnp.ones(3), "in_jit": jnp.ones(3),
+            "two": jnp.ones(3)}
+  half = lambda x: x.astype(jnp.bfloat16)
+
+  def fn(p):
+    inner = jax.jit(lambda a: half(a) * 2)(p["in_jit"])
+    return (half(p["cast"]), half(p["both"]) + 1, p["both"] * 2, p["plain"], inner,
+            half(p["two"]), p["two"].astype(jnp.float16))
+
+  held = precision.cast_as_read(fn, params)
+  assert {k: v.dtype for k, v in held.items()} == {
+      "cast": jnp.bfloat16, "both": jnp.float32, "plain": jnp.float32, "in_jit": jnp.bfloat16,
+      "two": jnp.float32}
