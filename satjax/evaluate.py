@@ -36,7 +36,7 @@ import numpy as np
 
 from satjax import bev, geometry, losses, metrics, objective, viz
 from satjax.data import geo, pipeline
-from satjax.models import satmetric
+from satjax.models import precision, satmetric
 
 MIN_CONFIDENCE = 0.1  # on sigmoid(conf): Pi3's own threshold for its point clouds
 
@@ -88,6 +88,16 @@ def make_predict(model: satmetric.SatMetricConfig, obj: objective.ObjectiveConfi
     return out
 
   return jax.jit(predict, out_shardings=sharding)
+
+
+def held_for_inference(model: satmetric.SatMetricConfig, predict: Callable, params: Any,
+                       batch: dict[str, Any]) -> Any:
+  """With a 16-bit compute dtype, params with the weights the model casts to it held cast
+  (`precision.cast_as_read` on `predict`): the same predictions to the bit, without casting them
+  again for every batch (on a CPU, half the time of a bf16 Pi3-large forward). float32: params."""
+  if jnp.dtype(model.pi3.compute_dtype).itemsize >= 4:
+    return params
+  return precision.cast_as_read(predict, params, batch)
 
 
 def only_view_0(batch: dict[str, Any]) -> dict[str, Any]:
@@ -462,6 +472,7 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
   max_samples = int(config.eval.get("max_samples", -1))
   out_dir = os.path.join(workdir, "eval")
   results: dict[str, dict[str, Any]] = {p: {} for p in protocols}
+  held = None  # params as predict reads them, from the first batch on
   for source_name, source in data_sources.eval_sources(config).items():
     if max_samples > 0:
       source = _First(source, max_samples)
@@ -471,8 +482,9 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
     for host_batch in _host_batches(source_name, source, data_config):
       outs = {}  # view0_only -> this host's rows of the prediction
       for view0 in sorted({r.view0_only for r in runs.values()}):
-        b = only_view_0(host_batch) if view0 else host_batch
-        outs[view0] = _host_rows(predict(params, pipeline.make_global_batch(b, batch_sh)))
+        b = pipeline.make_global_batch(only_view_0(host_batch) if view0 else host_batch, batch_sh)
+        held = held_for_inference(model, predict, params, b) if held is None else held
+        outs[view0] = _host_rows(predict(held, b))
       for run in runs.values():
         run.update(host_batch, outs[run.view0_only])
       if pictures is None:

@@ -625,6 +625,28 @@ def test_in_process_evaluation_matches_eval_py_and_scores_a_prediction_file(eval
                              atol=1e-4)
 
 
+def test_bfloat16_evaluation_holds_the_weights_it_casts_and_predicts_the_same(restored):
+  from satjax import sharding, static_config
+  from satjax.models import satmetric
+  params, _, mesh = restored
+  config = smoke_config()
+  config.model.pi3.compute_dtype = "bfloat16"
+  model = static_config.to_dataclass(satmetric.SatMetricConfig, config.model)
+  batch_sh = sharding.batch_sharding(mesh)
+  predict = evaluate.make_predict(model, evaluate._objective_config(config), batch_sh)
+  source = data_sources.eval_sources(config)[SOURCE]
+  host = next(iter(pipeline.build_dataset(source, evaluate.eval_data_config(config))))
+  batch = pipeline.make_global_batch(host, batch_sh)
+  held = evaluate.held_for_inference(model, predict, params, batch)
+  dtypes = [x.dtype for x in jax.tree.leaves(held)]
+  assert jnp.bfloat16 in dtypes and jnp.float32 in dtypes  # the float32 heads keep theirs
+  ours, theirs = predict(held, batch), predict(params, batch)
+  for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(ours), jax.tree.leaves(theirs)):
+    np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
+  f32 = static_config.to_dataclass(satmetric.SatMetricConfig, smoke_config().model)
+  assert evaluate.held_for_inference(f32, predict, params, batch) is params
+
+
 # --------------------------------------------------------------------------------------------------
 # Every protocol on the dataset fixtures
 
