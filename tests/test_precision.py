@@ -67,7 +67,8 @@ def test_a_bfloat16_dense_layer_has_the_gradients_of_its_float32_sum():
   x = jax.random.normal(jax.random.key(4), (3, 16))
   layer, plain = precision.Dense(8, dtype=jnp.bfloat16), nn.Dense(8, dtype=jnp.bfloat16)
   params = layer.init(jax.random.key(5), x)
-  assert jax.tree.map(jnp.shape, params) == jax.tree.map(jnp.shape, plain.init(jax.random.key(5), x))
+  shapes = lambda p: jax.tree.map(jnp.shape, p)
+  assert shapes(params) == shapes(plain.init(jax.random.key(5), x))  # the same parameters
   loss = lambda p, x: jnp.sum(layer.apply(p, x).astype(jnp.float32) ** 2)
 
   def reference(p, x):  # the same sums by hand: bf16 operands, float32 product, bf16 result

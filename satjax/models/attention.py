@@ -87,7 +87,7 @@ class Attention(nn.Module):
     *lead, T, C = x.shape
     hd = C // self.num_heads
     linear = lambda n, name: precision.Dense(n, dtype=self.dtype, kernel_init=self.kernel_init,
-                                         name=name)
+                                             name=name)
     qkv = linear(3 * C, "qkv")(x).reshape(*lead, T, 3, self.num_heads, hd)
     qkv = jnp.moveaxis(qkv, -4, -2)  # (..., 3, heads, T, hd): one transpose for all three
     q, k, v = qkv[..., 0, :, :, :], qkv[..., 1, :, :, :], qkv[..., 2, :, :, :]
@@ -119,7 +119,8 @@ class CrossAttention(nn.Module):
     hd = C // self.num_heads
     if hd * self.num_heads != C:
       raise ValueError(f"width {C} is not a multiple of num_heads={self.num_heads}")
-    linear = lambda name: precision.Dense(C, dtype=self.dtype, kernel_init=self.kernel_init, name=name)
+    linear = lambda name: precision.Dense(C, dtype=self.dtype, kernel_init=self.kernel_init,
+                                          name=name)
     heads = lambda y, name: jnp.swapaxes(linear(name)(y).reshape(*y.shape[:-1], self.num_heads, hd),
                                          -2, -3)  # (..., heads, T, hd)
     out = dot_product_attention(heads(x, "q"), heads(context, "k"), heads(context, "v"), key_mask)

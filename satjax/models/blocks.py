@@ -28,7 +28,8 @@ class Mlp(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     C = x.shape[-1]
-    linear = lambda n, name: precision.Dense(n, dtype=self.dtype, kernel_init=self.kernel_init, name=name)
+    linear = lambda n, name: precision.Dense(n, dtype=self.dtype, kernel_init=self.kernel_init,
+                                             name=name)
     x = gelu(linear(self.hidden_dim, "fc1")(x))
     return linear(C, "fc2")(x)
 

@@ -5,7 +5,7 @@ faster when asked for a float32 result than for a bfloat16 one, which it compute
 float32 GEMM (bench/RESULTS.md, "bfloat16 on the CPU"). So on CPU a low-precision product is summed
 into float32 and then cast back: the same result dtype, at least the same accuracy. Elsewhere the
 dot is lax's own; GPUs and TPUs sum bfloat16 in float32 anyway, and a float32 result there would
-make the backward pass's GEMMs float32.
+make the backward pass's GEMMs float32 (as it does on CPU: there the cotangents are float32).
 
 Weights stay float32 for training, and a 16-bit model casts each one as it reads it, every call.
 On a CPU that cast is memory-bound and about half the op time of Pi3-large's bfloat16 forward.
@@ -24,14 +24,14 @@ import jax.numpy as jnp
 
 def dot_general(lhs: jax.Array, rhs: jax.Array, dimension_numbers, precision=None,
                 preferred_element_type=None) -> jax.Array:
-  """`lax.dot_general`; on CPU a product of 16-bit floats is summed in float32 (module docstring)."""
+  """`lax.dot_general`; on CPU a product of 16-bit floats is summed in float32 (see the module)."""
   product = lambda sum_dtype: jax.lax.dot_general(lhs, rhs, dimension_numbers, precision,
                                                   preferred_element_type=sum_dtype)
   return _summed_in_float32_on_cpu(product, preferred_element_type, jnp.result_type(lhs, rhs))
 
 
 def matmul(a: jax.Array, b: jax.Array) -> jax.Array:
-  """`jnp.matmul`; on CPU a product of 16-bit floats is summed in float32 (module docstring)."""
+  """`jnp.matmul`; on CPU a product of 16-bit floats is summed in float32 (see the module)."""
   product = lambda sum_dtype: jnp.matmul(a, b, preferred_element_type=sum_dtype)
   return _summed_in_float32_on_cpu(product, None, jnp.result_type(a, b))
 
