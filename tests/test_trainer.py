@@ -333,5 +333,5 @@ def test_a_base_of_other_dims_is_refused_naming_them(pi3_fixtures):
   config = smoke(**{"init.pi3_checkpoint": str(pi3_fixtures / "model.safetensors")})
   setup = trainer.make_setup(config, 4)  # the smoke Pi3 is not the fixture's
   with pytest.raises(ValueError, match="(?s)model.safetensors does not match the Pi3 config.*"
-                     "Its shapes look like"):
+                     "Its shapes look like.*Set config.model.pi3 to the checkpoint's dims"):
     trainer.init_params(setup, config)

@@ -380,7 +380,12 @@ def load_base(path: str, config: Pi3Config, target: Any) -> Any:
   if os.path.isdir(path):
     check_converted_config(path, config)
     return ckpt.restore_params(os.path.join(path, "params"), target)
-  return load_pi3(path, config, jax.tree.map(lambda s: s.sharding, target))[1]
+  try:
+    return load_pi3(path, config, jax.tree.map(lambda s: s.sharding, target))[1]
+  except ValueError as e:
+    if "does not match the Pi3 config" not in str(e):
+      raise
+    raise ValueError(f"{e}\nSet config.model.pi3 to the checkpoint's dims.") from None
 
 
 def load_converted(out_dir: str) -> tuple[Pi3Config, Any]:
