@@ -63,23 +63,32 @@ def test_batched_matmul_broadcasts_as_jnp_matmul():
   np.testing.assert_array_equal(np.asarray(out, np.float32), np.asarray(summed, np.float32))
 
 
-def test_a_bfloat16_dense_layer_has_the_gradients_of_its_float32_sum():
-  x = jax.random.normal(jax.random.key(4), (3, 16))
+def dot_types(module_text: str) -> list[tuple[str, str, str]]:
+  """(lhs, rhs, result) element types of every stablehlo.dot_general in a lowered module."""
+  return re.findall(r"stablehlo\.dot_general.*: \(tensor<[\dx]*x(\w+)>, tensor<[\dx]*x(\w+)>\)"
+                    r" -> tensor<[\dx]*x(\w+)>", module_text)
+
+
+def test_a_bfloat16_dense_layer_and_matmul_train_on_bfloat16_products_summed_in_float32():
+  x = jax.random.normal(jax.random.key(4), (2, 3, 16))
   layer, plain = precision.Dense(8, dtype=jnp.bfloat16), nn.Dense(8, dtype=jnp.bfloat16)
   params = layer.init(jax.random.key(5), x)
   shapes = lambda p: jax.tree.map(jnp.shape, p)
   assert shapes(params) == shapes(plain.init(jax.random.key(5), x))  # the same parameters
-  loss = lambda p, x: jnp.sum(layer.apply(p, x).astype(jnp.float32) ** 2)
+  v = jax.random.normal(jax.random.key(6), (1, 8, 5))  # broadcast over the 2 of x's batch
 
-  def reference(p, x):  # the same sums by hand: bf16 operands, float32 product, bf16 result
-    k, b = (p["params"][n].astype(jnp.bfloat16) for n in ("kernel", "bias"))
-    y = jnp.dot(x.astype(jnp.bfloat16), k, preferred_element_type=jnp.float32)
-    return jnp.sum((y.astype(jnp.bfloat16) + b).astype(jnp.float32) ** 2)
+  def loss(p, x, v, layer, mm):
+    y = layer.apply(p, x)  # (2, 3, 8) bf16
+    return jnp.sum(mm(y, v.astype(jnp.bfloat16)).astype(jnp.float32) ** 2)
 
-  ours, theirs = jax.jit(jax.grad(loss))(params, x), jax.jit(jax.grad(reference))(params, x)
+  grad = jax.jit(jax.grad(loss, argnums=(0, 1, 2)), static_argnums=(3, 4))
+  types = dot_types(grad.lower(params, x, v, layer, precision.matmul).as_text())
+  assert types == [("bf16", "bf16", "f32")] * 6, types  # forward 2, backward 2 per product
+  ours = grad(params, x, v, layer, precision.matmul)
+  theirs = grad(params, x, v, plain, jnp.matmul)  # lax's own bf16 dots
   for g, r in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs)):
-    assert g.dtype == jnp.float32 and np.isfinite(g).all()
-    np.testing.assert_allclose(g, r, rtol=1e-6, atol=1e-6)
+    assert g.dtype == r.dtype and np.isfinite(g).all()
+    np.testing.assert_allclose(g, r, rtol=0.05, atol=0.05 * np.abs(r).max())
 
 
 def test_cast_as_read_keeps_a_leaf_read_any_other_way():

@@ -4,8 +4,8 @@ XLA:CPU multiplies bfloat16 matrices (YNNPACK, on the AMX units where the CPU ha
 faster when asked for a float32 result than for a bfloat16 one, which it computes slower than a
 float32 GEMM (bench/RESULTS.md, "bfloat16 on the CPU"). So on CPU a low-precision product is summed
 into float32 and then cast back: the same result dtype, at least the same accuracy. Elsewhere the
-dot is lax's own; GPUs and TPUs sum bfloat16 in float32 anyway, and a float32 result there would
-make the backward pass's GEMMs float32 (as it does on CPU: there the cotangents are float32).
+dot is lax's own; GPUs and TPUs sum bfloat16 in float32 anyway. The backward's products are summed
+the same way, from a cotangent in the 16-bit dtype, as a plain 16-bit dot's backward takes it.
 
 Weights stay float32 for training, and a 16-bit model casts each one as it reads it, every call.
 On a CPU that cast is memory-bound and about half the op time of Pi3-large's bfloat16 forward.
@@ -24,26 +24,72 @@ import jax.numpy as jnp
 
 def dot_general(lhs: jax.Array, rhs: jax.Array, dimension_numbers, precision=None,
                 preferred_element_type=None) -> jax.Array:
-  """`lax.dot_general`; on CPU a product of 16-bit floats is summed in float32 (see the module)."""
-  product = lambda sum_dtype: jax.lax.dot_general(lhs, rhs, dimension_numbers, precision,
-                                                  preferred_element_type=sum_dtype)
-  return _summed_in_float32_on_cpu(product, preferred_element_type, jnp.result_type(lhs, rhs))
+  """`lax.dot_general` for `nn.Dense`; on CPU, lhs (..., K) x rhs (K, N) of one 16-bit float
+  dtype is summed in float32, forward and backward (see the module)."""
+  plain = lambda: jax.lax.dot_general(lhs, rhs, dimension_numbers, precision,
+                                      preferred_element_type=preferred_element_type)
+  dense = (((lhs.ndim - 1,), (0,)), ((), ()))
+  if (not _sixteen_bit(lhs, rhs, preferred_element_type) or precision is not None
+      or rhs.ndim != 2 or dimension_numbers != dense):
+    return plain()
+  return jax.lax.platform_dependent(cpu=lambda: _dense_on_cpu(lhs, rhs), default=plain)
 
 
 def matmul(a: jax.Array, b: jax.Array) -> jax.Array:
-  """`jnp.matmul`; on CPU a product of 16-bit floats is summed in float32 (see the module)."""
-  product = lambda sum_dtype: jnp.matmul(a, b, preferred_element_type=sum_dtype)
-  return _summed_in_float32_on_cpu(product, None, jnp.result_type(a, b))
+  """`jnp.matmul` of stacks of matrices; on CPU, of one 16-bit float dtype, summed in float32,
+  forward and backward (see the module)."""
+  if not _sixteen_bit(a, b, None) or min(a.ndim, b.ndim) < 2:
+    return jnp.matmul(a, b)
+  lead = jnp.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+  a, b = jnp.broadcast_to(a, lead + a.shape[-2:]), jnp.broadcast_to(b, lead + b.shape[-2:])
+  return jax.lax.platform_dependent(cpu=lambda: _matmul_on_cpu(a, b),
+                                    default=lambda: jnp.matmul(a, b))
 
 
-def _summed_in_float32_on_cpu(product, asked, operand_dtype) -> jax.Array:
-  """product(preferred_element_type) as `asked`, or on CPU, for a 16-bit float result, summed in
-  float32 and cast to it."""
-  out_dtype = jnp.dtype(asked or operand_dtype)
-  if not (jnp.issubdtype(out_dtype, jnp.floating) and out_dtype.itemsize == 2):
-    return product(asked)
-  return jax.lax.platform_dependent(cpu=lambda: product(jnp.float32).astype(out_dtype),
-                                    default=lambda: product(asked))
+def _sixteen_bit(a: jax.Array, b: jax.Array, asked) -> bool:
+  dtype = jnp.dtype(a.dtype)
+  return (dtype == b.dtype and jnp.issubdtype(dtype, jnp.floating) and dtype.itemsize == 2
+          and (asked is None or jnp.dtype(asked) == dtype))
+
+
+def _summed(a: jax.Array, b: jax.Array, dimension_numbers) -> jax.Array:
+  """The product of a and b summed in float32, in their (16-bit) dtype."""
+  return jax.lax.dot_general(a, b, dimension_numbers,
+                             preferred_element_type=jnp.float32).astype(a.dtype)
+
+
+# The backward products are summed in float32 too, from the cotangent in the operands' dtype (what
+# a plain 16-bit dot's transpose takes). Left to jax, the transpose of the float32-summed dot would
+# multiply a float32 cotangent by a 16-bit operand: XLA:CPU's float32 speed.
+@jax.custom_vjp
+def _dense_on_cpu(x: jax.Array, w: jax.Array) -> jax.Array:  # x (..., K) @ w (K, N)
+  return _summed(x, w, (((x.ndim - 1,), (0,)), ((), ())))
+
+
+def _dense_on_cpu_bwd(residuals, g):  # g (..., N)
+  x, w = residuals
+  g, lead = g.astype(x.dtype), tuple(range(x.ndim - 1))
+  return (_summed(g, w, (((g.ndim - 1,), (1,)), ((), ()))),  # (..., K)
+          _summed(x, g, ((lead, lead), ((), ()))))  # (K, N)
+
+
+_dense_on_cpu.defvjp(lambda x, w: (_dense_on_cpu(x, w), (x, w)), _dense_on_cpu_bwd)
+
+
+@jax.custom_vjp
+def _matmul_on_cpu(a: jax.Array, b: jax.Array) -> jax.Array:  # (..., M, K) @ (..., K, N)
+  batch = tuple(range(a.ndim - 2))
+  return _summed(a, b, (((a.ndim - 1,), (b.ndim - 2,)), (batch, batch)))
+
+
+def _matmul_on_cpu_bwd(residuals, g):  # g (..., M, N)
+  a, b = residuals
+  g, batch, n = g.astype(a.dtype), tuple(range(a.ndim - 2)), a.ndim
+  return (_summed(g, b, (((n - 1,), (n - 1,)), (batch, batch))),  # (..., M, K)
+          _summed(a, g, (((n - 2,), (n - 2,)), (batch, batch))))  # (..., K, N)
+
+
+_matmul_on_cpu.defvjp(lambda a, b: (_matmul_on_cpu(a, b), (a, b)), _matmul_on_cpu_bwd)
 
 
 Dense = functools.partial(nn.Dense, dot_general=dot_general)
