@@ -2,13 +2,15 @@
 
   python bench/satmetric_step.py                        # the default rows, a fresh process per cell
   python bench/satmetric_step.py --rows=tiny_n1,large_224_s224_n1 --modes=fwd,fwd_bwd --runs=3
+  python bench/satmetric_step.py --rows=large_224_s224_n1 --dtypes=float32,bfloat16
 
 fwd is `satmetric.forward` reduced to a scalar loss; fwd_bwd is `jax.value_and_grad` of that loss
 w.r.t. the trainable subtree (satellite clone, fusion, heads, align; the ground Pi3 frozen), the
 work of one training step without the optimizer update. The loss touches points_sat, f_ground and
 f_sat, so every trainable module is in the backward. Times are the median of --runs calls after one
 warm-up; peak RSS is the whole process (weights of both Pi3 copies included: 2 x 3.6 GiB for large).
-Large rows use random weights: speed does not depend on their values.
+Large rows use random weights: speed does not depend on their values. --dtypes sets Pi3's
+compute dtype (params stay float32; the fusion follows the trunk's dtype, as in training).
 """
 
 import json
@@ -37,11 +39,12 @@ DEFAULT_ROWS = ["tiny_n1", "tiny_n2", "tiny_n3", "tiny_n3_s518", "large_224_s224
                 "large_224_s224_n2", "large_224_s518_n1"]
 _ROWS = flags.DEFINE_list("rows", DEFAULT_ROWS, "rows to run")
 _MODES = flags.DEFINE_list("modes", ["fwd", "fwd_bwd"], "fwd and/or fwd_bwd")
+_DTYPES = flags.DEFINE_list("dtypes", ["float32"], "Pi3 compute dtypes (float32, bfloat16)")
 _RUNS = flags.DEFINE_integer("runs", 3, "timed calls per cell (after one warm-up)")
-_ONE = flags.DEFINE_string("one", None, "internal: run one 'row:mode' in this process")
+_ONE = flags.DEFINE_string("one", None, "internal: run one 'row:mode:dtype' in this process")
 
 
-def run_one(row: str, mode: str, runs: int) -> dict:
+def run_one(row: str, mode: str, dtype: str, runs: int) -> dict:
   import dataclasses
 
   import jax
@@ -52,7 +55,8 @@ def run_one(row: str, mode: str, runs: int) -> dict:
 
   preset, B, N, H, W, S, remat = ROWS[row]
   config = getattr(SatMetricConfig, preset)(satellite_input_size=S)
-  config = dataclasses.replace(config, pi3=dataclasses.replace(config.pi3, remat=remat))
+  config = dataclasses.replace(config, pi3=dataclasses.replace(config.pi3, remat=remat,
+                                                               compute_dtype=dtype))
   p = config.pi3.encoder.patch_size
   t = time.perf_counter()
   pi3_params = jax.jit(Pi3(config.pi3).init)(jax.random.key(0), jnp.zeros((1, 1, p, p, 3)))["params"]
@@ -76,7 +80,7 @@ def run_one(row: str, mode: str, runs: int) -> dict:
   compile_s = time.perf_counter() - t
   seconds = timing.median_seconds(lambda: jax.block_until_ready(compiled(*args)), runs)
   n_params = lambda tree: sum(x.size for x in jax.tree.leaves(tree))
-  return dict(row=row, mode=mode, preset=preset, N=N, HxW=f"{H}x{W}", S=S, remat=remat,
+  return dict(row=row, mode=mode, dtype=dtype, preset=preset, N=N, HxW=f"{H}x{W}", S=S, remat=remat,
               init_s=init_s, compile_s=compile_s, seconds=seconds,
               trainable_m=n_params(trainable) / 1e6, frozen_m=n_params(frozen) / 1e6,
               peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20,
@@ -86,23 +90,25 @@ def run_one(row: str, mode: str, runs: int) -> dict:
 def main(argv):
   del argv
   if _ONE.value:
-    row, mode = _ONE.value.split(":")
-    print(json.dumps(run_one(row, mode, _RUNS.value)))
+    row, mode, dtype = _ONE.value.split(":")
+    print(json.dumps(run_one(row, mode, dtype, _RUNS.value)))
     return
-  print("| preset | N | ground HxW | satellite px | remat | mode | trainable M | frozen M | init s "
-        "| compile s | median s | peak RSS GiB |")
-  print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+  print("| preset | N | ground HxW | satellite px | remat | dtype | mode | trainable M | frozen M "
+        "| init s | compile s | median s | peak RSS GiB |")
+  print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
   device = "?"
   for row in _ROWS.value:
     for mode in _MODES.value:
-      r = timing.run_isolated(__file__, [f"--one={row}:{mode}", f"--runs={_RUNS.value}"])
-      if isinstance(r, str):
-        print(f"| {row} | {mode} | failed: {r} |", flush=True)
-        continue
-      device = r["device"]
-      print(f"| {r['preset']} | {r['N']} | {r['HxW']} | {r['S']} | {r['remat']} | {mode} | "
-            f"{r['trainable_m']:.1f} | {r['frozen_m']:.1f} | {r['init_s']:.1f} | {r['compile_s']:.1f} "
-            f"| {r['seconds']:.3f} | {r['peak_rss_gib']:.2f} |", flush=True)
+      for dtype in _DTYPES.value:
+        r = timing.run_isolated(__file__, [f"--one={row}:{mode}:{dtype}", f"--runs={_RUNS.value}"])
+        if isinstance(r, str):
+          print(f"| {row} | {dtype} | {mode} | failed: {r} |", flush=True)
+          continue
+        device = r["device"]
+        print(f"| {r['preset']} | {r['N']} | {r['HxW']} | {r['S']} | {r['remat']} | {dtype} | "
+              f"{mode} | "
+              f"{r['trainable_m']:.1f} | {r['frozen_m']:.1f} | {r['init_s']:.1f} | "
+              f"{r['compile_s']:.1f} | {r['seconds']:.3f} | {r['peak_rss_gib']:.2f} |", flush=True)
   print(f"device: {device}")
 
 
