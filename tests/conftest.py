@@ -10,11 +10,14 @@ import os
 import pathlib
 import shutil
 
-# 8 fake CPU devices; LLVM at -O0 halves XLA's compile time, which is most of this suite's time on
-# tiny models (numerics are unchanged: XLA:CPU's fast-math stays off).
+# 8 fake CPU devices. Most of this suite's time is XLA compiling tiny programs: LLVM at -O0 halves
+# it, and the older elemental fusion emitters take ~40 % off what is left (a smoke train step:
+# 19 -> 11 s); at full optimisation they compile slower, so only the tests use them. Numerics are
+# unchanged: XLA:CPU's fast-math stays off.
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                            " --xla_force_host_platform_device_count=8"
-                           " --xla_backend_optimization_level=0").strip()
+                           " --xla_backend_optimization_level=0"
+                           " --xla_cpu_use_fusion_emitters=false").strip()
 # Programs that several tests compile alike (the same tiny train step) compile once per session,
 # and a second run of the suite compiles nothing it compiled before.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",

@@ -53,11 +53,15 @@ def test_pi3_vs_reference(fixture_model, pi3_fixtures, pi3_case):
   actual = {**flat_intermediates(state), **outputs}
   problems = compare(data, actual)
   assert not problems, f"{pi3_case}:\n" + "\n".join(problems)
-  # The padded-view mask of a batch with no padding changes no bit of any output or intermediate.
+  # The padded-view mask of a batch with no padding changes no output or intermediate. Not to the
+  # bit: the masked program is another program, and the suite's XLA flags (tests/conftest.py) fuse
+  # the two differently, float32 ulps apart (5e-7 of the largest value on io_b's points, the
+  # most there); a mask that leaks moves them by far more than the 1e-5 allowed.
   outputs, state = apply(params, images, np.ones(images.shape[:2], bool))
   masked = {**flat_intermediates(state), **outputs}
   assert set(masked) == set(actual)
-  changed = [name for name in actual if not np.array_equal(masked[name], actual[name])]
+  moved = lambda a, b: np.abs(np.asarray(a, np.float64) - b).max() / max(np.abs(b).max(), 1e-30)
+  changed = [name for name in actual if moved(masked[name], actual[name]) > 1e-5]
   assert not changed, f"{pi3_case}: an all-True view_mask changes {changed}"
 
 
