@@ -4,7 +4,9 @@
 Restores the trainable parameters of the latest (or the given) checkpoint and the frozen base the
 config names, runs the protocols (default: the config's eval.protocols) on every eval source,
 writes DIR/eval/<protocol>.json and .md and pictures, and prints the tables (and the RESULT line
-when the config asks for it). docs/evaluation.md describes every number.
+when the config asks for it). docs/evaluation.md describes every number. On several hosts, run it on
+each with --multihost or the coordinator's address, the process count and this process's id, as
+train.py takes them.
 """
 
 import os
@@ -22,6 +24,9 @@ flags.DEFINE_string("workdir", None, "the run's workdir (checkpoints/ inside)")
 flags.DEFINE_multi_string("protocol", None, f"protocols to run ({', '.join(evaluate.PROTOCOLS)})")
 flags.DEFINE_integer("checkpoint_step", None, "the step to evaluate (default: the latest)")
 flags.DEFINE_bool("multihost", False, "join the other processes with jax.distributed.initialize()")
+flags.DEFINE_string("coordinator_address", None, "host:port of process 0 (implies --multihost)")
+flags.DEFINE_integer("num_processes", None, "number of processes (with --coordinator_address)")
+flags.DEFINE_integer("process_id", None, "this process's id (with --coordinator_address)")
 flags.mark_flags_as_required(["config", "workdir"])
 FLAGS = flags.FLAGS
 
@@ -37,8 +42,8 @@ def main(argv):
   unknown = [p for p in protocols if p not in evaluate.PROTOCOLS]
   if unknown:
     sys.exit(f"eval.py: unknown --protocol {unknown}; known: {sorted(evaluate.PROTOCOLS)}")
-  if FLAGS.multihost:
-    trainer.initialize_distributed()
+  if FLAGS.multihost or FLAGS.coordinator_address:
+    trainer.initialize_distributed(FLAGS.coordinator_address, FLAGS.num_processes, FLAGS.process_id)
   # What restoring needs, checked first: a message and exit 1, not a traceback. Without opening
   # the checkpoints: Orbax would create a missing folder, and its clean-up thread, still running
   # at an early exit, prints one.

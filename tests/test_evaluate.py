@@ -11,6 +11,8 @@ import json
 import math
 import os
 import pathlib
+import shutil
+import socket
 import subprocess
 import sys
 
@@ -570,6 +572,43 @@ def test_eval_py_prints_and_writes_the_tables_of_the_step_it_was_given(eval_py):
   result = [line for line in out.splitlines() if line.startswith("RESULT ")]
   assert len(result) == 1 and list(parse_result_line(result[0])) == RESULT_KEYS
   assert list((workdir / "eval" / "pictures" / SOURCE).glob("sample0_*.png"))
+
+
+def test_eval_py_on_two_hosts_is_the_one_host_evaluation(eval_py, tmp_path):
+  """Each host reads its shard of the source and predicts its rows of one global batch; the
+  gathered statistics give eval_py's one-host results, and every host prints the same tables."""
+  _, trained, _ = eval_py
+  workdir = tmp_path / "run"
+  shutil.copytree(trained / "checkpoints", workdir / "checkpoints")
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+  env = {**os.environ, "PYTHONPATH": str(REPO), "XLA_FLAGS": " ".join(
+      f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f)}
+  args = [str(REPO / "eval.py"), f"--config={SMOKE}", f"--workdir={workdir}",
+          "--protocol=mono_depth", "--protocol=localization", "--checkpoint_step=3",
+          "--config.mesh_shape=(2, 1)", f"--coordinator_address=127.0.0.1:{port}",
+          "--num_processes=2"]
+  procs = [subprocess.Popen([sys.executable, *args, f"--process_id={i}"], env=env,
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+           for i in range(2)]
+  outs = [p.communicate(timeout=600)[0] for p in procs]
+  for p, out in zip(procs, outs):
+    assert p.returncode == 0, out[-3000:]
+  tables = [[line for line in out.splitlines() if line.startswith("|")] for out in outs]
+  assert tables[0] and tables[0] == tables[1]
+  for name in ("mono_depth", "localization"):
+    got = json.loads((workdir / "eval" / f"{name}.json").read_text())
+    want = json.loads((trained / "eval" / f"{name}.json").read_text())
+    assert got["step"] == want["step"] == 3
+    assert list(got["results"][SOURCE]) == list(want["results"][SOURCE])
+    for row, values in want["results"][SOURCE].items():
+      for k, v in values.items():
+        mine = got["results"][SOURCE][row][k]
+        if v is None:  # not defined on this split (nothing counted)
+          assert mine is None, (name, row, k)
+        else:
+          np.testing.assert_allclose(mine, v, rtol=1e-4, atol=1e-6, err_msg=f"{name} {row} {k}")
 
 
 def test_eval_py_without_a_run_or_its_step_says_so_without_a_traceback(tmp_path, trained):
