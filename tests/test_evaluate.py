@@ -534,9 +534,14 @@ def trained(tmp_path_factory):
   return workdir
 
 
-def run_eval_py(*args, home=None):
-  env = {**os.environ, "PYTHONPATH": str(REPO), "XLA_FLAGS": " ".join(
+def user_env():
+  """A user's environment for eval.py: the repo importable, one CPU device (not the suite's 8)."""
+  return {**os.environ, "PYTHONPATH": str(REPO), "XLA_FLAGS": " ".join(
       f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f)}
+
+
+def run_eval_py(*args, home=None):
+  env = user_env()
   if home is not None:  # eval.py's own default compilation cache, under this home
     env["HOME"] = str(home)
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
@@ -583,13 +588,11 @@ def test_eval_py_on_two_hosts_is_the_one_host_evaluation(eval_py, tmp_path):
   with socket.socket() as s:
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
-  env = {**os.environ, "PYTHONPATH": str(REPO), "XLA_FLAGS": " ".join(
-      f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f)}
   args = [str(REPO / "eval.py"), f"--config={SMOKE}", f"--workdir={workdir}",
           "--protocol=mono_depth", "--protocol=localization", "--checkpoint_step=3",
           "--config.mesh_shape=(2, 1)", f"--coordinator_address=127.0.0.1:{port}",
           "--num_processes=2"]
-  procs = [subprocess.Popen([sys.executable, *args, f"--process_id={i}"], env=env,
+  procs = [subprocess.Popen([sys.executable, *args, f"--process_id={i}"], env=user_env(),
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
            for i in range(2)]
   outs = [p.communicate(timeout=600)[0] for p in procs]
