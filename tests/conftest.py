@@ -12,8 +12,8 @@ import shutil
 
 # 8 fake CPU devices. Most of this suite's time is XLA compiling tiny programs: LLVM at -O0 halves
 # it, and the older elemental fusion emitters take ~40 % off what is left (a smoke train step:
-# 19 -> 11 s); at full optimisation they compile slower, so only the tests use them. Numerics are
-# unchanged: XLA:CPU's fast-math stays off.
+# 19 -> 11 s); at full optimisation they compile slower, so only the tests use them. Fast-math stays
+# off; two programs of the same maths may fuse and round an ulp apart (tests/test_pi3_parity.py).
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                            " --xla_force_host_platform_device_count=8"
                            " --xla_backend_optimization_level=0"
