@@ -106,8 +106,7 @@ def main(argv):
           continue
         device = r["device"]
         print(f"| {r['preset']} | {r['N']} | {r['HxW']} | {r['S']} | {r['remat']} | {dtype} | "
-              f"{mode} | "
-              f"{r['trainable_m']:.1f} | {r['frozen_m']:.1f} | {r['init_s']:.1f} | "
+              f"{mode} | {r['trainable_m']:.1f} | {r['frozen_m']:.1f} | {r['init_s']:.1f} | "
               f"{r['compile_s']:.1f} | {r['seconds']:.3f} | {r['peak_rss_gib']:.2f} |", flush=True)
   print(f"device: {device}")
 
