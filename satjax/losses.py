@@ -34,9 +34,15 @@ def beta_hat(pred: jnp.ndarray, gt: jnp.ndarray, weights: Optional[jnp.ndarray] 
 
   The objective is convex and piecewise linear in b with breakpoints gt/pred, so the optimum is the
   *lower* weighted median of the per-coordinate ratios gt_ic / pred_ic with weights w_i |pred_ic|
-  (the first sorted ratio whose cumulative weight reaches half the total). Coordinates with
-  pred = 0 add a constant to the objective and are ignored. This is the convention of Pi3's
+  (the smallest ratio whose cumulative weight reaches half the total). Coordinates with pred = 0
+  add a constant to the objective and are ignored. This is the convention of Pi3's
   `align_points_scale` and of the fixture's brute force.
+
+  Found by bisection over the ratios' order-preserving integer keys, one weight sum per bit,
+  instead of a sort (XLA:CPU's sort of the synthetic batch's 8 x 150k ratios took a quarter of its
+  train step; bench/RESULTS.md). The sums are double-float (`_sum2`, ~1e-13 relative), so the
+  answer is the breakpoint itself, not a neighbour that rounding in a float32 running sum would
+  pick where the cumulative weight meets half within 1e-7, and it is always one of the ratios.
 
   Pass points in the camera frame (Pi3's local points or the reference camera's frame), so that
   the result does not depend on the predicted satellite offset C. Batch with `jax.vmap`.
@@ -57,20 +63,51 @@ def beta_hat(pred: jnp.ndarray, gt: jnp.ndarray, weights: Optional[jnp.ndarray] 
   for name, a in (("weights", weights), ("mask", mask)):
     if a is not None and a.shape != lead:
       raise ValueError(f"beta_hat: {name} must have shape {lead}, got {a.shape}")
-  w = jnp.ones(lead, pred.dtype) if weights is None else weights.astype(pred.dtype)
+  dtype = jnp.promote_types(jnp.result_type(pred, gt), jnp.float32)
+  w = jnp.ones(lead, dtype) if weights is None else weights.astype(dtype)
   if mask is not None:
     w = jnp.where(mask, w, 0)
-  x, y = pred.reshape(-1), gt.reshape(-1)  # (P*3,)
+  x, y = pred.reshape(-1).astype(dtype), gt.reshape(-1).astype(dtype)  # (P*3,)
   w = jnp.broadcast_to(w[..., None], pred.shape).reshape(-1) * jnp.abs(x)  # (P*3,)
   valid = w > 0  # also drops x == 0
-  # y/x directly: multiplying both by sign(x) as Pi3 does gives the same ratio.
-  ratio = jnp.where(valid, y / jnp.where(valid, x, 1), jnp.inf)  # invalid ones sort last
-  order = jnp.argsort(ratio)
-  ratio, w = ratio[order], jnp.where(valid, w, 0)[order]
-  cum = jnp.cumsum(w)  # (P*3,)
-  total = cum[-1]
-  idx = jnp.argmax(cum >= 0.5 * total)  # first index reaching half: the lower median
-  return jnp.where(total > 0, ratio[idx], jnp.zeros((), ratio.dtype))
+  w = jax.lax.stop_gradient(jnp.where(valid, w, 0))  # the weights choose; the ratio is the value
+  # y/x directly: multiplying both by sign(x) as Pi3 does gives the same ratio. NaN sorts last.
+  ratio = y / jnp.where(valid, x, 1)
+  ratio = jnp.where(jnp.isnan(ratio), jnp.inf, ratio)
+  key = _order_key(jax.lax.stop_gradient(ratio))  # (P*3,) ints in the order of the ratios
+  info = jnp.iinfo(key.dtype)
+  total = _sum2(w)
+
+  def halve(_, bounds):  # the answer stays in [lo, hi]
+    lo, hi = bounds
+    mid = (lo >> 1) + (hi >> 1) + (lo & hi & 1)  # floor((lo + hi) / 2) without overflow
+    below = _sum2(jnp.where(key <= mid, w, 0))
+    reached = (below[0] - 0.5 * total[0]) + (below[1] - 0.5 * total[1]) >= 0
+    return jnp.where(reached, lo, mid + 1), jnp.where(reached, mid, hi)
+
+  bounds = (jnp.min(jnp.where(valid, key, info.max)), jnp.max(jnp.where(valid, key, info.min)))
+  _, found = jax.lax.fori_loop(0, info.bits, halve, bounds)
+  value = jnp.max(jnp.where(valid & (key == found), ratio, -jnp.inf))  # that ratio, differentiable
+  return jnp.where(total[0] > 0, value, jnp.zeros((), dtype))
+
+
+def _sum2(a: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+  """The sum of a 1-D array as an unevaluated (high, low) pair: Knuth's TwoSum in the reduction."""
+  def add(x, y):
+    s = x[0] + y[0]
+    t = s - x[0]
+    low = (x[0] - (s - t)) + (y[0] - t) + x[1] + y[1]
+    high = s + low
+    return high, low - (high - s)
+  zero = jnp.zeros((), a.dtype)
+  return jax.lax.reduce((a, jnp.zeros_like(a)), (zero, zero), add, (0,))
+
+
+def _order_key(a: jnp.ndarray) -> jnp.ndarray:
+  """Floats as signed integers of their width in the same order (-0 just below +0)."""
+  bits = jax.lax.bitcast_convert_type(a, {4: jnp.int32, 8: jnp.int64}[jnp.dtype(a.dtype).itemsize])
+  # A negative float's bits grow with its magnitude: flip all but the sign to reverse them.
+  return jnp.where(bits < 0, bits ^ jnp.iinfo(bits.dtype).max, bits)
 
 
 def scale_loss(beta: jnp.ndarray, beta_hat: jnp.ndarray, sigma: float = 1e-6) -> jnp.ndarray:

@@ -122,6 +122,51 @@ def test_beta_hat_mask_equals_dropping_points(fx):
   assert float(losses.beta_hat(jnp.asarray(x), jnp.asarray(y), mask=jnp.zeros(len(x), bool))) == 0.0
 
 
+def _lower_weighted_median(x, y, w):
+  """The definition, in float64 numpy: the smallest ratio y/x whose cumulative weight w |x| reaches
+  half the total (ratios of x = 0 left out)."""
+  x, y = x.reshape(-1).astype(np.float64), y.reshape(-1).astype(np.float64)
+  w = np.repeat(w.astype(np.float64), 3) * np.abs(x)
+  keep = w > 0
+  ratio, w = y[keep] / x[keep], w[keep]
+  order = np.argsort(ratio, kind="stable")
+  cum = np.cumsum(w[order])
+  return ratio[order][np.argmax(cum >= 0.5 * cum[-1])]
+
+
+def test_beta_hat_is_the_lower_weighted_median():
+  # Negative and positive ratios, repeated ratios, zeros in x, and an exact tie at half the weight
+  # (unit weights and |x| = 1, an even count), where the lower of the two middle ratios is the one.
+  rng = np.random.default_rng(0)
+  for case in range(6):
+    n = int(rng.integers(5, 4000))
+    x = rng.normal(size=(n, 3)).astype(np.float32)
+    y = (rng.normal(1, 2, size=(n, 3)) * x).astype(np.float32)
+    w = rng.uniform(0, 2, size=n).astype(np.float32)
+    if case == 1:
+      y[: n // 2] = y[n // 2: 2 * (n // 2)] = 3.0 * x[: n // 2]  # half the ratios repeated
+    if case == 2:
+      x[rng.uniform(size=x.shape) < 0.3] = 0.0
+    if case == 3:
+      n -= n % 2  # |x| = 1, distinct integer ratios: the cumulative weight meets 1.5 n exactly
+      x, w = (np.sign(x) + (x == 0))[:n], np.ones(n, np.float32)
+      y = (rng.permutation(3 * n).reshape(n, 3) * x).astype(np.float32)
+    got = float(losses.beta_hat(jnp.asarray(x), jnp.asarray(y), jnp.asarray(w)))
+    want = _lower_weighted_median(x, y, w)
+    assert got == np.float32(want), (case, n, got, want)
+
+
+def test_beta_hat_gradient_is_that_of_its_ratio():
+  # beta_hat is the ratio y_k / x_k of one coordinate k: its gradient is 1 / x_k on y_k, 0 elsewhere.
+  rng = np.random.default_rng(1)
+  x = jnp.asarray(rng.uniform(0.5, 2, size=(51, 3)), jnp.float32)
+  y = jnp.asarray(rng.uniform(0.5, 2, size=(51, 3)), jnp.float32)
+  b, g = jax.value_and_grad(lambda y: losses.beta_hat(x, y))(y)
+  k = np.unravel_index(np.argmax(np.asarray(y / x) == float(b)), y.shape)
+  assert np.count_nonzero(np.asarray(g)) == 1
+  close(float(g[k]), 1.0 / float(x[k]), rtol=1e-6)
+
+
 def test_beta_hat_bad_shapes():
   with pytest.raises(ValueError, match="same shape"):
     losses.beta_hat(jnp.ones((4, 3)), jnp.ones((5, 3)))
