@@ -40,9 +40,10 @@ def beta_hat(pred: jnp.ndarray, gt: jnp.ndarray, weights: Optional[jnp.ndarray] 
 
   Found by bisection over the ratios' order-preserving integer keys, one weight sum per bit,
   instead of a sort (XLA:CPU's sort of the synthetic batch's 8 x 150k ratios took a quarter of its
-  train step; bench/RESULTS.md). The sums are double-float (`_sum2`, ~1e-13 relative), so the
-  answer is the breakpoint itself, not a neighbour that rounding in a float32 running sum would
-  pick where the cumulative weight meets half within 1e-7, and it is always one of the ratios.
+  train step; bench/beta_hat.py). The answer is checked with double-float sums (`_sum2`, ~1e-13
+  relative) and found again with them where the float32 sums were wrong, so it is the breakpoint
+  itself, not a neighbour that rounding would pick where the cumulative weight meets half within
+  1e-7 (a float32 running sum after a sort, as in Pi3, can); it is always one of the ratios.
 
   Pass points in the camera frame (Pi3's local points or the reference camera's frame), so that
   the result does not depend on the predicted satellite offset C. Batch with `jax.vmap`.
@@ -76,17 +77,27 @@ def beta_hat(pred: jnp.ndarray, gt: jnp.ndarray, weights: Optional[jnp.ndarray] 
   ratio = jnp.where(jnp.isnan(ratio), jnp.inf, ratio)
   key = _order_key(jax.lax.stop_gradient(ratio))  # (P*3,) ints in the order of the ratios
   info = jnp.iinfo(key.dtype)
+  half = 0.5 * jnp.sum(w)
   total = _sum2(w)
+  reached_fast = lambda k: jnp.sum(jnp.where(key <= k, w, 0)) >= half  # float32: may round over
 
-  def halve(_, bounds):  # the answer stays in [lo, hi]
+  def reached(k):  # does the weight of the ratios up to key k reach half the total?
+    below = _sum2(jnp.where(key <= k, w, 0))
+    return (below[0] - 0.5 * total[0]) + (below[1] - 0.5 * total[1]) >= 0
+
+  def halve(bounds, reaches):  # the answer stays in [lo, hi]
     lo, hi = bounds
     mid = (lo >> 1) + (hi >> 1) + (lo & hi & 1)  # floor((lo + hi) / 2) without overflow
-    below = _sum2(jnp.where(key <= mid, w, 0))
-    reached = (below[0] - 0.5 * total[0]) + (below[1] - 0.5 * total[1]) >= 0
-    return jnp.where(reached, lo, mid + 1), jnp.where(reached, mid, hi)
+    ok = reaches(mid)
+    return jnp.where(ok, lo, mid + 1), jnp.where(ok, mid, hi)
 
+  # Bisect with plain sums, check the answer with exact ones, bisect again exactly where it fails
+  # (a near-tie at half; never in most batches, so the second loop runs no iteration).
   bounds = (jnp.min(jnp.where(valid, key, info.max)), jnp.max(jnp.where(valid, key, info.min)))
-  _, found = jax.lax.fori_loop(0, info.bits, halve, bounds)
+  _, guess = jax.lax.fori_loop(0, info.bits, lambda _, b: halve(b, reached_fast), bounds)
+  right = reached(guess) & ~reached(guess - 1)  # (guess - 1 wrapping round reads as not right)
+  bounds = jax.tree.map(lambda g, b: jnp.where(right, g, b), (guess, guess), bounds)
+  _, found = jax.lax.while_loop(lambda b: b[0] < b[1], lambda b: halve(b, reached), bounds)
   value = jnp.max(jnp.where(valid & (key == found), ratio, -jnp.inf))  # that ratio, differentiable
   return jnp.where(total[0] > 0, value, jnp.zeros((), dtype))
 

@@ -154,6 +154,13 @@ def test_beta_hat_is_the_lower_weighted_median():
     got = float(losses.beta_hat(jnp.asarray(x), jnp.asarray(y), jnp.asarray(w)))
     want = _lower_weighted_median(x, y, w)
     assert got == np.float32(want), (case, n, got, want)
+  # Weights float32 cannot sum: 2^24 at ratio 1, a thousand 1s at ratios 2..1001, then the rest.
+  # Half the total is reached at ratio 1000; a float32 running sum never adds the 1s (it says 1e6).
+  m = 1000
+  x = np.ones((m + 2, 3), np.float32)
+  y = np.concatenate([[1.0], np.arange(2, m + 2), [1e6]]).astype(np.float32)[:, None] * x
+  w = np.array([2.0**24, *[1.0] * m, 2.0**24 + m - 2], np.float32)
+  assert float(losses.beta_hat(jnp.asarray(x), jnp.asarray(y), jnp.asarray(w))) == 1000.0
 
 
 def test_beta_hat_gradient_is_that_of_its_ratio():
