@@ -5,8 +5,8 @@
   python bench/beta_hat.py --train_step             # also the synthetic train step with each
 
 `losses.beta_hat` finds the lower weighted median of the ratios gt / pred by bisection over their
-integer keys with double-float sums; `sort_reference` is what it replaced (argsort, a float32
-running sum, the first index reaching half). In one process, the two alternated for `--rounds`
+integer keys (float32 sums, the answer checked with double-float ones); `sort_reference` is what
+it replaced (argsort, a float32 running sum, the first index reaching half). In one process, the two alternated for `--rounds`
 rounds of `--calls` calls of the batch (vmapped over samples, 10 % of the points masked), the
 median per variant, and how many samples they agree on to the bit.
 
