@@ -6,9 +6,10 @@
 
 `losses.beta_hat` finds the lower weighted median of the ratios gt / pred by bisection over their
 integer keys (float32 sums, the answer checked with double-float ones); `sort_reference` is what
-it replaced (argsort, a float32 running sum, the first index reaching half). In one process, the two alternated for `--rounds`
-rounds of `--calls` calls of the batch (vmapped over samples, 10 % of the points masked), the
-median per variant, and how many samples they agree on to the bit.
+it replaced (argsort, a float32 running sum, the first index reaching half). In one process, the
+two alternated for `--rounds` rounds of `--calls` calls of the batch (vmapped over samples, 10 %
+of the points masked): the median of the rounds' medians per variant, and how many samples they
+agree on to the bit.
 
 With `--train_step` the synthetic config's stage-1 train step is compiled twice, once with each
 (the sort patched into `satjax.losses` while tracing), on one state and batch, and alternated:
@@ -18,11 +19,11 @@ what the target's cost is in training.
 import os
 import statistics
 import sys
-import time
 
 from absl import app, flags
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root
+from bench import timing  # noqa: E402
 
 _BATCH = flags.DEFINE_integer("batch", 8, "samples")
 _POINTS = flags.DEFINE_integer("points", 2 * 112 * 224, "points per sample (N x H x W)")
@@ -49,16 +50,11 @@ def sort_reference(pred, gt, weights=None, mask=None):
 
 
 def _alternate(fns: dict, rounds: int, calls: int) -> dict[str, float]:
-  """{name: median seconds of one call}, the callables alternated round by round."""
+  """{name: median over rounds of each round's median seconds}, the callables alternated."""
   times = {name: [] for name in fns}
-  for fn in fns.values():
-    fn()  # compiled and warm
   for _ in range(rounds):
     for name, fn in fns.items():
-      for _ in range(calls):
-        t = time.perf_counter()
-        fn()
-        times[name].append(time.perf_counter() - t)
+      times[name].append(timing.median_seconds(fn, calls))
   return {name: statistics.median(t) for name, t in times.items()}
 
 
