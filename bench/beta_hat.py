@@ -1,6 +1,6 @@
 """The scale target beta_hat (an L1-optimal scale) by bisection, against the sort it replaced.
 
-  python bench/beta_hat.py                          # the synthetic batch: 8 x (2 x 112 x 224) points
+  python bench/beta_hat.py                          # the synthetic batch: 8 x 2 x 112 x 224
   python bench/beta_hat.py --batch=1 --points=1048576
   python bench/beta_hat.py --train_step             # also the synthetic train step with each
 
