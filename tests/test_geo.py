@@ -108,6 +108,27 @@ def test_cut_patch_rotation_moves_a_marker_where_the_affine_says():
   np.testing.assert_allclose(right, [0.0, -1.0], atol=1e-12)
 
 
+def test_warp_patch_is_the_same_whatever_opencv_threading_was():
+  # OpenCV's threaded warpAffine rounds a few pixels differently with the row split over threads,
+  # which in the pipeline depends on timing; warp_patch must give one answer.
+  import cv2
+  rng = np.random.default_rng(0)
+  image = rng.random((200, 200, 3), dtype=np.float32)
+  affines = [geo.patch_affine(100 + rng.uniform(-20, 20, 2), 128, 128, rng.uniform(-180, 180))
+             for _ in range(40)]
+
+  def warp_all(threads):
+    out = []
+    for m in affines:
+      cv2.setNumThreads(threads)  # as another library, or a user, may have left it
+      out.append(geo.warp_patch(image, m, 128))
+    return np.stack(out)
+
+  serial = warp_all(1)
+  for threads in (2, 4):
+    np.testing.assert_array_equal(warp_all(threads), serial, err_msg=f"cv2 threads {threads}")
+
+
 def test_great_circle_offset_round_trip():
   x, y = np.array([0.0, 120.0, -850.0, 3.5]), np.array([0.0, -40.0, 2100.0, 1e4])
   lat, lon = geo.offset_to_latlon(42.336, -71.057, x, y)

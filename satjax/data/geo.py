@@ -177,7 +177,14 @@ def patch_affine(center, size, out_size=None, angle_deg=0.0):
 
 def warp_patch(image, m, out_size, interpolation=cv2.INTER_LINEAR):
   """Resample `image` (H, W, C) into an (out_size, out_size, C) patch with the source->patch affine `m`
-  in continuous coordinates; outside the source is black (as the peers' PIL/OpenCV fills)."""
+  in continuous coordinates; outside the source is black (as the peers' PIL/OpenCV fills).
+
+  Runs OpenCV single-threaded (a process-wide setting, kept): its threaded warpAffine rounds some
+  pixels differently with how the rows are split over threads, and the split depends on what else
+  runs at that moment (a second pipeline thread warping), so the same sample would differ by an ulp
+  from run to run. The pipeline's parallelism is across samples."""
+  if cv2.getNumThreads() != 1:
+    cv2.setNumThreads(1)
   # OpenCV works in pixel-index coordinates: index = continuous - 0.5 on both sides.
   to_index = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5]])
   to_cont = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5]])
