@@ -35,7 +35,7 @@ import optax
 from satjax import (checkpoint, evaluate, geometry, losses, objective, optim, sharding,
                     static_config, viz, writer)
 from satjax.data import pipeline, sources as data_sources
-from satjax.models import convert, satmetric
+from satjax.models import convert, precision, satmetric
 from satjax.models.pi3 import Pi3
 
 TASKS = ("metric", "base")
@@ -133,7 +133,7 @@ class Setup:
   tx: optax.GradientTransformation
   param_shapes: Any                      # ShapeDtypeStructs (with shardings) of all params
   state_shapes: TrainState               # ShapeDtypeStructs (with shardings), trainable part
-  frozen_shapes: Any
+  frozen_shapes: Any                     # in the dtypes the loss reads them in (_frozen_as_read)
 
   @property
   def trainable_groups(self) -> tuple[str, ...]:
@@ -154,6 +154,7 @@ def make_setup(config: ml_collections.ConfigDict, total_steps: int,
   param_shapes = with_sh(shapes, shardings)
   labels = optim.group_labels(optim_config, shapes)
   trainable, frozen = optim.split(param_shapes, labels, [g for g, _ in optim_config.groups])
+  frozen = _frozen_as_read(task, trainable, frozen, config.data)
   tx = optim.make_optimizer(optim_config, labels, total_steps)
   opt_shapes = jax.eval_shape(tx.init, trainable)
   opt_sh = sharding.opt_state_shardings(mesh, tx, opt_shapes, optim.split(
@@ -168,13 +169,26 @@ def make_setup(config: ml_collections.ConfigDict, total_steps: int,
                frozen)
 
 
+def _frozen_as_read(task: Task, trainable: Any, frozen: Any, data_config) -> Any:
+  """The frozen params' shapes with each leaf that the loss only reads in a narrower dtype held in
+  it (`precision.held_dtypes`): a bfloat16 model's frozen Pi3 lives in bfloat16, half the memory,
+  and the step no longer casts it on every call, to the same bits. A float32 model is not traced."""
+  if not jax.tree.leaves(frozen) or jnp.dtype(task.model.pi3.compute_dtype) == jnp.float32:
+    return frozen
+  loss = lambda f, t, b: task.loss(optim.merge(t, f), b, None)
+  dtypes = precision.held_dtypes(loss, frozen, trainable, pipeline.batch_shapes(data_config))
+  return jax.tree.map(lambda s, d: jax.ShapeDtypeStruct(s.shape, d, sharding=s.sharding),
+                      frozen, dtypes)
+
+
 def _shardings(shapes: Any) -> Any:
   return jax.tree.map(lambda s: s.sharding, shapes)
 
 
 def init_params(setup: Setup, config: ml_collections.ConfigDict) -> tuple[Any, Any]:
   """(trainable, frozen) initial parameters, created already sharded: the base Pi3 from
-  config.init.pi3_checkpoint (random without one), the rest from the config's seed."""
+  config.init.pi3_checkpoint (random without one), the rest from the config's seed; the frozen
+  ones in the dtypes of `setup.frozen_shapes`."""
   task = setup.task
   rng = jax.random.key(config.seed)
   ground_sh = _shardings(setup.param_shapes["ground"])
@@ -183,8 +197,14 @@ def init_params(setup: Setup, config: ml_collections.ConfigDict) -> tuple[Any, A
     pi3 = convert.load_base(base, task.model.pi3, setup.param_shapes["ground"])
   else:
     pi3 = jax.jit(_pi3_init(task), out_shardings=ground_sh)(rng)
-  params = jax.jit(_build_params(task), out_shardings=_shardings(setup.param_shapes))(rng, pi3)
-  return optim.split(params, setup.labels, setup.trainable_groups)
+
+  def build(r, pi3):
+    trainable, frozen = optim.split(_build_params(task)(r, pi3), setup.labels,
+                                    setup.trainable_groups)
+    return trainable, jax.tree.map(lambda a, s: a.astype(s.dtype), frozen, setup.frozen_shapes)
+
+  return jax.jit(build, out_shardings=(_shardings(setup.state_shapes.params),
+                                       _shardings(setup.frozen_shapes)))(rng, pi3)
 
 
 def init_state(setup: Setup, config: ml_collections.ConfigDict) -> tuple[TrainState, Any]:

@@ -105,3 +105,21 @@ def test_cast_as_read_keeps_a_leaf_read_any_other_way():
   assert {k: v.dtype for k, v in held.items()} == {
       "cast": jnp.bfloat16, "both": jnp.float32, "plain": jnp.float32, "in_jit": jnp.bfloat16,
       "two": jnp.float32}
+
+
+def test_held_dtypes_look_inside_remat_and_platform_branches():
+  """A training step's blocks are rematerialised and its CPU dots choose a branch per platform: a
+  leaf cast there is still only read in bfloat16, unless one branch reads it another way."""
+  params = {k: jax.ShapeDtypeStruct((3,), jnp.float32) for k in ("remat", "branches", "mixed")}
+  half = lambda x: x.astype(jnp.bfloat16)
+
+  def fn(p):
+    r = jax.checkpoint(lambda a: half(a) * 2)(p["remat"])
+    b = jax.lax.platform_dependent(p["branches"], cpu=lambda a: half(a) + 1,
+                                   default=lambda a: half(a) * 3)
+    m = jax.lax.platform_dependent(p["mixed"], cpu=lambda a: half(a),
+                                   default=lambda a: half(a * 2))
+    return r, b, m
+
+  assert precision.held_dtypes(fn, params) == {
+      "remat": jnp.bfloat16, "branches": jnp.bfloat16, "mixed": jnp.float32}

@@ -267,6 +267,35 @@ def test_frozen_parameters_cost_no_backward():
   assert cost["trained"] - cost["frozen"] > 1.5 * ground_forward, (cost, ground_forward)
 
 
+def test_a_bfloat16_models_frozen_pi3_is_held_in_bfloat16_and_steps_the_same():
+  """compute_dtype bfloat16: the frozen Pi3's leaves that the loss only reads in bfloat16 live in
+  bfloat16 (half their memory, no cast per step), and the step is the one its float32 weights,
+  cast on every call, give: to the bit."""
+  import dataclasses
+
+  from satjax.data import pipeline, sources
+  config = smoke(**{"model.pi3.compute_dtype": "bfloat16"})
+  setup = trainer.make_setup(config, int(config.total_steps))
+  assert jnp.dtype(jnp.bfloat16) in {s.dtype for s in jax.tree.leaves(setup.frozen_shapes)}
+  as_f32 = lambda s: jax.ShapeDtypeStruct(s.shape, jnp.float32, sharding=s.sharding)
+  wide = dataclasses.replace(setup, frozen_shapes=jax.tree.map(as_f32, setup.frozen_shapes))
+  train, _ = sources.train_sources(config)
+  batch = pipeline.make_global_batch(next(iter(pipeline.build_dataset(train, config.data))),
+                                     pipeline.batch_sharding(setup.mesh))
+  batch.pop(pipeline.STATS_KEY)
+  shapes = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding),
+                        batch)
+  stage = setup.optim.stages[0][0]
+  steps = []
+  for s in (setup, wide):
+    state, frozen = trainer.init_state(s, config)
+    assert [a.dtype for a in jax.tree.leaves(frozen)] == [
+        t.dtype for t in jax.tree.leaves(s.frozen_shapes)]
+    steps.append(jax.tree.map(np.asarray, trainer.jit_train_step(s, stage, shapes)(
+        state, frozen, batch)))
+  jax.tree.map(np.testing.assert_array_equal, *steps)
+
+
 @pytest.mark.parametrize("name", ["synthetic", "kitti", "nuscenes", "oxford"])
 def test_every_config_builds_locks_and_rejects_typos(name):
   module = __import__(f"configs.{name}", fromlist=["get_config"])

@@ -100,34 +100,45 @@ def cast_as_read(fn: Callable, params: Any, *args) -> Any:
   held in that dtype, the other leaves as they are: `fn`'s results are bit for bit the same, and it
   no longer casts them on every call. `args` may be arrays or `jax.ShapeDtypeStruct`s (only traced).
   """
+  return jax.tree.map(lambda leaf, dtype: leaf if leaf.dtype == dtype else leaf.astype(dtype),
+                      params, held_dtypes(fn, params, *args))
+
+
+def held_dtypes(fn: Callable, params: Any, *args) -> Any:
+  """The dtype `cast_as_read` holds each leaf of `params` in, as a pytree like `params`; params and
+  args may be arrays or `jax.ShapeDtypeStruct`s (only traced)."""
   closed = jax.make_jaxpr(fn)(params, *args)
   leaves, treedef = jax.tree.flatten(params)
   reads = _read_dtypes(closed.jaxpr)
 
-  def cast(leaf, var):
+  def held(leaf, var):
     dtypes = reads[var]
     if len(dtypes) == 1 and None not in dtypes:
       dtype, = dtypes
       if dtype.itemsize < jnp.dtype(leaf.dtype).itemsize:
-        return leaf.astype(dtype)
-    return leaf
+        return dtype
+    return jnp.dtype(leaf.dtype)
 
-  return treedef.unflatten([cast(l, v) for l, v in zip(leaves, closed.jaxpr.invars)])
+  return treedef.unflatten([held(l, v) for l, v in zip(leaves, closed.jaxpr.invars)])
 
 
 def _read_dtypes(jaxpr) -> dict:
   """{input var: the dtypes its uses cast it to}; None stands for any other use (an output too).
-  Uses inside a nested jit count as the uses of the var that the jit is given."""
+  Uses inside a nested jit, remat or cond count as the uses of the var that it is given."""
   reads = {v: set() for v in jaxpr.invars}
   for eqn in jaxpr.eqns:
-    nested = eqn.primitive.name in ("jit", "pjit")  # the primitive's name differs across versions
-    inner = _read_dtypes(eqn.params["jaxpr"].jaxpr) if nested else None
-    for i, v in enumerate(eqn.invars):
+    inner = _inner_jaxprs(eqn)
+    for jaxpr_in, operands in inner:
+      inner_reads = _read_dtypes(jaxpr_in)
+      for v, v_in in zip(operands, jaxpr_in.invars):
+        if not isinstance(v, jax.extend.core.Literal) and v in reads:
+          reads[v] |= inner_reads[v_in]
+    if inner:
+      continue
+    for v in eqn.invars:
       if isinstance(v, jax.extend.core.Literal) or v not in reads:
         continue
-      if inner is not None:
-        reads[v] |= inner[eqn.params["jaxpr"].jaxpr.invars[i]]
-      elif eqn.primitive.name == "convert_element_type":
+      if eqn.primitive.name == "convert_element_type":
         reads[v].add(jnp.dtype(eqn.params["new_dtype"]))
       else:
         reads[v].add(None)
@@ -135,3 +146,16 @@ def _read_dtypes(jaxpr) -> dict:
     if not isinstance(v, jax.extend.core.Literal) and v in reads:
       reads[v].add(None)
   return reads
+
+
+def _inner_jaxprs(eqn) -> list:
+  """[(jaxpr, the operands bound to its inputs)] of a call that runs its operands through inner
+  jaxprs one to one: jit (named pjit in older jax), remat (checkpoint), every branch of a cond
+  (`lax.platform_dependent` is one; its first operand is the branch index)."""
+  name = eqn.primitive.name
+  if name in ("jit", "pjit", "checkpoint", "remat2", "remat"):
+    inner = eqn.params["jaxpr"]
+    return [(getattr(inner, "jaxpr", inner), eqn.invars)]
+  if name == "cond":
+    return [(branch.jaxpr, eqn.invars[1:]) for branch in eqn.params["branches"]]
+  return []
