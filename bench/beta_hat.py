@@ -82,18 +82,12 @@ def measure_train_step(rounds: int, calls: int) -> dict[str, float]:
   """{variant: ms per synthetic stage-1 train step} on one state and batch."""
   import jax
   from configs import synthetic
-  from satjax import losses, sharding, trainer
-  from satjax.data import pipeline, sources
+  from satjax import losses, trainer
   trainer.quiet_library_logs()
   c = synthetic.get_config()
   setup = trainer.make_setup(c, c.total_steps)
   state, frozen = trainer.init_state(setup, c)
-  train, _ = sources.train_sources(c)
-  batch = pipeline.make_global_batch(next(iter(pipeline.build_dataset(train, c.data))),
-                                     sharding.batch_sharding(setup.mesh))
-  batch.pop(pipeline.STATS_KEY)
-  shapes = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding),
-                        batch)
+  batch, shapes = trainer.first_batch(c, setup.mesh)
   steps, bisection = {}, losses.beta_hat
   for name, f in (("sort", sort_reference), ("bisection", bisection)):
     losses.beta_hat = f

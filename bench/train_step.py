@@ -82,20 +82,12 @@ def matmul_peak_gflops() -> float:
 def run_timed(name: str, steps: int) -> dict:
   import jax
   from satjax import trainer
-  from satjax.data import pipeline
-  from satjax.data import sources as data_sources
-  from satjax import sharding
 
   preset, batch, views, hw, sat, remat = TIMED[name]
   c = _config(preset, batch, views, hw, sat, remat)
   setup = trainer.make_setup(c, 1000)
   state, frozen = trainer.init_state(setup, c)
-  train, _ = data_sources.train_sources(c)
-  host = next(iter(pipeline.build_dataset(train, c.data)))
-  host.pop(pipeline.STATS_KEY)
-  batch_arrays = pipeline.make_global_batch(host, sharding.batch_sharding(setup.mesh))
-  shapes = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding),
-                        batch_arrays)
+  batch_arrays, shapes = trainer.first_batch(c, setup.mesh)
   t = time.perf_counter()
   compiled = trainer.jit_train_step(setup, setup.optim.stages[0][0], shapes).lower(
       setup.state_shapes, setup.frozen_shapes, shapes).compile()

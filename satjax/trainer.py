@@ -231,6 +231,23 @@ def jit_train_step(setup: Setup, stage: str, batch_shapes: dict[str, Any]):
                  donate_argnums=(0,))
 
 
+def first_batch(config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh
+                ) -> tuple[dict[str, jax.Array], dict[str, Any]]:
+  """(the first global batch of the config's training data, stats dropped; its
+  ShapeDtypeStructs with shardings): what a train step is lowered on and run with outside the
+  loop (benchmarks, tests)."""
+  train, weights = data_sources.train_sources(config)
+  host = next(iter(pipeline.build_dataset(train, config.data,
+                                          weights=weights if len(train) > 1 else None)))
+  batch = pipeline.make_global_batch(host, sharding.batch_sharding(mesh))
+  batch.pop(pipeline.STATS_KEY)
+  return batch, _abstract(batch)
+
+
+def _abstract(arrays: Any) -> Any:
+  return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding), arrays)
+
+
 def lower_train_step(config: ml_collections.ConfigDict, stage: str | None = None,
                      mesh: jax.sharding.Mesh | None = None, total_steps: int = 1000):
   """The train step of `stage` (default: the first) lowered on abstract arrays: no parameter or
@@ -385,8 +402,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   steps = {}  # every stage still to run, compiled before the first step
   for stage, (first, last) in bounds.items():
     if start < end and last > max(first, start) and first < end:
-      shapes = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding),
-                            {k: v for k, v in batch.items() if k != pipeline.STATS_KEY})
+      shapes = _abstract({k: v for k, v in batch.items() if k != pipeline.STATS_KEY})
       steps[stage] = jit_train_step(setup, stage, shapes).lower(
           setup.state_shapes, setup.frozen_shapes, shapes).compile()
   checkpoint.wait_for_every_process()  # the hosts start stepping together, whoever compiled slower

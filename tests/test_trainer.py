@@ -273,18 +273,12 @@ def test_a_bfloat16_models_frozen_pi3_is_held_in_bfloat16_and_steps_the_same():
   cast on every call, give: to the bit."""
   import dataclasses
 
-  from satjax.data import pipeline, sources
   config = smoke(**{"model.pi3.compute_dtype": "bfloat16"})
   setup = trainer.make_setup(config, int(config.total_steps))
   assert jnp.dtype(jnp.bfloat16) in {s.dtype for s in jax.tree.leaves(setup.frozen_shapes)}
   as_f32 = lambda s: jax.ShapeDtypeStruct(s.shape, jnp.float32, sharding=s.sharding)
   wide = dataclasses.replace(setup, frozen_shapes=jax.tree.map(as_f32, setup.frozen_shapes))
-  train, _ = sources.train_sources(config)
-  batch = pipeline.make_global_batch(next(iter(pipeline.build_dataset(train, config.data))),
-                                     pipeline.batch_sharding(setup.mesh))
-  batch.pop(pipeline.STATS_KEY)
-  shapes = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding),
-                        batch)
+  batch, shapes = trainer.first_batch(config, setup.mesh)
   stage = setup.optim.stages[0][0]
   steps = []
   for s in (setup, wide):
