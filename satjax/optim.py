@@ -12,7 +12,9 @@ Outside its stage a group's update is masked to zero and its Adam state is left 
 (`optax.transforms.conditionally_mask`), so a group idle so far starts its stage with zero moments,
 a fresh bias correction, and its own warmup + cosine schedule counted from the stage's first step.
 The train step differentiates only the groups of the current stage (`live_groups`), so in stage 2
-the stage-1 groups cost no gradient work. Gradients are clipped by their global norm first.
+the stage-1 groups cost no gradient work, and its optimiser (`make_optimizer(..., stage=)`) knows
+the stage when traced, so nothing branches at run time. Gradients are clipped by their global norm
+first.
 """
 
 import dataclasses
@@ -205,11 +207,30 @@ def _decay_mask(params: Any) -> Any:
   return jax.tree.map(lambda p: p.ndim > 1, params)
 
 
-def make_optimizer(cfg: OptimConfig, labels: dict[str, str], total_steps: int
-                   ) -> optax.GradientTransformation:
+def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
+  """Scales the updates by min(1, max_norm / their global norm).
+
+  What optax.clip_by_global_norm does, as one multiply by a scalar: XLA fuses that into each of
+  its consumers (Adam's two moments), where optax's divide-then-select is computed once and held,
+  a second gradient-sized buffer in the train step (bench/RESULTS.md, "Train step").
+  """
+  def update(updates, state, params=None):
+    del params
+    scale = jnp.minimum(1.0, max_norm / optax.tree.norm(updates))
+    return jax.tree.map(lambda u: u * scale.astype(u.dtype), updates), state
+
+  return optax.GradientTransformation(optax.init_empty_state, update)
+
+
+def make_optimizer(cfg: OptimConfig, labels: dict[str, str], total_steps: int,
+                   stage: str | None = None) -> optax.GradientTransformation:
   """Clip by global norm, then AdamW per group, each masked outside its stage.
 
   Takes the trainable params only (every leaf not in group "frozen"); `labels` from group_labels.
+  With `stage` the masks are that stage's, fixed when traced: an update at a step of `stage` is
+  the one without it, but no group's update sits in a run-time branch, whose outputs XLA holds
+  apart from the parameters (another trainable-sized buffer), so every live leaf is updated in
+  place. The state is the same either way.
   """
   bounds = stage_bounds(cfg, total_steps)
   transforms = {}
@@ -217,8 +238,11 @@ def make_optimizer(cfg: OptimConfig, labels: dict[str, str], total_steps: int
     start, end = bounds[g.stage]
     adamw = optax.adamw(group_schedule(g, end - start), cfg.b1, cfg.b2, cfg.eps,
                         weight_decay=g.weight_decay, mask=_decay_mask)
-    in_stage = lambda count, start=start, end=end: (count >= start) & (count < end)
+    if stage is None:
+      in_stage = lambda count, start=start, end=end: (count >= start) & (count < end)
+    else:
+      in_stage = lambda count, live=g.stage == stage: live
     transforms[name] = optax.transforms.conditionally_mask(adamw, in_stage)
   trainable = {path: label for path, label in labels.items() if label != FROZEN}
-  return optax.chain(optax.clip_by_global_norm(cfg.clip_norm),
+  return optax.chain(clip_by_global_norm(cfg.clip_norm),
                      optax.partition(transforms, unflat(trainable)))

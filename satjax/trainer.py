@@ -12,8 +12,11 @@ Which parameters train when is data (`config.optim`, see satjax.optim).
 The train step is pure: `train_step(state, frozen, batch) -> (state, metrics)`, jitted with explicit
 shardings over a (data, fsdp) mesh, the state donated, the frozen params an undonated argument. One
 executable per stage (the stage's live groups are static: idle groups are not differentiated), all
-compiled before the first step. A non-finite loss or gradient leaves the state as it was and is
-recorded in it; the loop stops with the step and the terms at the next check (log or checkpoint).
+compiled before the first step. A non-finite loss or gradient is recorded in the state (its step
+and terms); the loop stops at the next log, checkpoint or evaluation, before anything of the state
+is written or evaluated, so the last checkpoint is the run's last good state. (The step does not
+keep the old state beside the new one to fall back on: that held new parameters and moments as
+temporaries, twice the trainable bytes, bench/RESULTS.md.)
 """
 
 import dataclasses
@@ -222,7 +225,8 @@ def init_state(setup: Setup, config: ml_collections.ConfigDict) -> tuple[TrainSt
 
 def jit_train_step(setup: Setup, stage: str, batch_shapes: dict[str, Any]):
   """The jitted train step of `stage` (its groups live), shardings explicit, the state donated."""
-  fn = functools.partial(train_step, task=setup.task, tx=setup.tx, labels=setup.labels,
+  tx = optim.make_optimizer(setup.optim, setup.labels, setup.total_steps, stage)
+  fn = functools.partial(train_step, task=setup.task, tx=tx, labels=setup.labels,
                          live=optim.live_groups(setup.optim, stage), optim_config=setup.optim,
                          total_steps=setup.total_steps)
   return jax.jit(fn, in_shardings=(_shardings(setup.state_shapes), _shardings(setup.frozen_shapes),
@@ -281,11 +285,9 @@ def train_step(state: TrainState, frozen: Any, batch: dict[str, jax.Array], *, t
 
   term_ok = jnp.stack([jnp.isfinite(terms[k][0]) for k in task.terms])
   ok = jnp.isfinite(total) & jnp.isfinite(grad_norm) & term_ok.all()
-  keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
   first_bad = (state.bad_step < 0) & ~ok
   state = state.replace(
-      step=state.step + 1, params=keep(params, state.params),
-      opt_state=keep(opt_state, state.opt_state),
+      step=state.step + 1, params=params, opt_state=opt_state,
       bad_step=jnp.where(first_bad, state.step, state.bad_step),
       bad_terms=jnp.where(first_bad, ~term_ok, state.bad_terms))
   metrics = {"loss": total, "grad_norm": grad_norm,
@@ -415,8 +417,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
     skipped += int(stats["num_skipped"])
     done = step + 1
     finish = done == end
-    if done % config.log_every_steps == 0 or finish:
+    log_now = done % config.log_every_steps == 0 or finish
+    save_now = (done % config.checkpoint.every_steps == 0 or finish
+                or done in [e for _, e in bounds.values()])
+    eval_now = config.eval_every_steps and done % config.eval_every_steps == 0 and not finish
+    if log_now or save_now or eval_now:
       _check_finite(state, task, ckpt)
+    if log_now:
       now = time.perf_counter()
       rate = (done - step_log) / max(now - t_log, 1e-9)
       row = _log_row(jax.device_get(metrics), stage, rate, (total_steps - done) / rate)
@@ -424,13 +431,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
       log.write(done, row)
       logging.info(_progress(done, total_steps, row, task.terms))
       t_log, step_log = now, done
-    if done % config.checkpoint.every_steps == 0 or finish or done in [e for _, e in bounds.values()]:
-      _check_finite(state, task, ckpt)
+    if save_now:
       ckpt.save(done, state.params, state.opt_state, _train_item(state), data_it,
                 {**meta, "step": done, "stage": stage})
     if not finish:
       batch = next_batch()
-    if config.eval_every_steps and done % config.eval_every_steps == 0 and not finish:
+    if eval_now:
       _evaluate(config, workdir, optim.merge(state.params, frozen), done, setup.mesh, log)
   ckpt.wait()
   ckpt.close()
@@ -496,8 +502,8 @@ def _check_finite(state: TrainState, task: Task, ckpt: checkpoint.Checkpointer) 
   ckpt.wait()
   last = ckpt.latest_step()
   raise FloatingPointError(
-      f"non-finite loss at step {bad}: {', '.join(terms)}. Training stopped; the parameters were "
-      f"not updated from that step on, and the last checkpoint (step {last}) is intact.")
+      f"non-finite loss at step {bad}: {', '.join(terms)}. Training stopped before saving or "
+      f"evaluating anything of that step or later; the last checkpoint (step {last}) is intact.")
 
 
 def _truncate_log(path: str, step: int) -> None:

@@ -88,6 +88,44 @@ def test_groups_update_only_in_their_stage_with_fresh_moments_and_schedule():
   assert all(float(r["metric"]) == 0 for r in rates[8:])
 
 
+def test_a_stages_optimizer_is_the_runs_at_that_stages_steps():
+  """make_optimizer(..., stage) (each stage's train step has its own) gives the updates and state
+  the run's optimizer gives at every step of that stage, to the bit, across a stage change, and
+  its compiled update branches on nothing (the run's has a conditional per group)."""
+  cfg = optim.OptimConfig()
+  params = _params()
+  labels = optim.group_labels(cfg, params)
+  trainable, _ = optim.split(params, labels, [g for g, _ in cfg.groups])
+  total = 10
+  run = optim.make_optimizer(cfg, labels, total)
+  per_stage = {s: optim.make_optimizer(cfg, labels, total, s) for s, _ in cfg.stages}
+  state = staged = run.init(trainable)
+  keys = iter(jax.random.split(jax.random.key(0), total))
+  for step in range(total):
+    grads = jax.tree.map(lambda p, k=next(keys): jax.random.normal(k, p.shape), trainable)
+    updates, state = run.update(grads, state, trainable)
+    updates_s, staged = per_stage[optim.stage_at(cfg, total, step)].update(grads, staged, trainable)
+    jax.tree.map(np.testing.assert_array_equal, (updates_s, staged), (updates, state))
+    trainable = optax.apply_updates(trainable, updates)
+  compiled = lambda tx: jax.jit(tx.update).lower(grads, state, trainable).compile().as_text()
+  assert " conditional(" in compiled(run)
+  assert not any(" conditional(" in compiled(tx) for tx in per_stage.values())
+
+
+def test_clip_by_global_norm_is_optaxs():
+  """Below the limit the updates pass unchanged; above it they are scaled to the limit's norm,
+  as optax.clip_by_global_norm (to rounding: a multiply where optax divides)."""
+  grads = {"a": jnp.arange(6.0).reshape(2, 3), "b": -jnp.ones(4)}
+  for max_norm in (100.0, 2.0):
+    ours, _ = optim.clip_by_global_norm(max_norm).update(grads, optax.EmptyState())
+    theirs, _ = optax.clip_by_global_norm(max_norm).update(grads, optax.EmptyState())
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6), ours, theirs)
+    norm = float(optax.tree.norm(ours))
+    assert norm == pytest.approx(min(max_norm, float(optax.tree.norm(grads))), rel=1e-6)
+  ours, _ = optim.clip_by_global_norm(100.0).update(grads, optax.EmptyState())
+  jax.tree.map(np.testing.assert_array_equal, ours, grads)
+
+
 def test_config_round_trip_and_errors():
   c = optim.default_config()
   assert optim.from_config(c) == optim.OptimConfig()

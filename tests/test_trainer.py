@@ -1,5 +1,5 @@
-"""satjax.trainer: stages and freezing as data, one trace per stage, resume bit for bit, sharding,
-two processes, non-finite stops, and configs that fail early.
+"""satjax.trainer: stages and freezing as data, one trace per stage, updates in place, resume bit
+for bit, sharding, two processes, non-finite stops, and configs that fail early.
 
 Every run uses the synthetic smoke config (the smallest model that has every part), so the
 persistent compilation cache serves the repeated programs: one straight run compiles, the resumed
@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from satjax import checkpoint, objective, optim, trainer
+from satjax import checkpoint, objective, optim, sharding, trainer
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SMOKE = str(REPO / "configs" / "synthetic.py") + ":smoke"
@@ -265,6 +265,45 @@ def test_frozen_parameters_cost_no_backward():
   ground_forward = jax.jit(lambda p, x: Pi3(task.model.pi3).apply({"params": p}, x)).lower(
       pi3, images).cost_analysis()["flops"]
   assert cost["trained"] - cost["frozen"] > 1.5 * ground_forward, (cost, ground_forward)
+
+
+def test_the_step_updates_parameters_and_moments_in_place():
+  """The jitted step's only trainable-sized temporaries are the gradients: parameters and AdamW
+  moments are written over their donated buffers (no new state held beside the old to select
+  from, no second copy of the clipped gradients, no run-time branch around a group's update:
+  each of those cost another trainable's bytes)."""
+  width, hidden = 256, 1024
+  leaf = lambda *shape, dtype=jnp.float32: jax.ShapeDtypeStruct(shape, dtype)
+  params = {"mlp": {f"{i}": {"w1": leaf(width, hidden), "w2": leaf(hidden, width)}
+                    for i in range(4)}}
+
+  class Task:  # what the step asks of a task: a loss over the params, its terms
+    terms = ("square",)
+
+    def loss(self, params, batch, rng):
+      x = batch["x"]
+      for block in params["mlp"].values():
+        x = x + jnp.tanh(x @ block["w1"]) @ block["w2"]
+      loss = jnp.mean(x ** 2)
+      return loss, {"square": (loss, jnp.float32(1))}
+
+  optim_config = optim.from_config(smoke().optim)
+  group = optim_config.groups[0][0]
+  labels = {path: group for path in optim.flat(params)}
+  tx = optim.make_optimizer(optim_config, labels, 10)
+  state = trainer.TrainState(step=leaf(dtype=jnp.int32), params=params,
+                             opt_state=jax.eval_shape(tx.init, params),
+                             rng=leaf(2, dtype=jnp.uint32), bad_step=leaf(dtype=jnp.int32),
+                             bad_terms=leaf(1, dtype=bool))
+  setup = trainer.Setup(task=Task(), optim=optim_config, total_steps=10,
+                        mesh=sharding.make_mesh((1, 1)), labels=labels, tx=tx, param_shapes=params,
+                        state_shapes=state, frozen_shapes={})
+  batch = {"x": leaf(8, width)}
+  stage = dict(optim_config.groups)[group].stage
+  memory = trainer.jit_train_step(setup, stage, batch).lower(
+      state, {}, batch).compile().memory_analysis()
+  trainable = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(params))
+  assert memory.temp_size_in_bytes < 1.5 * trainable, memory.temp_size_in_bytes / trainable
 
 
 def test_a_bfloat16_models_frozen_pi3_is_held_in_bfloat16_and_steps_the_same():
