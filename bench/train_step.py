@@ -2,12 +2,18 @@
 
   python bench/train_step.py                       # every row, a fresh process each
   python bench/train_step.py --rows=synthetic,memory_large_8x1 --steps=5
+  python bench/train_step.py --rows=memory_large_1x1_n1_remat --dtype=bfloat16
 
 Timed rows run `satjax.trainer`'s real train step (the jitted, donated, sharded one `train.py`
 runs: forward, loss, backward of the live groups, AdamW) on one device, on batches from the synthetic
 world at the row's sizes, stage 1 (the paper's frozen ground Pi3 is not differentiated). The FLOPs
-are those of the compiled step (XLA's cost analysis); the matmul peak is a 2048x2048 float32 matmul
-timed in the same process, so "% of peak" compares like with like on any machine.
+are those of the compiled step (XLA's cost analysis); the matmul peak is a square matmul in the
+row's dtype (bf16 operands summed in float32, as the model's GEMMs; 2048 wide on CPU, 8192 on an
+accelerator) timed in the same process, so "% of peak" compares like with like on any machine.
+
+--dtype is Pi3's compute dtype in every row: float32 by default, as the tables in bench/RESULTS.md
+were measured; bfloat16 is what configs/kitti.py, nuscenes.py and oxford.py train Pi3-large in
+(the frozen ground Pi3 then held in bf16, satjax.trainer).
 
 Memory rows lower and compile the large preset's step on 8 fake CPU devices without allocating it
 (`trainer.lower_train_step`) and read the per-device memory from `memory_analysis()` for a data-
@@ -46,9 +52,10 @@ DEFAULT_ROWS = list(TIMED) + list(MEMORY)
 _ROWS = flags.DEFINE_list("rows", DEFAULT_ROWS, "rows to run")
 _STEPS = flags.DEFINE_integer("steps", 5, "timed steps per row (after one warm-up)")
 _ONE = flags.DEFINE_string("one", None, "internal: run one row in this process")
+_DTYPE = flags.DEFINE_enum("dtype", "float32", ["float32", "bfloat16"], "Pi3's compute dtype")
 
 
-def _config(preset: str, batch: int, views: int, hw, sat: int, remat: bool):
+def _config(preset: str, batch: int, views: int, hw, sat: int, remat: bool, dtype: str):
   from configs import kitti, synthetic
   if preset == "synthetic":
     c = synthetic.get_config()
@@ -56,7 +63,6 @@ def _config(preset: str, batch: int, views: int, hw, sat: int, remat: bool):
   else:
     c = kitti.get_config()
     c.init.pi3_checkpoint = ""
-    c.model.pi3.compute_dtype = "float32"  # as bench/RESULTS.md's rows were measured
     c.model.pi3.remat = remat
     c.model.satellite_input_size = sat
     c.data.meters_per_pixel = 0.8
@@ -67,16 +73,19 @@ def _config(preset: str, batch: int, views: int, hw, sat: int, remat: bool):
                   meters_per_pixel=c.data.meters_per_pixel)
   c.train_data = {"synthetic": dict(kind="synthetic", args=dict(split="train", num_samples=64,
                                                                 settings=settings))}
+  c.model.pi3.compute_dtype = dtype
   c.mesh_shape = (1, 1)
   return c
 
 
-def matmul_peak_gflops() -> float:
+def matmul_peak_gflops(dtype: str) -> float:
   import jax
-  a = jax.random.normal(jax.random.key(0), (2048, 2048))
-  f = jax.jit(lambda x: x @ x)
+  import jax.numpy as jnp
+  n = 2048 if jax.devices()[0].platform == "cpu" else 8192
+  a = jax.random.normal(jax.random.key(0), (n, n), dtype)
+  f = jax.jit(lambda x: jax.lax.dot(x, x, preferred_element_type=jnp.float32))
   s = timing.median_seconds(lambda: f(a).block_until_ready(), 5)
-  return 2 * 2048 ** 3 / s / 1e9
+  return 2 * n ** 3 / s / 1e9
 
 
 def run_timed(name: str, steps: int) -> dict:
@@ -84,7 +93,7 @@ def run_timed(name: str, steps: int) -> dict:
   from satjax import trainer
 
   preset, batch, views, hw, sat, remat = TIMED[name]
-  c = _config(preset, batch, views, hw, sat, remat)
+  c = _config(preset, batch, views, hw, sat, remat, _DTYPE.value)
   setup = trainer.make_setup(c, 1000)
   state, frozen = trainer.init_state(setup, c)
   batch_arrays, shapes = trainer.first_batch(c, setup.mesh)
@@ -100,7 +109,7 @@ def run_timed(name: str, steps: int) -> dict:
     jax.block_until_ready(metrics)
 
   seconds = timing.median_seconds(step, steps)
-  peak = matmul_peak_gflops()
+  peak = matmul_peak_gflops(_DTYPE.value)
   n = lambda tree: sum(x.size for x in jax.tree.leaves(tree)) / 1e6
   return dict(row=name, B=batch, N=views, HxW=f"{hw[0]}x{hw[1]}", S=sat, remat=remat,
               compile_s=compile_s, step_s=seconds, steps_per_s=1 / seconds,
@@ -114,7 +123,7 @@ def run_memory(name: str) -> dict:
   import jax
   from satjax import sharding, trainer
   mesh_shape, batch, views, remat = MEMORY[name]
-  c = _config("large", batch, views, (224, 224), 224, remat)
+  c = _config("large", batch, views, (224, 224), 224, remat, _DTYPE.value)
   c.mesh_shape = mesh_shape
   mesh = sharding.make_mesh(mesh_shape)
   t = time.perf_counter()
@@ -143,7 +152,8 @@ def main(argv):
           "GFLOP/step | % of matmul peak | peak RSS GiB |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
   for row in timed:
-    r = timing.run_isolated(__file__, [f"--one={row}", f"--steps={_STEPS.value}"])
+    r = timing.run_isolated(__file__, [f"--one={row}", f"--steps={_STEPS.value}",
+                                       f"--dtype={_DTYPE.value}"])
     if isinstance(r, str):
       print(f"| {row} | failed: {r} |", flush=True)
       continue
@@ -157,7 +167,7 @@ def main(argv):
           "(args + out + temp - aliased) | args | temp | compile s |")
     print("|---|---|---|---|---|---|---|---|---|")
   for row in memory:
-    r = timing.run_isolated(__file__, [f"--one={row}"],
+    r = timing.run_isolated(__file__, [f"--one={row}", f"--dtype={_DTYPE.value}"],
                             xla_flags="--xla_force_host_platform_device_count=8")
     if isinstance(r, str):
       print(f"| {row} | failed: {r} |", flush=True)
@@ -165,7 +175,7 @@ def main(argv):
     print(f"| {row} | {tuple(r['mesh'])} | {r['B']} | {r['N']} | {r['remat']} | "
           f"{r['total_gib']:.2f} | {r['argument_gib']:.2f} | "
           f"{r['temp_gib']:.2f} | {r['compile_s']:.1f} |", flush=True)
-  print(f"load average at start: {load:.2f}")
+  print(f"Pi3 compute dtype {_DTYPE.value}; load average at start: {load:.2f}")
 
 
 if __name__ == "__main__":
