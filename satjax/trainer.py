@@ -133,7 +133,7 @@ class Setup:
   total_steps: int
   mesh: jax.sharding.Mesh
   labels: dict[str, str]                 # param path -> group
-  tx: optax.GradientTransformation
+  tx: optax.GradientTransformation       # inits the state; each stage's step builds its own
   param_shapes: Any                      # ShapeDtypeStructs (with shardings) of all params
   state_shapes: TrainState               # ShapeDtypeStructs (with shardings), trainable part
   frozen_shapes: Any                     # in the dtypes the loss reads them in (_frozen_as_read)
