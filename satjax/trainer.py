@@ -501,9 +501,11 @@ def _check_finite(state: TrainState, task: Task, ckpt: checkpoint.Checkpointer) 
   terms = [t for t, b in zip(task.terms, np.asarray(state.bad_terms)) if b] or ["the gradient"]
   ckpt.wait()
   last = ckpt.latest_step()
+  kept = ("no checkpoint had been written yet" if last is None else
+          f"the last checkpoint (step {last}) is intact")
   raise FloatingPointError(
       f"non-finite loss at step {bad}: {', '.join(terms)}. Training stopped before saving or "
-      f"evaluating anything of that step or later; the last checkpoint (step {last}) is intact.")
+      f"evaluating anything of that step or later; {kept}.")
 
 
 def _truncate_log(path: str, step: int) -> None:

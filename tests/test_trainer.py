@@ -169,6 +169,17 @@ def test_a_non_finite_loss_stops_naming_the_step_and_keeps_the_last_checkpoint(t
   assert all(np.isfinite(leaf).all() for leaf in jax.tree.leaves(params))
 
 
+def test_the_non_finite_message_says_when_no_checkpoint_exists_yet(tmp_path):
+  task = trainer.make_task(smoke())
+  state = trainer.TrainState(step=jnp.int32(1), params={}, opt_state={},
+                             rng=jnp.zeros(2, jnp.uint32), bad_step=jnp.int32(0),
+                             bad_terms=jnp.ones(len(task.terms), bool))
+  ckpt = checkpoint.Checkpointer(tmp_path / "checkpoints")
+  with pytest.raises(FloatingPointError, match="step 0: .*no checkpoint had been written yet"):
+    trainer._check_finite(state, task, ckpt)
+  ckpt.close()
+
+
 def base_config(mesh_shape):
   """Stage 0 of the smoke config (the Pi3 base with Pi3's own loss, all of it trained: the regex
   says so), one step of a batch of 8 on `mesh_shape`."""
