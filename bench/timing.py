@@ -46,10 +46,13 @@ def run_isolated(script: str, args: list[str], xla_flags: str = "", python: str 
 
 
 def git_commit(path: str) -> str:
-  """The short commit of the git checkout at path, or "?"."""
-  out = subprocess.run(["git", "-C", path, "rev-parse", "--short", "HEAD"], capture_output=True,
-                       text=True)
-  return out.stdout.strip() or "?"
+  """The short commit of the git checkout at path, or "? (not a git checkout)": a copy without
+  .git inside some other repository is not reported as that repository's commit."""
+  out = subprocess.run(["git", "-C", path, "rev-parse", "--show-toplevel", "--short", "HEAD"],
+                       capture_output=True, text=True).stdout.split()
+  if len(out) != 2 or os.path.realpath(out[0]) != os.path.realpath(path):
+    return "? (not a git checkout)"
+  return out[1]
 
 
 def first_cores(n: int) -> list[int]:
