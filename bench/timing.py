@@ -1,4 +1,5 @@
-"""What the benchmark scripts share: a median timer, a fresh process per row, the Pi3 forward rows.
+"""What the benchmark scripts share: a median timer, a fresh process per row, the Pi3 forward rows,
+the cards' bf16 peaks.
 
 Only the standard library: bench/_torch_pi3_row.py imports it in a torch environment too.
 """
@@ -16,6 +17,22 @@ PI3_ROWS = {  # name: (preset, B, N, H, W); bench/pi3_forward.py and bench/pi3_v
     "large_224_n2": ("large", 1, 2, 224, 224),
     "large_280x504_n1": ("large", 1, 1, 280, 504),
 }
+
+# Dense (not sparse) bf16 tensor-core peak in TFLOP/s by device_kind, the first name the kind
+# contains: the vendors' datasheet figures that MFU is quoted against.
+BF16_PEAK_TFLOPS = (
+    ("H100 PCIe", 756.0), ("H100 NVL", 835.5), ("H200 NVL", 835.5), ("H100", 989.4),
+    ("H200", 989.4), ("A100", 312.0), ("L40S", 362.1), ("L40", 181.0),
+    ("TPU v4", 275.0), ("TPU v5 lite", 197.0), ("TPU v6 lite", 918.0),
+)
+
+
+def utilisation(device_kind: str, dtype: str, remat: bool, gflop_per_s: float) -> str:
+  """"MFU 41%" / "HFU 47%" of the card's bf16 peak; "–" if not bf16 or the card is not listed."""
+  peak = next((p for name, p in BF16_PEAK_TFLOPS if name in device_kind), None)
+  if peak is None or dtype != "bfloat16":
+    return "–"
+  return f"{'HFU' if remat else 'MFU'} {100 * gflop_per_s / (1e3 * peak):.0f}%"
 
 
 def median_seconds(fn, runs: int) -> float:

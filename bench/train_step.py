@@ -10,6 +10,10 @@ world at the row's sizes, stage 1 (the paper's frozen ground Pi3 is not differen
 are those of the compiled step (XLA's cost analysis); the matmul peak is a square matmul in the
 row's dtype (bf16 operands summed in float32, as the model's GEMMs; 2048 wide on CPU, 8192 on an
 accelerator) timed in the same process, so "% of peak" compares like with like on any machine.
+On a card whose dense bf16 peak is known (`timing.BF16_PEAK_TFLOPS`), a bf16 row also gets its
+utilisation of that peak: MFU for a row without remat (the compiled FLOPs are the model's), HFU for
+a remat row (they include the recomputed forward). `large_224_b8_n3_remat` is a card's row (B = 8,
+N = 3: about 25x the CPU's large rows), not in the default set.
 
 --dtype is Pi3's compute dtype in every row: float32 by default, as the tables in bench/RESULTS.md
 were measured; bfloat16 is what configs/kitti.py, nuscenes.py and oxford.py train Pi3-large in
@@ -40,6 +44,7 @@ TIMED = {
     "large_224_n1_remat": ("large", 1, 1, (224, 224), 224, True),
     "large_224_n2_remat": ("large", 1, 2, (224, 224), 224, True),
     "large_224_n3_remat": ("large", 1, 3, (224, 224), 224, True),
+    "large_224_b8_n3_remat": ("large", 8, 3, (224, 224), 224, True),
 }
 # name: (mesh (data, fsdp), batch, views, remat); the large preset at 224 px
 MEMORY = {
@@ -48,7 +53,7 @@ MEMORY = {
     "memory_large_1x1_n1": ((1, 1), 1, 1, False),
     "memory_large_1x1_n1_remat": ((1, 1), 1, 1, True),
 }
-DEFAULT_ROWS = list(TIMED) + list(MEMORY)
+DEFAULT_ROWS = [r for r in TIMED if r != "large_224_b8_n3_remat"] + list(MEMORY)
 _ROWS = flags.DEFINE_list("rows", DEFAULT_ROWS, "rows to run")
 _STEPS = flags.DEFINE_integer("steps", 5, "timed steps per row (after one warm-up)")
 _ONE = flags.DEFINE_string("one", None, "internal: run one row in this process")
@@ -115,6 +120,8 @@ def run_timed(name: str, steps: int) -> dict:
               compile_s=compile_s, step_s=seconds, steps_per_s=1 / seconds,
               examples_per_s=batch / seconds, gflop=flops / 1e9,
               pct_peak=100 * flops / seconds / 1e9 / peak, peak_gflops=peak,
+              utilisation=timing.utilisation(jax.devices()[0].device_kind, _DTYPE.value,
+                                             remat, flops / seconds / 1e9),
               trainable_m=n(state.params), frozen_m=n(frozen),
               peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20)
 
@@ -149,8 +156,8 @@ def main(argv):
   timed = [r for r in _ROWS.value if r in TIMED]
   if timed:
     print("| row | B | N | HxW | sat px | remat | compile s | step s | steps/s | examples/s | "
-          "GFLOP/step | % of matmul peak | peak RSS GiB |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "GFLOP/step | % of matmul peak | of the card's bf16 peak | peak RSS GiB |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
   for row in timed:
     r = timing.run_isolated(__file__, [f"--one={row}", f"--steps={_STEPS.value}",
                                        f"--dtype={_DTYPE.value}"])
@@ -160,7 +167,8 @@ def main(argv):
     print(f"| {row} | {r['B']} | {r['N']} | {r['HxW']} | {r['S']} | {r['remat']} | "
           f"{r['compile_s']:.1f} | {r['step_s']:.3f} | {r['steps_per_s']:.2f} | "
           f"{r['examples_per_s']:.1f} | {r['gflop']:.1f} | {r['pct_peak']:.0f}% "
-          f"(of {r['peak_gflops']:.0f}) | {r['peak_rss_gib']:.2f} |", flush=True)
+          f"(of {r['peak_gflops']:.0f}) | {r['utilisation']} | {r['peak_rss_gib']:.2f} |",
+          flush=True)
   memory = [r for r in _ROWS.value if r in MEMORY]
   if memory:
     print("\n| large step, 224 px | mesh (data, fsdp) | B | N | remat | per-device GiB "

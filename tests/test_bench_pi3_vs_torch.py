@@ -33,20 +33,6 @@ def test_help_and_usage_errors():
   assert out.returncode and "unknown rows ['huge']" in out.stderr
 
 
-def test_the_upstream_commit_is_its_own_checkouts_or_none(tmp_path):
-  """A copy of upstream without .git (a `git archive`) inside another repository is not reported
-  as that repository's commit."""
-  from bench.timing import git_commit
-  git = lambda *a: subprocess.run(["git", "-C", str(tmp_path), *a], check=True,
-                                  capture_output=True, text=True).stdout.strip()
-  git("init", "-q")
-  git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "--allow-empty", "-m", "x")
-  (tmp_path / "Pi3").mkdir()
-  assert git_commit(str(tmp_path)) == git("rev-parse", "--short", "HEAD")
-  assert git_commit(str(tmp_path / "Pi3")).startswith("? ")
-  assert git_commit(str(tmp_path / "nowhere")).startswith("? ")
-
-
 def test_tiny_dims_are_the_parity_fixtures():
   """The sizes the torch side builds upstream Pi3 at are those the parity fixture was built at."""
   want = json.loads((REPO / "tests" / "fixtures" / "pi3" / "config.json").read_text())["dims"]

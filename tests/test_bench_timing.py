@@ -1,0 +1,30 @@
+"""bench/timing.py: what the benchmark scripts share (standard library only)."""
+
+import subprocess
+
+from bench.timing import git_commit, utilisation
+
+
+def test_utilisation_is_of_the_cards_own_dense_bf16_peak():
+  """The most specific name a device kind contains decides its peak (an H100 PCIe is not an SXM
+  H100, an L40S not an L40); remat rows count recomputed FLOPs, so they are HFU, not MFU."""
+  assert utilisation("NVIDIA H100 80GB HBM3", "bfloat16", False, 0.45 * 989.4e3) == "MFU 45%"
+  assert utilisation("NVIDIA H100 PCIe", "bfloat16", False, 0.45 * 989.4e3) == "MFU 59%"
+  assert utilisation("NVIDIA H200", "bfloat16", True, 0.30 * 989.4e3) == "HFU 30%"
+  assert utilisation("NVIDIA L40S", "bfloat16", False, 181.0e3) == "MFU 50%"
+  assert utilisation("NVIDIA L40", "bfloat16", False, 181.0e3) == "MFU 100%"
+  assert utilisation("NVIDIA H100 80GB HBM3", "float32", False, 1e5) == "–"
+  assert utilisation("cpu", "bfloat16", False, 1e3) == "–"
+
+
+def test_the_upstream_commit_is_its_own_checkouts_or_none(tmp_path):
+  """A copy of upstream without .git (a `git archive`) inside another repository is not reported
+  as that repository's commit."""
+  git = lambda *a: subprocess.run(["git", "-C", str(tmp_path), *a], check=True,
+                                  capture_output=True, text=True).stdout.strip()
+  git("init", "-q")
+  git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "--allow-empty", "-m", "x")
+  (tmp_path / "Pi3").mkdir()
+  assert git_commit(str(tmp_path)) == git("rev-parse", "--short", "HEAD")
+  assert git_commit(str(tmp_path / "Pi3")).startswith("? ")
+  assert git_commit(str(tmp_path / "nowhere")).startswith("? ")
