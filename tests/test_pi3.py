@@ -94,6 +94,15 @@ def test_attention_in_head_groups_is_attention(monkeypatch, fit_heads, groups):
   if jax.default_backend() == "cpu":
     assert grouped.lower(q, k, v, keep).compile().as_text().count(" dot(") == 2 * groups
   np.testing.assert_allclose(grouped(q, k, v, keep), together, rtol=1e-6, atol=1e-7)
+  # The backward joins the groups' gradients in one concatenate: no zero-padded full-size copy of
+  # q, k and v per group to add up (the transpose of slicing them, 1.4-1.6x the backward's time).
+  loss = lambda *a: jnp.sum(jnp.sin(dot_product_attention(*a)))
+  grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))
+  if jax.default_backend() == "cpu":
+    assert " pad(" not in grads.lower(q, k, v, keep).compile().as_text()
+  monkeypatch.setattr(attention, "CPU_LOGITS_GROUP_BYTES", 2 ** 40)
+  for g, r in zip(grads(q, k, v, keep), jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(q, k, v, keep)):
+    np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("shape, nearest", [((1, 2, 50, 84, 3), "56x84"),

@@ -46,10 +46,9 @@ def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array,
   if group >= heads:
     return together()
 
-  def in_groups():
-    part = lambda x, s: x[..., s:s + group, :, :]
-    return jnp.concatenate([_attention(part(q, s), part(k, s), part(v, s), key_mask)
-                            for s in range(0, heads, group)], axis=-3)
+  def in_groups():  # split, not slices: its transpose is one concatenate, not a zero pad per group
+    parts = (jnp.split(x, heads // group, axis=-3) for x in (q, k, v))
+    return jnp.concatenate([_attention(*qkv, key_mask) for qkv in zip(*parts)], axis=-3)
 
   return jax.lax.platform_dependent(cpu=in_groups, default=together)
 
