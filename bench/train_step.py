@@ -13,7 +13,7 @@ accelerator) timed in the same process, so "% of peak" compares like with like o
 On a card whose dense bf16 peak is known (`timing.BF16_PEAK_TFLOPS`), a bf16 row also gets its
 utilisation of that peak: MFU for a row without remat (the compiled FLOPs are the model's), HFU for
 a remat row (they include the recomputed forward). `large_224_b8_n3_remat` is a card's row (B = 8,
-N = 3: about 25x the CPU's large rows), not in the default set.
+N = 3: 24x the tokens of the CPU's large rows), not in the default set.
 
 --dtype is Pi3's compute dtype in every row: float32 by default, as the tables in bench/RESULTS.md
 were measured; bfloat16 is what configs/kitti.py, nuscenes.py and oxford.py train Pi3-large in
