@@ -13,7 +13,7 @@ in one process, the variants alternated for --rounds rounds of --calls calls, th
   jax_cudnn   jax.nn.dot_product_attention(implementation="cudnn"): cuDNN's fused attention, on
               NVIDIA GPUs in 16-bit floats only; elsewhere the row says why it did not run
 
-'fwd+bwd' differentiates the sum of the output with respect to q, k and v. 'max |diff|' is each
+'fwd+bwd' differentiates the sum of the output with respect to q, k and v. 'max abs diff' is each
 variant's largest difference from satjax's output, so a backend that masks or scales differently
 shows there before its time means anything.
 """
