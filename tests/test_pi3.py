@@ -105,6 +105,20 @@ def test_attention_in_head_groups_is_attention(monkeypatch, fit_heads, groups):
     np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="reads XLA:CPU's compiled program")
+def test_attention_backward_joins_q_k_v_without_zero_pads():
+  # q, k, v come out of one fused projection; cut with slices, the backward would zero-pad each
+  # one's gradient back to (3, heads, T, d) and add the three up.
+  from satjax.models import rope
+  module = attention.Attention(num_heads=2, qk_norm=True, rope_base=100.0)
+  x = jax.random.normal(jax.random.key(0), (2, 5, 8))  # (B, T, C)
+  pos = jnp.broadcast_to(rope.grid_positions(2, 2, 1), (2, 5, 2))
+  params = module.init(jax.random.key(1), x, pos)
+  loss = lambda p, x: jnp.sum(jnp.sin(module.apply(p, x, pos)))
+  compiled = jax.jit(jax.grad(loss, argnums=(0, 1))).lower(params, x).compile()
+  assert " pad(" not in compiled.as_text()
+
+
 @pytest.mark.parametrize("shape, nearest", [((1, 2, 50, 84, 3), "56x84"),
                                             ((1, 1, 224, 230, 3), "224x224"),
                                             ((2, 1, 5, 14, 3), "14x14")])
