@@ -46,9 +46,11 @@ for i, code in enumerate(json.load(open(sys.argv[1]))):
 
 
 def _env():
-  """The user's environment: the repo importable, and one CPU device (not the suite's 8 fake ones)."""
+  """The user's environment: the repo importable, one CPU device (not the suite's 8 fake ones),
+  and `python` the interpreter running the suite, as in the activated venv the README sets up."""
   flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f]
-  return {**os.environ, "PYTHONPATH": str(REPO), "XLA_FLAGS": " ".join(flags)}
+  path = os.pathsep.join([os.path.dirname(sys.executable), os.environ.get("PATH", "")])
+  return {**os.environ, "PYTHONPATH": str(REPO), "XLA_FLAGS": " ".join(flags), "PATH": path}
 
 
 def test_the_install_commands_are_marked():
