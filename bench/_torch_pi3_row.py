@@ -20,6 +20,10 @@ the trunk width. `forward()` is upstream's, untouched. "dtype": "bfloat16" runs 
 `torch.autocast("cpu", dtype=torch.bfloat16)` (the weights stay float32), with the three heads'
 modules under CPU autocast off: upstream turns autocast off for them with `device_type="cuda"`,
 which on CPU leaves it on (and the camera head's LU then fails: no bfloat16 kernel).
+
+On a machine with a CUDA GPU the model, the images and the reference matmul go there (build_s
+includes the copy), every timed call ends with `torch.cuda.synchronize()`, and the row reports the
+GPU's name, its peak allocated memory and torch's float32 matmul precision ("highest": no TF32).
 """
 
 import json
@@ -93,31 +97,38 @@ def run(spec: dict) -> dict:
   sys.path.insert(0, spec["upstream_dir"])
   import pi3.models.pi3 as pi3_module
 
-  a = torch.ones(2048, 2048)
-  peak = 2 * 2048 ** 3 / timing.median_seconds(lambda: a @ a, 10) / 1e9
+  cuda = torch.cuda.is_available()  # a GPU if there is one, as satjax's jax takes it
+  device = "cuda" if cuda else "cpu"
+  done = torch.cuda.synchronize if cuda else (lambda: None)  # CUDA calls return before the work
+  a = torch.ones(2048, 2048, device=device)
+  peak = 2 * 2048 ** 3 / timing.median_seconds(lambda: (a @ a, done()), 10) / 1e9
 
   torch.manual_seed(0)
   images = torch.rand(spec["B"], spec["N"], 3, spec["H"], spec["W"],
-                      generator=torch.Generator().manual_seed(101))
+                      generator=torch.Generator().manual_seed(101)).to(device)
   t = time.perf_counter()  # build: the model and its random weights, in memory
   model = pi3_module.Pi3() if spec["dims"] is None else build_tiny(pi3_module, spec["dims"])
   if spec.get("checkpoint"):  # then the weights, as upstream's `Pi3.from_pretrained` reads them
     import safetensors.torch
     safetensors.torch.load_model(model, spec["checkpoint"], strict=True)
-  model = model.float().eval()
+  model = model.float().eval().to(device)
+  done()
   build_s = time.perf_counter() - t
   build_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
   bf16 = spec.get("dtype", "float32") == "bfloat16"
-  if bf16:
+  if bf16 and not cuda:  # upstream turns autocast off for its heads on CUDA only
     for head in (model.point_head, model.conf_head, model.camera_head):
       head.forward = torch.autocast("cpu", enabled=False)(head.forward)
   # inference_mode: no grad, and no version counters either (as TIMINGS.md)
-  with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-    seconds = timing.median_seconds(lambda: model(images), spec["runs"])
+  with torch.inference_mode(), torch.autocast(device, dtype=torch.bfloat16, enabled=bf16):
+    seconds = timing.median_seconds(lambda: (model(images), done()), spec["runs"])
   return dict(row=spec["row"], build_s=build_s, build_rss_gib=build_rss,
               n_params=sum(p.numel() for p in model.parameters()), forward_s=seconds,
               peak_gflops=peak, dtype=spec.get("dtype", "float32"),
               peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20,
+              device=torch.cuda.get_device_name() if cuda else "cpu",
+              peak_device_gib=torch.cuda.max_memory_allocated() / 2 ** 30 if cuda else None,
+              float32_matmul=torch.get_float32_matmul_precision(),
               threads=torch.get_num_threads(), cpus=len(os.sched_getaffinity(0)),
               torch=torch.__version__)
 

@@ -8,7 +8,7 @@ FLOPs are the matmul/conv FLOPs of the analytic model in tests/fixtures/pi3/TIMI
 multiply-add; softmax, norms and elementwise work not counted), so GFLOP/s compares with the
 upstream PyTorch numbers there. The peak is a 2048x2048 float32 matmul timed in the same process.
 Rows use random weights (speed does not depend on their values); peak RSS is the whole process's,
-weights included, as in TIMINGS.md. --hold_as_read holds the weights a 16-bit forward casts in that
+weights included, as in TIMINGS.md; on an accelerator "device peak GiB" is the most it held. --hold_as_read holds the weights a 16-bit forward casts in that
 dtype (`satjax.models.precision.cast_as_read`, once, in the build), as inference may.
 """
 
@@ -83,7 +83,8 @@ def run_one(row: str, dtype: str, runs: int, hold_as_read: bool = False) -> dict
               n_params=sum(x.size for x in jax.tree.leaves(params)), compile_s=compile_s,
               forward_s=seconds, gflop=gflop, gflops=gflop / seconds, peak_gflops=peak,
               peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20,
-              device=str(jax.devices()[0].device_kind))
+              peak_device_gib=timing.peak_device_gib(), device=str(jax.devices()[0].device_kind),
+              float32_matmul=str(jax.config.jax_default_matmul_precision or "default"))
 
 
 def main(argv):
@@ -94,8 +95,8 @@ def main(argv):
     return
   load = os.getloadavg()  # other work on the machine skews every number: say so
   print("| preset | N | HxW | dtype | compile s | median fwd s | GFLOP | GFLOP/s | matmul peak GFLOP/s "
-        "| % of peak | peak RSS GiB |")
-  print("|---|---|---|---|---|---|---|---|---|---|---|")
+        "| % of peak | peak RSS GiB | device peak GiB |")
+  print("|---|---|---|---|---|---|---|---|---|---|---|---|")
   device = "?"
   for dtype in _DTYPES.value:
     for row in _ROWS.value:
@@ -107,7 +108,8 @@ def main(argv):
       device = r["device"]
       print(f"| {r['preset']} | {r['N']} | {r['HxW']} | {dtype} | {r['compile_s']:.1f} | "
             f"{r['forward_s']:.4f} | {r['gflop']:.1f} | {r['gflops']:.0f} | {r['peak_gflops']:.0f} | "
-            f"{100 * r['gflops'] / r['peak_gflops']:.0f}% | {r['peak_rss_gib']:.2f} |", flush=True)
+            f"{100 * r['gflops'] / r['peak_gflops']:.0f}% | {r['peak_rss_gib']:.2f} | "
+            f"{timing.gib(r['peak_device_gib'])} |", flush=True)
   print(f"device: {device}; XLA_FLAGS: '{_XLA_FLAGS.value}'; hold_as_read: {_HOLD.value}; "
         f"load average before: {load[0]:.2f}, after: {os.getloadavg()[0]:.2f}")
 

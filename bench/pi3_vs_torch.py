@@ -29,6 +29,12 @@ so bench/_torch_pi3_row.py turns it off around the three heads' modules: float32
 sides, as upstream runs them on GPU. With --hold_as_read satjax holds the weights its forward casts
 in bfloat16, cast once before timing (torch's autocast casts them on every forward).
 
+On a machine with a CUDA GPU both sides run there (jax takes it as its default device; the torch
+side moves upstream's model and the images to it and synchronizes every timed call): the RSS
+columns are then the host's and "device peak GiB" the card's. torch's float32 matmuls there are
+full float32 unless told otherwise, while jax's default precision may use TF32: the line under the
+tables names both settings, and float32 rows compare like with like only where they agree.
+
 Threads: both processes are pinned (CPU affinity, set before they start) to the same first
 --threads cores of this one's; torch also gets `torch.set_num_threads(--threads)`, and XLA:CPU
 sizes its thread pool from the affinity mask (one tf_XLAEigen thread per allowed core). With
@@ -88,6 +94,10 @@ def fmt(r: dict | str | None, key: str, spec: str) -> str:
   return format(r[key], spec) if isinstance(r, dict) else "-"
 
 
+def device_gib(r: dict | str | None) -> str:
+  return timing.gib(r["peak_device_gib"]) if isinstance(r, dict) else "-"
+
+
 def main(argv):
   del argv
   unknown = [r for r in _ROWS.value if r not in ROWS]
@@ -114,8 +124,8 @@ def main(argv):
   print()
   print("| row | alt | torch s | satjax s | satjax/torch | torch matmul GFLOP/s | "
         "satjax matmul GFLOP/s | torch RSS GiB | satjax RSS GiB | torch build s | satjax build s | "
-        "satjax compile s | torch process s | satjax process s |")
-  print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+        "satjax compile s | torch process s | satjax process s | device peak GiB torch / satjax |")
+  print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
   results = {row: [] for row in _ROWS.value}  # (torch, satjax) per alternation
   failures = []
   for alt in range(1, _ALTERNATIONS.value + 1):
@@ -133,7 +143,7 @@ def main(argv):
             f"{fmt(t, 'peak_rss_gib', '.2f')} | {fmt(s, 'peak_rss_gib', '.2f')} | "
             f"{fmt(t, 'build_s', '.2f')} | {fmt(s, 'build_s', '.2f')} | "
             f"{fmt(s, 'compile_s', '.2f')} | {fmt(t, 'process_s', '.1f')} | "
-            f"{fmt(s, 'process_s', '.1f')} |", flush=True)
+            f"{fmt(s, 'process_s', '.1f')} | {device_gib(t)} / {device_gib(s)} |", flush=True)
 
   print()
   print("| row | params torch / satjax | median torch s | median satjax s | "
@@ -150,10 +160,12 @@ def main(argv):
     print(f"| {row} | {params} | {'-' if tf is None else f'{tf:.4f}'} | "
           f"{'-' if sf is None else f'{sf:.4f}'} | {f'{sr / tr:.2f}' if both else '-'} | "
           f"{f'**{sf / tf:.3f}**' if both else '-'} |")
-  torch_version = next((p[0]["torch"] for ps in results.values() for p in ps
-                        if isinstance(p[0], dict)), None)
+  first = lambda side, key: next((p[side][key] for ps in results.values() for p in ps
+                                  if isinstance(p[side], dict)), "-")
   print()
-  print(f"torch {torch_version or '-'}; load average at end: {os.getloadavg()[0]:.2f}")
+  print(f"torch {first(0, 'torch')} on {first(0, 'device')} (float32 matmul precision "
+        f"{first(0, 'float32_matmul')}); satjax on {first(1, 'device')} (jax's default matmul "
+        f"precision {first(1, 'float32_matmul')}); load average at end: {os.getloadavg()[0]:.2f}")
   for f in failures:
     print(f)
   if failures:

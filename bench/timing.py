@@ -35,6 +35,19 @@ def utilisation(device_kind: str, dtype: str, remat: bool, gflop_per_s: float) -
   return f"{'HFU' if remat else 'MFU'} {100 * gflop_per_s / (1e3 * peak):.0f}%"
 
 
+def peak_device_gib() -> float | None:
+  """The most memory jax's first device has held in this process, GiB; None where the device
+  keeps no count (the CPU: its arrays are in the process's RSS)."""
+  import jax
+  stats = jax.devices()[0].memory_stats()
+  return stats["peak_bytes_in_use"] / 2 ** 30 if stats and "peak_bytes_in_use" in stats else None
+
+
+def gib(x: float | None) -> str:
+  """A table cell: GiB to two places, or "-" for no count."""
+  return "-" if x is None else f"{x:.2f}"
+
+
 def median_seconds(fn, runs: int) -> float:
   """Median wall time of `runs` calls of fn() after one warm-up call."""
   fn()

@@ -10,6 +10,8 @@ world at the row's sizes, stage 1 (the paper's frozen ground Pi3 is not differen
 are those of the compiled step (XLA's cost analysis); the matmul peak is a square matmul in the
 row's dtype (bf16 operands summed in float32, as the model's GEMMs; 2048 wide on CPU, 8192 on an
 accelerator) timed in the same process, so "% of peak" compares like with like on any machine.
+"device peak GiB" is the most an accelerator held during the row (jax's count; "-" on the CPU,
+whose arrays are in the peak RSS).
 On a card whose dense bf16 peak is known (`timing.BF16_PEAK_TFLOPS`), a bf16 row also gets its
 utilisation of that peak: MFU for a row without remat (the compiled FLOPs are the model's), HFU for
 a remat row (they include the recomputed forward). `large_224_b8_n3_remat` is a card's row (B = 8,
@@ -123,7 +125,8 @@ def run_timed(name: str, steps: int) -> dict:
               utilisation=timing.utilisation(jax.devices()[0].device_kind, _DTYPE.value,
                                              remat, flops / seconds / 1e9),
               trainable_m=n(state.params), frozen_m=n(frozen),
-              peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20)
+              peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20,
+              peak_device_gib=timing.peak_device_gib(), device=jax.devices()[0].device_kind)
 
 
 def run_memory(name: str) -> dict:
@@ -153,11 +156,13 @@ def main(argv):
     print(json.dumps(run_memory(row) if row in MEMORY else run_timed(row, _STEPS.value)))
     return
   load = os.getloadavg()[0]
+  device = "?"
   timed = [r for r in _ROWS.value if r in TIMED]
   if timed:
     print("| row | B | N | HxW | sat px | remat | compile s | step s | steps/s | examples/s | "
-          "GFLOP/step | % of matmul peak | of the card's bf16 peak | peak RSS GiB |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "GFLOP/step | % of matmul peak | of the card's bf16 peak | peak RSS GiB | "
+          "device peak GiB |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
   for row in timed:
     r = timing.run_isolated(__file__, [f"--one={row}", f"--steps={_STEPS.value}",
                                        f"--dtype={_DTYPE.value}"])
@@ -167,8 +172,9 @@ def main(argv):
     print(f"| {row} | {r['B']} | {r['N']} | {r['HxW']} | {r['S']} | {r['remat']} | "
           f"{r['compile_s']:.1f} | {r['step_s']:.3f} | {r['steps_per_s']:.2f} | "
           f"{r['examples_per_s']:.1f} | {r['gflop']:.1f} | {r['pct_peak']:.0f}% "
-          f"(of {r['peak_gflops']:.0f}) | {r['utilisation']} | {r['peak_rss_gib']:.2f} |",
-          flush=True)
+          f"(of {r['peak_gflops']:.0f}) | {r['utilisation']} | {r['peak_rss_gib']:.2f} | "
+          f"{timing.gib(r['peak_device_gib'])} |", flush=True)
+    device = r["device"]
   memory = [r for r in _ROWS.value if r in MEMORY]
   if memory:
     print("\n| large step, 224 px | mesh (data, fsdp) | B | N | remat | per-device GiB "
@@ -183,7 +189,8 @@ def main(argv):
     print(f"| {row} | {tuple(r['mesh'])} | {r['B']} | {r['N']} | {r['remat']} | "
           f"{r['total_gib']:.2f} | {r['argument_gib']:.2f} | "
           f"{r['temp_gib']:.2f} | {r['compile_s']:.1f} |", flush=True)
-  print(f"Pi3 compute dtype {_DTYPE.value}; load average at start: {load:.2f}")
+  print(f"Pi3 compute dtype {_DTYPE.value}; timed rows on {device}; load average at start: "
+        f"{load:.2f}")
 
 
 if __name__ == "__main__":

@@ -60,6 +60,8 @@ def test_tiny_row_satjax_side():
   line = next(l for l in out.stdout.splitlines() if l.startswith("| tiny | 1 |"))
   cells = [c.strip() for c in line.strip("|").split("|")]
   assert cells[2] == "-" and float(cells[3]) > 0  # no torch; a satjax time
+  assert cells[-1] == "- / -"  # no device memory count on the CPU
+  assert "satjax on cpu (jax's default matmul precision default)" in out.stdout
   assert "| tiny | - / 575996 |" in out.stdout  # the summary, with satjax's parameter count
 
 

@@ -2,7 +2,9 @@
 
 import subprocess
 
-from bench.timing import git_commit, utilisation
+import jax
+
+from bench.timing import gib, git_commit, peak_device_gib, utilisation
 
 
 def test_utilisation_is_of_the_cards_own_dense_bf16_peak():
@@ -28,3 +30,17 @@ def test_the_upstream_commit_is_its_own_checkouts_or_none(tmp_path):
   assert git_commit(str(tmp_path)) == git("rev-parse", "--short", "HEAD")
   assert git_commit(str(tmp_path / "Pi3")).startswith("? ")
   assert git_commit(str(tmp_path / "nowhere")).startswith("? ")
+
+
+def test_device_peak_is_the_accelerators_count_and_none_on_the_cpu(monkeypatch):
+  class Card:
+    def __init__(self, stats):
+      self.stats = stats
+
+    def memory_stats(self):
+      return self.stats
+
+  for stats, want in (({"peak_bytes_in_use": 3 * 2 ** 30, "bytes_in_use": 1}, "3.00"),
+                      (None, "-"), ({"bytes_in_use": 1}, "-")):
+    monkeypatch.setattr(jax, "devices", lambda stats=stats: [Card(stats)])
+    assert gib(peak_device_gib()) == want
