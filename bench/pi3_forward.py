@@ -8,8 +8,9 @@ FLOPs are the matmul/conv FLOPs of the analytic model in tests/fixtures/pi3/TIMI
 multiply-add; softmax, norms and elementwise work not counted), so GFLOP/s compares with the
 upstream PyTorch numbers there. The peak is a 2048x2048 float32 matmul timed in the same process.
 Rows use random weights (speed does not depend on their values); peak RSS is the whole process's,
-weights included, as in TIMINGS.md; on an accelerator "device peak GiB" is the most it held. --hold_as_read holds the weights a 16-bit forward casts in that
-dtype (`satjax.models.precision.cast_as_read`, once, in the build), as inference may.
+weights included, as in TIMINGS.md; on an accelerator "device peak GiB" is the most it held.
+--hold_as_read holds the weights a 16-bit forward casts in that dtype
+(`satjax.models.precision.cast_as_read`, once, in the build), as inference may.
 """
 
 import json

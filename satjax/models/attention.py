@@ -90,7 +90,7 @@ class Attention(nn.Module):
     qkv = linear(3 * C, "qkv")(x).reshape(*lead, T, 3, self.num_heads, hd)
     qkv = jnp.moveaxis(qkv, -4, -2)  # (..., 3, heads, T, hd): one transpose for all three
     # split, not slices: the backward is one concatenate, not three zero pads
-    q, k, v = (x.squeeze(-4) for x in jnp.split(qkv, 3, axis=-4))
+    q, k, v = (part.squeeze(-4) for part in jnp.split(qkv, 3, axis=-4))
     if self.qk_norm:
       norm = lambda name: nn.LayerNorm(1e-5, dtype=self.dtype, use_fast_variance=False, name=name)
       q, k = norm("q_norm")(q), norm("k_norm")(k)
