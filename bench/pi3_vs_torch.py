@@ -91,11 +91,8 @@ def measure(side: str, row: str, cpus: list[int], dims: dict | None) -> dict | s
 
 
 def fmt(r: dict | str | None, key: str, spec: str) -> str:
-  return format(r[key], spec) if isinstance(r, dict) else "-"
-
-
-def device_gib(r: dict | str | None) -> str:
-  return timing.gib(r["peak_device_gib"]) if isinstance(r, dict) else "-"
+  """A cell: r[key] formatted, or "-" for a failed or absent side and for no value (None)."""
+  return format(r[key], spec) if isinstance(r, dict) and r[key] is not None else "-"
 
 
 def main(argv):
@@ -143,7 +140,8 @@ def main(argv):
             f"{fmt(t, 'peak_rss_gib', '.2f')} | {fmt(s, 'peak_rss_gib', '.2f')} | "
             f"{fmt(t, 'build_s', '.2f')} | {fmt(s, 'build_s', '.2f')} | "
             f"{fmt(s, 'compile_s', '.2f')} | {fmt(t, 'process_s', '.1f')} | "
-            f"{fmt(s, 'process_s', '.1f')} | {device_gib(t)} / {device_gib(s)} |", flush=True)
+            f"{fmt(s, 'process_s', '.1f')} | {fmt(t, 'peak_device_gib', '.2f')} / "
+            f"{fmt(s, 'peak_device_gib', '.2f')} |", flush=True)
 
   print()
   print("| row | params torch / satjax | median torch s | median satjax s | "
