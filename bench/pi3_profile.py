@@ -2,13 +2,15 @@
 
   python bench/pi3_profile.py                      # Pi3-large, 1x224x224, float32
   python bench/pi3_profile.py --row=large_224_n2 --forwards=3 --dtype=bfloat16
+  python bench/pi3_profile.py --dtype=bfloat16 --hold_as_read   # bf16 weights, cast once
   python bench/pi3_profile.py --cpu_logits_group_bytes=1099511627776   # attention's heads at once
 
 Builds the row of bench/pi3_forward.py (random weights), compiles the forward once, traces --forwards
 forwards with `jax.profiler`, and maps every executed XLA op (a fusion, a library GEMM, a copy) to
 the model scope its HLO metadata names (`Pi3/decoder_3/attn/qkv/dot_general`). The table sums op
 time per forward by kind. XLA:CPU runs independent ops side by side (the three head decoders), so
-the sum can exceed the forward's wall time; the last line gives both.
+the sum can exceed the forward's wall time; the last line gives both, and the time between the
+first op and the last during which none runs (the runtime's own cost, waits on the thread pool).
 """
 
 import collections
@@ -29,6 +31,8 @@ from bench import pi3_model, timing  # noqa: E402
 _ROW = flags.DEFINE_enum("row", "large_224_n1", list(timing.PI3_ROWS), "the forward to profile")
 _FORWARDS = flags.DEFINE_integer("forwards", 2, "traced forwards (after one untimed)")
 _DTYPE = flags.DEFINE_enum("dtype", "float32", ["float32", "bfloat16"], "Pi3's compute dtype")
+_HOLD = flags.DEFINE_bool("hold_as_read", False, "hold the weights in the dtype the forward reads "
+                          "them in (precision.cast_as_read), as bench/pi3_forward.py does")
 _GROUP_BYTES = flags.DEFINE_integer(
     "cpu_logits_group_bytes", None, "attention.CPU_LOGITS_GROUP_BYTES for this run (unset: the "
     "default); 1099511627776 runs all heads at once, as before head groups")
@@ -61,13 +65,17 @@ def kind_of(scope: str) -> str:
   return next(kind for kind, belongs in KINDS if belongs(scope))
 
 
-def profile(row: str, runs: int, group_bytes: int | None = None, dtype: str = "float32") -> dict:
-  """{row, wall_s, kinds: {kind: seconds per forward}, device} of `runs` traced forwards."""
+def profile(row: str, runs: int, group_bytes: int | None = None, dtype: str = "float32",
+            hold_as_read: bool = False) -> dict:
+  """{row, wall_s, idle_s, kinds: {kind: seconds per forward}, calls: {kind: ops run per forward},
+  device} of `runs` traced forwards."""
   import jax
-  from satjax.models import attention
+  from satjax.models import attention, precision
   if group_bytes is not None:
     attention.CPU_LOGITS_GROUP_BYTES = group_bytes
   model, params, images = pi3_model.build(row, dtype)
+  if hold_as_read:
+    params = precision.cast_as_read(lambda p, x: model.apply({"params": p}, x), params, images)
   forward = pi3_model.upstream_forward(model)
   compiled = forward.lower(params, images).compile()
   scopes = op_scopes(compiled.as_text())
@@ -83,24 +91,31 @@ def profile(row: str, runs: int, group_bytes: int | None = None, dtype: str = "f
     with gzip.open(trace) as f:
       events = json.load(f)
   events = events["traceEvents"] if isinstance(events, dict) else events
-  seconds = collections.Counter()
-  for e in events:
-    if e.get("ph") == "X" and e["name"] in scopes:
-      seconds[kind_of(scopes[e["name"]])] += e["dur"] / 1e6 / runs
-  return dict(row=row, wall_s=wall, kinds=dict(seconds), device=str(jax.devices()[0].device_kind))
+  ops = sorted((e["ts"], e["dur"], e["name"]) for e in events
+               if e.get("ph") == "X" and e["name"] in scopes)  # times in microseconds
+  seconds, calls = collections.Counter(), collections.Counter()
+  busy, end = 0.0, ops[0][0]
+  for start, dur, name in ops:
+    seconds[kind_of(scopes[name])] += dur / 1e6 / runs
+    calls[kind_of(scopes[name])] += 1 / runs
+    busy += max(0.0, start + dur - max(start, end))
+    end = max(end, start + dur)
+  idle = (end - ops[0][0] - busy) / 1e6 / runs  # from the first op to the last, no op running
+  return dict(row=row, wall_s=wall, idle_s=idle, kinds=dict(seconds), calls=dict(calls),
+              device=str(jax.devices()[0].device_kind))
 
 
 def main(argv):
   del argv
-  r = profile(_ROW.value, _FORWARDS.value, _GROUP_BYTES.value, _DTYPE.value)
+  r = profile(_ROW.value, _FORWARDS.value, _GROUP_BYTES.value, _DTYPE.value, _HOLD.value)
   total = sum(r["kinds"].values())
   print(f"| {r['row']}: kind of op | s per forward | share |")
   print("|---|---|---|")
   for kind, _ in KINDS:
     s = r["kinds"].get(kind, 0.0)
     print(f"| {kind} | {s:.3f} | {100 * s / total:.0f}% |")
-  print(f"ops {total:.3f} s per forward, wall {r['wall_s']:.3f} s; device: {r['device']}; "
-        f"load average {os.getloadavg()[0]:.2f}")
+  print(f"ops {total:.3f} s per forward, wall {r['wall_s']:.3f} s, of which no op runs "
+        f"{r['idle_s']:.3f} s; device: {r['device']}; load average {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

@@ -26,3 +26,13 @@ def test_tiny_profile_accounts_for_the_forward():
   assert kinds["dense layers (GEMM)"] > 0 and kinds["attention: q k^T, softmax, p v"] > 0
   # Ops run inside the forward: together they cannot be a small part of it (nor wildly more).
   assert 0.1 * r["wall_s"] < sum(kinds.values()) < 3 * r["wall_s"]
+  assert 0 <= r["idle_s"] < r["wall_s"]
+
+
+def test_bf16_weights_held_as_read_are_not_cast_per_forward():
+  cast = "casts (weights to the compute dtype)"
+  as_float32 = pi3_profile.profile("tiny", runs=1, dtype="bfloat16")["calls"]
+  held = pi3_profile.profile("tiny", runs=1, dtype="bfloat16", hold_as_read=True)["calls"]
+  # Op counts, not times. Held, the weights are not cast; the activations into and out of the
+  # float32 heads still are (tiny: 174 casts a forward, 54 held).
+  assert held.get(cast, 0) < 0.5 * as_float32[cast]
