@@ -52,11 +52,40 @@ KINDS = (  # (kind, does an op scope belong to it), the first that matches
 
 
 def op_scopes(hlo_text: str) -> dict[str, str]:
-  """{instruction name: the model scope of its op_name} for the ops of the compiled module."""
-  scopes = {}
-  for m in re.finditer(r"%(\S+) = \S+ [\w-]+\(.*?metadata=\{op_name=\"([^\"]+)\"", hlo_text):
-    scope = m.group(2).split(";")[0]
-    scopes[m.group(1)] = scope.split("/", 1)[1] if "/" in scope else scope
+  """{instruction name: the model scope of its op_name} for the ops of the compiled module.
+
+  XLA makes some ops without metadata (a convert joined to its neighbours, a dot it split off). A
+  fusion without any takes the scope of the dot inside it, else of the first op inside that has
+  one; any other op, or a fusion of ops with none, the scope of its first operand that has one
+  (as that operand's `dot_general` where the fusion holds a dot: a GEMM stays a GEMM).
+  """
+  scope_of = lambda op_name: op_name.split(";")[0].split("/", 1)[-1]
+  scopes, inside, has_dot, pending, computation = {}, {}, set(), [], None
+  for line in hlo_text.splitlines():
+    if line.endswith("{") and not line.startswith(" "):  # a computation's header
+      computation = line.split()[1 if line.startswith("ENTRY") else 0].lstrip("%")
+      continue
+    m = re.match(r"\s*(?:ROOT )?%(\S+) = \S+ ([\w-]+)\((.*)", line)
+    if not m:
+      continue
+    name, op, rest = m.groups()
+    is_dot = op in ("dot", "convolution")
+    if is_dot:
+      has_dot.add(computation)
+    if (meta := re.search(r'metadata=\{op_name="([^"]+)"', rest)):
+      scopes[name] = scope_of(meta.group(1))
+      first, dot = inside.get(computation, (None, None))
+      inside[computation] = (first or scopes[name], dot or (scopes[name] if is_dot else None))
+    else:
+      called = re.search(r"calls=%([\w.-]+)", rest)
+      pending.append((name, called and called.group(1), re.findall(r"%([\w.-]+)", rest)))
+  for name, called, operands in pending:  # in program order: operands come first
+    first, dot = inside.get(called, (None, None))
+    scope = dot or first or next((scopes[o] for o in operands if o in scopes), None)
+    if scope and not dot and called in has_dot:
+      scope = scope.rsplit("/", 1)[0] + "/dot_general"
+    if scope:
+      scopes[name] = scope
   return scopes
 
 
