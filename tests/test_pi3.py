@@ -119,6 +119,18 @@ def test_attention_backward_joins_q_k_v_without_zero_pads():
   assert " pad(" not in compiled.as_text()
 
 
+def test_rope_rotates_16_bit_queries_in_float32_and_rounds_once():
+  # Rounded after every op (as upstream's autocast does), XLA:CPU emitted a convert per op: RoPE
+  # took a fifth of Pi3-large's bf16 forward.
+  from satjax.models import rope
+  x = jax.random.normal(jax.random.key(0), (2, 3, 5, 8), jnp.bfloat16)  # (B, heads, T, d)
+  pos = jnp.broadcast_to(rope.grid_positions(2, 2, 1), (2, 5, 2))
+  rotated = rope.apply_rope2d(x, pos)
+  assert rotated.dtype == jnp.bfloat16
+  once = rope.apply_rope2d(x.astype(jnp.float32), pos).astype(jnp.bfloat16)
+  np.testing.assert_array_equal(rotated.astype(jnp.float32), once.astype(jnp.float32))
+
+
 @pytest.mark.parametrize("shape, nearest", [((1, 2, 50, 84, 3), "56x84"),
                                             ((1, 1, 224, 230, 3), "224x224"),
                                             ((2, 1, 5, 14, 3), "14x14")])

@@ -3,7 +3,10 @@
 Pure functions, no parameters. Each head vector is split in two halves: the first half is
 rotated by the token's row (y) position, the second by its column (x) position. Inside a half
 of size D, channel j pairs with channel j + D/2 ("rotate-half", not interleaved), at frequency
-base^(-2j/D). The tables are built in float32, as upstream does, and cast to the token dtype.
+base^(-2j/D). The tables are built in float32, as upstream does. A 16-bit x is rotated in float32
+and rounded once, where upstream under autocast rounds after every op: on XLA:CPU each of those
+roundings is a convert of its own, and they made RoPE a fifth of Pi3-large's bf16 forward
+(bench/RESULTS.md, "bf16 at N = 2").
 """
 
 import jax.numpy as jnp
@@ -22,12 +25,12 @@ def grid_positions(h: int, w: int, num_registers: int) -> jnp.ndarray:
 
 
 def _rope_1d(x: jnp.ndarray, pos: jnp.ndarray, base: float) -> jnp.ndarray:
-  """Rotate x (..., heads, T, D) by integer positions pos (..., T)."""
+  """Rotate x (..., heads, T, D), float32 or wider, by integer positions pos (..., T)."""
   d = x.shape[-1]
   inv_freq = 1.0 / (base ** (jnp.arange(0, d, 2, dtype=jnp.float32) / d))  # (D/2,)
   angle = pos.astype(jnp.float32)[..., None] * inv_freq  # (..., T, D/2)
   angle = jnp.concatenate([angle, angle], axis=-1)[..., None, :, :]  # (..., 1, T, D)
-  cos, sin = jnp.cos(angle).astype(x.dtype), jnp.sin(angle).astype(x.dtype)
+  cos, sin = jnp.cos(angle), jnp.sin(angle)
   x1, x2 = jnp.split(x, 2, axis=-1)
   rotated = jnp.concatenate([-x2, x1], axis=-1)
   return x * cos + rotated * sin
@@ -43,6 +46,6 @@ def apply_rope2d(x: jnp.ndarray, pos: jnp.ndarray, base: float = 100.0) -> jnp.n
   """
   if x.shape[-1] % 4:
     raise ValueError(f"RoPE2D needs a head dim divisible by 4, got {x.shape[-1]}")
-  y, xx = jnp.split(x, 2, axis=-1)
+  y, xx = jnp.split(x.astype(jnp.promote_types(x.dtype, jnp.float32)), 2, axis=-1)
   return jnp.concatenate(
-      [_rope_1d(y, pos[..., 0], base), _rope_1d(xx, pos[..., 1], base)], axis=-1)
+      [_rope_1d(y, pos[..., 0], base), _rope_1d(xx, pos[..., 1], base)], axis=-1).astype(x.dtype)
