@@ -43,7 +43,7 @@ KINDS = (  # (kind, does an op scope belong to it), the first that matches
     ("dense layers (GEMM)", lambda s: bool(DENSE.search(s)) or "patch_embed" in s),
     ("attention: q k^T, softmax, p v", lambda s: "/attn/" in s and re.search(
         r"/attn/(dot_general|reduce_max|reduce_sum|exp|sub|div|add|mul)$", s) is not None),
-    ("casts (weights to the compute dtype)", lambda s: s.endswith("/convert_element_type")),
+    ("casts (weights unless held, activations)", lambda s: s.endswith("/convert_element_type")),
     ("q/k norms, RoPE, head layout", lambda s: "/attn/" in s),
     ("layer norms", lambda s: re.search(r"/norm\d?/", s) is not None),
     ("MLP activation", lambda s: "/mlp/" in s),

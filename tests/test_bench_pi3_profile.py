@@ -8,7 +8,7 @@ def test_scopes_fall_into_their_kinds():
   assert kind("Pi3/decoder_3/attn/qkv/dot_general") == "dense layers (GEMM)"
   assert kind("Pi3/encoder/patch_embed/proj/conv_general_dilated") == "dense layers (GEMM)"
   assert kind("Pi3/decoder_3/mlp/fc1/cond/branch_0_fun/dot_general") == "dense layers (GEMM)"
-  assert kind("Pi3/decoder_3/mlp/fc1/convert_element_type") == "casts (weights to the compute dtype)"
+  assert kind("Pi3/decoder_3/mlp/fc1/convert_element_type") == "casts (weights unless held, activations)"
   assert kind("Pi3/decoder_3/attn/dot_general") == "attention: q k^T, softmax, p v"
   assert kind("Pi3/decoder_3/attn/reduce_max") == "attention: q k^T, softmax, p v"
   assert kind("Pi3/decoder_3/attn/cond/branch_0_fun/dot_general") == "attention: q k^T, softmax, p v"
@@ -30,7 +30,7 @@ def test_tiny_profile_accounts_for_the_forward():
 
 
 def test_bf16_weights_held_as_read_are_not_cast_per_forward():
-  cast = "casts (weights to the compute dtype)"
+  cast = "casts (weights unless held, activations)"
   as_float32 = pi3_profile.profile("tiny", runs=1, dtype="bfloat16")["calls"]
   held = pi3_profile.profile("tiny", runs=1, dtype="bfloat16", hold_as_read=True)["calls"]
   # Op counts, not times. Held, the weights are not cast; the activations into and out of the
