@@ -8,7 +8,8 @@ def test_scopes_fall_into_their_kinds():
   assert kind("Pi3/decoder_3/attn/qkv/dot_general") == "dense layers (GEMM)"
   assert kind("Pi3/encoder/patch_embed/proj/conv_general_dilated") == "dense layers (GEMM)"
   assert kind("Pi3/decoder_3/mlp/fc1/cond/branch_0_fun/dot_general") == "dense layers (GEMM)"
-  assert kind("Pi3/decoder_3/mlp/fc1/convert_element_type") == "casts (weights unless held, activations)"
+  assert (kind("Pi3/decoder_3/mlp/fc1/convert_element_type")
+          == "casts (weights unless held, activations)")
   assert kind("Pi3/decoder_3/attn/dot_general") == "attention: q k^T, softmax, p v"
   assert kind("Pi3/decoder_3/attn/reduce_max") == "attention: q k^T, softmax, p v"
   assert kind("Pi3/decoder_3/attn/cond/branch_0_fun/dot_general") == "attention: q k^T, softmax, p v"
@@ -17,6 +18,37 @@ def test_scopes_fall_into_their_kinds():
   assert kind("Pi3/encoder/blocks_0/norm1/reduce_sum") == "layer norms"
   assert kind("Pi3/decoder_3/mlp/mul") == "MLP activation"
   assert kind("Pi3/decoder_3/add") == "everything else (residuals, heads' reshapes)"
+
+
+# The shape of XLA:CPU's compiled text: fusions XLA made may carry no metadata of their own.
+HLO = """
+%fused_computation.7 (param_0.1: f32[4,8]) -> bf16[4,8] {
+  %param_0.1 = f32[4,8]{1,0} parameter(0)
+  ROOT %convert.3 = bf16[4,8]{1,0} convert(%param_0.1), metadata={op_name="jit(f)/Pi3/decoder_3/attn/split"}
+}
+
+%fused_computation.9 (param_0.2: bf16[4,8], param_1.2: bf16[8,16]) -> f32[4,16] {
+  %param_0.2 = bf16[4,8]{1,0} parameter(0)
+  %param_1.2 = bf16[8,16]{1,0} parameter(1)
+  ROOT %dot.5 = f32[4,16]{1,0} dot(%param_0.2, %param_1.2), lhs_contracting_dims={1}, rhs_contracting_dims={0}
+}
+
+ENTRY %main.2 (x.1: f32[4,8], w.1: bf16[8,16]) -> f32[4,16] {
+  %x.1 = f32[4,8]{1,0} parameter(0), metadata={op_name="x"}
+  %w.1 = bf16[8,16]{1,0} parameter(1), metadata={op_name="w"}
+  %convert_fusion = bf16[4,8]{1,0} fusion(%x.1), kind=kLoop, calls=%fused_computation.7
+  %cast = bf16[4,8]{1,0} convert(%convert_fusion), metadata={op_name="jit(f)/Pi3/decoder_3/mlp/fc1/convert_element_type"}
+  ROOT %ynn_fusion = f32[4,16]{1,0} fusion(%cast, %w.1), kind=kCustom, calls=%fused_computation.9
+}
+"""
+
+
+def test_ops_without_metadata_take_the_scope_of_what_they_fuse_or_read():
+  scopes = pi3_profile.op_scopes(HLO)
+  assert scopes["cast"] == "Pi3/decoder_3/mlp/fc1/convert_element_type"
+  assert scopes["convert_fusion"] == "Pi3/decoder_3/attn/split"  # the first op inside it
+  # a dot with no metadata, reading fc1's cast: fc1's GEMM
+  assert pi3_profile.kind_of(scopes["ynn_fusion"]) == "dense layers (GEMM)"
 
 
 def test_tiny_profile_accounts_for_the_forward():
