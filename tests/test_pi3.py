@@ -131,6 +131,17 @@ def test_rope_rotates_16_bit_queries_in_float32_and_rounds_once():
   np.testing.assert_array_equal(rotated.astype(jnp.float32), once.astype(jnp.float32))
 
 
+def test_rope_backward_is_the_rotation_back():
+  from jax.test_util import check_grads
+  from satjax.models import rope
+  x = jax.random.normal(jax.random.key(0), (2, 3, 5, 8))  # (B, heads, T, d)
+  pos = jnp.broadcast_to(rope.grid_positions(2, 2, 1), (2, 5, 2))
+  check_grads(lambda x: rope.apply_rope2d(x, pos), (x,), order=1, modes=("rev",))
+  # a rotation's transpose is its inverse: the gradient of <R(x), R(y)> = <x, y> is y
+  g = jax.grad(lambda x: jnp.sum(rope.apply_rope2d(x, pos) * rope.apply_rope2d(x[::-1], pos)))(x)
+  np.testing.assert_allclose(g, 2 * x[::-1], rtol=1e-5, atol=1e-5)
+
+
 @pytest.mark.parametrize("shape, nearest", [((1, 2, 50, 84, 3), "56x84"),
                                             ((1, 1, 224, 230, 3), "224x224"),
                                             ((2, 1, 5, 14, 3), "14x14")])

@@ -6,9 +6,14 @@ of size D, channel j pairs with channel j + D/2 ("rotate-half", not interleaved)
 base^(-2j/D). The tables are built in float32, as upstream does. A 16-bit x is rotated in float32
 and rounded once, where upstream under autocast rounds after every op: on XLA:CPU each of those
 roundings is a convert of its own, and they made RoPE a fifth of Pi3-large's bf16 forward
-(bench/RESULTS.md, "bf16 at N = 2").
+(bench/RESULTS.md, "bf16 at N = 2"). The backward is the rotation back, by -angle: one op like the
+forward, where autodiff would transpose each split and concatenate (so RoPE has no forward-mode
+derivative: `jax.jvp` through it raises).
 """
 
+import functools
+
+import jax
 import jax.numpy as jnp
 
 
@@ -24,13 +29,16 @@ def grid_positions(h: int, w: int, num_registers: int) -> jnp.ndarray:
   return jnp.concatenate([registers, patches], axis=0).astype(jnp.int32)
 
 
-def _rope_1d(x: jnp.ndarray, pos: jnp.ndarray, base: float) -> jnp.ndarray:
-  """Rotate x (..., heads, T, D), float32 or wider, by integer positions pos (..., T)."""
+def _rope_1d(x: jnp.ndarray, pos: jnp.ndarray, base: float, inverse: bool) -> jnp.ndarray:
+  """Rotate x (..., heads, T, D), float32 or wider, by integer positions pos (..., T); `inverse`
+  rotates back."""
   d = x.shape[-1]
   inv_freq = 1.0 / (base ** (jnp.arange(0, d, 2, dtype=jnp.float32) / d))  # (D/2,)
   angle = pos.astype(jnp.float32)[..., None] * inv_freq  # (..., T, D/2)
   angle = jnp.concatenate([angle, angle], axis=-1)[..., None, :, :]  # (..., 1, T, D)
   cos, sin = jnp.cos(angle), jnp.sin(angle)
+  if inverse:
+    sin = -sin
   x1, x2 = jnp.split(x, 2, axis=-1)
   rotated = jnp.concatenate([-x2, x1], axis=-1)
   return x * cos + rotated * sin
@@ -46,6 +54,20 @@ def apply_rope2d(x: jnp.ndarray, pos: jnp.ndarray, base: float = 100.0) -> jnp.n
   """
   if x.shape[-1] % 4:
     raise ValueError(f"RoPE2D needs a head dim divisible by 4, got {x.shape[-1]}")
+  return _rotate(x, pos, base)
+
+
+def _rotation(x: jnp.ndarray, pos: jnp.ndarray, base: float, inverse: bool = False) -> jnp.ndarray:
   y, xx = jnp.split(x.astype(jnp.promote_types(x.dtype, jnp.float32)), 2, axis=-1)
-  return jnp.concatenate(
-      [_rope_1d(y, pos[..., 0], base), _rope_1d(xx, pos[..., 1], base)], axis=-1).astype(x.dtype)
+  return jnp.concatenate([_rope_1d(y, pos[..., 0], base, inverse),
+                          _rope_1d(xx, pos[..., 1], base, inverse)], axis=-1).astype(x.dtype)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _rotate(x, pos, base):
+  return _rotation(x, pos, base)
+
+
+# A rotation's transpose is its inverse; positions are integers, with no cotangent.
+_rotate.defvjp(lambda x, pos, base: (_rotation(x, pos, base), pos),
+               lambda base, pos, g: (_rotation(g, pos, base, inverse=True), None))
