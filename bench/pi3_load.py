@@ -95,7 +95,7 @@ def run_one(side: str, folder: str, row: str, runs: int) -> dict:
   client_rss = rss()
   t = time.perf_counter()
   cfg = config(ROWS[row][0])
-  one_device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+  one_device = jax.sharding.make_single_device_sharding(jax.devices()[0])
   target = jax.tree.map(lambda s: s.update(sharding=one_device), convert.param_shapes(cfg))
   path = os.path.join(folder, "model.safetensors" if side == "safetensors" else "converted")
   params = jax.block_until_ready(convert.load_base(path, cfg, target))

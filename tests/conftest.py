@@ -5,19 +5,23 @@ test run at another folder of the same format instead.
 """
 
 import functools
+import importlib.metadata
 import json
 import os
 import pathlib
 import shutil
 
 # 8 fake CPU devices. Most of this suite's time is XLA compiling tiny programs: LLVM at -O0 halves
-# it, and the older elemental fusion emitters take ~40 % off what is left (a smoke train step:
-# 19 -> 11 s); at full optimisation they compile slower, so only the tests use them. Fast-math stays
-# off; two programs of the same maths may fuse and round an ulp apart (tests/test_pi3_parity.py).
+# it, and on jaxlib 0.10 the older elemental fusion emitters take ~40 % off what is left (a smoke
+# train step: 19 -> 11 s; jaxlib 0.11 removed them, and XLA aborts on a flag it does not know). At
+# full optimisation they compile slower, so only the tests use them. Fast-math stays off; two
+# programs of the same maths may fuse and round an ulp apart (tests/test_pi3_parity.py).
+_JAXLIB = tuple(int(part) for part in importlib.metadata.version("jaxlib").split(".")[:2])
+_LEGACY_EMITTERS = _JAXLIB < (0, 11)
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                            " --xla_force_host_platform_device_count=8"
-                           " --xla_backend_optimization_level=0"
-                           " --xla_cpu_use_fusion_emitters=false").strip()
+                           " --xla_backend_optimization_level=0" +
+                           " --xla_cpu_use_fusion_emitters=false" * _LEGACY_EMITTERS).strip()
 # Programs that several tests compile alike (the same tiny train step) compile once per session,
 # and a second run of the suite compiles nothing it compiled before.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
