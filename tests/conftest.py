@@ -17,11 +17,10 @@ import shutil
 # full optimisation they compile slower, so only the tests use them. Fast-math stays off; two
 # programs of the same maths may fuse and round an ulp apart (tests/test_pi3_parity.py).
 _JAXLIB = tuple(int(part) for part in importlib.metadata.version("jaxlib").split(".")[:2])
-_LEGACY_EMITTERS = _JAXLIB < (0, 11)
-os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                           " --xla_force_host_platform_device_count=8"
-                           " --xla_backend_optimization_level=0" +
-                           " --xla_cpu_use_fusion_emitters=false" * _LEGACY_EMITTERS).strip()
+os.environ["XLA_FLAGS"] = " ".join([
+    os.environ.get("XLA_FLAGS", ""), "--xla_force_host_platform_device_count=8",
+    "--xla_backend_optimization_level=0",
+    "--xla_cpu_use_fusion_emitters=false" if _JAXLIB < (0, 11) else ""]).strip()
 # Programs that several tests compile alike (the same tiny train step) compile once per session,
 # and a second run of the suite compiles nothing it compiled before.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
