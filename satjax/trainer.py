@@ -468,7 +468,8 @@ def _evaluate(config, workdir, params, step, mesh, log) -> dict:
 def restore_for_eval(config: ml_collections.ConfigDict, workdir: str, step: int | None = None,
                      ) -> tuple[Any, int, Setup]:
   """(the full params of `step` (default: the latest) of the run in workdir, step, setup): the
-  trainable ones from its checkpoint, the frozen ones from where the config takes them."""
+  trainable ones from its checkpoint, the frozen ones from where the config takes them, each in
+  the dtype the prediction reads it in (bfloat16 where a bfloat16 model only casts it)."""
   folder = os.path.join(os.path.abspath(workdir), "checkpoints")
   if not os.path.isdir(folder):
     raise FileNotFoundError(f"no checkpoint under {folder}: train first "
@@ -483,10 +484,26 @@ def restore_for_eval(config: ml_collections.ConfigDict, workdir: str, step: int 
                               f"no checkpoint under {folder}: train first")
     setup = make_setup(config, max(step, 1))
     _, frozen = init_params(setup, config)
-    trainable, _ = ckpt.restore_params(step, setup.state_shapes.params)
+    trainable, _ = ckpt.restore_params(step, _trainable_as_read(setup, config))
   finally:
     ckpt.close()
   return optim.merge(trainable, frozen), step, setup
+
+
+def _trainable_as_read(setup: Setup, config: ml_collections.ConfigDict) -> Any:
+  """For inference, the trainable params' shapes with each leaf that the prediction only reads in
+  a narrower dtype held in it, as `_frozen_as_read` holds the frozen ones: restored straight into
+  them (Orbax casts as it reads, to the same bits as `astype`), a bfloat16 model's satellite clone
+  is never in memory in float32 beside its cast. A float32 model is not traced."""
+  task, trainable = setup.task, setup.state_shapes.params
+  if task.kind != "metric" or jnp.dtype(task.model.pi3.compute_dtype) == jnp.float32:
+    return trainable
+  predict = lambda t, f, b: objective.predict(task.model, task.objective, optim.merge(t, f), b,
+                                              localize=True)
+  shapes = pipeline.batch_shapes(evaluate.eval_data_config(config))
+  dtypes = precision.held_dtypes(predict, trainable, setup.frozen_shapes, shapes)
+  return jax.tree.map(lambda s, d: jax.ShapeDtypeStruct(s.shape, d, sharding=s.sharding),
+                      trainable, dtypes)
 
 
 def _train_item(state: TrainState) -> dict[str, jax.Array]:

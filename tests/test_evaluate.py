@@ -667,7 +667,7 @@ def test_in_process_evaluation_matches_eval_py_and_scores_a_prediction_file(eval
                              atol=1e-4)
 
 
-def test_bfloat16_evaluation_holds_the_weights_it_casts_and_predicts_the_same(restored):
+def test_bfloat16_evaluation_holds_the_weights_it_casts_and_predicts_the_same(restored, trained):
   from satjax import sharding, static_config
   from satjax.models import satmetric
   params, _, mesh = restored
@@ -687,6 +687,14 @@ def test_bfloat16_evaluation_holds_the_weights_it_casts_and_predicts_the_same(re
     np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
   f32 = static_config.to_dataclass(satmetric.SatMetricConfig, smoke_config().model)
   assert evaluate.held_for_inference(f32, predict, params, batch) is params
+  # eval.py's restore of the bfloat16 model reads the checkpoint straight into those dtypes, to
+  # the same bits: no float32 copy beside them, and nothing left for evaluate to cast.
+  direct, _, _ = trainer.restore_for_eval(config, str(trained), 3)
+  for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(direct), jax.tree.leaves(held)):
+    assert a.dtype == b.dtype, jax.tree_util.keystr(path)
+    np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
+  again = evaluate.held_for_inference(model, predict, direct, batch)
+  assert all(a is b for a, b in zip(jax.tree.leaves(again), jax.tree.leaves(direct)))
 
 
 # --------------------------------------------------------------------------------------------------
