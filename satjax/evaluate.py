@@ -620,7 +620,7 @@ def draw_pictures(folder: str, config, batch: dict, pred: dict, count: int = 4) 
   if "corr" in pred:
     _, search = objective.bev_search(_objective_config(config), batch["satellite"].shape[1])
   for b in range(n):
-    views = np.asarray(batch["view_mask"][b])
+    views = np.asarray(pred["view_mask"][b])  # the views the model saw (one, for mono_depth)
     pts = np.asarray(pred["points_sat"][b], np.float64)
     est = pred["pose"][b]
     if search is not None:  # the correlation's pose, and the points placed by it

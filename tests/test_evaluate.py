@@ -775,6 +775,21 @@ def test_every_protocol_runs_on_the_dataset_fixtures(dataset_fixtures, restored,
       assert data["results"]["oxford"]["Ours"]["acc_mean"] is None
 
 
+def test_pictures_draw_the_views_the_model_saw(tmp_path):
+  """With only view-0 protocols the pictures come from a prediction on view 0 alone: the point
+  cloud holds that view's points, not those of views the model never saw."""
+  from satjax import viz
+  config = hand_config()
+  batch, dense = hand_batch()
+  batch["images"] = np.full((B, N, H, W, 3), 0.5, np.float32)
+  seen = evaluate.only_view_0(batch)
+  pred = hand_pred(config, seen, dense)
+  pred["conf"] = np.full((B, N, H, W), 10.0)  # every point trusted
+  evaluate.draw_pictures(str(tmp_path), config, batch, pred, count=1)
+  points, _, _ = viz.read_ply(tmp_path / "sample0_points.ply")
+  assert len(points) == H * W
+
+
 def test_correlation_placement_moves_camera_0_to_the_correlations_pose():
   # A level camera at (3, -2) looking along 40 degrees, tilted down a little; the correlation says
   # (-1.5, 4) at 55 degrees. The move is a rigid turn about z: camera 0 lands there, height and
