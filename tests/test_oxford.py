@@ -208,8 +208,9 @@ def test_missing_root_and_files(tmp_path, broken):
     oxford.CrossViewOxford(broken, "test1")       # the test yaws need all three test lists
   src = oxford.CrossViewOxford(broken, "val")
   (broken / src.entries[0][0]).unlink()
-  with pytest.raises(BadSampleError, match=re.escape(str(broken / src.entries[0][0]))):
+  with pytest.raises(BadSampleError, match=re.escape(str(broken / src.entries[0][0]))) as e:
     src[0]
+  assert "Cross-View Oxford layout" in str(e.value) and "KITTI" not in str(e.value)
 
 
 def test_yaw_array_that_does_not_match_the_lists(broken):

@@ -22,6 +22,7 @@ say).
 """
 
 import functools
+import os
 import pathlib
 import re
 
@@ -29,8 +30,7 @@ import cv2
 import numpy as np
 
 from satjax.data import BadSampleError
-from satjax.data import geo
-from satjax.data.kitti import read_image
+from satjax.data import geo, imageio
 
 UTM_ZONE = 30
 # (easting, northing) -> (col, row) control points of satellite_map_new.png (readdata_Oxford.py).
@@ -155,6 +155,14 @@ def train_offset(seed, index) -> np.ndarray:
   alpha = rng.uniform(0, 2 * np.pi)
   r = rng.uniform(0, TRAIN_MAX_OFFSET_PX)
   return np.array([int(r * np.sin(alpha)), int(r * np.cos(alpha))], np.float64)
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+  """(H, W, 3) uint8 RGB; BadSampleError naming the file, and this layout when it is missing."""
+  path = pathlib.Path(path)
+  if not path.is_file():
+    raise BadSampleError(f"image {path} not found.\n{LAYOUT}")
+  return imageio.read_image(path)
 
 
 @functools.lru_cache(maxsize=2)
