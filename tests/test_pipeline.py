@@ -457,10 +457,15 @@ def _nan_prior(s):
   s["gps_noisy"] = np.array([0.0, np.nan, 0.0])
 
 
+def _short_depth(s):
+  s["depth"] = list(s["depth"])
+  s["depth"][1] = s["depth"][1][:-2]
+
+
 SPOILERS = {1: (_nan_image, "images[1]"), 2: (_scale_255, "images[0]"),
             3: (_negative_depth, "depth[0]"), 4: (_inf_depth, "depth[2]"),
             5: (_nan_satellite, "satellite"), 6: (_sheared_pose, "cam_to_world[1]"),
-            7: (_nan_prior, "gps_noisy")}
+            7: (_nan_prior, "gps_noisy"), 8: (_short_depth, "depth[1]")}
 
 
 class SpoiledSource(FakeSource):
@@ -476,7 +481,7 @@ def test_bad_values_are_bad_samples_naming_source_index_and_key():
   cfg = _config(num_epochs=1, drop_remainder=False, skip_bad_samples=True, random_views=False)
   batches = list(pipeline.build_dataset(src, cfg, shard_count=1))
   seen = sum((b["index"][b["sample_mask"]].tolist() for b in batches), [])
-  assert sorted(seen) == [0, 8, 9]
+  assert sorted(seen) == [i for i in range(len(src)) if i not in SPOILERS]
   assert sum(int(b["stats"]["num_skipped"]) for b in batches) == len(SPOILERS)
   strict = _config(num_epochs=1, shuffle=False, random_views=False)
   for i, (_, key) in SPOILERS.items():

@@ -392,6 +392,10 @@ class _Transform(grain.transforms.Map):
       depth = load_depth(depths[v], f"{name} depth {v}", png_scale)
       check_range(depth, f"depth[{v}]")
       maps = [np.asarray(sample[key][v]) for key in self._extra_view_keys]
+      for key, m in [("depth", depth), *zip(self._extra_view_keys, maps)]:
+        if m.shape[:2] != image.shape[:2]:
+          raise BadSampleError(f"{key}[{v}]: shape {m.shape} differs from images[{v}]'s "
+                               f"{image.shape[:2]}")
       out_images[v], out_k[v], maps, out_depth[v] = resize_and_crop(
           image, sample["intrinsics"][v], self._size, crop_rng, maps, depth)
       for key, m in zip(self._extra_view_keys, maps):
