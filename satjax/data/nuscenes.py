@@ -339,8 +339,10 @@ def sample_world_origin(location: str, ego_xy: Sequence[float], tile: Tile,
   """(2,) float64 global (x, y) of the world origin (= the tile centre) for one sample.
 
   The ego goes global -> lat/lon (devkit great circle) -> tile metres (sidecar model); the origin is
-  placed so the ego lands there exactly. Everything else follows rigidly (a translation): over a
-  250 m tile the two Earth models differ by < 1 mm in relative position.
+  placed so the ego lands there exactly. Everything else follows rigidly (a translation), which
+  leaves out the meridian convergence: away from the map origin the devkit's global +y is not quite
+  true north (up to 0.024 deg in Boston, 2.9 km east of it: 5 cm at 125 m from the ego, under a
+  quarter of a 0.244 m pixel; under 0.001 deg in Singapore).
   """
   lat, lon = global_to_latlon(location, ego_xy[0], ego_xy[1], earth_radius_m)
   east, north = tile.latlon_to_metres(lat, lon)
