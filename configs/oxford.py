@@ -6,8 +6,9 @@
 
 prints a progress line every 50 steps (step, stage, steps/s, ETA, loss terms), writes checkpoints,
 metrics.jsonl and TensorBoard events under the workdir, and ends with the localisation table on
-test1, test2 and test3. Oxford has no depth: the scale term counts no sample, the rotation,
-translation and triplet terms train. Variants: variant=tiny, ablation=nosat|nocorrection.
+test1, test2 and test3. Oxford has no depth: the scale term counts no sample, the translation
+and triplet terms train; the orientation is known, so the rotation term is a constant.
+Variants: variant=tiny, ablation=nosat|nocorrection.
 """
 
 from configs import common
@@ -19,9 +20,12 @@ OXFORD_ROOT = "data/oxford"
 def get_config(arg=None):
   arg = common.parse_arg(arg, variant="large", ablation="")
   large = arg.variant == "large"
-  model = (satmetric.SatMetricConfig.large(satellite_input_size=518) if large else
-           satmetric.SatMetricConfig.tiny(satellite_input_size=126))
+  # Orientation known (the peers' protocol): C_r is the prior's heading, the truth here, and the
+  # correlation searches positions at that heading alone.
+  model = (satmetric.SatMetricConfig.large(satellite_input_size=518, rotation="prior") if large
+           else satmetric.SatMetricConfig.tiny(satellite_input_size=126, rotation="prior"))
   c = common.skeleton(model)
+  c.objective.yaw_search_steps = 1
   common.ablate(c, arg.ablation)
   c.data.image_size = (224, 336) if large else (56, 84)  # 1200x800, to multiples of 14
   c.data.satellite_size = 512 if large else 128

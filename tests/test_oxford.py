@@ -247,3 +247,16 @@ def test_ground_truth_outside_the_map(broken):
   src = oxford.CrossViewOxford(broken, "val")
   with pytest.raises(BadSampleError, match="leaves"):
     src[0]
+
+
+@pytest.mark.parametrize("arg", [None, "variant=tiny"])
+def test_the_config_localises_at_the_known_heading(arg):
+  """Orientation known: C_r is the prior's heading (the truth in Oxford; the head's test shows it
+  stays so whatever the weights) and the correlation tries that heading alone."""
+  from configs import oxford as oxford_config
+  from satjax import objective, static_config
+  from satjax.models import satmetric
+  c = oxford_config.get_config(arg)
+  assert static_config.to_dataclass(satmetric.SatMetricConfig, c.model).rotation == "prior"
+  obj = static_config.to_dataclass(objective.ObjectiveConfig, c.objective)
+  np.testing.assert_array_equal(objective.yaw_offsets(obj), [0.0])

@@ -201,7 +201,7 @@ def level_cameras(prior, height):
   return np.stack([level_camera_to_world(p[:2], height, p[2]) for p in np.asarray(prior)])
 
 
-@pytest.mark.parametrize("rotation", ["yaw", "6d"])
+@pytest.mark.parametrize("rotation", ["yaw", "6d", "prior"])
 def test_offset_head_starts_at_the_prior_and_offsets_in_its_heading_frame(rotation):
   feats = jax.random.normal(jax.random.key(11), (8, 5, 16))
   head = OffsetHead(32, rotation)
@@ -227,7 +227,9 @@ def test_offset_head_starts_at_the_prior_and_offsets_in_its_heading_frame(rotati
   R_head = np.asarray(C_r) @ np.array(geometry.CAMERA_TO_SATELLITE_AXES).T  # R_z(prior) R_head
   about_z = (np.abs(R_head[:, 2, :] - [0, 0, 1]).max() < 1e-5
              and np.abs(R_head[:, :, 2] - [0, 0, 1]).max() < 1e-5)
-  assert about_z == (rotation == "yaw")
+  assert about_z == (rotation in ("yaw", "prior"))
+  if rotation == "prior":  # orientation known: C_r is the prior's, whatever the weights
+    np.testing.assert_allclose(C_r, expect[:, :3, :3], atol=1e-6)
 
 
 def test_scale_head_starts_at_the_prior_and_stays_positive():

@@ -46,13 +46,14 @@ class OffsetHead(nn.Module):
   counter-clockwise from its +x axis). R_axes (`geometry.CAMERA_TO_SATELLITE_AXES`) is the level
   camera looking along +x, R_z(yaw) turns it to the prior heading, and R_head is the learned
   correction in the prior-heading frame: a rotation about z by one predicted angle
-  (`rotation="yaw"`) or any rotation from a 6D vector through Gram-Schmidt (`rotation="6d"`);
-  t_head is the learned offset in that frame (forward, left, up). The last Dense is
+  (`rotation="yaw"`), any rotation from a 6D vector through Gram-Schmidt (`rotation="6d"`), or
+  none (`rotation="prior"`: the prior's heading is the truth, as in Oxford's protocol, orientation
+  known); t_head is the learned offset in that frame (forward, left, up). The last Dense is
   zero-initialised, so at init C is exactly the level camera at (x, y, height_prior) looking along
   yaw (`satjax.data.geo.level_camera_to_world`).
   """
   hidden_dim: int
-  rotation: str = "yaw"            # "yaw" | "6d"
+  rotation: str = "yaw"            # "yaw" | "6d" | "prior"
   translation_scale: float = 10.0  # metres per unit of the raw output
   height_prior: float = 1.65       # metres above the ground plane z = 0
 
@@ -60,14 +61,16 @@ class OffsetHead(nn.Module):
   def __call__(self, tokens: jax.Array, prior: jax.Array,
                mask: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     # tokens (B, T, d), prior (B, 3) = (x, y, yaw), mask (B, T) bool or None
-    n_rot = {"yaw": 1, "6d": 6}.get(self.rotation)
+    n_rot = {"yaw": 1, "6d": 6, "prior": 0}.get(self.rotation)
     if n_rot is None:
-      raise ValueError(f"rotation must be 'yaw' or '6d', got {self.rotation!r}")
+      raise ValueError(f"rotation must be 'yaw', '6d' or 'prior', got {self.rotation!r}")
     f = masked_mean(tokens, mask)  # (B, d)
     f = gelu(nn.Dense(self.hidden_dim, name="fc1")(f))
     f = gelu(nn.Dense(self.hidden_dim, name="fc2")(f))
     out = nn.Dense(n_rot + 3, kernel_init=zeros, name="out")(f)  # (B, n_rot + 3), 0 at init
-    if self.rotation == "yaw":
+    if self.rotation == "prior":
+      R_head = jnp.broadcast_to(jnp.eye(3), (out.shape[0], 3, 3))
+    elif self.rotation == "yaw":
       R_head = geometry.yaw_rotation(out[:, 0])
     else:
       R_head = geometry.rotation_from_6d(out[:, :6] + jnp.array(geometry.IDENTITY_6D))

@@ -64,6 +64,7 @@ class SatMetricConfig:
   fusion_mlp_dim: int = 1024
   offset_hidden: int = 256         # D_C MLP width
   rotation: str = "yaw"            # C_r: "yaw" (about gravity) | "6d" (Gram-Schmidt, full SO(3))
+                                   # | "prior" (the prior's heading: orientation known)
   beta_prior: float = 10.0         # initial beta: metres per Pi3 unit
   translation_scale: float = 10.0  # metres per unit of the raw C_t output
   height_prior: float = 1.65       # initial height of camera 0 above the ground plane, metres
@@ -87,8 +88,8 @@ class SatMetricConfig:
     if max(self.align_blocks) >= self.pi3.encoder.depth:
       raise ValueError(f"align_blocks {self.align_blocks} exceed the encoder depth "
                        f"{self.pi3.encoder.depth}")
-    if self.rotation not in ("yaw", "6d"):
-      raise ValueError(f"rotation must be 'yaw' or '6d', got {self.rotation!r}")
+    if self.rotation not in ("yaw", "6d", "prior"):
+      raise ValueError(f"rotation must be 'yaw', '6d' or 'prior', got {self.rotation!r}")
     if self.pose_composition not in ("similarity", "paper"):
       raise ValueError(f"pose_composition must be 'similarity' or 'paper', got "
                        f"{self.pose_composition!r}")
