@@ -58,6 +58,7 @@ def skeleton(model: satmetric.SatMetricConfig) -> ml_collections.ConfigDict:
       "icp_threshold": 0.1,  # point clouds: ICP correspondence distance, metres (Pi3's protocol)
       "pointcloud_max_points": 0,  # 0: every valid point (Pi3's protocol); else a seeded subset
       "baselines": {},  # {method: .npz of its predictions} (docs/evaluation.md)
+      "pooled": {},  # {name: eval_data sources}: every protocol also over their samples together
       "result_line": False,  # print the one-line RESULT summary after the final evaluation
   })
   return c

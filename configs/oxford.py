@@ -6,7 +6,7 @@
 
 prints a progress line every 50 steps (step, stage, steps/s, ETA, loss terms), writes checkpoints,
 metrics.jsonl and TensorBoard events under the workdir, and ends with the localisation table on
-test1, test2 and test3. Oxford has no depth: the scale term counts no sample, the translation
+test1, test2, test3 and the three together (overall). Oxford has no depth: the scale term counts no sample, the translation
 and triplet terms train; the orientation is known, so the rotation term is a constant.
 Variants: variant=tiny, ablation=nosat|nocorrection.
 """
@@ -41,5 +41,6 @@ def get_config(arg=None):
   c.model.pi3.compute_dtype = "bfloat16" if large else "float32"
   c.model.pi3.remat = large
   c.eval.protocols = ("localization",)
+  c.eval.pooled = {"overall": ("test1", "test2", "test3")}  # Table 5's Overall
   c.checkpoint.every_steps = 2000
   return c

@@ -138,6 +138,15 @@ class _Protocol:
   def result(self) -> dict[str, dict[str, float]]:
     return {row: metrics.summarize(s) for row, s in self.stats.items()}
 
+  @classmethod
+  def pooled(cls, runs: list["_Protocol"]) -> "_Protocol":
+    """The protocol over the samples of several runs (sources) as if they were one: the rows
+    every run has, their means over all samples and medians of all values."""
+    out = cls(runs[0].config, {})
+    rows = [r for r in runs[0].stats if all(r in run.stats for run in runs)]
+    out.stats = {r: metrics.merge(*(run.stats[r] for run in runs)) for r in rows}
+    return out
+
 
 class MonoDepth(_Protocol):
   name = "mono_depth"
@@ -286,6 +295,13 @@ class Localization(_Protocol):
       err = np.asarray(metrics.localisation_errors(rows["Ours"], true)["position"])
       self.confidence.append(conf[sample])
       self.errors.append(err[sample])
+
+  @classmethod
+  def pooled(cls, runs):
+    out = super().pooled(runs)
+    out.confidence = [c for run in runs for c in run.confidence]
+    out.errors = [e for run in runs for e in run.errors]
+    return out
 
   def result(self):
     out = super().result()
@@ -447,7 +463,8 @@ def _objective_config(config) -> objective.ObjectiveConfig:
 def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
              protocols: tuple[str, ...] | None = None, step: int | None = None,
              mesh: jax.sharding.Mesh | None = None) -> dict[str, dict[str, Any]]:
-  """Runs `protocols` (default config.eval.protocols) on every config.eval_data source.
+  """Runs `protocols` (default config.eval.protocols) on every config.eval_data source, and on
+  each group of config.eval.pooled as one more block (its sources' samples together).
 
   params: the full parameters (trainable and frozen). Writes DIR/eval/<protocol>.json (every
   number, per source and row; null where a number is not defined) and <protocol>.md (the table),
@@ -459,6 +476,7 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
   unknown = [p for p in protocols if p not in PROTOCOLS]
   if unknown:
     raise ValueError(f"unknown evaluation protocol(s) {unknown}; known: {sorted(PROTOCOLS)}")
+  pooled = _pooled_sources(config)
   model = static_config.to_dataclass(satmetric.SatMetricConfig, config.model)
   obj = _objective_config(config)
   mesh = sharding.make_mesh(tuple(config.mesh_shape)) if mesh is None else mesh
@@ -472,6 +490,7 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
   max_samples = int(config.eval.get("max_samples", -1))
   out_dir = os.path.join(workdir, "eval")
   results: dict[str, dict[str, Any]] = {p: {} for p in protocols}
+  runs_of = {}  # source -> {protocol: its run}, for the pooled blocks
   held = None  # params as predict reads them, from the first batch on
   for source_name, source in data_sources.eval_sources(config).items():
     if max_samples > 0:
@@ -491,8 +510,12 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
         pictures = (host_batch, outs[min(outs)])  # all views where a protocol ran on them
     for name, run in runs.items():
       results[name][source_name] = run.result()
+    runs_of[source_name] = runs
     if jax.process_index() == 0 and pictures is not None:
       draw_pictures(os.path.join(out_dir, "pictures", source_name), config, *pictures)
+  for pool, members in pooled.items():
+    for name in protocols:
+      results[name][pool] = PROTOCOLS[name].pooled([runs_of[m][name] for m in members]).result()
   if jax.process_index() == 0:
     os.makedirs(out_dir, exist_ok=True)
     for name in protocols:
@@ -502,6 +525,21 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
       with open(os.path.join(out_dir, f"{name}.md"), "w") as f:
         f.write(markdown_table(name, results[name]))
   return results
+
+
+def _pooled_sources(config: ml_collections.ConfigDict) -> dict[str, tuple[str, ...]]:
+  """config.eval.pooled as {block name: its sources}, checked against config.eval_data."""
+  known = list((config.get("eval_data") or {}).keys())
+  pooled = {str(k): tuple(map(str, v)) for k, v in (config.eval.get("pooled") or {}).items()}
+  for name, members in pooled.items():
+    if name in known:
+      raise ValueError(f"config.eval.pooled: {name!r} is also an eval_data source; pick another "
+                       "name for the pooled block")
+    unknown = [m for m in members if m not in known]
+    if not members or unknown:
+      raise ValueError(f"config.eval.pooled.{name}: {list(members)} must name eval_data sources "
+                       f"({known}); unknown: {unknown}")
+  return pooled
 
 
 class _First:

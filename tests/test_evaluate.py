@@ -477,6 +477,34 @@ def write_predictions(path, **arrays):
   return str(path)
 
 
+@pytest.mark.parametrize("name", list(evaluate.PROTOCOLS))
+def test_a_pooled_block_is_the_protocol_over_every_sources_samples(name):
+  config = hand_config()
+  batches = [(b, hand_pred(config, b, dense)) for b, dense in (hand_batch(0), hand_batch(1))]
+  parts = []
+  for batch, pred in batches:  # one source each
+    parts.append(evaluate.PROTOCOLS[name](config, {}))
+    parts[-1].update(batch, pred)
+  got = evaluate.PROTOCOLS[name].pooled(parts).result()
+  want = run_protocol(name, config, batches)  # one source holding both
+  assert list(got) == list(want)
+  for row, values in want.items():
+    assert list(got[row]) == list(values), row
+    np.testing.assert_allclose([got[row][k] for k in values], list(values.values()), rtol=1e-12,
+                               err_msg=row)
+
+
+def test_pooled_blocks_must_name_eval_sources_and_not_reuse_one():
+  config = smoke_config()
+  source = next(iter(config.eval_data))
+  for pooled, match in (({"all": (source, "nowhere")}, r"unknown: \['nowhere'\]"),
+                        ({"all": ()}, "must name eval_data sources"),
+                        ({source: (source,)}, "also an eval_data source")):
+    config.eval.pooled = pooled
+    with pytest.raises(ValueError, match=match):
+      evaluate.evaluate(config, None, "/nonexistent")
+
+
 def test_prediction_file_rows_appear_with_their_numbers(tmp_path):
   batch, dense = hand_batch()
   true = batch["gps_true"][:2]
@@ -737,13 +765,16 @@ def test_every_protocol_runs_on_the_dataset_fixtures(dataset_fixtures, restored,
       yield batch
 
   monkeypatch.setattr(evaluate, "_host_batches", recorded)
+  config.eval.pooled = {"all": ("kitti", "oxford", "nuscenes")}
   results = evaluate.evaluate(config, params, str(tmp_path), step=0, mesh=mesh)
   assert set(results) == set(evaluate.PROTOCOLS)
   finite = lambda row: all(math.isfinite(v) for v in row.values())
+  counts = {}
   for source in ("kitti", "oxford", "nuscenes"):
     batches = seen[source]
     mask = np.concatenate([b["sample_mask"] for b in batches])
     assert mask.sum() == min(3, lengths[source])  # every record once (max_samples = 3)
+    counts[source] = int(mask.sum())
     valid = np.concatenate([(b["depth"] > 0) & b["view_mask"][..., None, None]
                             & b["sample_mask"][:, None, None, None] for b in batches])
     has_depth = bool(valid.any())
@@ -765,12 +796,18 @@ def test_every_protocol_runs_on_the_dataset_fixtures(dataset_fixtures, restored,
       for row, values in results[name][source].items():
         assert finite(values) if has_cloud else all(map(math.isnan, values.values())), (
             name, source, row)
+  # The pooled block: the three sources' samples as one set (a mean over samples weighs each
+  # source by its count).
+  loc = results["localization"]
+  for row in ("Ours", "Start (GPS prior)"):
+    want = sum(counts[s] * loc[s][row]["position_mean"] for s in counts) / sum(counts.values())
+    np.testing.assert_allclose(loc["all"][row]["position_mean"], want, rtol=1e-9)
   # Undefined numbers are null in the files (standard JSON), and every table is written.
   for name in evaluate.PROTOCOLS:
     data = json.loads((tmp_path / "eval" / f"{name}.json").read_text(),
                       parse_constant=lambda c: pytest.fail(f"{name}.json holds {c}"))
-    assert set(data["results"]) == {"kitti", "oxford", "nuscenes"}
-    assert (tmp_path / "eval" / f"{name}.md").read_text().count("## ") == 3
+    assert list(data["results"]) == [*config.eval_data, "all"]
+    assert (tmp_path / "eval" / f"{name}.md").read_text().count("## ") == 4
     if name == "pointcloud":
       assert data["results"]["oxford"]["Ours"]["acc_mean"] is None
 
