@@ -35,11 +35,14 @@ def rotation_from_6d(x: jax.Array) -> jax.Array:
 
   The columns of the result are b1 = a1/|a1|, b2 = the unit part of a2 orthogonal to b1, b3 = b1 x b2,
   so x = (1, 0, 0, 0, 1, 0) gives the identity and the result is always a proper rotation.
+  The norms are floored under the square root: a zero vector (a2 parallel to a1) has a finite
+  gradient, where sqrt's at 0 is infinite and made the whole gradient NaN.
   """
+  norm = lambda a: jnp.sqrt(jnp.maximum(jnp.sum(a * a, axis=-1, keepdims=True), 1e-16))
   a1, a2 = x[..., :3], x[..., 3:]
-  b1 = a1 / jnp.maximum(jnp.linalg.norm(a1, axis=-1, keepdims=True), 1e-8)
+  b1 = a1 / norm(a1)
   a2 = a2 - jnp.sum(b1 * a2, axis=-1, keepdims=True) * b1
-  b2 = a2 / jnp.maximum(jnp.linalg.norm(a2, axis=-1, keepdims=True), 1e-8)
+  b2 = a2 / norm(a2)
   b3 = jnp.cross(b1, b2)
   return jnp.stack([b1, b2, b3], axis=-1)  # (..., 3, 3), columns b1 b2 b3
 

@@ -181,6 +181,9 @@ def test_rotation_parametrisations_are_proper():
   assert geometry.is_rotation(R6)
   np.testing.assert_allclose(geometry.rotation_from_6d(jnp.array(geometry.IDENTITY_6D)), np.eye(3),
                              atol=1e-7)
+  for degenerate in ((1.0, 0, 0, 2.0, 0, 0), (0.0, 0, 0, 0, 1.0, 0)):  # a2 parallel to a1; a1 = 0
+    grad = jax.grad(lambda v: jnp.sum(geometry.rotation_from_6d(v) ** 3))(jnp.array(degenerate))
+    assert np.all(np.isfinite(grad)), (degenerate, grad)
   yaw = jax.random.uniform(jax.random.key(10), (64,), minval=-4, maxval=4)
   Rz = geometry.yaw_rotation(yaw)
   assert geometry.is_rotation(Rz)
