@@ -40,7 +40,8 @@ class GroupConfig:
   learning_rate: float = 1e-4
   warmup_fraction: float = 0.05      # of the stage's steps
   final_lr_fraction: float = 0.01    # of the peak, at the stage's end (cosine)
-  weight_decay: float = 0.05         # decoupled (AdamW), on kernels and embeddings only
+  weight_decay: float = 0.05         # decoupled (AdamW), on leaves of 2+ dims only (no biases,
+                                     # norms or 1-D embeddings)
 
 
 @dataclasses.dataclass(frozen=True)
