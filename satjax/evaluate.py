@@ -222,16 +222,15 @@ class PointCloud(_Protocol):
     gt = pred["gt_local_points"]
     return np.einsum("bnij,bnhwj->bnhwi", poses[..., :3, :3], gt) + poses[:, :, None, None, :3, 3]
 
-  def _scene(self, pred_pts, gt_pts, mask, with_scale, index):
+  def _points_of(self, mask, index):
+    """The valid points of a scene that count: all, or a subset seeded by the record index."""
     keep = np.flatnonzero(mask.reshape(-1))
     limit = self.config.eval.pointcloud_max_points
     if limit and keep.size > limit:  # the same points for every row of a sample
       keep = np.sort(np.random.default_rng(index).choice(keep, limit, replace=False))
     sel = np.zeros(mask.size, bool)
     sel[keep] = True
-    sel = sel.reshape(mask.shape)
-    return metrics.reconstruction_metrics(pred_pts, gt_pts, sel, self.config.eval.icp_threshold,
-                                          with_scale=with_scale)
+    return sel.reshape(mask.shape)
 
   def rows(self, pred):
     return {row: (_world_points(pred, which), scale)
@@ -243,10 +242,13 @@ class PointCloud(_Protocol):
     # Scenes with enough valid GT points count; every row is added on every host and batch (a
     # row with no scene yet is a zero count), so the hosts' gathers stay in step.
     ok = sample & (masks.reshape(len(sample), -1).sum(-1) >= MIN_SCENE_POINTS)
-    for row, (points, with_scale) in self.rows(pred).items():
-      per = [self._scene(points[b], gt[b], masks[b], with_scale, int(index[b])) if ok[b] else {}
-             for b in range(len(sample))]
-      values = {k: np.array([p.get(k, 0.0) for p in per]) for k in RECONSTRUCTION_KEYS}
+    rows = self.rows(pred)
+    scenes = [({r: (points[b], scale) for r, (points, scale) in rows.items()}, gt[b],
+               self._points_of(masks[b], int(index[b]))) for b in np.flatnonzero(ok)]
+    done = iter(metrics.batch_reconstruction_metrics(scenes, self.config.eval.icp_threshold))
+    per = [next(done) if ok[b] else {} for b in range(len(sample))]
+    for row in rows:
+      values = {k: np.array([p[row][k] if p else 0.0 for p in per]) for k in RECONSTRUCTION_KEYS}
       self.add(row, metrics.sample_stats(values, ok))
 
 

@@ -3,7 +3,9 @@
 * Depth (Tables 1-2): `depth_metrics` (Pi3's `depth_evaluation`: five alignment modes, per frame
   or one alignment per video sequence) and `kitti_eigen_metrics` (monodepth2's Eigen protocol).
 * Multi-view point clouds (Table 3): `umeyama`, `icp_point_to_point`, `estimate_normals`,
-  `accuracy_completion`, composed by `reconstruction_metrics` (Pi3's mv_recon protocol).
+  `accuracy_completion`, composed by `reconstruction_metrics` (Pi3's mv_recon protocol;
+  `scene_reconstruction_metrics` for several predictions of one scene,
+  `batch_reconstruction_metrics` for several scenes at once).
 * Relative pose: `relative_pose_errors`, `relpose_stats` (RRA / RTA / AUC).
 * Localisation (Tables 4-5): `localisation_errors`, `localisation_stats`.
 
@@ -29,8 +31,10 @@ medians, the only medians taken across samples.
 Conventions follow the peers' code as described in `tests/fixtures/metrics/README.md`.
 """
 
+import concurrent.futures
 import functools
 import math
+import os
 from typing import Any, Mapping, NamedTuple, Optional, Sequence, Union
 
 import jax
@@ -400,7 +404,7 @@ def _correspondences(tree, points, threshold):
 
 
 def icp_point_to_point(source, target, threshold: float, max_iterations: int = 30,
-                       tol: float = 1e-6):
+                       tol: float = 1e-6, target_tree: cKDTree | None = None):
   """Rigid point-to-point ICP as Open3D's `registration_icp` from the identity.
 
   Each iteration pairs every source point with its nearest target point when closer than
@@ -408,11 +412,13 @@ def icp_point_to_point(source, target, threshold: float, max_iterations: int = 3
   result (moving the source). It stops after `max_iterations`, or when both fitness (#pairs /
   #source) and inlier RMSE change by less than `tol` (absolute, despite Open3D's "relative").
 
+  target_tree: the target's k-d tree, when the caller has it already.
+
   Returns:
     (T (4, 4) source -> target, fitness, inlier_rmse) of the final pairs.
   """
   src, dst = _check_cloud("icp source", source), _check_cloud("icp target", target)
-  tree = cKDTree(dst)
+  tree = cKDTree(dst) if target_tree is None else target_tree
 
   def evaluate(points):
     i, j, d = _correspondences(tree, points, threshold)
@@ -435,28 +441,33 @@ def icp_point_to_point(source, target, threshold: float, max_iterations: int = 3
   return T, fitness, rmse
 
 
-def estimate_normals(points, k: int = 30):
+def estimate_normals(points, k: int = 30, tree: cKDTree | None = None):
   """Open3D's default `estimate_normals`: the least-variance direction of the k nearest points.
 
   The neighbourhood counts the point itself; normals are unit, unoriented (arbitrary sign),
-  and (0, 0, 1) for clouds of fewer than 3 points. (P, 3) -> (P, 3).
+  and (0, 0, 1) for clouds of fewer than 3 points. (P, 3) -> (P, 3); `tree`: the points' k-d
+  tree, when the caller has it already.
   """
   x = _check_cloud("estimate_normals points", points)
   if len(x) < 3:
     return np.tile([0.0, 0.0, 1.0], (len(x), 1))
-  _, idx = cKDTree(x).query(x, k=min(k, len(x)))
+  tree = cKDTree(x) if tree is None else tree
+  _, idx = tree.query(x, k=min(k, len(x)))
   nbrs = x[idx]  # (P, k, 3)
   centred = nbrs - nbrs.mean(1, keepdims=True)
   _, vecs = np.linalg.eigh(np.einsum("pki,pkj->pij", centred, centred))  # ascending eigenvalues
   return vecs[:, :, 0]
 
 
-def accuracy_completion(pred, gt, pred_normals, gt_normals) -> dict:
+def accuracy_completion(pred, gt, pred_normals, gt_normals, gt_tree: cKDTree | None = None
+                        ) -> dict:
   """Accuracy (pred -> nearest GT), Completion (GT -> nearest pred) and normal consistency.
 
   Distances are Euclidean, in GT units; nc1 = |n_pred . n_gt(nearest GT)| per predicted point,
   nc2 = |n_gt . n_pred(nearest pred)| per GT point, and nc = (nc1 + nc2) / 2 for mean and median
   alike. Medians are numpy's (mean of the two middle values).
+
+  gt_tree: gt's k-d tree, when the caller has it already.
 
   Returns:
     {acc, comp, nc1, nc2, nc} each with _mean and _median, as floats.
@@ -465,7 +476,7 @@ def accuracy_completion(pred, gt, pred_normals, gt_normals) -> dict:
   pn, gn = _check_cloud("pred_normals", pred_normals), _check_cloud("gt_normals", gt_normals)
   if pn.shape != pred.shape or gn.shape != gt.shape:
     raise ValueError(f"normals {pn.shape}, {gn.shape} must match clouds {pred.shape}, {gt.shape}")
-  acc, to_gt = cKDTree(gt).query(pred)
+  acc, to_gt = (cKDTree(gt) if gt_tree is None else gt_tree).query(pred)
   comp, to_pred = cKDTree(pred).query(gt)
   nc1 = np.abs(np.sum(pn * gn[to_gt], -1))
   nc2 = np.abs(np.sum(gn * pn[to_pred], -1))
@@ -496,20 +507,47 @@ def reconstruction_metrics(pred_points, gt_points, mask, icp_threshold: Optional
   Returns:
     `accuracy_completion`'s dict.
   """
-  pred, gt, mask = np.asarray(pred_points), np.asarray(gt_points), np.asarray(mask, bool)
-  if pred.shape != gt.shape or pred.shape[-1:] != (3,) or mask.shape != pred.shape[:-1]:
-    raise ValueError(f"reconstruction_metrics: pred {pred.shape} and gt {gt.shape} must be "
-                     f"(..., 3) and mask {mask.shape} their leading shape")
+  return scene_reconstruction_metrics({"": (pred_points, with_scale)}, gt_points, mask,
+                                      icp_threshold, normals_k)[""]
+
+
+def scene_reconstruction_metrics(rows: Mapping[str, tuple[Any, bool]], gt_points, mask,
+                                 icp_threshold: Optional[float] = 0.1, normals_k: int = 30
+                                 ) -> dict[str, dict]:
+  """`reconstruction_metrics` of several predictions of one scene, {row: (pred_points,
+  with_scale)} -> {row: its dict}: the ground truth's k-d tree and normals, the same for every
+  row, are computed once."""
+  gt, mask = np.asarray(gt_points), np.asarray(mask, bool)
+  for pred in (np.asarray(p) for p, _ in rows.values()):
+    if pred.shape != gt.shape or pred.shape[-1:] != (3,) or mask.shape != pred.shape[:-1]:
+      raise ValueError(f"reconstruction_metrics: pred {pred.shape} and gt {gt.shape} must be "
+                       f"(..., 3) and mask {mask.shape} their leading shape")
   if not mask.any():
     raise ValueError("reconstruction_metrics: the mask has no valid point")
-  src, dst = pred[mask].astype(np.float64), gt[mask].astype(np.float64)  # (P, 3), row-major
-  c, r, t = umeyama(src, dst, with_scale)
-  src = c * src @ r.T + t
-  if icp_threshold is not None:
-    T, _, _ = icp_point_to_point(src, dst, icp_threshold)
-    src = src @ T[:3, :3].T + T[:3, 3]
-  return accuracy_completion(src, dst, estimate_normals(src, normals_k),
-                             estimate_normals(dst, normals_k))
+  dst = gt[mask].astype(np.float64)  # (P, 3), row-major
+  tree = cKDTree(dst)
+  gt_normals = estimate_normals(dst, normals_k, tree)
+  out = {}
+  for row, (pred, with_scale) in rows.items():
+    src = np.asarray(pred)[mask].astype(np.float64)
+    c, r, t = umeyama(src, dst, with_scale)
+    src = c * src @ r.T + t
+    if icp_threshold is not None:
+      T, _, _ = icp_point_to_point(src, dst, icp_threshold, target_tree=tree)
+      src = src @ T[:3, :3].T + T[:3, 3]
+    out[row] = accuracy_completion(src, dst, estimate_normals(src, normals_k), gt_normals, tree)
+  return out
+
+
+def batch_reconstruction_metrics(scenes: Sequence[tuple[Mapping[str, tuple[Any, bool]], Any, Any]],
+                                 icp_threshold: Optional[float] = 0.1, normals_k: int = 30
+                                 ) -> list[dict[str, dict]]:
+  """`scene_reconstruction_metrics` of every (rows, gt_points, mask) of `scenes`, in order, the
+  scenes in threads: scipy's k-d tree queries and numpy's linear algebra release the GIL."""
+  run = lambda scene: scene_reconstruction_metrics(*scene, icp_threshold, normals_k)
+  threads = max(1, min(len(scenes), os.cpu_count() or 1))
+  with concurrent.futures.ThreadPoolExecutor(threads) as pool:
+    return list(pool.map(run, scenes))
 
 
 # --------------------------------------------------------------------------------------------------

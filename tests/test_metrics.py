@@ -314,6 +314,20 @@ def test_reconstruction_is_similarity_invariant(metric_fixtures):
     metrics.reconstruction_metrics(pred, gt, np.zeros_like(mask))
 
 
+def test_the_rows_of_a_scene_share_the_ground_truth_and_score_as_alone(metric_fixtures):
+  _, arrays = _load(metric_fixtures, "mv_recon")
+  pred, gt, mask = arrays["pred_pts"].astype(np.float64), arrays["gt_pts"], arrays["valid_mask"]
+  rows = {"sim3": (pred, True), "rigid": (1.1 * pred, False), "noisy": (
+      pred + 0.01 * np.random.default_rng(1).normal(size=pred.shape), True)}
+  got = metrics.scene_reconstruction_metrics(rows, gt, mask)
+  assert list(got) == list(rows)
+  for row, (points, with_scale) in rows.items():
+    assert got[row] == metrics.reconstruction_metrics(points, gt, mask, with_scale=with_scale), row
+  with pytest.raises(ValueError, match=r"pred \(2, 3\)"):
+    metrics.scene_reconstruction_metrics({"a": (pred, True), "b": (np.zeros((2, 3)), True)}, gt,
+                                         mask)
+
+
 # --------------------------------------------------------------------------------------------------
 # Relative pose (Pi3 relpose)
 
