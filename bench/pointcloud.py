@@ -104,7 +104,7 @@ def main(argv=None):
       times[way].append(time.perf_counter() - start)
   anchor = statistics.median(times[next(iter(WAYS))])
   first = results[next(iter(WAYS))]
-  print(f"| way | s / batch | ratio | numbers as the first row's |\n|---|---|---|---|")
+  print("| way | s / batch | ratio | numbers as the first row's |\n|---|---|---|---|")
   for way in WAYS:
     t = statistics.median(times[way])
     print(f"| {way} | {t:.2f} | {t / anchor:.2f} | {'yes' if results[way] == first else 'NO'} |")

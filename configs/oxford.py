@@ -6,9 +6,9 @@
 
 prints a progress line every 50 steps (step, stage, steps/s, ETA, loss terms), writes checkpoints,
 metrics.jsonl and TensorBoard events under the workdir, and ends with the localisation table on
-test1, test2, test3 and the three together (overall). Oxford has no depth: the scale term counts no sample, the translation
-and triplet terms train; the orientation is known, so the rotation term is a constant.
-Variants: variant=tiny, ablation=nosat|nocorrection.
+test1, test2, test3 and the three together (overall). Oxford has no depth: the scale term counts
+no sample, the translation and triplet terms train; the orientation is known, so the rotation
+term is a constant. Variants: variant=tiny, ablation=nosat|nocorrection.
 """
 
 from configs import common

@@ -143,7 +143,8 @@ class _Protocol:
     """The protocol over the samples of several runs (sources) as if they were one: the rows
     every run has, their means over all samples and medians of all values."""
     out = cls(runs[0].config, {})
-    rows = [r for r in runs[0].stats if all(r in run.stats for run in runs)]
+    runs = [run for run in runs if run.stats]  # a source without records adds nothing
+    rows = [r for r in runs[0].stats if all(r in run.stats for run in runs)] if runs else []
     out.stats = {r: metrics.merge(*(run.stats[r] for run in runs)) for r in rows}
     return out
 
@@ -532,15 +533,19 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
 def _pooled_sources(config: ml_collections.ConfigDict) -> dict[str, tuple[str, ...]]:
   """config.eval.pooled as {block name: its sources}, checked against config.eval_data."""
   known = list((config.get("eval_data") or {}).keys())
-  pooled = {str(k): tuple(map(str, v)) for k, v in (config.eval.get("pooled") or {}).items()}
-  for name, members in pooled.items():
+  pooled = {}
+  for name, members in (config.eval.get("pooled") or {}).items():
+    members = (members,) if isinstance(members, str) else tuple(map(str, members))
+    if not members:  # `--config.eval.pooled.overall=()` turns a config's block off
+      continue
     if name in known:
       raise ValueError(f"config.eval.pooled: {name!r} is also an eval_data source; pick another "
                        "name for the pooled block")
     unknown = [m for m in members if m not in known]
-    if not members or unknown:
-      raise ValueError(f"config.eval.pooled.{name}: {list(members)} must name eval_data sources "
-                       f"({known}); unknown: {unknown}")
+    if unknown or len(set(members)) < len(members):
+      raise ValueError(f"config.eval.pooled.{name}: {list(members)} must name distinct "
+                       f"eval_data sources ({known}); unknown: {unknown}")
+    pooled[str(name)] = members
   return pooled
 
 

@@ -543,9 +543,12 @@ def batch_reconstruction_metrics(scenes: Sequence[tuple[Mapping[str, tuple[Any, 
                                  icp_threshold: Optional[float] = 0.1, normals_k: int = 30
                                  ) -> list[dict[str, dict]]:
   """`scene_reconstruction_metrics` of every (rows, gt_points, mask) of `scenes`, in order, the
-  scenes in threads: scipy's k-d tree queries and numpy's linear algebra release the GIL."""
+  scenes in threads: scipy's k-d tree queries and numpy's linear algebra release the GIL. One
+  thread per scene up to the cores this process may use; each holds its scene's neighbourhoods,
+  (P, k, 3) float64 twice (0.5 GB at 5 x 224x336 points)."""
   run = lambda scene: scene_reconstruction_metrics(*scene, icp_threshold, normals_k)
-  threads = max(1, min(len(scenes), os.cpu_count() or 1))
+  cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+  threads = max(1, min(len(scenes), cores or 1))
   with concurrent.futures.ThreadPoolExecutor(threads) as pool:
     return list(pool.map(run, scenes))
 

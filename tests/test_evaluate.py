@@ -480,29 +480,40 @@ def write_predictions(path, **arrays):
 @pytest.mark.parametrize("name", list(evaluate.PROTOCOLS))
 def test_a_pooled_block_is_the_protocol_over_every_sources_samples(name):
   config = hand_config()
-  batches = [(b, hand_pred(config, b, dense)) for b, dense in (hand_batch(0), hand_batch(1))]
+  (b1, d1), (b2, d2) = hand_batch(0), hand_batch(1)
+  second = hand_pred(config, b2, d2, beta=1.2 * S0, dx=0.05)  # other scales, other errors
+  second["pose"] = second["pose"] + [2.0, -1.0, 0.1]
+  second["position_corr"] = second["position_corr"] + [0.5, 3.0]
+  batches = [(b1, hand_pred(config, b1, d1)), (b2, second)]
   parts = []
   for batch, pred in batches:  # one source each
     parts.append(evaluate.PROTOCOLS[name](config, {}))
     parts[-1].update(batch, pred)
-  got = evaluate.PROTOCOLS[name].pooled(parts).result()
+  empty = evaluate.PROTOCOLS[name](config, {})  # a source without records adds nothing
+  got = evaluate.PROTOCOLS[name].pooled([parts[0], empty, parts[1]]).result()
   want = run_protocol(name, config, batches)  # one source holding both
   assert list(got) == list(want)
   for row, values in want.items():
     assert list(got[row]) == list(values), row
     np.testing.assert_allclose([got[row][k] for k in values], list(values.values()), rtol=1e-12,
                                err_msg=row)
+  alone = [part.result()["Ours"] for part in parts]  # and the pool's means are neither source's
+  for k, v in got["Ours"].items():
+    if "median" not in k and all(math.isfinite(a[k]) for a in alone) and alone[0][k] != alone[1][k]:
+      assert v not in (alone[0][k], alone[1][k]), k
 
 
-def test_pooled_blocks_must_name_eval_sources_and_not_reuse_one():
+def test_pooled_blocks_name_distinct_eval_sources_and_an_empty_one_is_off():
   config = smoke_config()
   source = next(iter(config.eval_data))
   for pooled, match in (({"all": (source, "nowhere")}, r"unknown: \['nowhere'\]"),
-                        ({"all": ()}, "must name eval_data sources"),
+                        ({"all": (source, source)}, "must name distinct"),
                         ({source: (source,)}, "also an eval_data source")):
     config.eval.pooled = pooled
     with pytest.raises(ValueError, match=match):
       evaluate.evaluate(config, None, "/nonexistent")
+  config.eval.pooled = {"all": (), "one": source}
+  assert evaluate._pooled_sources(config) == {"one": (source,)}
 
 
 def test_prediction_file_rows_appear_with_their_numbers(tmp_path):
