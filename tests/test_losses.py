@@ -102,13 +102,14 @@ def test_beta_hat_is_a_minimum(fx):
 
 def test_beta_hat_scales_with_the_scene(fx):
   # Scaling the GT scene by s scales beta_hat by s; scaling the prediction divides it.
+  beta_hat = jax.jit(losses.beta_hat)  # as the objective runs it; one program per case
   for name, x, y, w, _ in _l1_cases(fx):
     x, y = jnp.asarray(x), jnp.asarray(y)
     w = None if w is None else jnp.asarray(w)
-    b = float(losses.beta_hat(x, y, w))
+    b = float(beta_hat(x, y, w))
     for s in (0.37, 3.0, 125.0):
-      close(float(losses.beta_hat(x, s * y, w)), s * b, rtol=4 * EPS32, err_msg=name)
-      close(float(losses.beta_hat(s * x, y, w)), b / s, rtol=4 * EPS32, err_msg=name)
+      close(float(beta_hat(x, s * y, w)), s * b, rtol=4 * EPS32, err_msg=name)
+      close(float(beta_hat(s * x, y, w)), b / s, rtol=4 * EPS32, err_msg=name)
 
 
 def test_beta_hat_mask_equals_dropping_points(fx):
@@ -137,6 +138,7 @@ def _lower_weighted_median(x, y, w):
 def test_beta_hat_is_the_lower_weighted_median():
   # Negative and positive ratios, repeated ratios, zeros in x, and an exact tie at half the weight
   # (unit weights and |x| = 1, an even count), where the lower of the two middle ratios is the one.
+  beta_hat = jax.jit(losses.beta_hat)  # as the objective runs it
   rng = np.random.default_rng(0)
   for case in range(6):
     n = int(rng.integers(5, 4000))
@@ -151,7 +153,7 @@ def test_beta_hat_is_the_lower_weighted_median():
       n -= n % 2  # |x| = 1, distinct integer ratios: the cumulative weight meets 1.5 n exactly
       x, w = (np.sign(x) + (x == 0))[:n], np.ones(n, np.float32)
       y = (rng.permutation(3 * n).reshape(n, 3) * x).astype(np.float32)
-    got = float(losses.beta_hat(jnp.asarray(x), jnp.asarray(y), jnp.asarray(w)))
+    got = float(beta_hat(jnp.asarray(x), jnp.asarray(y), jnp.asarray(w)))
     want = _lower_weighted_median(x, y, w)
     assert got == np.float32(want), (case, n, got, want)
   # Weights float32 cannot sum: 2^24 at ratio 1, a thousand 1s at ratios 2..1001, then the rest.
@@ -160,7 +162,7 @@ def test_beta_hat_is_the_lower_weighted_median():
   x = np.ones((m + 2, 3), np.float32)
   y = np.concatenate([[1.0], np.arange(2, m + 2), [1e6]]).astype(np.float32)[:, None] * x
   w = np.array([2.0**24, *[1.0] * m, 2.0**24 + m - 2], np.float32)
-  assert float(losses.beta_hat(jnp.asarray(x), jnp.asarray(y), jnp.asarray(w))) == 1000.0
+  assert float(beta_hat(jnp.asarray(x), jnp.asarray(y), jnp.asarray(w))) == 1000.0
 
 
 def test_beta_hat_gradient_is_that_of_its_ratio():
@@ -415,10 +417,11 @@ def test_pi3_loss_vs_reference(fx):
     return {**out, **r["details"]}
 
   want, peer32 = flat(ref["float64"]), flat(ref["float32"])
-  total32, d32 = losses.pi3_loss(*_pi3_inputs(fx, jnp.float32), normal)
+  pi3_loss = jax.jit(losses.pi3_loss, static_argnames="align_res")  # as the train step runs it
+  total32, d32 = pi3_loss(*_pi3_inputs(fx, jnp.float32), normal)
   got32 = {**{k: np.asarray(v) for k, v in d32.items()}, "total_loss": np.asarray(total32)}
   with jax.enable_x64(True):
-    total64, d64 = losses.pi3_loss(*_pi3_inputs(fx, jnp.float64), normal)
+    total64, d64 = pi3_loss(*_pi3_inputs(fx, jnp.float64), normal)
     got64 = {**{k: np.asarray(v) for k, v in d64.items()}, "total_loss": np.asarray(total64)}
   assert set(want) <= set(got64), set(want) - set(got64)
   for key in want:
