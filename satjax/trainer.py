@@ -179,9 +179,14 @@ def _frozen_as_read(task: Task, trainable: Any, frozen: Any, data_config) -> Any
   if not jax.tree.leaves(frozen) or jnp.dtype(task.model.pi3.compute_dtype) == jnp.float32:
     return frozen
   loss = lambda f, t, b: task.loss(optim.merge(t, f), b, None)
-  dtypes = precision.held_dtypes(loss, frozen, trainable, pipeline.batch_shapes(data_config))
+  return _held_shapes(loss, frozen, trainable, pipeline.batch_shapes(data_config))
+
+
+def _held_shapes(fn, shapes: Any, *args) -> Any:
+  """`shapes` (ShapeDtypeStructs with shardings) in the dtypes `fn(shapes, *args)` holds them in
+  (`precision.held_dtypes`)."""
   return jax.tree.map(lambda s, d: jax.ShapeDtypeStruct(s.shape, d, sharding=s.sharding),
-                      frozen, dtypes)
+                      shapes, precision.held_dtypes(fn, shapes, *args))
 
 
 def _shardings(shapes: Any) -> Any:
@@ -500,10 +505,8 @@ def _trainable_as_read(setup: Setup, config: ml_collections.ConfigDict) -> Any:
     return trainable
   predict = lambda t, f, b: objective.predict(task.model, task.objective, optim.merge(t, f), b,
                                               localize=True)
-  shapes = pipeline.batch_shapes(evaluate.eval_data_config(config))
-  dtypes = precision.held_dtypes(predict, trainable, setup.frozen_shapes, shapes)
-  return jax.tree.map(lambda s, d: jax.ShapeDtypeStruct(s.shape, d, sharding=s.sharding),
-                      trainable, dtypes)
+  return _held_shapes(predict, trainable, setup.frozen_shapes,
+                      pipeline.batch_shapes(evaluate.eval_data_config(config)))
 
 
 def _train_item(state: TrainState) -> dict[str, jax.Array]:
