@@ -1,7 +1,7 @@
 """Cross-View KITTI, the paper's localisation setting (Table 4) with Pi3-large.
 
   python train.py --config=configs/kitti.py --workdir=runs/kitti \
-      --config.train_data.kitti.args.root=/data/KITTI \
+      --config.data_root=/data/KITTI \
       --config.init.pi3_checkpoint=checkpoints/model.safetensors
 
 prints a progress line every 50 steps (step, stage, steps/s, ETA, loss terms), writes checkpoints,
@@ -30,12 +30,14 @@ def get_config(arg=None):
   c.data.num_views = 3  # the paper: N random in [1, 3]
   c.data.min_views = 1
   c.data.batch_size = 8
+  c.data_root = KITTI_ROOT  # every split's root: --config.data_root=...
+  root = c.get_ref("data_root")
   c.train_data.kitti = dict(kind="kitti", weight=1.0, args=dict(
-      root=KITTI_ROOT, split="train", num_views=3, noise="train", epochs=100,
+      root=root, split="train", num_views=3, noise="train", epochs=100,
       satellite_size=512, depth="auto"))
-  c.eval_data.test1 = dict(kind="kitti", args=dict(root=KITTI_ROOT, split="test1", num_views=3,
+  c.eval_data.test1 = dict(kind="kitti", args=dict(root=root, split="test1", num_views=3,
                                                    noise="eval", depth="auto"))
-  c.eval_data.test2 = dict(kind="kitti", args=dict(root=KITTI_ROOT, split="test2", num_views=3,
+  c.eval_data.test2 = dict(kind="kitti", args=dict(root=root, split="test2", num_views=3,
                                                    noise="eval", depth="auto"))
   c.init.pi3_checkpoint = "checkpoints/model.safetensors" if large else ""
   c.model.pi3.compute_dtype = "bfloat16" if large else "float32"

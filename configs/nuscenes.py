@@ -1,7 +1,7 @@
 """nuScenes with satellite tiles, the paper's setting for Tables 3 and 6, with Pi3-large.
 
   python train.py --config=configs/nuscenes.py --workdir=runs/nuscenes \
-      --config.train_data.nuscenes.args.root=/data/nuscenes \
+      --config.data_root=/data/nuscenes \
       --config.init.pi3_checkpoint=checkpoints/model.safetensors
 
 prints a progress line every 50 steps (step, stage, steps/s, ETA, loss terms), writes checkpoints,
@@ -31,7 +31,8 @@ def get_config(arg=None):
   c.data.num_views = 3  # the query keyframe and the two before it
   c.data.min_views = 1
   c.data.batch_size = 8
-  common_args = dict(root=NUSCENES_ROOT, version="v1.0-trainval", cameras=CAMERAS, history=2)
+  c.data_root = NUSCENES_ROOT  # every split's root: --config.data_root=...
+  common_args = dict(root=c.get_ref("data_root"), version="v1.0-trainval", cameras=CAMERAS, history=2)
   c.train_data.nuscenes = dict(kind="nuscenes", weight=1.0, args=dict(
       common_args, split="train", noise="train", epochs=100))
   c.eval_data.val = dict(kind="nuscenes", args=dict(common_args, split="val", noise="eval"))

@@ -1,7 +1,7 @@
 """Cross-View Oxford RobotCar, the paper's Table 5 (orientation known), with Pi3-large.
 
   python train.py --config=configs/oxford.py --workdir=runs/oxford \
-      --config.train_data.oxford.args.root=/data/oxford \
+      --config.data_root=/data/oxford \
       --config.init.pi3_checkpoint=checkpoints/model.safetensors
 
 prints a progress line every 50 steps (step, stage, steps/s, ETA, loss terms), writes checkpoints,
@@ -33,10 +33,12 @@ def get_config(arg=None):
   c.data.num_views = 1  # single frames
   c.data.min_views = 1
   c.data.batch_size = 8
+  c.data_root = OXFORD_ROOT  # every split's root: --config.data_root=...
+  root = c.get_ref("data_root")
   c.train_data.oxford = dict(kind="oxford", weight=1.0, args=dict(
-      root=OXFORD_ROOT, split="train", noise="train", epochs=100))
+      root=root, split="train", noise="train", epochs=100))
   for split in ("test1", "test2", "test3"):
-    c.eval_data[split] = dict(kind="oxford", args=dict(root=OXFORD_ROOT, split=split, noise="eval"))
+    c.eval_data[split] = dict(kind="oxford", args=dict(root=root, split=split, noise="eval"))
   c.init.pi3_checkpoint = "checkpoints/model.safetensors" if large else ""
   c.model.pi3.compute_dtype = "bfloat16" if large else "float32"
   c.model.pi3.remat = large

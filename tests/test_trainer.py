@@ -6,6 +6,7 @@ persistent compilation cache serves the repeated programs: one straight run comp
 and killed runs reuse it.
 """
 
+import importlib
 import json
 import os
 import pathlib
@@ -20,6 +21,7 @@ import numpy as np
 import pytest
 
 from satjax import checkpoint, objective, optim, sharding, trainer
+from satjax.data import sources
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SMOKE = str(REPO / "configs" / "synthetic.py") + ":smoke"
@@ -357,15 +359,29 @@ def test_every_config_builds_locks_and_rejects_typos(name):
       module.get_config("varient=tiny")
 
 
+@pytest.mark.parametrize("name", ["kitti", "nuscenes", "oxford"])
+def test_data_root_is_the_root_of_every_split(name):
+  module = importlib.import_module(f"configs.{name}")
+  config = module.get_config("variant=tiny")
+  config.data_root = "/elsewhere"
+  roots = {f"{key}.{n}": b.args.root for key in ("train_data", "eval_data")
+           for n, b in config[key].items()}
+  assert len(roots) > 1 and set(roots.values()) == {"/elsewhere"}, roots
+
+
 def test_a_missing_dataset_root_stops_before_anything_compiles(tmp_path):
   from configs import kitti
   config = kitti.get_config("variant=tiny")
-  config.train_data.kitti.args.root = str(tmp_path / "nowhere")
-  with pytest.raises(FileNotFoundError, match="Cross-View KITTI.*--config.train_data.kitti"):
+  config.data_root = str(tmp_path / "nowhere")
+  with pytest.raises(FileNotFoundError, match="Cross-View KITTI.*--config.data_root=<root>"):
     trainer.train_and_evaluate(config, str(tmp_path / "run"))
   assert not (tmp_path / "run" / "checkpoints").exists()
+  config.eval_data.test1.args = {**config.eval_data.test1.args, "root": str(tmp_path / "x")}
+  config.data_root = str(tmp_path)
+  with pytest.raises(FileNotFoundError, match="--config.eval_data.test1.args.root=<root>"):
+    sources.check_paths(config)  # a split of its own root names its own field
   config = kitti.get_config()
-  config.train_data.kitti.args.root = str(tmp_path)
+  config.data_root = str(tmp_path)
   config.eval_data = {}
   with pytest.raises(FileNotFoundError, match="huggingface.co/yyfz233/Pi3"):
     trainer.train_and_evaluate(config, str(tmp_path / "run"))

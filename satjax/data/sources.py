@@ -84,9 +84,11 @@ def check_paths(config: ml_collections.ConfigDict,
     for name, block in _blocks(config, key).items():
       root = block.get("args", {}).get("root")
       if block["kind"] != "synthetic" and (not root or not os.path.exists(root)):
+        flag = ("data_root" if root and root == config.get("data_root") else  # one for all
+                f"{key}.{name}.args.root")
         raise FileNotFoundError(
             f"config.{key}.{name}.args.root = {root!r} does not exist. Get "
-            f"{WHERE_TO_GET[block['kind']]}, then pass --config.{key}.{name}.args.root=<root>.")
+            f"{WHERE_TO_GET[block['kind']]}, then pass --config.{flag}=<root>.")
   init = config.get("init", {})
   path = init.get("pi3_checkpoint")
   if path and not os.path.exists(path):
