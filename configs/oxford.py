@@ -28,6 +28,9 @@ def get_config(arg=None):
   c.objective.yaw_search_steps = 1
   common.ablate(c, arg.ablation)
   c.data.image_size = (224, 336) if large else (56, 84)  # 1200x800, to multiples of 14
+  # The loader resizes the 1200x800 PNGs straight to the model's size (its default is the peers'
+  # 154x231, which the pipeline would then enlarge).
+  images = dict(image_hw=c.data.get_ref("image_size"))
   c.data.satellite_size = 512 if large else 128
   c.data.meters_per_pixel = 0.144 if large else 0.6  # the peers' 800 map px -> 512 (73.9 m)
   c.data.num_views = 1  # single frames
@@ -36,9 +39,10 @@ def get_config(arg=None):
   c.data_root = OXFORD_ROOT  # every split's root: --config.data_root=...
   root = c.get_ref("data_root")
   c.train_data.oxford = dict(kind="oxford", weight=1.0, args=dict(
-      root=root, split="train", noise="train", epochs=100))
+      root=root, split="train", noise="train", epochs=100, **images))
   for split in ("test1", "test2", "test3"):
-    c.eval_data[split] = dict(kind="oxford", args=dict(root=root, split=split, noise="eval"))
+    c.eval_data[split] = dict(kind="oxford", args=dict(
+        root=root, split=split, noise="eval", **images))
   c.init.pi3_checkpoint = "checkpoints/model.safetensors" if large else ""
   c.model.pi3.compute_dtype = "bfloat16" if large else "float32"
   c.model.pi3.remat = large

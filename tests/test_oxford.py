@@ -260,3 +260,19 @@ def test_the_config_localises_at_the_known_heading(arg):
   assert static_config.to_dataclass(satmetric.SatMetricConfig, c.model).rotation == "prior"
   obj = static_config.to_dataclass(objective.ObjectiveConfig, c.objective)
   np.testing.assert_array_equal(objective.yaw_offsets(obj), [0.0])
+
+
+@pytest.mark.parametrize("arg", [None, "variant=tiny"])
+def test_the_configs_sources_read_images_at_the_models_size(arg, root):
+  """Every split reads the PNGs resized once, straight to data.image_size (the loader's default,
+  the peers' 154x231, would make the pipeline enlarge them), with the data root and the size
+  overridden as a user would."""
+  from configs import oxford as oxford_config
+  from satjax.data import sources
+  c = oxford_config.get_config(arg)
+  c.data_root, c.data.image_size = str(root), (42, 63)
+  for key in ("train_data", "eval_data"):
+    for name, src in (sources.train_sources(c)[0] if key == "train_data" else
+                      sources.eval_sources(c)).items():
+      assert src.image_hw == (42, 63), (key, name)
+  assert sources.eval_sources(c)["test1"][0]["images"].shape[1:3] == (42, 63)
