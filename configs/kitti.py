@@ -5,8 +5,9 @@
       --config.init.pi3_checkpoint=checkpoints/model.safetensors
 
 prints a progress line every 50 steps (step, stage, steps/s, ETA, loss terms), writes checkpoints,
-metrics.jsonl and TensorBoard events under the workdir, and ends with the localisation table on
-test1 (same area) and test2 (cross area). Variants (`--config=configs/kitti.py:<arg>`):
+metrics.jsonl and TensorBoard events under the workdir, and ends with the tables of its
+eval.protocols (localisation, mono depth, video depth) on test1 (same area) and test2 (cross
+area). Variants (`--config=configs/kitti.py:<arg>`):
   variant=tiny        a tiny random-init model on small images: checks the data path end to end
   ablation=nosat|nocorrection   the paper's Table 6 switches
 """

@@ -5,8 +5,9 @@
       --config.init.pi3_checkpoint=checkpoints/model.safetensors
 
 prints a progress line every 50 steps (step, stage, steps/s, ETA, loss terms), writes checkpoints,
-metrics.jsonl and TensorBoard events under the workdir, and ends with the point-cloud and depth
-tables on the val split. Variants (`--config=configs/nuscenes.py:<arg>`):
+metrics.jsonl and TensorBoard events under the workdir, and ends with the tables of its
+eval.protocols (point cloud, video depth, mono depth, localisation) on the val split. Variants
+(`--config=configs/nuscenes.py:<arg>`):
   variant=tiny        a tiny random-init model on small images: checks the data path end to end
   ablation=nosat|nocorrection   the paper's Table 6 rows
 """

@@ -7,15 +7,16 @@
 Protocols (an explicit table, `PROTOCOLS`):
   mono_depth    paper Table 1: the model on view 0 alone (the others masked out), metric depth
   video_depth   Table 2: every view; rows "GT scale" (one scale per sequence, the L1-optimal
-                beta_hat) and "Pred" (metric as predicted)
+                beta_hat) and "Ours" (metric as predicted: the paper's "Pred")
   pointcloud    Table 3: Accuracy / Completion / Normal Consistency of the satellite-frame point
-                cloud; "GT scale" rows align by Sim(3), "Pred" rows rigidly (scale errors show)
+                cloud; "GT scale" rows align by Sim(3), "Ours" rigidly (scale errors show)
   localization  Tables 4-5: position, lateral, longitudinal, yaw errors and recalls from the prior,
                 the prior's own errors beside them, and recall against a correlation confidence
   ablation      Table 6: Acc / Comp / NC of "w/o Sat" (the in-run ground-only baseline, when the
                 model has one), "w/o Correction" (dX = 0) and the full model
-Every table has the frozen base Pi3 aligned to the ground-truth scale, and other methods'
-predictions when the config names files of them (docs/evaluation.md has the format).
+The depth and point-cloud tables have the frozen base Pi3 aligned to the ground-truth scale
+("Pi3, GT scale"); the depth and localisation tables have other methods' predictions,
+"<method> (Pred)", when the config names files of them (docs/evaluation.md has the format).
 
 Rows of the depth tables: "Ours" (beta (X + dX)), "Ours, the correlation's β" (scale_corr (X + dX):
 beta refined by the localisation's scale search), "Ours, GT scale" (beta_hat (X + dX)), "w/o Sat"

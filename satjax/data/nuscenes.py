@@ -1,4 +1,4 @@
-"""nuScenes with satellite tiles, read through the official devkit (`pip install nuscenes-devkit`).
+"""nuScenes with satellite tiles, read through the official devkit (1.2.0, installed as below).
 
 docs/datasets.md, nuScenes with satellite tiles. The devkit gives the tables, the calibrated
 sensors, the ego pose of every sample_data and
@@ -341,8 +341,8 @@ def sample_world_origin(location: str, ego_xy: Sequence[float], tile: Tile,
   The ego goes global -> lat/lon (devkit great circle) -> tile metres (sidecar model); the origin is
   placed so the ego lands there exactly. Everything else follows rigidly (a translation), which
   leaves out the meridian convergence: away from the map origin the devkit's global +y is not quite
-  true north (up to 0.024 deg in Boston, 2.9 km east of it: 5 cm at 125 m from the ego, under a
-  quarter of a 0.244 m pixel; under 0.001 deg in Singapore).
+  true north (up to 0.024 deg in Boston, 2.9 km east of it: 5 cm at 125 m from the ego, about
+  a fifth of a 0.244 m pixel; under 0.001 deg in Singapore).
   """
   lat, lon = global_to_latlon(location, ego_xy[0], ego_xy[1], earth_radius_m)
   east, north = tile.latlon_to_metres(lat, lon)
