@@ -31,15 +31,14 @@ def _plain(value: Any) -> Any:
 
 class MetricWriter:
 
-  def __init__(self, workdir: str | os.PathLike, tensorboard: bool = True):
+  def __init__(self, workdir: str | os.PathLike):
     self.active = jax.process_index() == 0
     self.workdir = os.fspath(workdir)
     self._tb = None
     if self.active:
       os.makedirs(self.workdir, exist_ok=True)
-      if tensorboard:
-        from tensorboardX import SummaryWriter
-        self._tb = SummaryWriter(os.path.join(self.workdir, "tensorboard"))
+      from tensorboardX import SummaryWriter
+      self._tb = SummaryWriter(os.path.join(self.workdir, "tensorboard"))
 
   def write_config(self, config) -> None:
     """The resolved config as config.json (what was run, overrides included)."""
@@ -59,10 +58,6 @@ class MetricWriter:
       for key, value in row.items():
         if key != "step" and isinstance(value, (int, float)) and not isinstance(value, bool):
           self._tb.add_scalar(tag(prefix + key), value, int(step))
-
-  def flush(self) -> None:
-    if self._tb is not None:
-      self._tb.flush()
 
   def close(self) -> None:
     if self._tb is not None:

@@ -362,7 +362,7 @@ def test_satellite_is_resampled_to_the_config_resolution():
 def test_global_batch_is_sharded_over_data_axis():
   assert jax.device_count() == 8
   mesh = jax.make_mesh((8,), ("data",), axis_types=(jax.sharding.AxisType.Explicit,))
-  sharding = pipeline.batch_sharding(mesh)
+  sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
   batch = next(iter(pipeline.build_dataset(FakeSource(20), _config(batch_size=16), shard_count=1)))
   out = pipeline.make_global_batch(batch, sharding)
   assert out["images"].shape == (16, 3, H // 2, W // 2, 3)

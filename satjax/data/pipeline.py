@@ -552,12 +552,6 @@ def build_dataset(sources: Mapping[str, Sequence] | Sequence, config, *,
 # Global arrays for a sharded train step
 
 
-def batch_sharding(mesh: jax.sharding.Mesh, axis: str | Sequence[str] = "data"
-                   ) -> jax.sharding.NamedSharding:
-  """Leading (batch) dimension split over `axis` of `mesh`, the rest replicated."""
-  return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(axis))
-
-
 def batch_shapes(config, sharding: jax.sharding.Sharding | None = None) -> dict[str, Any]:
   """ShapeDtypeStructs of a global batch of `build_dataset` -> `make_global_batch` (float32 and
   int32 as on device without x64), for lowering a step without data; `extra_keys` are not known
