@@ -81,12 +81,11 @@ class Checkpointer:
   """
 
   def __init__(self, directory: str | os.PathLike, keep: int = 2, keep_steps: Sequence[int] = (),
-               async_save: bool = True, read_only: bool = False):
+               read_only: bool = False):
     """read_only: for evaluation: writes nothing, not even a missing folder."""
     policy = pp.AnyPreservationPolicy([pp.LatestN(max(int(keep), 1)),
                                        pp.CustomSteps([int(s) for s in keep_steps])])
     options = ocp.CheckpointManagerOptions(preservation_policy=policy,
-                                           enable_async_checkpointing=async_save,
                                            cleanup_tmp_directories=not read_only,
                                            read_only=read_only, create=not read_only)
     self.directory = os.path.abspath(directory)
@@ -119,6 +118,11 @@ class Checkpointer:
       items["data"] = grain.checkpoint.CheckpointRestore(data_iterator)
     out = self._manager.restore(int(step), args=ocp.args.Composite(**items))
     return out["params"], out["opt_state"], out["train"], out["meta"]
+
+  def meta(self, step: int) -> dict:
+    """The JSON `meta` item of `step` alone (what a resume checks before reading any array)."""
+    return self._manager.restore(int(step), args=ocp.args.Composite(
+        meta=ocp.args.JsonRestore()))["meta"]
 
   def restore_params(self, step: int, params=None) -> tuple[Any, dict]:
     """(trainable params, meta) of `step` alone: what evaluation needs."""

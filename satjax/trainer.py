@@ -21,6 +21,7 @@ temporaries, twice the trainable bytes, bench/RESULTS.md.)
 
 import dataclasses
 import functools
+import importlib.util
 import json
 import logging
 import math
@@ -193,10 +194,12 @@ def _shardings(shapes: Any) -> Any:
   return jax.tree.map(lambda s: s.sharding, shapes)
 
 
-def init_params(setup: Setup, config: ml_collections.ConfigDict) -> tuple[Any, Any]:
+def init_params(setup: Setup, config: ml_collections.ConfigDict, trainable: bool = True
+                ) -> tuple[Any, Any]:
   """(trainable, frozen) initial parameters, created already sharded: the base Pi3 from
   config.init.pi3_checkpoint (random without one), the rest from the config's seed; the frozen
-  ones in the dtypes of `setup.frozen_shapes`."""
+  ones in the dtypes of `setup.frozen_shapes`. trainable=False: (None, frozen), the trainable
+  ones never built (a resume or an evaluation restores them)."""
   task = setup.task
   rng = jax.random.key(config.seed)
   ground_sh = _shardings(setup.param_shapes["ground"])
@@ -207,12 +210,12 @@ def init_params(setup: Setup, config: ml_collections.ConfigDict) -> tuple[Any, A
     pi3 = jax.jit(_pi3_init(task), out_shardings=ground_sh)(rng)
 
   def build(r, pi3):
-    trainable, frozen = optim.split(_build_params(task)(r, pi3), setup.labels,
-                                    setup.trainable_groups)
-    return trainable, jax.tree.map(lambda a, s: a.astype(s.dtype), frozen, setup.frozen_shapes)
+    live, frozen = optim.split(_build_params(task)(r, pi3), setup.labels, setup.trainable_groups)
+    frozen = jax.tree.map(lambda a, s: a.astype(s.dtype), frozen, setup.frozen_shapes)
+    return (live if trainable else None), frozen
 
-  return jax.jit(build, out_shardings=(_shardings(setup.state_shapes.params),
-                                       _shardings(setup.frozen_shapes)))(rng, pi3)
+  live_sh = _shardings(setup.state_shapes.params) if trainable else None
+  return jax.jit(build, out_shardings=(live_sh, _shardings(setup.frozen_shapes)))(rng, pi3)
 
 
 def init_state(setup: Setup, config: ml_collections.ConfigDict) -> tuple[TrainState, Any]:
@@ -230,6 +233,10 @@ def init_state(setup: Setup, config: ml_collections.ConfigDict) -> tuple[TrainSt
 
 def jit_train_step(setup: Setup, stage: str, batch_shapes: dict[str, Any]):
   """The jitted train step of `stage` (its groups live), shardings explicit, the state donated."""
+  devices, batch = setup.mesh.devices.size, jax.tree.leaves(batch_shapes)[0].shape[0]
+  if batch % devices:
+    raise ValueError(f"config.data.batch_size ({batch}) must be divisible by the {devices} "
+                     f"devices of the mesh {dict(setup.mesh.shape)}: the batch is split over them")
   tx = optim.make_optimizer(setup.optim, setup.labels, setup.total_steps, stage)
   fn = functools.partial(train_step, task=setup.task, tx=tx, labels=setup.labels,
                          live=optim.live_groups(setup.optim, stage), optim_config=setup.optim,
@@ -246,8 +253,7 @@ def first_batch(config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh
   ShapeDtypeStructs with shardings): what a train step is lowered on and run with outside the
   loop (benchmarks, tests)."""
   train, weights = data_sources.train_sources(config)
-  host = next(iter(pipeline.build_dataset(train, config.data,
-                                          weights=weights if len(train) > 1 else None)))
+  host = next(iter(pipeline.build_dataset(train, config.data, weights=weights)))
   batch = pipeline.make_global_batch(host, sharding.batch_sharding(mesh))
   batch.pop(pipeline.STATS_KEY)
   return batch, _abstract(batch)
@@ -332,11 +338,13 @@ def _progress(step: int, total: int, row: dict, terms: tuple[str, ...]) -> str:
 
 
 class _QuietLibraries(logging.Filter):
-  """Keeps the INFO chatter of Orbax and grain out of the training log (warnings still pass)."""
+  """Keeps the INFO chatter of Orbax, grain and JAX out of the training log (warnings pass)."""
+
+  folders = tuple(os.path.join(folder, "") for lib in ("orbax", "grain", "jax")
+                  for folder in importlib.util.find_spec(lib).submodule_search_locations)
 
   def filter(self, record: logging.LogRecord) -> bool:
-    return record.levelno >= logging.WARNING or not any(
-        f"{os.sep}{lib}{os.sep}" in record.pathname for lib in ("orbax", "grain", "jax"))
+    return record.levelno >= logging.WARNING or not record.pathname.startswith(self.folders)
 
 
 def use_compilation_cache() -> None:
@@ -364,12 +372,32 @@ def resolve_total_steps(config: ml_collections.ConfigDict, train: dict | None = 
   return sum(len(s) for s in train.values()) // config.data.batch_size
 
 
+def trained_until(setup: Setup) -> int:
+  """The step at which training ends: total_steps, or the end of the last stage whose groups hold
+  parameters when the stages after it train none (stage 2 of the nocorrection ablation, whose
+  model has no correction: its steps would only run forwards). An empty stage before a stage that
+  trains is refused."""
+  held = set(setup.labels.values())
+  bounds = optim.stage_bounds(setup.optim, setup.total_steps)
+  trains = {s: bool(held & set(optim.live_groups(setup.optim, s))) for s in bounds}
+  live = [s for s in bounds if trains[s]]
+  if not live:
+    raise ValueError("no stage of config.optim.stages trains a parameter: every group is empty")
+  empty = [s for s in list(bounds)[:list(bounds).index(live[-1])] if not trains[s]
+           and bounds[s][1] > bounds[s][0]]
+  if empty:
+    raise ValueError(f"stage(s) {empty} of config.optim.stages train no parameter (their groups "
+                     f"{[optim.live_groups(setup.optim, s) for s in empty]} match none) but come "
+                     "before a stage that does: give them a parameter or a fraction of 0")
+  return bounds[live[-1]][1] if live[-1] != list(bounds)[-1] else setup.total_steps
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
                        stop_after: int | None = None) -> dict[str, Any]:
   """Trains `config` in `workdir`, resuming from its latest checkpoint; returns the last metrics.
 
-  stop_after: end this run after that many steps (with a checkpoint), as a preempted job would;
-  the next call resumes there. The schedule is always the one of the full `total_steps`.
+  stop_after: end this run at that step (with a checkpoint), as a preempted job would; the next
+  call resumes there. The schedule is always the one of the full `total_steps`.
   """
   quiet_library_logs()
   t_start = time.perf_counter()
@@ -379,41 +407,55 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   total_steps = resolve_total_steps(config, train)
   setup = make_setup(config, total_steps)
   task = setup.task
-  log = writer.MetricWriter(workdir)
-  log.write_config(config)
+  last = trained_until(setup)  # total_steps, unless the last stages train nothing
   logging.info("parameter groups:\n%s", optim.describe(setup.param_shapes, setup.labels))
 
-  state, frozen = init_state(setup, config)
-  data_it = iter(pipeline.build_dataset(train, config.data,
-                                        weights=weights if len(train) > 1 else None))
+  data_it = iter(pipeline.build_dataset(train, config.data, weights=weights))
   bounds = optim.stage_bounds(setup.optim, total_steps)
   ckpt = checkpoint.Checkpointer(os.path.join(workdir, "checkpoints"), config.checkpoint.keep,
                                  keep_steps=[end for _, end in bounds.values()][:-1])
   base = config.init.pi3_checkpoint
-  meta = {"config": config.to_json_best_effort(), "task": task.kind,
+  meta = {"config": config.to_json_best_effort(), "task": task.kind, "total_steps": total_steps,
           "pi3_checkpoint": os.path.abspath(base) if base else None,
           "pi3_hash": checkpoint.content_hash(base) if base else None}
   start = ckpt.latest_step()
-  if start is not None:
-    params, opt_state, train_item, _ = ckpt.restore(start, state.params, state.opt_state,
-                                                    _train_item(state), data_it)
-    state = state.replace(params=params, opt_state=opt_state, **train_item)
-    _truncate_log(os.path.join(workdir, "metrics.jsonl"), start)
+  skipped_before = 0  # samples the pipeline skipped before `start`, over all hosts
+  if start is None:
+    state, frozen = init_state(setup, config)
+  else:  # only the frozen params are built: the trainable state is read into its shapes
+    shapes = setup.state_shapes
+    try:
+      _check_resumable(ckpt.meta(start), meta, os.path.join(workdir, "checkpoints"), start)
+    except ValueError:
+      ckpt.close()
+      raise
+    params, opt_state, train_item, saved = ckpt.restore(start, shapes.params, shapes.opt_state,
+                                                        _train_item(shapes), data_it)
+    _, frozen = init_params(setup, config, trainable=False)
+    state = TrainState(params=params, opt_state=opt_state, **train_item)
+    skipped_before = int(saved.get("num_skipped", 0))
     logging.info("resumed from step %d", start)
   start = int(start or 0)
-  end = total_steps if stop_after is None else min(total_steps, int(stop_after))
+  end = last if stop_after is None else min(last, int(stop_after))
+  log = writer.MetricWriter(workdir)
+  log.write_config(config)
+  # The logs hold what the steps up to `start` wrote (a run that died wrote more), and no
+  # evaluation that will run again (a finished run's final one).
+  _truncate_log(os.path.join(workdir, "metrics.jsonl"), start)
+  _truncate_log(os.path.join(workdir, "eval_metrics.jsonl"), start - (start == last))
 
   batch_sh = sharding.batch_sharding(setup.mesh)
   next_batch = lambda: pipeline.make_global_batch(next(data_it), batch_sh)
   batch = next_batch() if start < end else None
   steps = {}  # every stage still to run, compiled before the first step
-  for stage, (first, last) in bounds.items():
-    if start < end and last > max(first, start) and first < end:
+  for stage, (first, stage_end) in bounds.items():
+    if start < end and stage_end > max(first, start) and first < end:
       shapes = _abstract({k: v for k, v in batch.items() if k != pipeline.STATS_KEY})
       steps[stage] = jit_train_step(setup, stage, shapes).lower(
           setup.state_shapes, setup.frozen_shapes, shapes).compile()
   checkpoint.wait_for_every_process()  # the hosts start stepping together, whoever compiled slower
 
+  evaluates = task.kind == "metric" and bool(config.eval.protocols)
   skipped, t_log, step_log, metrics = 0, time.perf_counter(), start, None
   for step in range(start, end):
     stage = optim.stage_at(setup.optim, total_steps, step)
@@ -425,41 +467,46 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
     log_now = done % config.log_every_steps == 0 or finish
     save_now = (done % config.checkpoint.every_steps == 0 or finish
                 or done in [e for _, e in bounds.values()])
-    eval_now = config.eval_every_steps and done % config.eval_every_steps == 0 and not finish
+    eval_now = (evaluates and config.eval_every_steps and done % config.eval_every_steps == 0
+                and not finish)
     if log_now or save_now or eval_now:
       _check_finite(state, task, ckpt)
+    if log_now or save_now:
+      skipped_total = skipped_before + data_sources.sum_over_hosts(skipped)
     if log_now:
       now = time.perf_counter()
       rate = (done - step_log) / max(now - t_log, 1e-9)
-      row = _log_row(jax.device_get(metrics), stage, rate, (total_steps - done) / rate)
-      row["num_skipped"] = data_sources.sum_over_hosts(skipped)
+      row = _log_row(jax.device_get(metrics), stage, rate, (last - done) / rate)
+      row["num_skipped"] = skipped_total
       log.write(done, row)
-      logging.info(_progress(done, total_steps, row, task.terms))
+      logging.info(_progress(done, last, row, task.terms))
       t_log, step_log = now, done
     if save_now:
       ckpt.save(done, state.params, state.opt_state, _train_item(state), data_it,
-                {**meta, "step": done, "stage": stage})
+                {**meta, "step": done, "stage": stage, "num_skipped": skipped_total})
     if not finish:
       batch = next_batch()
     if eval_now:
+      t_eval = time.perf_counter()
       _evaluate(config, workdir, optim.merge(state.params, frozen), done, setup.mesh, log)
+      t_log += time.perf_counter() - t_eval  # the steps' rate leaves the evaluation out
   ckpt.wait()
   ckpt.close()
-  final = end == total_steps
+  final = end == last
   if jax.process_index() == 0 and os.path.exists(os.path.join(workdir, "metrics.jsonl")):
     viz.plot_curves(os.path.join(workdir, "metrics.jsonl"), os.path.join(workdir, "curves.png"))
   if task.kind == "base" and final:
     export_base(os.path.join(workdir, "pi3"), task, optim.merge(state.params, frozen))
   results = {}
-  if final and task.kind == "metric" and config.eval.protocols:
+  if final and evaluates:
     results = _evaluate(config, workdir, optim.merge(state.params, frozen), end, setup.mesh, log)
     for name in config.eval.protocols:
       print(evaluate.markdown_table(name, results[name]))
     if config.eval.result_line:
       print(evaluate.result_line(results, time.perf_counter() - t_start))
   log.close()
-  last = {} if metrics is None else {k: float(v) for k, v in jax.device_get(metrics).items()}
-  return {"train": last, "eval": results}
+  out = {} if metrics is None else {k: float(v) for k, v in jax.device_get(metrics).items()}
+  return {"train": out, "eval": results}
 
 
 def _evaluate(config, workdir, params, step, mesh, log) -> dict:
@@ -488,7 +535,7 @@ def restore_for_eval(config: ml_collections.ConfigDict, workdir: str, step: int 
                               f"{ckpt.all_steps()}" if step is not None else
                               f"no checkpoint under {folder}: train first")
     setup = make_setup(config, max(step, 1))
-    _, frozen = init_params(setup, config)
+    _, frozen = init_params(setup, config, trainable=False)
     trainable, _ = ckpt.restore_params(step, _trainable_as_read(setup, config))
   finally:
     ckpt.close()
@@ -518,18 +565,60 @@ def _check_finite(state: TrainState, task: Task, ckpt: checkpoint.Checkpointer) 
   bad = int(state.bad_step)
   if bad < 0:
     return
-  terms = [t for t, b in zip(task.terms, np.asarray(state.bad_terms)) if b] or ["the gradient"]
+  terms = [t for t, b in zip(task.terms, np.asarray(state.bad_terms)) if b]
+  what = f"loss at step {bad}: {', '.join(terms)}" if terms else f"gradient at step {bad}"
   ckpt.wait()
   last = ckpt.latest_step()
   kept = ("no checkpoint had been written yet" if last is None else
           f"the last checkpoint (step {last}) is intact")
   raise FloatingPointError(
-      f"non-finite loss at step {bad}: {', '.join(terms)}. Training stopped before saving or "
+      f"non-finite {what}. Training stopped before saving or "
       f"evaluating anything of that step or later; {kept}.")
 
 
+# What a resumed run's config must share with its checkpoints' (blocks, and fields in them that
+# may change: speed and memory only; a dataset that moved; the base is compared by content).
+RESUME_MUST_MATCH = ("task", "seed", "data", "train_data", "optim", "model")
+RESUME_MAY_CHANGE = ("data.num_threads", "data.prefetch_buffer_size", "model.pi3.remat")
+
+
+def _check_resumable(saved: dict, meta: dict, folder: str, step: int) -> None:
+  """A run resumes only with what its checkpoints were trained with: the same frozen base (by
+  content), schedule length and config blocks that shape the trajectory; the error names the
+  field. (Logging, checkpointing, evaluation and data roots may change.)"""
+  where = f"the checkpoint of step {step} in {folder}"
+  if saved.get("pi3_hash", meta["pi3_hash"]) != meta["pi3_hash"]:
+    raise ValueError(f"{where} was trained on the base {saved.get('pi3_checkpoint')!r} (sha256 "
+                     f"{saved.get('pi3_hash')}), but config.init.pi3_checkpoint "
+                     f"{meta['pi3_checkpoint']!r} has other contents (sha256 {meta['pi3_hash']})")
+  if saved.get("total_steps", meta["total_steps"]) != meta["total_steps"]:
+    raise ValueError(f"{where} was trained for total_steps={saved['total_steps']} (its schedules "
+                     f"run to it), this config resolves to {meta['total_steps']}: resume with the "
+                     "run's config.total_steps, or train in another workdir")
+  if "config" not in saved:
+    return
+  flat = lambda c: {k: v for k, v in _flatten(json.loads(c)).items()
+                    if k.split(".")[0] in RESUME_MUST_MATCH}
+  old, new = flat(saved["config"]), flat(meta["config"])
+  differ = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k)
+                  and k not in RESUME_MAY_CHANGE and not k.endswith(".root"))
+  if differ:
+    raise ValueError(f"{where} was trained with another config: " + "; ".join(
+        f"config.{k} = {old.get(k)!r} there, {new.get(k)!r} now" for k in differ[:5]) +
+        (" ..." if len(differ) > 5 else "") + ". Resume with the run's config (its "
+        "config.json), or train in another workdir")
+
+
+def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
+  """{"a.b.c": leaf} of a nested dict."""
+  if not isinstance(tree, dict) or not tree:
+    return {prefix: tree}
+  return {k: v for key, sub in tree.items()
+          for k, v in _flatten(sub, f"{prefix}.{key}" if prefix else key).items()}
+
+
 def _truncate_log(path: str, step: int) -> None:
-  """Drops the metrics.jsonl rows written after `step` by a run that died before its next save."""
+  """Drops a log's rows of steps after `step` (a run that died wrote them after its last save)."""
   if jax.process_index() != 0 or not os.path.exists(path):
     return
   rows = [r for r in writer.read_metrics(path) if r["step"] <= step]

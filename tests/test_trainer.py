@@ -121,15 +121,63 @@ def test_logs_and_config_are_written(straight):
   assert list((workdir / "tensorboard").glob("events.out.tfevents.*"))
 
 
-def test_resume_is_bit_identical(straight, tmp_path):
+def test_resume_is_bit_identical(straight, tmp_path, monkeypatch):
+  """Parameters, logs and the schedule continue as if never stopped; a resume builds only the
+  frozen params (the trainable state is read into its shapes, never held twice) and refuses a
+  config that would change the run's trajectory."""
   workdir, _ = straight
   trainer.train_and_evaluate(smoke(), str(tmp_path), stop_after=2)
   assert checkpoint.Checkpointer(tmp_path / "checkpoints").latest_step() == 2
+  with pytest.raises(ValueError, match=r"config.optim.groups.metric.learning_rate = 0.0\d+ there, "
+                                       r"1.0 now"):
+    trainer.train_and_evaluate(smoke(**{"optim.groups.metric.learning_rate": 1.0}), str(tmp_path))
+  with pytest.raises(ValueError, match="total_steps=4 .* resolves to 6"):
+    trainer.train_and_evaluate(smoke(total_steps=6), str(tmp_path))
+  # What a run that died before its next save wrote: rows the resumed run must not keep.
+  for name in ("metrics.jsonl", "eval_metrics.jsonl"):
+    with open(tmp_path / name, "a") as f:
+      f.write(json.dumps({"step": 3, "loss": -1.0}) + "\n")
+  monkeypatch.setattr(trainer, "init_state", None)  # a resume must not build a trainable state
   trainer.train_and_evaluate(smoke(), str(tmp_path))
   want, got = checkpoint_params(workdir, 4)[0], checkpoint_params(tmp_path, 4)[0]
   jax.tree.map(np.testing.assert_array_equal, got, want)
-  steps = [json.loads(line)["step"] for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
-  assert steps == [1, 2, 3, 4]
+  rows = lambda d: [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines()]
+  keep = ("step", "stage", "loss", "grad_norm", "num_skipped")
+  assert [{k: r[k] for k in keep} for r in rows(tmp_path)] == [
+      {k: r[k] for k in keep} for r in rows(workdir)]
+  assert (tmp_path / "eval_metrics.jsonl").read_text() == ""
+
+
+def test_a_resume_checks_the_base_by_content_and_allows_moved_data():
+  config = json.dumps({"seed": 0, "data": {"batch_size": 2}, "train_data": {"a": {"args": {
+      "root": "/old"}}}, "eval": {"batch_size": 8}})
+  saved = {"pi3_hash": "ab", "pi3_checkpoint": "/x/model.safetensors", "total_steps": 10,
+           "config": config}
+  moved = json.loads(config)
+  moved["train_data"]["a"]["args"]["root"], moved["eval"]["batch_size"] = "/new", 4
+  now = {**saved, "pi3_checkpoint": "/y/model.safetensors", "config": json.dumps(moved)}
+  trainer._check_resumable(saved, now, "ckpts", 5)  # the same base elsewhere, data moved
+  with pytest.raises(ValueError, match="base '/x/model.safetensors' .* other contents"):
+    trainer._check_resumable(saved, {**now, "pi3_hash": "cd"}, "ckpts", 5)
+  moved["data"]["batch_size"] = 4
+  with pytest.raises(ValueError, match="step 5 in ckpts .* config.data.batch_size = 2 there, 4 now"):
+    trainer._check_resumable(saved, {**now, "config": json.dumps(moved)}, "ckpts", 5)
+
+
+def test_training_ends_with_the_last_stage_that_trains_something():
+  """The nocorrection ablation has no correction: its stage 2 would only run forwards."""
+  config = smoke(total_steps=10, **{"model.use_correction": False})
+  assert trainer.trained_until(trainer.make_setup(config, 10)) == 8
+  assert trainer.trained_until(trainer.make_setup(smoke(total_steps=10), 10)) == 10
+  config.optim.stages = (("stage2", 0.2), ("stage1", 0.8))
+  with pytest.raises(ValueError, match=r"\['stage2'\] .* before a stage that does"):
+    trainer.trained_until(trainer.make_setup(config, 10))
+
+
+def test_a_batch_the_devices_do_not_divide_is_refused_naming_the_field():
+  with pytest.raises(ValueError, match=r"config.data.batch_size \(6\) must be divisible by the "
+                                       r"8 devices"):
+    trainer.lower_train_step(smoke(**{"data.batch_size": 6, "mesh_shape": (8, 1)}))
 
 
 KILL_DURING_SAVE = textwrap.dedent("""
@@ -163,7 +211,7 @@ def test_a_process_killed_while_saving_resumes_from_the_previous_checkpoint(stra
 def test_a_non_finite_loss_stops_naming_the_step_and_keeps_the_last_checkpoint(tmp_path):
   # A learning rate that blows the parameters up after the first update.
   config = smoke(**{"optim.groups.metric.learning_rate": 1e30, "log_every_steps": 1})
-  with pytest.raises(FloatingPointError, match=r"non-finite loss at step \d") as info:
+  with pytest.raises(FloatingPointError, match=r"non-finite (loss|gradient) at step \d") as info:
     trainer.train_and_evaluate(config, str(tmp_path))
   assert any(t in str(info.value) for t in trainer.make_task(config).terms + ("gradient",))
   latest = checkpoint.Checkpointer(tmp_path / "checkpoints").latest_step()
