@@ -174,7 +174,7 @@ def is_finished(run: Run) -> bool:
   ckpt = checkpoint.Checkpointer(directory)
   step = ckpt.latest_step()
   ckpt.close()
-  final = trainer.resolve_total_steps(run.config)
+  final = trainer.final_step(run.config)
   results = read_results(run)
   exported = run.config.task != "base" or os.path.isdir(os.path.join(run.workdir, "pi3"))
   return step == final and exported and results is not None and all(

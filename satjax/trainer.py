@@ -392,6 +392,11 @@ def trained_until(setup: Setup) -> int:
   return bounds[live[-1]][1] if live[-1] != list(bounds)[-1] else setup.total_steps
 
 
+def final_step(config: ml_collections.ConfigDict) -> int:
+  """The step of a finished run's last checkpoint and evaluation (`trained_until`)."""
+  return trained_until(make_setup(config, resolve_total_steps(config)))
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
                        stop_after: int | None = None) -> dict[str, Any]:
   """Trains `config` in `workdir`, resuming from its latest checkpoint; returns the last metrics.

@@ -133,7 +133,9 @@ def test_a_tiny_sweep_trains_summarizes_and_resumes_without_redoing(tmp_path, mo
   common = {"eval.protocols": ("localization",), "mesh_shape": (1, 1), "total_steps": 2}
   spec = write_sweep(tmp_path / "sweep.py", [
       dict(name="a", config="configs/synthetic.py:smoke", overrides=common),
-      dict(name="b", config="configs/synthetic.py:smoke", overrides={**common, "seed": 1})])
+      # w/o Correction, 3 steps: stage 1 is [0, 2), and stage 2 would train nothing: b ends at 2
+      dict(name="b", config="configs/synthetic.py:smoke,ablation=nocorrection",
+           overrides={**common, "seed": 1, "total_steps": 3})])
   workdir = tmp_path / "runs"
   sweep.run_sweep(spec, str(workdir))
 
