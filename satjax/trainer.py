@@ -215,7 +215,10 @@ def init_params(setup: Setup, config: ml_collections.ConfigDict, trainable: bool
     return (live if trainable else None), frozen
 
   live_sh = _shardings(setup.state_shapes.params) if trainable else None
-  return jax.jit(build, out_shardings=(live_sh, _shardings(setup.frozen_shapes)))(rng, pi3)
+  # The base is donated: its buffers become the params built from it (a float32 frozen Pi3 is
+  # them), not a second copy of Pi3 held while they are made.
+  return jax.jit(build, out_shardings=(live_sh, _shardings(setup.frozen_shapes)),
+                 donate_argnums=1)(rng, pi3)
 
 
 def init_state(setup: Setup, config: ml_collections.ConfigDict) -> tuple[TrainState, Any]:

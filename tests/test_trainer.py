@@ -435,10 +435,12 @@ def test_a_missing_dataset_root_stops_before_anything_compiles(tmp_path):
     trainer.train_and_evaluate(config, str(tmp_path / "run"))
 
 
-def test_the_base_loads_from_model_safetensors_or_a_converted_folder(pi3_fixtures, tmp_path):
+def test_the_base_loads_from_model_safetensors_or_a_converted_folder(pi3_fixtures, tmp_path,
+                                                                     monkeypatch):
   """init.pi3_checkpoint takes upstream's file as it is, or the folder the converter writes: the
-  same frozen Pi3 either way, placed with the mesh's shardings; content_hash (the run's meta)
-  hashes the file's bytes, and a folder's files."""
+  same frozen Pi3 either way, placed with the mesh's shardings, the loaded arrays donated to the
+  params built from them (no second Pi3 held); content_hash (the run's meta) hashes the file's
+  bytes, and a folder's files."""
   import hashlib
 
   from satjax import static_config
@@ -448,6 +450,8 @@ def test_the_base_loads_from_model_safetensors_or_a_converted_folder(pi3_fixture
   _, expected = convert.load_pi3(checkpoint_file, pi3_config)
   folder = tmp_path / "converted"
   convert.save_converted(str(folder), pi3_config, expected)
+  loaded, load_base = [], convert.load_base
+  monkeypatch.setattr(convert, "load_base", lambda *a: loaded.append(load_base(*a)) or loaded[-1])
   for base in (checkpoint_file, folder):
     config = smoke(**{"init.pi3_checkpoint": str(base), "mesh_shape": (4, 2)})
     config.model.pi3 = static_config.to_config(pi3_config)
@@ -459,6 +463,7 @@ def test_the_base_loads_from_model_safetensors_or_a_converted_folder(pi3_fixture
       assert got.sharding == target.sharding, base
       np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
     jax.tree.map(np.testing.assert_array_equal, clone, ground)  # the trainable clone starts equal
+    assert all(a.is_deleted() for a in jax.tree.leaves(loaded.pop()))
   assert checkpoint.content_hash(checkpoint_file) == hashlib.sha256(
       checkpoint_file.read_bytes()).hexdigest()
   before = checkpoint.content_hash(folder)
