@@ -462,10 +462,32 @@ def _short_depth(s):
   s["depth"][1] = s["depth"][1][:-2]
 
 
+def _set(key, value):
+  def spoil(s):
+    s[key] = value(s) if callable(value) else value
+  return spoil
+
+
+def _flat_camera(s):
+  s["intrinsics"] = s["intrinsics"].copy()
+  s["intrinsics"][2, 0, 0] = -s["intrinsics"][2, 0, 0]
+
+
 SPOILERS = {1: (_nan_image, "images[1]"), 2: (_scale_255, "images[0]"),
             3: (_negative_depth, "depth[0]"), 4: (_inf_depth, "depth[2]"),
             5: (_nan_satellite, "satellite"), 6: (_sheared_pose, "cam_to_world[1]"),
-            7: (_nan_prior, "gps_noisy"), 8: (_short_depth, "depth[1]")}
+            7: (_nan_prior, "gps_noisy"), 8: (_short_depth, "depth[1]"),
+            9: (_set("meters_per_pixel", 0.0), "meters_per_pixel"),
+            10: (_set("meters_per_pixel", np.nan), "meters_per_pixel"),
+            11: (_set("intrinsics", lambda s: np.zeros_like(s["intrinsics"])), "intrinsics[0]"),
+            12: (_flat_camera, "intrinsics[2]"),
+            13: (_set("depth", lambda s: (s["depth"] * 256).astype(np.uint16)), "depth[0]"),
+            14: (_set("gps_noisy", np.zeros(2)), "gps_noisy"),
+            15: (_set("intrinsics", lambda s: np.tile(np.eye(4), (len(s["images"]), 1, 1))),
+                 "intrinsics"),
+            16: (_set("gps_true", lambda s: s["gps_true"] + [5.0, 0.0, 0.0]), "gps_true"),
+            17: (_set("lat_lon", np.array([np.nan, 8.4])), "lat_lon"),
+            18: (lambda s: s.pop("lat_lon"), "missing key(s) ['lat_lon']")}
 
 
 class SpoiledSource(FakeSource):
@@ -477,7 +499,7 @@ class SpoiledSource(FakeSource):
 
 
 def test_bad_values_are_bad_samples_naming_source_index_and_key():
-  src = SpoiledSource(10)
+  src = SpoiledSource(20)
   cfg = _config(num_epochs=1, drop_remainder=False, skip_bad_samples=True, random_views=False)
   batches = list(pipeline.build_dataset(src, cfg, shard_count=1))
   seen = sum((b["index"][b["sample_mask"]].tolist() for b in batches), [])
@@ -486,7 +508,7 @@ def test_bad_values_are_bad_samples_naming_source_index_and_key():
   strict = _config(num_epochs=1, shuffle=False, random_views=False)
   for i, (_, key) in SPOILERS.items():
     one = {"kitti": _Only(src, i)}
-    with pytest.raises(BadSampleError, match=rf"^kitti\[0\]: {re.escape(key)}: "):
+    with pytest.raises(BadSampleError, match=rf"^kitti\[0\]: {re.escape(key)}[: ]"):
       list(pipeline.build_dataset(one, strict, shard_count=1))
   with pytest.raises(BadSampleError, match=r"source\[0\]: images\[0\]: values span \[[\d.]+, "
                                            r"25\d[\d.]*\], expected finite and in \[0, 1\]"):

@@ -131,7 +131,11 @@ def load_depth(item, what: str = "depth", png_scale: float = 256.0) -> Array:
     if depth.ndim != 2:
       raise BadSampleError(f"{name}: a depth PNG must have one channel, got shape {depth.shape}")
     return depth.astype(np.float32) / np.float32(png_scale)
-  depth = np.asarray(item, np.float32)
+  depth = np.asarray(item)
+  if not np.issubdtype(depth.dtype, np.floating):  # a uint16 map would read as 256x the metres
+    raise BadSampleError(f"{what}: a depth array must be float metres, got {depth.dtype} (pass a "
+                         "16-bit PNG as its file or bytes to have it divided by its scale)")
+  depth = depth.astype(np.float32)
   if depth.ndim != 2:
     raise BadSampleError(f"{what}: expected an (H, W) depth map, got shape {depth.shape}")
   return depth
@@ -216,6 +220,8 @@ def canonicalize(sample: Mapping[str, Any], satellite_size: int, meters_per_pixe
   if satellite.ndim != 3 or satellite.shape[:2] != (S, S):
     raise BadSampleError(f"satellite: expected a square (S, S, C) patch, got {satellite.shape}")
   m, size, mpp = float(sample["meters_per_pixel"]), int(satellite_size), float(meters_per_pixel)
+  if not (math.isfinite(m) and m > 0):
+    raise BadSampleError(f"meters_per_pixel: {m}, expected finite and > 0")
   x, y, yaw = np.asarray(sample["gps_noisy"], np.float64)
   turn = yaw if alignment == "heading" else 0.0
 
@@ -265,12 +271,37 @@ def check_range(x: Array, key: str, high: float | None = None) -> None:
     raise BadSampleError(f"{key}: values span [{low:g}, {top:g}], expected finite and {want}")
 
 
+SAMPLE_SHAPES = {"intrinsics": ("N", 3, 3), "cam_to_world": ("N", 4, 4), "gps_noisy": (3,),
+                 "gps_true": (3,), "lat_lon": (2,), "meters_per_pixel": ()}
+
+
+def check_sample(sample: Mapping[str, Any]) -> None:
+  """BadSampleError naming the key unless the sample has every key of the contract
+  (docs/conventions.md), the arrays of SAMPLE_SHAPES in their shapes and N views throughout."""
+  missing = [k for k in ("images", "depth", "satellite", *SAMPLE_SHAPES) if k not in sample]
+  if missing:
+    raise BadSampleError(f"missing key(s) {missing} (docs/conventions.md lists a sample's keys)")
+  n = len(sample["images"])
+  for key, spec in SAMPLE_SHAPES.items():
+    got, want = np.shape(sample[key]), tuple(n if d == "N" else d for d in spec)
+    if got != want:
+      raise BadSampleError(f"{key}: shape {got}, expected {want}" + (
+          f" (N = {n} images)" if "N" in spec else ""))
+  if len(sample["depth"]) != n:
+    raise BadSampleError(f"images, depth, intrinsics and cam_to_world disagree on N={n}")
+
+
 def check_poses(sample: Mapping[str, Any], tol: float = 1e-4) -> None:
-  """BadSampleError naming the key unless the intrinsics and priors are finite and every
-  cam_to_world is a finite rigid motion (orthonormal rotation with det +1, last row 0 0 0 1)."""
-  for key in ("intrinsics", "gps_noisy", "gps_true"):
+  """BadSampleError naming the key unless the priors and the position are finite, every intrinsics
+  a camera matrix (fx, fy > 0, second row starting 0, last row 0 0 1), every cam_to_world a finite
+  rigid motion (orthonormal rotation with det +1, last row 0 0 0 1), and gps_true the ground pose
+  of cam_to_world[0] (1 cm, 0.1 deg: the triplet and the pose terms must not disagree)."""
+  for key in ("intrinsics", "gps_noisy", "gps_true", "lat_lon"):
     if not np.all(np.isfinite(np.asarray(sample[key], np.float64))):
       raise BadSampleError(f"{key}: not finite: {np.asarray(sample[key]).tolist()}")
+  for v, K in enumerate(np.asarray(sample["intrinsics"], np.float64)):
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and K[1, 0] == 0 and np.allclose(K[2], (0, 0, 1))):
+      raise BadSampleError(f"intrinsics[{v}]: not a camera matrix: {K.round(3).tolist()}")
   poses = np.asarray(sample["cam_to_world"], np.float64)
   for v, pose in enumerate(poses):
     R = pose[:3, :3]
@@ -279,6 +310,11 @@ def check_poses(sample: Mapping[str, Any], tol: float = 1e-4) -> None:
     if (np.abs(R @ R.T - np.eye(3)).max() > tol or np.linalg.det(R) < 0
         or np.abs(pose[3] - (0, 0, 0, 1)).max() > tol):
       raise BadSampleError(f"cam_to_world[{v}]: not a rigid motion: {pose.round(4).tolist()}")
+  true, pose = np.asarray(sample["gps_true"], np.float64), geo.ground_pose(poses[0])
+  if (np.abs(true[:2] - pose[:2]).max() > 0.01 or
+      abs(geo.wrap_angle(true[2] - pose[2])) > np.radians(0.1)):
+    raise BadSampleError(f"gps_true {true.round(3).tolist()} is not cam_to_world[0]'s ground pose "
+                         f"{np.round(pose, 3).tolist()} (x, y, yaw)")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -308,6 +344,9 @@ class _Load(grain.transforms.Map):
       if self._skip:
         return _Skipped(message)
       raise BadSampleError(message) from e
+    except Exception as e:
+      e.add_note(f"while reading {self._name}[{index}]")
+      raise
     sample = dict(sample)
     sample["source_id"], sample["index"], sample["_name"] = self._source_id, index, \
         f"{self._name}[{index}]"
@@ -327,6 +366,8 @@ class _Transform(grain.transforms.Map):
     self._seed = int(seed)
     self._size = tuple(config.image_size)
     self._sat_size, self._mpp = int(config.satellite_size), float(config.meters_per_pixel)
+    if not (math.isfinite(self._mpp) and self._mpp > 0):
+      raise ValueError(f"config.data.meters_per_pixel must be finite and > 0, got {self._mpp}")
     self._alignment = str(config.satellite_alignment)
     if self._alignment not in ALIGNMENTS:
       raise ValueError(f"satellite_alignment must be one of {ALIGNMENTS}, got {self._alignment!r}")
@@ -349,21 +390,21 @@ class _Transform(grain.transforms.Map):
       if self._skip:
         return _Skipped(message)
       raise BadSampleError(message) from e
+    except Exception as e:  # not the sample's fault, as far as we know: say which one it was
+      e.add_note(f"while transforming {element['_name']}")
+      raise
 
   def _transform(self, sample: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
-    name = sample["_name"]
+    check_sample(sample)
     images, depths = sample["images"], sample["depth"]
     count = len(images)
     if count < self._min_views:
       raise BadSampleError(f"has {count} views, the config needs min_views={self._min_views}")
-    if len(depths) != count or len(sample["intrinsics"]) != count or \
-        len(sample["cam_to_world"]) != count:
-      raise BadSampleError(f"images, depth, intrinsics and cam_to_world disagree on N={count}")
     n = min(self._num_views, count)
     if self._random_views:
       n = min(int(rng.integers(self._min_views, self._num_views + 1)), count)
     check_poses(sample)
-    satellite = load_image(sample["satellite"], f"{name} satellite")
+    satellite = load_image(sample["satellite"], "satellite")  # map() names the sample
     check_range(satellite, "satellite", 1.0)
     sample = canonicalize(dict(sample, satellite=satellite), self._sat_size, self._mpp,
                           self._alignment)
@@ -387,9 +428,9 @@ class _Transform(grain.transforms.Map):
     out_maps = {key: np.zeros((self._num_views, out_h, out_w), np.asarray(sample[key][0]).dtype)
                 for key in self._extra_view_keys}
     for v in range(n):  # the first n views: view 0 is the query camera
-      image = load_image(images[v], f"{name} image {v}")
+      image = load_image(images[v], f"images[{v}]")
       check_range(image, f"images[{v}]", 1.0)
-      depth = load_depth(depths[v], f"{name} depth {v}", png_scale)
+      depth = load_depth(depths[v], f"depth[{v}]", png_scale)
       check_range(depth, f"depth[{v}]")
       maps = [np.asarray(sample[key][v]) for key in self._extra_view_keys]
       for key, m in [("depth", depth), *zip(self._extra_view_keys, maps)]:
