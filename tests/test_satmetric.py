@@ -417,13 +417,15 @@ def _good():
 
 @pytest.mark.parametrize("arg, value, message", [
     (0, np.zeros((B, N, 3, H, W), np.float32),
-     r"images must be \(B, N, H, W, 3\).*got \(4, 3, 3, 28, 42\); it looks channels-first"),
+     r"images must be \(B, N, H, W, 3\).*got \(4, 3, 3, 28, 42\); it looks channels-first: "
+     r"move axis 2 last"),  # N = 3 views: not axis 1
     (0, np.zeros((B, H, W, 3), np.float32), r"images must be .*a single view is images\[:, None\]"),
     (0, np.zeros((B, N, H, W, 3), np.uint8),
      r"images \(4, 3, 28, 42, 3\) has dtype uint8.*divide by 255"),
     (0, np.zeros((B, N, 30, W, 3), np.float32), r"multiples of 14.*nearest valid size is 28x42"),
     (1, np.zeros((B, 3, S, S), np.float32),
-     r"satellite must be \(B, S, S, 3\).*got \(4, 3, 42, 42\); it looks channels-first"),
+     r"satellite must be \(B, S, S, 3\).*got \(4, 3, 42, 42\); it looks channels-first: "
+     r"move axis 1 last"),
     (1, np.zeros((B, S, 56, 3), np.float32), r"satellite must be \(B, S, S, 3\), a square"),
     (1, np.zeros((B, S, S, 3), np.uint8),
      r"satellite \(4, 42, 42, 3\) has dtype uint8.*divide by 255"),

@@ -280,8 +280,9 @@ def _encoder_levels(inter: dict[str, jax.Array], blocks: tuple[int, ...], enc: V
 
 
 def _channels_hint(shape: tuple[int, ...]) -> str:
-  if shape and shape[-1] != 3 and 3 in shape[1:-1]:
-    axis = shape.index(3, 1)
+  """Channels first puts the 3 just before (H, W): (B, N, 3, H, W), (B, 3, S, S)."""
+  if len(shape) >= 4 and shape[-1] != 3 and shape[-3] == 3:
+    axis = len(shape) - 3
     return f"; it looks channels-first: move axis {axis} last (jnp.moveaxis(x, {axis}, -1))"
   return ""
 
