@@ -48,6 +48,8 @@ def main(argv):
   # the checkpoints: Orbax would create a missing folder, and its clean-up thread, still running
   # at an early exit, prints one.
   folder = os.path.join(FLAGS.workdir, "checkpoints")
+  if os.path.isfile(FLAGS.workdir):
+    sys.exit(f"eval.py: --workdir={FLAGS.workdir} is a file, not a run's folder")
   if not os.path.isdir(folder):
     sys.exit(f"eval.py: {FLAGS.workdir} holds no run ({folder} does not exist): train first "
              "(python train.py --config=... --workdir=...)")
@@ -61,7 +63,10 @@ def main(argv):
     sources.check_paths(config, data=("eval_data",))  # the eval data and the frozen base
   except FileNotFoundError as e:
     sys.exit(f"eval.py: {e}")
-  params, step, setup = trainer.restore_for_eval(config, FLAGS.workdir, FLAGS.checkpoint_step)
+  try:
+    params, step, setup = trainer.restore_for_eval(config, FLAGS.workdir, FLAGS.checkpoint_step)
+  except trainer.RunMismatchError as e:
+    sys.exit(f"eval.py: {e}")
   results = evaluate.evaluate(config, params, FLAGS.workdir, protocols, step, setup.mesh)
   for name in protocols:
     print(evaluate.markdown_table(name, results[name]))

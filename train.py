@@ -5,10 +5,14 @@ fails at once. On several hosts, pass --multihost (JAX finds the cluster: SLURM,
 coordinator's address, the process count and this process's id.
 """
 
+import os
+import sys
+
 from absl import app, flags, logging
 from ml_collections import config_flags
 
 from satjax import trainer
+from satjax.data import sources
 
 config_flags.DEFINE_config_file("config", None, "the training config file", lock_config=True)
 flags.DEFINE_string("workdir", None, "where checkpoints, logs and results go")
@@ -26,7 +30,17 @@ def main(argv):
   trainer.use_compilation_cache()
   if FLAGS.multihost or FLAGS.coordinator_address:
     trainer.initialize_distributed(FLAGS.coordinator_address, FLAGS.num_processes, FLAGS.process_id)
-  trainer.train_and_evaluate(FLAGS.config, FLAGS.workdir)
+  # What a user can mend, said in one line (exit 1), not a traceback.
+  if os.path.exists(FLAGS.workdir) and not os.path.isdir(FLAGS.workdir):
+    sys.exit(f"train.py: --workdir={FLAGS.workdir} is a file, not a folder")
+  try:
+    sources.check_paths(FLAGS.config)  # the data and the base, before anything is built
+  except FileNotFoundError as e:
+    sys.exit(f"train.py: {e}")
+  try:
+    trainer.train_and_evaluate(FLAGS.config, FLAGS.workdir)
+  except trainer.RunMismatchError as e:  # a resume with another config
+    sys.exit(f"train.py: {e}")
 
 
 if __name__ == "__main__":

@@ -13,20 +13,27 @@ from satjax.models import satmetric
 
 
 def parse_arg(arg: str | None, **defaults):
-  """'variant=tiny,ablation=nosat' -> ConfigDict of defaults overridden. A bare word sets the bool
-  key of that name to True ('smoke'), else it is the value of the first key ('base' means
-  variant=base). An unknown key is an error naming the known ones."""
+  """'variant=tiny,ablation=nosat' -> ConfigDict of defaults overridden. A default that is a tuple
+  lists the key's choices, its first the default. A bare word sets the bool key of that name to
+  True ('smoke'), else it is the value of the first key ('base' means variant=base). An unknown
+  key or choice is an error naming the known ones."""
+  choices = {k: v for k, v in defaults.items() if isinstance(v, tuple)}
+  defaults = {k: v[0] if k in choices else v for k, v in defaults.items()}
   out = ml_collections.ConfigDict(defaults)
   if not arg:
     return out
   first = next(iter(defaults)) if defaults else None
+  words = [k for k, v in defaults.items() if isinstance(v, bool)]
   for part in arg.split(","):
     key, sep, value = part.partition("=")
     if not sep:
-      flag = isinstance(defaults.get(part), bool)
-      key, value = (part, "true") if flag else (first, part)
+      key, value = (part, "true") if part in words else (first, part)
     if key not in defaults:
       raise ValueError(f"unknown config argument {key!r}; known: {sorted(defaults)}")
+    if key in choices and value not in choices[key]:
+      raise ValueError(f"unknown config argument {part!r}: {key} is one of "
+                       f"{', '.join(choices[key])}" + (f"; the bare words are {', '.join(words)}"
+                                                        if words else ""))
     out[key] = type(defaults[key])(value) if not isinstance(defaults[key], bool) else (
         value.lower() in ("1", "true", "yes"))
   return out

@@ -19,7 +19,7 @@ KITTI_ROOT = "data/KITTI"
 
 
 def get_config(arg=None):
-  arg = common.parse_arg(arg, variant="large", ablation="")
+  arg = common.parse_arg(arg, variant=("large", "tiny"), ablation="")
   large = arg.variant == "large"
   model = (satmetric.SatMetricConfig.large(satellite_input_size=518) if large else
            satmetric.SatMetricConfig.tiny(satellite_input_size=126))

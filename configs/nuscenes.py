@@ -20,7 +20,7 @@ CAMERAS = ("CAM_FRONT",)
 
 
 def get_config(arg=None):
-  arg = common.parse_arg(arg, variant="large", ablation="")
+  arg = common.parse_arg(arg, variant=("large", "tiny"), ablation="")
   large = arg.variant == "large"
   model = (satmetric.SatMetricConfig.large(satellite_input_size=518) if large else
            satmetric.SatMetricConfig.tiny(satellite_input_size=126))

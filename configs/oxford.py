@@ -18,7 +18,7 @@ OXFORD_ROOT = "data/oxford"
 
 
 def get_config(arg=None):
-  arg = common.parse_arg(arg, variant="large", ablation="")
+  arg = common.parse_arg(arg, variant=("large", "tiny"), ablation="")
   large = arg.variant == "large"
   # Orientation known (the peers' protocol): C_r is the prior's heading, the truth here, and the
   # correlation searches positions at that heading alone.

@@ -17,7 +17,7 @@ BASE_CHECKPOINT = "checkpoints/synthetic_base"
 
 
 def get_config(arg=None):
-  arg = common.parse_arg(arg, variant="metric", smoke=False, ablation="")
+  arg = common.parse_arg(arg, variant=("metric", "base"), smoke=False, ablation="")
   model = satmetric.SatMetricConfig.tiny(satellite_input_size=126, beta_prior=9.4,
                                          ground_only_baseline=True)
   c = common.skeleton(model)
@@ -62,8 +62,6 @@ def get_config(arg=None):
     c.data.batch_size = 4
     c.total_steps = 3000  # what made checkpoints/synthetic_base (about 25 min on 2 cores)
     c.eval.protocols = ()
-  elif arg.variant != "metric":
-    raise ValueError(f"unknown synthetic variant {arg.variant!r}; known: metric, base")
   if arg.smoke:
     shrink_to_smoke(c)
   return c

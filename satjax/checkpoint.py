@@ -86,6 +86,7 @@ class Checkpointer:
     policy = pp.AnyPreservationPolicy([pp.LatestN(max(int(keep), 1)),
                                        pp.CustomSteps([int(s) for s in keep_steps])])
     options = ocp.CheckpointManagerOptions(preservation_policy=policy,
+                                           save_interval_steps=0 if read_only else 1,
                                            cleanup_tmp_directories=not read_only,
                                            read_only=read_only, create=not read_only)
     self.directory = os.path.abspath(directory)

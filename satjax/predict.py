@@ -313,6 +313,7 @@ def _main(argv) -> None:
   FLAGS = flags.FLAGS
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments {argv[1:]}")
+  trainer.quiet_library_logs()
   try:
     poses = run(FLAGS.config, FLAGS.workdir, FLAGS.images, FLAGS.satellite,
                 FLAGS.meters_per_pixel, FLAGS.prior, FLAGS.out, intrinsics=FLAGS.intrinsics,

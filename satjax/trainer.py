@@ -341,13 +341,17 @@ def _progress(step: int, total: int, row: dict, terms: tuple[str, ...]) -> str:
 
 
 class _QuietLibraries(logging.Filter):
-  """Keeps the INFO chatter of Orbax, grain and JAX out of the training log (warnings pass)."""
+  """Keeps the INFO chatter of Orbax, grain and JAX out of the training log (warnings pass, but
+  Orbax's notice that an evaluation opens the checkpoints read-only)."""
 
   folders = tuple(os.path.join(folder, "") for lib in ("orbax", "grain", "jax")
                   for folder in importlib.util.find_spec(lib).submodule_search_locations)
+  notices = ("Given directory is read only",)
 
   def filter(self, record: logging.LogRecord) -> bool:
-    return record.levelno >= logging.WARNING or not record.pathname.startswith(self.folders)
+    if not record.pathname.startswith(self.folders):
+      return True
+    return record.levelno >= logging.WARNING and not str(record.msg).startswith(self.notices)
 
 
 def use_compilation_cache() -> None:
@@ -422,10 +426,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   bounds = optim.stage_bounds(setup.optim, total_steps)
   ckpt = checkpoint.Checkpointer(os.path.join(workdir, "checkpoints"), config.checkpoint.keep,
                                  keep_steps=[end for _, end in bounds.values()][:-1])
-  base = config.init.pi3_checkpoint
-  meta = {"config": config.to_json_best_effort(), "task": task.kind, "total_steps": total_steps,
-          "pi3_checkpoint": os.path.abspath(base) if base else None,
-          "pi3_hash": checkpoint.content_hash(base) if base else None}
+  meta = {**_run_meta(config), "task": task.kind, "total_steps": total_steps}
   start = ckpt.latest_step()
   skipped_before = 0  # samples the pipeline skipped before `start`, over all hosts
   if start is None:
@@ -434,7 +435,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
     shapes = setup.state_shapes
     try:
       _check_resumable(ckpt.meta(start), meta, os.path.join(workdir, "checkpoints"), start)
-    except ValueError:
+    except RunMismatchError:
       ckpt.close()
       raise
     params, opt_state, train_item, saved = ckpt.restore(start, shapes.params, shapes.opt_state,
@@ -456,11 +457,17 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   next_batch = lambda: pipeline.make_global_batch(next(data_it), batch_sh)
   batch = next_batch() if start < end else None
   steps = {}  # every stage still to run, compiled before the first step
-  for stage, (first, stage_end) in bounds.items():
-    if start < end and stage_end > max(first, start) and first < end:
-      shapes = _abstract({k: v for k, v in batch.items() if k != pipeline.STATS_KEY})
-      steps[stage] = jit_train_step(setup, stage, shapes).lower(
-          setup.state_shapes, setup.frozen_shapes, shapes).compile()
+  to_run = [stage for stage, (first, stage_end) in bounds.items()
+            if start < end and stage_end > max(first, start) and first < end]
+  if to_run:
+    logging.info("compiling the train step of %s", ", ".join(to_run))
+  t_compile = time.perf_counter()
+  for stage in to_run:
+    shapes = _abstract({k: v for k, v in batch.items() if k != pipeline.STATS_KEY})
+    steps[stage] = jit_train_step(setup, stage, shapes).lower(
+        setup.state_shapes, setup.frozen_shapes, shapes).compile()
+  if to_run:
+    logging.info("compiled in %.0f s", time.perf_counter() - t_compile)
   checkpoint.wait_for_every_process()  # the hosts start stepping together, whoever compiled slower
 
   evaluates = task.kind == "metric" and bool(config.eval.protocols)
@@ -542,6 +549,7 @@ def restore_for_eval(config: ml_collections.ConfigDict, workdir: str, step: int 
       raise FileNotFoundError(f"no checkpoint of step {step} under {folder}; there are "
                               f"{ckpt.all_steps()}" if step is not None else
                               f"no checkpoint under {folder}: train first")
+    _check_evaluable(ckpt.meta(step), _run_meta(config), folder, step)
     setup = make_setup(config, max(step, 1))
     _, frozen = init_params(setup, config, trainable=False)
     trainable, _ = ckpt.restore_params(step, _trainable_as_read(setup, config))
@@ -584,10 +592,25 @@ def _check_finite(state: TrainState, task: Task, ckpt: checkpoint.Checkpointer) 
       f"evaluating anything of that step or later; {kept}.")
 
 
+class RunMismatchError(ValueError):
+  """A config that is not the one a run's checkpoints were made with (the message names what)."""
+
+
+def _run_meta(config: ml_collections.ConfigDict) -> dict[str, Any]:
+  """What a checkpoint records of the config that made it, and a resume or evaluation checks."""
+  base = config.init.pi3_checkpoint
+  return {"config": config.to_json_best_effort(),
+          "pi3_checkpoint": os.path.abspath(base) if base else None,
+          "pi3_hash": checkpoint.content_hash(base) if base else None}
+
+
 # What a resumed run's config must share with its checkpoints' (blocks, and fields in them that
-# may change: speed and memory only; a dataset that moved; the base is compared by content).
+# may change: speed and memory only; a dataset that moved; the base is compared by content), and
+# what an evaluation's must (the model it rebuilds; the seed makes a random base).
 RESUME_MUST_MATCH = ("task", "seed", "data", "train_data", "optim", "model")
 RESUME_MAY_CHANGE = ("data.num_threads", "data.prefetch_buffer_size", "model.pi3.remat")
+EVAL_MUST_MATCH = ("task", "model")
+EVAL_MAY_CHANGE = ("model.pi3.remat", "model.pi3.compute_dtype")
 
 
 def _check_resumable(saved: dict, meta: dict, folder: str, step: int) -> None:
@@ -595,26 +618,39 @@ def _check_resumable(saved: dict, meta: dict, folder: str, step: int) -> None:
   content), schedule length and config blocks that shape the trajectory; the error names the
   field. (Logging, checkpointing, evaluation and data roots may change.)"""
   where = f"the checkpoint of step {step} in {folder}"
-  if saved.get("pi3_hash", meta["pi3_hash"]) != meta["pi3_hash"]:
-    raise ValueError(f"{where} was trained on the base {saved.get('pi3_checkpoint')!r} (sha256 "
-                     f"{saved.get('pi3_hash')}), but config.init.pi3_checkpoint "
-                     f"{meta['pi3_checkpoint']!r} has other contents (sha256 {meta['pi3_hash']})")
   if saved.get("total_steps", meta["total_steps"]) != meta["total_steps"]:
-    raise ValueError(f"{where} was trained for total_steps={saved['total_steps']} (its schedules "
+    raise RunMismatchError(f"{where} was trained for total_steps={saved['total_steps']} (its schedules "
                      f"run to it), this config resolves to {meta['total_steps']}: resume with the "
                      "run's config.total_steps, or train in another workdir")
+  _check_same_run(saved, meta, where, RESUME_MUST_MATCH, RESUME_MAY_CHANGE,
+                  "Resume with the run's config (its config.json), or train in another workdir")
+
+
+def _check_evaluable(saved: dict, meta: dict, folder: str, step: int) -> None:
+  """An evaluation rebuilds the model of the run's config around its checkpoint: the same base
+  (by content; without one, the seed that drew it), task and model (its compute dtype may change)."""
+  must = EVAL_MUST_MATCH + (() if meta["pi3_hash"] else ("seed",))
+  _check_same_run(saved, meta, f"the checkpoint of step {step} in {folder}", must, EVAL_MAY_CHANGE,
+                  "Evaluate with the run's config (its config.json)")
+
+
+def _check_same_run(saved: dict, meta: dict, where: str, must_match: tuple[str, ...],
+                    may_change: tuple[str, ...], advice: str) -> None:
+  if saved.get("pi3_hash", meta["pi3_hash"]) != meta["pi3_hash"]:
+    raise RunMismatchError(f"{where} was trained on the base {saved.get('pi3_checkpoint')!r} (sha256 "
+                     f"{saved.get('pi3_hash')}), but config.init.pi3_checkpoint "
+                     f"{meta['pi3_checkpoint']!r} has other contents (sha256 {meta['pi3_hash']})")
   if "config" not in saved:
     return
   flat = lambda c: {k: v for k, v in _flatten(json.loads(c)).items()
-                    if k.split(".")[0] in RESUME_MUST_MATCH}
+                    if k.split(".")[0] in must_match}
   old, new = flat(saved["config"]), flat(meta["config"])
   differ = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k)
-                  and k not in RESUME_MAY_CHANGE and not k.endswith(".root"))
+                  and k not in may_change and not k.endswith(".root"))
   if differ:
-    raise ValueError(f"{where} was trained with another config: " + "; ".join(
+    raise RunMismatchError(f"{where} was trained with another config: " + "; ".join(
         f"config.{k} = {old.get(k)!r} there, {new.get(k)!r} now" for k in differ[:5]) +
-        (" ..." if len(differ) > 5 else "") + ". Resume with the run's config (its "
-        "config.json), or train in another workdir")
+        (" ..." if len(differ) > 5 else "") + f". {advice}")
 
 
 def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
@@ -632,8 +668,6 @@ def _truncate_log(path: str, step: int) -> None:
   rows = [r for r in writer.read_metrics(path) if r["step"] <= step]
   with open(path, "w") as f:
     f.writelines(json.dumps(r) + "\n" for r in rows)
-
-
 
 
 def export_base(directory: str, task: Task, params: Any) -> None:

@@ -551,7 +551,9 @@ def test_prediction_files_that_do_not_fit_are_rejected_naming_the_file(tmp_path)
            ({"index": np.array([1, 1])}, "record 1 of 'test_cross_area' appears twice"),
            ({"pose": np.zeros((2, 2))}, "'pose' must be"),
            ({"index": np.array([0, 2])}, r"no prediction of 'test_cross_area' records \[1\]"),
-           ({"depth": dense[:2, :, :4]}, rf"each 'depth' must be \({N}, {H}, {W}\)")]
+           ({"depth": dense[:2, :, :4]}, rf"each 'depth' must be \({N}, {H}, {W}\)"),
+           ({"depth": np.where(np.arange(2)[:, None, None, None] == 1, np.nan, dense[:2])},
+            "'depth' of record 1 of 'test_cross_area' is not finite")]
   for k, (change, message) in enumerate(cases):
     arrays = {key: v for key, v in {**good, **change}.items() if v is not None}
     path = write_predictions(tmp_path / f"bad{k}.npz", **arrays)
@@ -653,7 +655,8 @@ def test_eval_py_on_two_hosts_is_the_one_host_evaluation(eval_py, tmp_path):
           np.testing.assert_allclose(mine, v, rtol=1e-4, atol=1e-6, err_msg=f"{name} {row} {k}")
 
 
-def test_eval_py_without_a_run_or_its_step_says_so_without_a_traceback(tmp_path, trained):
+def test_eval_py_without_a_run_its_step_or_its_config_says_so_without_a_traceback(tmp_path,
+                                                                                 trained):
   missing = tmp_path / "nowhere"
   run = run_eval_py(f"--workdir={missing}")
   assert run.returncode != 0 and "holds no run" in run.stderr, run.stderr[-2000:]
@@ -661,6 +664,13 @@ def test_eval_py_without_a_run_or_its_step_says_so_without_a_traceback(tmp_path,
   run = run_eval_py(f"--workdir={trained}", "--checkpoint_step=99")
   assert run.returncode != 0 and "no checkpoint of step 99" in run.stderr, run.stderr[-2000:]
   assert "there are [3, 4]" in run.stderr and "Traceback" not in run.stderr
+  # Another seed draws another random base: not the model the checkpoint was trained with.
+  run = run_eval_py(f"--workdir={trained}", "--config.seed=1")
+  assert run.returncode != 0 and "config.seed = 0 there, 1 now" in run.stderr, run.stderr[-2000:]
+  assert "Traceback" not in run.stderr
+  (tmp_path / "a_file").write_text("")
+  run = run_eval_py(f"--workdir={tmp_path / 'a_file'}")
+  assert run.returncode != 0 and "is a file" in run.stderr and "Traceback" not in run.stderr
 
 
 @pytest.fixture(scope="module")

@@ -405,6 +405,8 @@ def test_every_config_builds_locks_and_rejects_typos(name):
       config.total_stepz = 3
     with pytest.raises(ValueError, match="unknown config argument"):
       module.get_config("varient=tiny")
+    with pytest.raises(ValueError, match=r"'tyni': variant is one of (metric, base|large, tiny)"):
+      module.get_config("tyni")  # a bare word is the variant, or a word like smoke
 
 
 @pytest.mark.parametrize("name", ["kitti", "nuscenes", "oxford"])
@@ -433,6 +435,19 @@ def test_a_missing_dataset_root_stops_before_anything_compiles(tmp_path):
   config.eval_data = {}
   with pytest.raises(FileNotFoundError, match="huggingface.co/yyfz233/Pi3"):
     trainer.train_and_evaluate(config, str(tmp_path / "run"))
+
+
+def test_train_py_says_what_to_mend_in_one_line(tmp_path):
+  run = lambda *args: subprocess.run(
+      [sys.executable, str(REPO / "train.py"), f"--config={REPO / 'configs' / 'kitti.py'}:tiny",
+       *args], env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True,
+      timeout=300)
+  out = run(f"--workdir={tmp_path / 'run'}", f"--config.data_root={tmp_path / 'nowhere'}")
+  assert out.returncode == 1 and "train.py: config.train_data.kitti.args.root" in out.stderr
+  assert "Traceback" not in out.stderr and not (tmp_path / "run").exists(), out.stderr[-2000:]
+  (tmp_path / "a_file").write_text("")
+  out = run(f"--workdir={tmp_path / 'a_file'}")
+  assert out.returncode == 1 and "is a file" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_the_base_loads_from_model_safetensors_or_a_converted_folder(pi3_fixtures, tmp_path,

@@ -178,7 +178,7 @@ def load_pi3(path: str | os.PathLike, config: Pi3Config | None = None, shardings
         raise ValueError(
             f"{path} is not the released Pi3 (Pi3Config.large()); this looks like a\n  "
             f"{describe(inferred, untold)}\ncheckpoint: pass config=Pi3Config(...) with these "
-            f"dims. The tensor shapes cannot tell the ? fields ({', '.join(untold)}; the release "
+            f"dims (on the command line: --config_json, a pi3_config.json of them). The tensor shapes cannot tell the ? fields ({', '.join(untold)}; the release "
             "has 16 heads everywhere and rope_base=100.0): take them from the code that made it.")
       config = Pi3Config.large()
     table = rename_table(config)
@@ -405,6 +405,8 @@ def main(argv: list[str]) -> None:
   if len(argv) != 3:
     raise SystemExit("usage: python -m satjax.models.convert model.safetensors out_dir "
                      "[--config_json=config.json] [--overwrite]")
+  from satjax import trainer
+  trainer.quiet_library_logs()  # Orbax's chatter while it writes
   config_json = flags.FLAGS.config_json
   try:
     convert(argv[1], argv[2], load_config_json(config_json) if config_json else None,
