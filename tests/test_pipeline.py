@@ -511,8 +511,12 @@ def test_bad_values_are_bad_samples_naming_source_index_and_key():
     with pytest.raises(BadSampleError, match=rf"^kitti\[0\]: {re.escape(key)}[: ]"):
       list(pipeline.build_dataset(one, strict, shard_count=1))
   with pytest.raises(BadSampleError, match=r"source\[0\]: images\[0\]: values span \[[\d.]+, "
-                                           r"25\d[\d.]*\], expected finite and in \[0, 1\]"):
+                                           r"25\d[\d.]*\], expected finite and in \[0, 1\]; "
+                                           r"0..255 values\? divide by 255"):
     list(pipeline.build_dataset(_Only(src, 2), strict, shard_count=1))
+  with pytest.raises(BadSampleError, match=r"images\[1\]: 1 non-finite values, the first at "
+                                           r"\(3, 4, 0\)"):
+    list(pipeline.build_dataset(_Only(src, 1), strict, shard_count=1))
 
 
 class _Only:

@@ -266,9 +266,15 @@ def check_range(x: Array, key: str, high: float | None = None) -> None:
   """BadSampleError naming `key` unless x is finite, >= 0 and (with `high`) <= high."""
   low, top = float(np.min(x)), float(np.max(x))  # NaN propagates through both
   ok = low >= 0.0 and (top <= high if high is not None else math.isfinite(top))
-  if not ok:
-    want = f"in [0, {high:g}]" if high is not None else ">= 0"
-    raise BadSampleError(f"{key}: values span [{low:g}, {top:g}], expected finite and {want}")
+  if ok:
+    return
+  bad = np.argwhere(~np.isfinite(x))
+  if bad.size:
+    raise BadSampleError(f"{key}: {len(bad)} non-finite values, the first at "
+                         f"{tuple(int(i) for i in bad[0])}")
+  want = f"in [0, {high:g}]" if high is not None else ">= 0"
+  hint = "; 0..255 values? divide by 255" if high == 1.0 and 1.0 < top <= 255.0 else ""
+  raise BadSampleError(f"{key}: values span [{low:g}, {top:g}], expected finite and {want}{hint}")
 
 
 SAMPLE_SHAPES = {"intrinsics": ("N", 3, 3), "cam_to_world": ("N", 4, 4), "gps_noisy": (3,),
