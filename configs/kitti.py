@@ -31,14 +31,13 @@ def get_config(arg=None):
   c.data.num_views = 3  # the paper: N random in [1, 3]
   c.data.min_views = 1
   c.data.batch_size = 8
-  c.data_root = KITTI_ROOT  # every split's root: --config.data_root=...
-  root = c.get_ref("data_root")
+  c.data_root = KITTI_ROOT  # the root of every split whose own root is "" (sources.source_args)
   c.train_data.kitti = dict(kind="kitti", weight=1.0, args=dict(
-      root=root, split="train", num_views=3, noise="train", epochs=100,
+      root="", split="train", num_views=3, noise="train", epochs=100,
       satellite_size=512, depth="auto"))
-  c.eval_data.test1 = dict(kind="kitti", args=dict(root=root, split="test1", num_views=3,
+  c.eval_data.test1 = dict(kind="kitti", args=dict(root="", split="test1", num_views=3,
                                                    noise="eval", depth="auto"))
-  c.eval_data.test2 = dict(kind="kitti", args=dict(root=root, split="test2", num_views=3,
+  c.eval_data.test2 = dict(kind="kitti", args=dict(root="", split="test2", num_views=3,
                                                    noise="eval", depth="auto"))
   c.init.pi3_checkpoint = "checkpoints/model.safetensors" if large else ""
   c.model.pi3.compute_dtype = "bfloat16" if large else "float32"

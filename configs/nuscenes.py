@@ -32,8 +32,8 @@ def get_config(arg=None):
   c.data.num_views = 3  # the query keyframe and the two before it
   c.data.min_views = 1
   c.data.batch_size = 8
-  c.data_root = NUSCENES_ROOT  # every split's root: --config.data_root=...
-  common_args = dict(root=c.get_ref("data_root"), version="v1.0-trainval", cameras=CAMERAS, history=2)
+  c.data_root = NUSCENES_ROOT  # the root of every split whose own root is ""
+  common_args = dict(root="", version="v1.0-trainval", cameras=CAMERAS, history=2)
   c.train_data.nuscenes = dict(kind="nuscenes", weight=1.0, args=dict(
       common_args, split="train", noise="train", epochs=100))
   c.eval_data.val = dict(kind="nuscenes", args=dict(common_args, split="val", noise="eval"))

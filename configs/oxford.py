@@ -36,13 +36,12 @@ def get_config(arg=None):
   c.data.num_views = 1  # single frames
   c.data.min_views = 1
   c.data.batch_size = 8
-  c.data_root = OXFORD_ROOT  # every split's root: --config.data_root=...
-  root = c.get_ref("data_root")
+  c.data_root = OXFORD_ROOT  # the root of every split whose own root is "" (sources.source_args)
   c.train_data.oxford = dict(kind="oxford", weight=1.0, args=dict(
-      root=root, split="train", noise="train", epochs=100, **images))
+      root="", split="train", noise="train", epochs=100, **images))
   for split in ("test1", "test2", "test3"):
     c.eval_data[split] = dict(kind="oxford", args=dict(
-        root=root, split=split, noise="eval", **images))
+        root="", split=split, noise="eval", **images))
   c.init.pi3_checkpoint = "checkpoints/model.safetensors" if large else ""
   c.model.pi3.compute_dtype = "bfloat16" if large else "float32"
   c.model.pi3.remat = large

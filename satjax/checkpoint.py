@@ -6,20 +6,20 @@ Two kinds:
 * a training run (`Checkpointer`): one Orbax `CheckpointManager` step per save, holding the trainable
   `params`, the optimiser state `opt_state`, the small `train` state (step, rng, ...), the grain
   iterator state of this host's input pipeline under `data`, and a JSON `meta` item (config, stage,
-  the frozen base's path and hash). Frozen parameters are not written: `meta` says where they come
-  from. Saves are asynchronous; Orbax writes into a temporary folder and renames it when complete, so
-  a process killed mid-save leaves the previous step as the latest usable one.
+  the frozen base's path and `fingerprint`). Frozen parameters are not written: `meta` says where
+  they come from. Saves are asynchronous; Orbax writes into a temporary folder and renames it when
+  complete, so a process killed mid-save leaves the previous step as the latest usable one.
 """
 
 import hashlib
 import itertools
 import os
-import pathlib
 from collections.abc import Sequence
 from typing import Any
 
 import grain
 import jax
+import jax.numpy as jnp
 import orbax.checkpoint as ocp
 from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
 
@@ -48,19 +48,30 @@ def restore_params(directory: str | os.PathLike, target=None):
   return checkpointer.restore(directory, jax.tree.map(ocp.utils.to_shape_dtype_struct, target))
 
 
-def content_hash(path: str | os.PathLike) -> str:
-  """sha256 of a file's bytes; of a folder, over the relative paths and bytes of every file under
-  it, in sorted order."""
-  root = pathlib.Path(path)
+def fingerprint(params) -> str:
+  """A digest of a params pytree's values, computed where the arrays live (sharded, every host
+  alike): per leaf its path, shape, dtype and two position-weighted sums of its bit patterns
+  (uint32, wrapping), hashed together. Equal values give equal digests whatever file they came
+  from (an Orbax folder's bytes are not stable: its files are named at random); a changed value
+  changes it but for odds of 2^-64. A run's meta records it of its frozen base."""
+  leaves = jax.tree_util.tree_leaves_with_path(params)
+  # One leaf at a time: many small sharded programs in flight at once can starve XLA:CPU's
+  # in-process collectives of threads (a rendezvous that never completes).
+  sums = [jax.device_get(_bit_sums(x)) for _, x in leaves]
   h = hashlib.sha256()
-  files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.is_file())
-  for file in files:
-    if file != root:
-      h.update(str(file.relative_to(root)).encode())
-    with open(file, "rb") as f:
-      for chunk in iter(lambda: f.read(1 << 20), b""):
-        h.update(chunk)
+  for (path, x), (a, b) in zip(leaves, sums):
+    h.update(f"{jax.tree_util.keystr(path)} {x.shape} {x.dtype} {int(a)} {int(b)};".encode())
   return h.hexdigest()
+
+
+@jax.jit
+def _bit_sums(x: jax.Array) -> jax.Array:
+  """(2,) uint32: sum_i bits_i (2i + 1) and sum_i bits_i (i K + 12345) (mod 2^32, K odd)."""
+  unsigned = {1: jnp.uint8, 2: jnp.uint16, 4: jnp.uint32}[x.dtype.itemsize]
+  bits = jax.lax.bitcast_convert_type(x, unsigned).astype(jnp.uint32).reshape(-1)
+  i = jax.lax.iota(jnp.uint32, bits.size)
+  return jnp.stack([jnp.sum(bits * (2 * i + 1)),
+                    jnp.sum(bits * (i * jnp.uint32(2654435761) + jnp.uint32(12345)))])
 
 
 _BARRIERS = itertools.count()  # every process passes the same barriers in the same order

@@ -386,12 +386,12 @@ def load_prediction_files(config: ml_collections.ConfigDict) -> dict[str, dict[s
           w is not None and w != g for w, g in zip(shape, got.shape))):
         raise ValueError(f"{path}: '{k}' must be {shape} (None: any), got {got.shape}")
     for k in keys:  # a NaN would blank the row's means and still count in its deltas
-      bad = np.flatnonzero(~np.isfinite(arrays[k].reshape(m, -1)).all(-1))
-      if bad.size:
-        j = int(bad[0])
+      finite = np.isfinite(arrays[k]).all(axis=tuple(range(1, arrays[k].ndim)))
+      if not finite.all():
+        j = int(np.flatnonzero(~finite)[0])
         raise ValueError(f"{path}: '{k}' of record {int(arrays['index'][j])} of "
-                         f"{str(arrays['source'][j])!r} is not finite ({bad.size} records are "
-                         "not); mark a depth pixel without a prediction 0")
+                         f"{str(arrays['source'][j])!r} is not finite ({int((~finite).sum())} "
+                         "records are not): every value is scored, give each a number")
     unknown = sorted(set(map(str, arrays["source"])) - set(known))
     if unknown:
       raise ValueError(f"{path}: sources {unknown} are not in config.eval_data ({known})")

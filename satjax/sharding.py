@@ -75,7 +75,8 @@ def param_shardings(mesh: jax.sharding.Mesh, params: Any,
   for path, leaf in optim.flat(params).items():
     rule = next((rule for r, rule in compiled if r.search(path)), None)
     if rule is None:
-      raise ValueError(f"no sharding rule matches parameter {path!r}; add one to config.sharding_rules")
+      raise ValueError(f"no sharding rule matches parameter {path!r}; add one to "
+                       "config.sharding_rules")
     out[path] = NamedSharding(mesh, _spec(rule, tuple(leaf.shape), fsdp, path))
   return optim.unflat(out)
 

@@ -177,8 +177,8 @@ def is_finished(run: Run) -> bool:
   final = trainer.final_step(run.config)
   results = read_results(run)
   exported = run.config.task != "base" or os.path.isdir(os.path.join(run.workdir, "pi3"))
-  return step == final and exported and results is not None and all(
-      r["step"] == final for r in results.values())
+  return step is not None and step >= final and exported and results is not None and all(
+      r["step"] == step for r in results.values())
 
 
 # --------------------------------------------------------------------------------------------------

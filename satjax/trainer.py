@@ -194,20 +194,25 @@ def _shardings(shapes: Any) -> Any:
   return jax.tree.map(lambda s: s.sharding, shapes)
 
 
-def init_params(setup: Setup, config: ml_collections.ConfigDict, trainable: bool = True
-                ) -> tuple[Any, Any]:
-  """(trainable, frozen) initial parameters, created already sharded: the base Pi3 from
-  config.init.pi3_checkpoint (random without one), the rest from the config's seed; the frozen
-  ones in the dtypes of `setup.frozen_shapes`. trainable=False: (None, frozen), the trainable
-  ones never built (a resume or an evaluation restores them)."""
-  task = setup.task
-  rng = jax.random.key(config.seed)
-  ground_sh = _shardings(setup.param_shapes["ground"])
+def load_base(setup: Setup, config: ml_collections.ConfigDict) -> Any:
+  """The base Pi3's params, placed with the mesh's shardings: config.init.pi3_checkpoint's, or
+  drawn from config.seed without one."""
   base = config.init.pi3_checkpoint
   if base:
-    pi3 = convert.load_base(base, task.model.pi3, setup.param_shapes["ground"])
-  else:
-    pi3 = jax.jit(_pi3_init(task), out_shardings=ground_sh)(rng)
+    return convert.load_base(base, setup.task.model.pi3, setup.param_shapes["ground"])
+  return jax.jit(_pi3_init(setup.task), out_shardings=_shardings(setup.param_shapes["ground"]))(
+      jax.random.key(config.seed))
+
+
+def init_params(setup: Setup, config: ml_collections.ConfigDict, trainable: bool = True,
+                pi3: Any = None) -> tuple[Any, Any]:
+  """(trainable, frozen) initial parameters, created already sharded from the base `pi3`
+  (default: `load_base`, consumed) and the config's seed; the frozen ones in the dtypes of
+  `setup.frozen_shapes`. trainable=False: (None, frozen), the trainable ones never built (a
+  resume or an evaluation restores them)."""
+  task = setup.task
+  rng = jax.random.key(config.seed)
+  pi3 = load_base(setup, config) if pi3 is None else pi3
 
   def build(r, pi3):
     live, frozen = optim.split(_build_params(task)(r, pi3), setup.labels, setup.trainable_groups)
@@ -221,11 +226,13 @@ def init_params(setup: Setup, config: ml_collections.ConfigDict, trainable: bool
                  donate_argnums=1)(rng, pi3)
 
 
-def init_state(setup: Setup, config: ml_collections.ConfigDict) -> tuple[TrainState, Any]:
-  """(the initial train state, the frozen params), created already sharded."""
+def init_state(setup: Setup, config: ml_collections.ConfigDict, pi3: Any = None
+               ) -> tuple[TrainState, Any]:
+  """(the initial train state, the frozen params), created already sharded (from `pi3` as
+  init_params)."""
   task = setup.task
   rng = jax.random.key(config.seed)
-  trainable, frozen = init_params(setup, config)
+  trainable, frozen = init_params(setup, config, pi3=pi3)
   opt_state = jax.jit(setup.tx.init, out_shardings=_shardings(setup.state_shapes.opt_state))(
       trainable)
   state = TrainState(step=jnp.zeros((), jnp.int32), params=trainable, opt_state=opt_state,
@@ -386,17 +393,18 @@ def trained_until(setup: Setup) -> int:
   trains is refused."""
   held = set(setup.labels.values())
   bounds = optim.stage_bounds(setup.optim, setup.total_steps)
-  trains = {s: bool(held & set(optim.live_groups(setup.optim, s))) for s in bounds}
-  live = [s for s in bounds if trains[s]]
+  stages = [s for s, (first, end) in bounds.items() if end > first]  # those with steps
+  trains = {s: bool(held & set(optim.live_groups(setup.optim, s))) for s in stages}
+  live = [s for s in stages if trains[s]]
   if not live:
-    raise ValueError("no stage of config.optim.stages trains a parameter: every group is empty")
-  empty = [s for s in list(bounds)[:list(bounds).index(live[-1])] if not trains[s]
-           and bounds[s][1] > bounds[s][0]]
+    raise ValueError("no stage of config.optim.stages with steps trains a parameter (every "
+                     f"group of {stages} is empty)")
+  empty = [s for s in stages[:stages.index(live[-1])] if not trains[s]]
   if empty:
     raise ValueError(f"stage(s) {empty} of config.optim.stages train no parameter (their groups "
                      f"{[optim.live_groups(setup.optim, s) for s in empty]} match none) but come "
                      "before a stage that does: give them a parameter or a fraction of 0")
-  return bounds[live[-1]][1] if live[-1] != list(bounds)[-1] else setup.total_steps
+  return bounds[live[-1]][1]
 
 
 def final_step(config: ml_collections.ConfigDict) -> int:
@@ -419,18 +427,19 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   total_steps = resolve_total_steps(config, train)
   setup = make_setup(config, total_steps)
   task = setup.task
-  last = trained_until(setup)  # total_steps, unless the last stages train nothing
+  last_step = trained_until(setup)  # total_steps, unless the last stages train nothing
   logging.info("parameter groups:\n%s", optim.describe(setup.param_shapes, setup.labels))
 
   data_it = iter(pipeline.build_dataset(train, config.data, weights=weights))
   bounds = optim.stage_bounds(setup.optim, total_steps)
   ckpt = checkpoint.Checkpointer(os.path.join(workdir, "checkpoints"), config.checkpoint.keep,
                                  keep_steps=[end for _, end in bounds.values()][:-1])
-  meta = {**_run_meta(config), "task": task.kind, "total_steps": total_steps}
+  pi3 = load_base(setup, config)
+  meta = {**_run_meta(config, pi3), "task": task.kind, "total_steps": total_steps}
   start = ckpt.latest_step()
   skipped_before = 0  # samples the pipeline skipped before `start`, over all hosts
   if start is None:
-    state, frozen = init_state(setup, config)
+    state, frozen = init_state(setup, config, pi3)
   else:  # only the frozen params are built: the trainable state is read into its shapes
     shapes = setup.state_shapes
     try:
@@ -440,18 +449,20 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
       raise
     params, opt_state, train_item, saved = ckpt.restore(start, shapes.params, shapes.opt_state,
                                                         _train_item(shapes), data_it)
-    _, frozen = init_params(setup, config, trainable=False)
+    _, frozen = init_params(setup, config, trainable=False, pi3=pi3)
     state = TrainState(params=params, opt_state=opt_state, **train_item)
     skipped_before = int(saved.get("num_skipped", 0))
     logging.info("resumed from step %d", start)
   start = int(start or 0)
-  end = last if stop_after is None else min(last, int(stop_after))
+  # (A run of an older version may have trained on past last_step: it is finished where it is.)
+  end = max(start, last_step if stop_after is None else min(last_step, int(stop_after)))
   log = writer.MetricWriter(workdir)
   log.write_config(config)
   # The logs hold what the steps up to `start` wrote (a run that died wrote more), and no
   # evaluation that will run again (a finished run's final one).
   _truncate_log(os.path.join(workdir, "metrics.jsonl"), start)
-  _truncate_log(os.path.join(workdir, "eval_metrics.jsonl"), start - (start == last))
+  final = end >= last_step
+  _truncate_log(os.path.join(workdir, "eval_metrics.jsonl"), start - (start == end and final))
 
   batch_sh = sharding.batch_sharding(setup.mesh)
   next_batch = lambda: pipeline.make_global_batch(next(data_it), batch_sh)
@@ -491,10 +502,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
     if log_now:
       now = time.perf_counter()
       rate = (done - step_log) / max(now - t_log, 1e-9)
-      row = _log_row(jax.device_get(metrics), stage, rate, (last - done) / rate)
+      row = _log_row(jax.device_get(metrics), stage, rate, (last_step - done) / rate)
       row["num_skipped"] = skipped_total
       log.write(done, row)
-      logging.info(_progress(done, last, row, task.terms))
+      logging.info(_progress(done, last_step, row, task.terms))
       t_log, step_log = now, done
     if save_now:
       ckpt.save(done, state.params, state.opt_state, _train_item(state), data_it,
@@ -507,7 +518,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
       t_log += time.perf_counter() - t_eval  # the steps' rate leaves the evaluation out
   ckpt.wait()
   ckpt.close()
-  final = end == last
   if jax.process_index() == 0 and os.path.exists(os.path.join(workdir, "metrics.jsonl")):
     viz.plot_curves(os.path.join(workdir, "metrics.jsonl"), os.path.join(workdir, "curves.png"))
   if task.kind == "base" and final:
@@ -549,9 +559,10 @@ def restore_for_eval(config: ml_collections.ConfigDict, workdir: str, step: int 
       raise FileNotFoundError(f"no checkpoint of step {step} under {folder}; there are "
                               f"{ckpt.all_steps()}" if step is not None else
                               f"no checkpoint under {folder}: train first")
-    _check_evaluable(ckpt.meta(step), _run_meta(config), folder, step)
     setup = make_setup(config, max(step, 1))
-    _, frozen = init_params(setup, config, trainable=False)
+    pi3 = load_base(setup, config)
+    _check_evaluable(ckpt.meta(step), _run_meta(config, pi3), folder, step)
+    _, frozen = init_params(setup, config, trainable=False, pi3=pi3)
     trainable, _ = ckpt.restore_params(step, _trainable_as_read(setup, config))
   finally:
     ckpt.close()
@@ -596,57 +607,65 @@ class RunMismatchError(ValueError):
   """A config that is not the one a run's checkpoints were made with (the message names what)."""
 
 
-def _run_meta(config: ml_collections.ConfigDict) -> dict[str, Any]:
-  """What a checkpoint records of the config that made it, and a resume or evaluation checks."""
+def _run_meta(config: ml_collections.ConfigDict, pi3: Any) -> dict[str, Any]:
+  """What a checkpoint records of the config and base Pi3 that made it, and a resume or an
+  evaluation checks."""
   base = config.init.pi3_checkpoint
   return {"config": config.to_json_best_effort(),
           "pi3_checkpoint": os.path.abspath(base) if base else None,
-          "pi3_hash": checkpoint.content_hash(base) if base else None}
+          "base_fingerprint": checkpoint.fingerprint(pi3)}
 
 
 # What a resumed run's config must share with its checkpoints' (blocks, and fields in them that
-# may change: speed and memory only; a dataset that moved; the base is compared by content), and
-# what an evaluation's must (the model it rebuilds; the seed makes a random base).
-RESUME_MUST_MATCH = ("task", "seed", "data", "train_data", "optim", "model")
-RESUME_MAY_CHANGE = ("data.num_threads", "data.prefetch_buffer_size", "model.pi3.remat")
+# may change: speed and memory only; data that moved; the base is compared by its fingerprint),
+# and what an evaluation's must (the model it rebuilds around the checkpoint).
+RESUME_MUST_MATCH = ("task", "seed", "data", "train_data", "optim", "model", "objective")
+RESUME_MAY_CHANGE = ("data.num_threads", "data.prefetch_buffer_size", "data.worker_buffer_size",
+                     "model.pi3.remat")
 EVAL_MUST_MATCH = ("task", "model")
 EVAL_MAY_CHANGE = ("model.pi3.remat", "model.pi3.compute_dtype")
 
 
 def _check_resumable(saved: dict, meta: dict, folder: str, step: int) -> None:
-  """A run resumes only with what its checkpoints were trained with: the same frozen base (by
-  content), schedule length and config blocks that shape the trajectory; the error names the
-  field. (Logging, checkpointing, evaluation and data roots may change.)"""
+  """A run resumes only with what its checkpoints were trained with: the same frozen base, schedule
+  length and config blocks that shape the trajectory; the error names the field. (Logging,
+  checkpointing, evaluation and data folders may change.)"""
   where = f"the checkpoint of step {step} in {folder}"
   if saved.get("total_steps", meta["total_steps"]) != meta["total_steps"]:
-    raise RunMismatchError(f"{where} was trained for total_steps={saved['total_steps']} (its schedules "
-                     f"run to it), this config resolves to {meta['total_steps']}: resume with the "
-                     "run's config.total_steps, or train in another workdir")
+    raise RunMismatchError(
+        f"{where} was trained for total_steps={saved['total_steps']} (its schedules run to it), "
+        f"this config resolves to {meta['total_steps']}: resume with the run's total_steps, or "
+        "train in another workdir")
   _check_same_run(saved, meta, where, RESUME_MUST_MATCH, RESUME_MAY_CHANGE,
-                  "Resume with the run's config (its config.json), or train in another workdir")
+                  "Resume with the config the run was trained with (DIR/config.json shows it), "
+                  "or train in another workdir")
 
 
 def _check_evaluable(saved: dict, meta: dict, folder: str, step: int) -> None:
-  """An evaluation rebuilds the model of the run's config around its checkpoint: the same base
-  (by content; without one, the seed that drew it), task and model (its compute dtype may change)."""
-  must = EVAL_MUST_MATCH + (() if meta["pi3_hash"] else ("seed",))
-  _check_same_run(saved, meta, f"the checkpoint of step {step} in {folder}", must, EVAL_MAY_CHANGE,
-                  "Evaluate with the run's config (its config.json)")
+  """An evaluation rebuilds the run's model around its checkpoint: the same base, task and model
+  (its compute dtype may change)."""
+  _check_same_run(saved, meta, f"the checkpoint of step {step} in {folder}", EVAL_MUST_MATCH,
+                  EVAL_MAY_CHANGE,
+                  "Evaluate with the config the run was trained with (DIR/config.json shows it)")
 
 
 def _check_same_run(saved: dict, meta: dict, where: str, must_match: tuple[str, ...],
                     may_change: tuple[str, ...], advice: str) -> None:
-  if saved.get("pi3_hash", meta["pi3_hash"]) != meta["pi3_hash"]:
-    raise RunMismatchError(f"{where} was trained on the base {saved.get('pi3_checkpoint')!r} (sha256 "
-                     f"{saved.get('pi3_hash')}), but config.init.pi3_checkpoint "
-                     f"{meta['pi3_checkpoint']!r} has other contents (sha256 {meta['pi3_hash']})")
+  if saved.get("base_fingerprint", meta["base_fingerprint"]) != meta["base_fingerprint"]:
+    def base(m):
+      seed = json.loads(m["config"]).get("seed") if "config" in m else "?"
+      return repr(m["pi3_checkpoint"]) if m.get("pi3_checkpoint") else (
+          f"a random base (config.seed = {seed})")
+    raise RunMismatchError(f"{where} was trained on {base(saved)}; this config's base, "
+                           f"{base(meta)}, has other weights (checkpoint.fingerprint)")
   if "config" not in saved:
     return
   flat = lambda c: {k: v for k, v in _flatten(json.loads(c)).items()
                     if k.split(".")[0] in must_match}
   old, new = flat(saved["config"]), flat(meta["config"])
-  differ = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k)
-                  and k not in may_change and not k.endswith(".root"))
+  moved = lambda k: k.endswith((".root", "_dir"))  # where data lives, not what it is
+  differ = sorted(k for k in set(old) | set(new)
+                  if old.get(k) != new.get(k) and k not in may_change and not moved(k))
   if differ:
     raise RunMismatchError(f"{where} was trained with another config: " + "; ".join(
         f"config.{k} = {old.get(k)!r} there, {new.get(k)!r} now" for k in differ[:5]) +

@@ -11,6 +11,7 @@ import json
 import math
 import os
 import pathlib
+import re
 import shutil
 import socket
 import subprocess
@@ -666,7 +667,9 @@ def test_eval_py_without_a_run_its_step_or_its_config_says_so_without_a_tracebac
   assert "there are [3, 4]" in run.stderr and "Traceback" not in run.stderr
   # Another seed draws another random base: not the model the checkpoint was trained with.
   run = run_eval_py(f"--workdir={trained}", "--config.seed=1")
-  assert run.returncode != 0 and "config.seed = 0 there, 1 now" in run.stderr, run.stderr[-2000:]
+  assert run.returncode != 0 and re.search(
+      r"trained on a random base \(config.seed = 0\); this config's base, a random base "
+      r"\(config.seed = 1\), has other weights", run.stderr), run.stderr[-2000:]
   assert "Traceback" not in run.stderr
   (tmp_path / "a_file").write_text("")
   run = run_eval_py(f"--workdir={tmp_path / 'a_file'}")

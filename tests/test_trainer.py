@@ -148,19 +148,22 @@ def test_resume_is_bit_identical(straight, tmp_path, monkeypatch):
   assert (tmp_path / "eval_metrics.jsonl").read_text() == ""
 
 
-def test_a_resume_checks_the_base_by_content_and_allows_moved_data():
+def test_a_resume_checks_the_base_by_its_values_and_allows_moved_data():
   config = json.dumps({"seed": 0, "data": {"batch_size": 2}, "train_data": {"a": {"args": {
-      "root": "/old"}}}, "eval": {"batch_size": 8}})
-  saved = {"pi3_hash": "ab", "pi3_checkpoint": "/x/model.safetensors", "total_steps": 10,
+      "root": "/old", "satmap_dir": "/old/sat"}}}, "eval": {"batch_size": 8}})
+  saved = {"base_fingerprint": "ab", "pi3_checkpoint": "/x/model.safetensors", "total_steps": 10,
            "config": config}
   moved = json.loads(config)
-  moved["train_data"]["a"]["args"]["root"], moved["eval"]["batch_size"] = "/new", 4
+  moved["train_data"]["a"]["args"].update(root="/new", satmap_dir="/new/sat")
+  moved["eval"]["batch_size"] = 4
   now = {**saved, "pi3_checkpoint": "/y/model.safetensors", "config": json.dumps(moved)}
   trainer._check_resumable(saved, now, "ckpts", 5)  # the same base elsewhere, data moved
-  with pytest.raises(ValueError, match="base '/x/model.safetensors' .* other contents"):
-    trainer._check_resumable(saved, {**now, "pi3_hash": "cd"}, "ckpts", 5)
+  with pytest.raises(ValueError, match="trained on '/x/model.safetensors'; this config's base, "
+                                       "'/y/model.safetensors', has other weights"):
+    trainer._check_resumable(saved, {**now, "base_fingerprint": "cd"}, "ckpts", 5)
   moved["data"]["batch_size"] = 4
-  with pytest.raises(ValueError, match="step 5 in ckpts .* config.data.batch_size = 2 there, 4 now"):
+  with pytest.raises(ValueError,
+                     match="step 5 in ckpts .* config.data.batch_size = 2 there, 4 now"):
     trainer._check_resumable(saved, {**now, "config": json.dumps(moved)}, "ckpts", 5)
 
 
@@ -171,6 +174,11 @@ def test_training_ends_with_the_last_stage_that_trains_something():
   assert trainer.trained_until(trainer.make_setup(smoke(total_steps=10), 10)) == 10
   config.optim.stages = (("stage2", 0.2), ("stage1", 0.8))
   with pytest.raises(ValueError, match=r"\['stage2'\] .* before a stage that does"):
+    trainer.trained_until(trainer.make_setup(config, 10))
+  config.optim.stages = (("stage1", 1.0), ("stage2", 0.0))  # a stage without steps is no stage
+  assert trainer.trained_until(trainer.make_setup(config, 10)) == 10
+  config.optim.stages = (("stage1", 0.0), ("stage2", 1.0))
+  with pytest.raises(ValueError, match="no stage .* with steps trains a parameter"):
     trainer.trained_until(trainer.make_setup(config, 10))
 
 
@@ -410,13 +418,18 @@ def test_every_config_builds_locks_and_rejects_typos(name):
 
 
 @pytest.mark.parametrize("name", ["kitti", "nuscenes", "oxford"])
-def test_data_root_is_the_root_of_every_split(name):
+def test_data_root_is_the_root_of_every_split_without_its_own(name):
   module = importlib.import_module(f"configs.{name}")
   config = module.get_config("variant=tiny")
+  config.lock()  # as train.py has it: a split's root is a field the command line can set
   config.data_root = "/elsewhere"
-  roots = {f"{key}.{n}": b.args.root for key in ("train_data", "eval_data")
-           for n, b in config[key].items()}
-  assert len(roots) > 1 and set(roots.values()) == {"/elsewhere"}, roots
+  blocks = {(key, n): b for key in ("train_data", "eval_data") for n, b in config[key].items()}
+  roots = lambda: {k: sources.source_args(config, b)["root"] for k, b in blocks.items()}
+  assert len(blocks) > 1 and set(roots().values()) == {"/elsewhere"}, roots()
+  (key, split), block = next(reversed(blocks.items()))
+  block.args.root = "/only/here"
+  assert roots()[key, split] == "/only/here" and config.data_root == "/elsewhere"
+  assert set(roots().values()) == {"/elsewhere", "/only/here"}
 
 
 def test_a_missing_dataset_root_stops_before_anything_compiles(tmp_path):
@@ -426,7 +439,7 @@ def test_a_missing_dataset_root_stops_before_anything_compiles(tmp_path):
   with pytest.raises(FileNotFoundError, match="Cross-View KITTI.*--config.data_root=<root>"):
     trainer.train_and_evaluate(config, str(tmp_path / "run"))
   assert not (tmp_path / "run" / "checkpoints").exists()
-  config.eval_data.test1.args = {**config.eval_data.test1.args, "root": str(tmp_path / "x")}
+  config.eval_data.test1.args.root = str(tmp_path / "x")
   config.data_root = str(tmp_path)
   with pytest.raises(FileNotFoundError, match="--config.eval_data.test1.args.root=<root>"):
     sources.check_paths(config)  # a split of its own root names its own field
@@ -443,7 +456,7 @@ def test_train_py_says_what_to_mend_in_one_line(tmp_path):
        *args], env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True,
       timeout=300)
   out = run(f"--workdir={tmp_path / 'run'}", f"--config.data_root={tmp_path / 'nowhere'}")
-  assert out.returncode == 1 and "train.py: config.train_data.kitti.args.root" in out.stderr
+  assert out.returncode == 1 and "train.py: config.data_root = " in out.stderr
   assert "Traceback" not in out.stderr and not (tmp_path / "run").exists(), out.stderr[-2000:]
   (tmp_path / "a_file").write_text("")
   out = run(f"--workdir={tmp_path / 'a_file'}")
@@ -454,10 +467,8 @@ def test_the_base_loads_from_model_safetensors_or_a_converted_folder(pi3_fixture
                                                                      monkeypatch):
   """init.pi3_checkpoint takes upstream's file as it is, or the folder the converter writes: the
   same frozen Pi3 either way, placed with the mesh's shardings, the loaded arrays donated to the
-  params built from them (no second Pi3 held); content_hash (the run's meta) hashes the file's
-  bytes, and a folder's files."""
-  import hashlib
-
+  params built from them (no second Pi3 held); the run's meta fingerprints the base's values, the
+  same from the file, the folder and the folder written again (its files are named at random)."""
   from satjax import static_config
   from satjax.models import convert
   checkpoint_file = pi3_fixtures / "model.safetensors"
@@ -467,7 +478,8 @@ def test_the_base_loads_from_model_safetensors_or_a_converted_folder(pi3_fixture
   convert.save_converted(str(folder), pi3_config, expected)
   loaded, load_base = [], convert.load_base
   monkeypatch.setattr(convert, "load_base", lambda *a: loaded.append(load_base(*a)) or loaded[-1])
-  for base in (checkpoint_file, folder):
+  digests = []
+  for base in (checkpoint_file, folder, folder):
     config = smoke(**{"init.pi3_checkpoint": str(base), "mesh_shape": (4, 2)})
     config.model.pi3 = static_config.to_config(pi3_config)
     setup = trainer.make_setup(config, 4)
@@ -479,11 +491,13 @@ def test_the_base_loads_from_model_safetensors_or_a_converted_folder(pi3_fixture
       np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
     jax.tree.map(np.testing.assert_array_equal, clone, ground)  # the trainable clone starts equal
     assert all(a.is_deleted() for a in jax.tree.leaves(loaded.pop()))
-  assert checkpoint.content_hash(checkpoint_file) == hashlib.sha256(
-      checkpoint_file.read_bytes()).hexdigest()
-  before = checkpoint.content_hash(folder)
-  (folder / "pi3_config.json").write_text("{}")
-  assert checkpoint.content_hash(folder) != before
+    digests.append(checkpoint.fingerprint(trainer.load_base(setup, config)))
+    convert.save_converted(str(folder), pi3_config, expected, overwrite=True)  # for the next
+  assert len(set(digests)) == 1, digests
+  leaves, tree = jax.tree.flatten(expected)
+  leaves[-1] = np.asarray(leaves[-1]).copy()
+  leaves[-1].reshape(-1)[-1] = np.nextafter(leaves[-1].reshape(-1)[-1], np.inf)  # one ulp
+  assert checkpoint.fingerprint(jax.tree.unflatten(tree, leaves)) != digests[0]
 
 
 def test_a_base_of_other_dims_is_refused_naming_them(pi3_fixtures):

@@ -23,9 +23,10 @@ batch (finite epochs, `drop_remainder=False`) is padded with copies of its last 
 `sample_mask` False.
 
 Bad samples. A `BadSampleError` from a source, from decoding (missing, corrupt or truncated image) or
-from the pipeline's own checks (fewer views than `min_views`, images or satellite not finite in
-[0, 1], depth not finite >= 0, poses not finite and rigid, ground-truth camera outside the satellite
-patch) is, with `skip_bad_samples`, skipped and counted: `batch["stats"]["num_skipped"]` is the number
+from the pipeline's own checks (a key of the contract missing or of another shape, fewer views
+than `min_views`, images or satellite not finite in [0, 1], depth not float, finite and >= 0, poses
+not finite and rigid, gps_true not cam_to_world[0]'s ground pose, intrinsics not camera matrices,
+meters_per_pixel not > 0, ground-truth camera outside the satellite patch) is, with `skip_bad_samples`, skipped and counted: `batch["stats"]["num_skipped"]` is the number
 of samples dropped while filling that batch (sum it on the host; with mp workers it is still exact;
 if only bad samples are left at the end of a finite stream, a batch of padding, `sample_mask` all
 False, still reports them).
@@ -306,7 +307,8 @@ def check_poses(sample: Mapping[str, Any], tol: float = 1e-4) -> None:
     if not np.all(np.isfinite(np.asarray(sample[key], np.float64))):
       raise BadSampleError(f"{key}: not finite: {np.asarray(sample[key]).tolist()}")
   for v, K in enumerate(np.asarray(sample["intrinsics"], np.float64)):
-    if not (K[0, 0] > 0 and K[1, 1] > 0 and K[1, 0] == 0 and np.allclose(K[2], (0, 0, 1))):
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[1:, 0], 0) and
+            np.allclose(K[2, 1:], (0, 1))):
       raise BadSampleError(f"intrinsics[{v}]: not a camera matrix: {K.round(3).tolist()}")
   poses = np.asarray(sample["cam_to_world"], np.float64)
   for v, pose in enumerate(poses):

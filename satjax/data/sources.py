@@ -6,8 +6,10 @@ A training config names its sources as data, e.g.
                                    "args": {"root": "/data/KITTI", "split": "train"}}}
 
 `kind` is one of KINDS, an explicit table from name to class (no string lookups elsewhere), `args`
-the class's constructor arguments (see docs/datasets.md), `weight` the mixing proportion. A missing
-dataset root stops the run before anything compiles, with what to get, from where and where to put it.
+the class's constructor arguments (see docs/datasets.md), `weight` the mixing proportion. A dataset
+block whose `root` is empty takes `config.data_root` (the dataset configs' one folder for all their
+splits). A missing dataset root stops the run before anything compiles, with what to get, from where
+and where to put it.
 """
 
 import os
@@ -76,19 +78,28 @@ def _blocks(config: ml_collections.ConfigDict, key: str) -> dict[str, Any]:
   return dict(blocks)
 
 
+def source_args(config: ml_collections.ConfigDict, block: Any) -> dict[str, Any]:
+  """A block's constructor arguments, an empty dataset `root` replaced by config.data_root."""
+  args = block.get("args", {})
+  args = args.to_dict() if isinstance(args, ml_collections.ConfigDict) else dict(args)
+  if block["kind"] != "synthetic" and not args.get("root"):
+    args["root"] = config.get("data_root") or ""
+  return args
+
+
 def check_paths(config: ml_collections.ConfigDict,
                 data: tuple[str, ...] = ("train_data", "eval_data")) -> None:
   """Every dataset root (of the `data` blocks) and checkpoint a config names must exist; the error
   says what to get."""
   for key in data:
     for name, block in _blocks(config, key).items():
-      root = block.get("args", {}).get("root")
+      root = source_args(config, block).get("root")
       if block["kind"] != "synthetic" and (not root or not os.path.exists(root)):
-        flag = ("data_root" if root and root == config.get("data_root") else  # one for all
-                f"{key}.{name}.args.root")
+        own = bool(block.get("args", {}).get("root"))
+        field = f"{key}.{name}.args.root" if own else "data_root"
         raise FileNotFoundError(
-            f"config.{key}.{name}.args.root = {root!r} does not exist. Get "
-            f"{WHERE_TO_GET[block['kind']]}, then pass --config.{flag}=<root>.")
+            f"config.{field} = {root!r} does not exist. Get {WHERE_TO_GET[block['kind']]}, then "
+            f"pass --config.{field}=<root>.")
   init = config.get("init", {})
   path = init.get("pi3_checkpoint")
   if path and not os.path.exists(path):
@@ -103,13 +114,13 @@ def train_sources(config: ml_collections.ConfigDict) -> tuple[dict[str, Any], di
   blocks = _blocks(config, "train_data")
   if not blocks:
     raise ValueError("config.train_data names no source")
-  sources = {n: make_source(b["kind"], b.get("args", {})) for n, b in blocks.items()}
+  sources = {n: make_source(b["kind"], source_args(config, b)) for n, b in blocks.items()}
   return sources, {n: float(b.get("weight", 1.0)) for n, b in blocks.items()}
 
 
 def eval_sources(config: ml_collections.ConfigDict) -> dict[str, Any]:
   """{name: source} of config.eval_data."""
-  return {n: make_source(b["kind"], b.get("args", {}))
+  return {n: make_source(b["kind"], source_args(config, b))
           for n, b in _blocks(config, "eval_data").items()}
 
 

@@ -178,8 +178,9 @@ def load_pi3(path: str | os.PathLike, config: Pi3Config | None = None, shardings
         raise ValueError(
             f"{path} is not the released Pi3 (Pi3Config.large()); this looks like a\n  "
             f"{describe(inferred, untold)}\ncheckpoint: pass config=Pi3Config(...) with these "
-            f"dims (on the command line: --config_json, a pi3_config.json of them). The tensor shapes cannot tell the ? fields ({', '.join(untold)}; the release "
-            "has 16 heads everywhere and rope_base=100.0): take them from the code that made it.")
+            f"dims (on the command line: --config_json, a pi3_config.json of them). The tensor "
+            f"shapes cannot tell the ? fields ({', '.join(untold)}; the release has 16 heads "
+            "everywhere and rope_base=100.0): take them from the code that made it.")
       config = Pi3Config.large()
     table = rename_table(config)
     expected = {k: shape for k, (_, shape) in table.items()} | {k: (1, 3, 1, 1) for k in BUFFERS}
