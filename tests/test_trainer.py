@@ -131,8 +131,6 @@ def test_resume_is_bit_identical(straight, tmp_path, monkeypatch):
   with pytest.raises(ValueError, match=r"config.optim.groups.metric.learning_rate = 0.0\d+ there, "
                                        r"1.0 now"):
     trainer.train_and_evaluate(smoke(**{"optim.groups.metric.learning_rate": 1.0}), str(tmp_path))
-  with pytest.raises(ValueError, match="total_steps=4 .* resolves to 6"):
-    trainer.train_and_evaluate(smoke(total_steps=6), str(tmp_path))
   # What a run that died before its next save wrote: rows the resumed run must not keep.
   for name in ("metrics.jsonl", "eval_metrics.jsonl"):
     with open(tmp_path / name, "a") as f:
@@ -158,6 +156,8 @@ def test_a_resume_checks_the_base_by_its_values_and_allows_moved_data():
   moved["eval"]["batch_size"] = 4
   now = {**saved, "pi3_checkpoint": "/y/model.safetensors", "config": json.dumps(moved)}
   trainer._check_resumable(saved, now, "ckpts", 5)  # the same base elsewhere, data moved
+  with pytest.raises(ValueError, match="total_steps=10 .* resolves to 12"):
+    trainer._check_resumable(saved, {**now, "total_steps": 12}, "ckpts", 5)
   with pytest.raises(ValueError, match="trained on '/x/model.safetensors'; this config's base, "
                                        "'/y/model.safetensors', has other weights"):
     trainer._check_resumable(saved, {**now, "base_fingerprint": "cd"}, "ckpts", 5)
@@ -479,7 +479,7 @@ def test_the_base_loads_from_model_safetensors_or_a_converted_folder(pi3_fixture
   loaded, load_base = [], convert.load_base
   monkeypatch.setattr(convert, "load_base", lambda *a: loaded.append(load_base(*a)) or loaded[-1])
   digests = []
-  for base in (checkpoint_file, folder, folder):
+  for base in (checkpoint_file, folder):
     config = smoke(**{"init.pi3_checkpoint": str(base), "mesh_shape": (4, 2)})
     config.model.pi3 = static_config.to_config(pi3_config)
     setup = trainer.make_setup(config, 4)
@@ -492,7 +492,8 @@ def test_the_base_loads_from_model_safetensors_or_a_converted_folder(pi3_fixture
     jax.tree.map(np.testing.assert_array_equal, clone, ground)  # the trainable clone starts equal
     assert all(a.is_deleted() for a in jax.tree.leaves(loaded.pop()))
     digests.append(checkpoint.fingerprint(trainer.load_base(setup, config)))
-    convert.save_converted(str(folder), pi3_config, expected, overwrite=True)  # for the next
+  convert.save_converted(str(folder), pi3_config, expected, overwrite=True)  # other file names
+  digests.append(checkpoint.fingerprint(trainer.load_base(setup, config)))
   assert len(set(digests)) == 1, digests
   leaves, tree = jax.tree.flatten(expected)
   leaves[-1] = np.asarray(leaves[-1]).copy()
