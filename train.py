@@ -41,6 +41,12 @@ def main(argv):
     trainer.train_and_evaluate(FLAGS.config, FLAGS.workdir)
   except trainer.RunMismatchError as e:  # a resume with another config
     sys.exit(f"train.py: {e}")
+  except KeyboardInterrupt:
+    # XLA may be compiling on threads of its own: a normal interpreter exit tears them down
+    # mid-work (a segfault). A save in flight is lost the way a killed one is, atomically.
+    print("train.py: interrupted; the same command resumes from the last checkpoint",
+          file=sys.stderr, flush=True)
+    os._exit(130)
 
 
 if __name__ == "__main__":

@@ -483,39 +483,43 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
 
   evaluates = task.kind == "metric" and bool(config.eval.protocols)
   skipped, t_log, step_log, metrics = 0, time.perf_counter(), start, None
-  for step in range(start, end):
-    stage = optim.stage_at(setup.optim, total_steps, step)
-    stats = batch.pop(pipeline.STATS_KEY)
-    state, metrics = steps[stage](state, frozen, batch)
-    skipped += int(stats["num_skipped"])
-    done = step + 1
-    finish = done == end
-    log_now = done % config.log_every_steps == 0 or finish
-    save_now = (done % config.checkpoint.every_steps == 0 or finish
-                or done in [e for _, e in bounds.values()])
-    eval_now = (evaluates and config.eval_every_steps and done % config.eval_every_steps == 0
-                and not finish)
-    if log_now or save_now or eval_now:
-      _check_finite(state, task, ckpt)
-    if log_now or save_now:
-      skipped_total = skipped_before + data_sources.sum_over_hosts(skipped)
-    if log_now:
-      now = time.perf_counter()
-      rate = (done - step_log) / max(now - t_log, 1e-9)
-      row = _log_row(jax.device_get(metrics), stage, rate, (last_step - done) / rate)
-      row["num_skipped"] = skipped_total
-      log.write(done, row)
-      logging.info(_progress(done, last_step, row, task.terms))
-      t_log, step_log = now, done
-    if save_now:
-      ckpt.save(done, state.params, state.opt_state, _train_item(state), data_it,
-                {**meta, "step": done, "stage": stage, "num_skipped": skipped_total})
-    if not finish:
-      batch = next_batch()
-    if eval_now:
-      t_eval = time.perf_counter()
-      _evaluate(config, workdir, optim.merge(state.params, frozen), done, setup.mesh, log)
-      t_log += time.perf_counter() - t_eval  # the steps' rate leaves the evaluation out
+  try:
+    for step in range(start, end):
+      stage = optim.stage_at(setup.optim, total_steps, step)
+      stats = batch.pop(pipeline.STATS_KEY)
+      state, metrics = steps[stage](state, frozen, batch)
+      skipped += int(stats["num_skipped"])
+      done = step + 1
+      finish = done == end
+      log_now = done % config.log_every_steps == 0 or finish
+      save_now = (done % config.checkpoint.every_steps == 0 or finish
+                  or done in [e for _, e in bounds.values()])
+      eval_now = (evaluates and config.eval_every_steps and done % config.eval_every_steps == 0
+                  and not finish)
+      if log_now or save_now or eval_now:
+        _check_finite(state, task, ckpt)
+      if log_now or save_now:
+        skipped_total = skipped_before + data_sources.sum_over_hosts(skipped)
+      if log_now:
+        now = time.perf_counter()
+        rate = (done - step_log) / max(now - t_log, 1e-9)
+        row = _log_row(jax.device_get(metrics), stage, rate, (last_step - done) / rate)
+        row["num_skipped"] = skipped_total
+        log.write(done, row)
+        logging.info(_progress(done, last_step, row, task.terms))
+        t_log, step_log = now, done
+      if save_now:
+        ckpt.save(done, state.params, state.opt_state, _train_item(state), data_it,
+                  {**meta, "step": done, "stage": stage, "num_skipped": skipped_total})
+      if not finish:
+        batch = next_batch()
+      if eval_now:
+        t_eval = time.perf_counter()
+        _evaluate(config, workdir, optim.merge(state.params, frozen), done, setup.mesh, log)
+        t_log += time.perf_counter() - t_eval  # the steps' rate leaves the evaluation out
+  except KeyboardInterrupt:  # a save in flight finishes: the next run resumes from it
+    ckpt.wait()
+    raise
   ckpt.wait()
   ckpt.close()
   if jax.process_index() == 0 and os.path.exists(os.path.join(workdir, "metrics.jsonl")):
