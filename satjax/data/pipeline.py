@@ -26,8 +26,9 @@ Bad samples. A `BadSampleError` from a source, from decoding (missing, corrupt o
 from the pipeline's own checks (a key of the contract missing or of another shape, fewer views
 than `min_views`, images or satellite not finite in [0, 1], depth not float, finite and >= 0, poses
 not finite and rigid, gps_true not cam_to_world[0]'s ground pose, intrinsics not camera matrices,
-meters_per_pixel not > 0, ground-truth camera outside the satellite patch) is, with `skip_bad_samples`, skipped and counted: `batch["stats"]["num_skipped"]` is the number
-of samples dropped while filling that batch (sum it on the host; with mp workers it is still exact;
+meters_per_pixel not > 0, ground-truth camera outside the satellite patch) is, with
+`skip_bad_samples`, skipped and counted: `batch["stats"]["num_skipped"]` is the number of samples
+dropped while filling that batch (sum it on the host; with mp workers it is still exact;
 if only bad samples are left at the end of a finite stream, a batch of padding, `sample_mask` all
 False, still reports them).
 Without `skip_bad_samples` the error propagates, its message naming the source, index and file.
@@ -300,7 +301,7 @@ def check_sample(sample: Mapping[str, Any]) -> None:
 
 def check_poses(sample: Mapping[str, Any], tol: float = 1e-4) -> None:
   """BadSampleError naming the key unless the priors and the position are finite, every intrinsics
-  a camera matrix (fx, fy > 0, second row starting 0, last row 0 0 1), every cam_to_world a finite
+  a camera matrix (upper triangular, fx, fy > 0, last row 0 0 1), every cam_to_world a finite
   rigid motion (orthonormal rotation with det +1, last row 0 0 0 1), and gps_true the ground pose
   of cam_to_world[0] (1 cm, 0.1 deg: the triplet and the pose terms must not disagree)."""
   for key in ("intrinsics", "gps_noisy", "gps_true", "lat_lon"):

@@ -95,8 +95,8 @@ def check_paths(config: ml_collections.ConfigDict,
     for name, block in _blocks(config, key).items():
       root = source_args(config, block).get("root")
       if block["kind"] != "synthetic" and (not root or not os.path.exists(root)):
-        own = bool(block.get("args", {}).get("root"))
-        field = f"{key}.{name}.args.root" if own else "data_root"
+        shared = "data_root" in config and not block.get("args", {}).get("root")
+        field = "data_root" if shared else f"{key}.{name}.args.root"
         raise FileNotFoundError(
             f"config.{field} = {root!r} does not exist. Get {WHERE_TO_GET[block['kind']]}, then "
             f"pass --config.{field}=<root>.")
