@@ -43,7 +43,7 @@ def main(argv):
     sys.exit(f"train.py: {e}")
   except KeyboardInterrupt:
     # XLA may be compiling on threads of its own: a normal interpreter exit tears them down
-    # mid-work (a segfault). A save in flight is lost the way a killed one is, atomically.
+    # mid-work (a segfault). The step loop has already let a save in flight finish.
     print("train.py: interrupted; the same command resumes from the last checkpoint",
           file=sys.stderr, flush=True)
     os._exit(130)
