@@ -409,7 +409,7 @@ def _predictions_for(files: dict, config, source_name: str, num_records: int) ->
   """{method: {index: entry}} of one source; a method that has this source must cover every
   record evaluated, at the eval resolution (a row over a subset would not compare)."""
   data = config.data
-  want = {"depth": (int(data.num_views), *map(int, data.image_size)), "pose": (3,)}
+  want = {"depth": (int(data.num_views), *pipeline.image_size(data)), "pose": (3,)}
   extra = {}
   for method, table in files.items():
     by_index = table.get(source_name)

@@ -159,7 +159,7 @@ def load_inputs(config: ml_collections.ConfigDict, images: Sequence[str], satell
   K = _intrinsics(intrinsics, fov_deg, *sizes[0])
   resized, pixel_maps = [], []
   for view in views:  # an identity K comes back as the pixel map of the resize and crop
-    view, pixel_map, _, _ = pipeline.resize_and_crop(view, np.eye(3), data.image_size)
+    view, pixel_map, _, _ = pipeline.resize_and_crop(view, np.eye(3), pipeline.image_size(data))
     resized.append(np.clip(view, 0.0, 1.0))  # interpolation may round past [0, 1]
     pixel_maps.append(pixel_map.astype(np.float64))
   pixel_maps = np.stack(pixel_maps)  # (N, 3, 3)

@@ -108,6 +108,38 @@ def test_a_sample_is_transformed_alike_on_one_host_or_many():
   assert len({int(v[0]) for v in one.values()}) > 1  # the views are random at all
 
 
+def test_every_pass_draws_new_views_and_crops_the_first_keeps_its_own():
+  # A stream repeated past one pass (num_epochs > 1, or -1 with total_steps beyond a pass) sees
+  # each record again: its views and crops are drawn anew, alike on one host or two, while the
+  # first pass draws what a one-pass stream draws.
+  n = 12
+  src = FakeSource(n, views_of=lambda i: 3)
+  cfg = dict(batch_size=4, random_views=True, random_crop=True, min_views=1)
+  draws = lambda b, k: (int(b["view_mask"][k].sum()), float(b["images"][k].sum()))
+
+  def passes(shard_count):
+    out = [{}, {}]
+    for h in range(shard_count):
+      ds = pipeline.build_dataset(src, _config(**cfg, num_epochs=2), shard_index=h,
+                                  shard_count=shard_count)
+      for i, b in enumerate(ds):
+        for k, index in enumerate(b["index"].tolist()):
+          out[i * 4 // n][index] = draws(b, k)  # host batches of 4 // shard_count
+    return out
+
+  one_host, two_hosts = passes(1), passes(2)
+  one_pass = {int(index): draws(b, k)
+              for b in pipeline.build_dataset(src, _config(**cfg, num_epochs=1))
+              for k, index in enumerate(b["index"])}
+  assert one_pass.keys() == set(range(n))
+  for first, second in (one_host, two_hosts):
+    assert first.keys() == second.keys() == one_pass.keys()
+    assert all(np.isclose(first[i][1], one_pass[i][1]) for i in range(n))
+    redrawn = sum(not np.isclose(first[i][1], second[i][1]) for i in range(n))
+    assert redrawn >= n // 2, redrawn  # few crops and view counts to draw from: some coincide
+  assert all(np.isclose(one_host[1][i][1], two_hosts[1][i][1]) for i in range(n))
+
+
 def _blob(K_, point, shape, sigma):
   """A Gaussian blob centred where K projects `point`, in continuous pixel coordinates (pixel (i, j)
   spans [j, j+1) x [i, i+1), as the synthetic world renders)."""
@@ -374,6 +406,12 @@ def test_global_batch_is_sharded_over_data_axis():
   assert out["lat_lon"].dtype == np.float32 and out["index"].dtype == np.int32
   np.testing.assert_array_equal(np.asarray(out["images"]), batch["images"])
   assert out["stats"] is batch["stats"]
+
+
+@pytest.mark.parametrize("size", [(28,), (28, 56.0), (0, 56)])
+def test_image_size_must_be_height_and_width_in_pixels(size):
+  with pytest.raises(ValueError, match=r"config.data.image_size must be \(height, width\)"):
+    pipeline.build_dataset(FakeSource(4), _config(image_size=size))
 
 
 def test_batch_size_must_divide_hosts():

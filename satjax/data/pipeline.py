@@ -1,7 +1,7 @@
 """The grain input pipeline: sources -> shuffled, host-sharded, transformed, static-shape batches.
 
   per source k:  range(len) -> shuffle(seed_k, reshuffled every epoch) -> [host::host_count] -> repeat
-                 -> map(source[i])
+                 -> map_with_index(source[i], tagged with its pass = position // records per pass)
   mix by weights (grain's proportional interleave; a single source skips it)
   -> map: check values, pick views, decode (cv2), resize + crop with the intrinsics updated,
      satellite and poses into one metric frame (`canonicalize`)
@@ -337,14 +337,16 @@ class _Skipped:
     self.message = message
 
 
-class _Load(grain.transforms.Map):
-  """index -> the source's sample dict, tagged with its source and index."""
+class _Load(grain.transforms.MapWithIndex):
+  """(position, index) -> the source's sample dict, tagged with its source, index and pass (the
+  position in the repeated stream // `pass_length`, this host's records per pass)."""
 
-  def __init__(self, source, source_id: int, name: str, skip_bad_samples: bool):
+  def __init__(self, source, source_id: int, name: str, skip_bad_samples: bool,
+               pass_length: int):
     self._source, self._source_id, self._name = source, source_id, name
-    self._skip = skip_bad_samples
+    self._skip, self._pass_length = skip_bad_samples, pass_length
 
-  def map(self, index):
+  def map_with_index(self, position, index):
     index = int(index)
     try:
       sample = self._source[index]
@@ -359,7 +361,18 @@ class _Load(grain.transforms.Map):
     sample = dict(sample)
     sample["source_id"], sample["index"], sample["_name"] = self._source_id, index, \
         f"{self._name}[{index}]"
+    sample["_pass"] = int(position) // self._pass_length
     return sample
+
+
+def image_size(config) -> tuple[int, int]:
+  """config.image_size as (height, width), refused naming the field unless two positive ints."""
+  size = tuple(config.image_size)
+  if len(size) != 2 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+                               and v > 0 for v in size):
+    raise ValueError(f"config.data.image_size must be (height, width) in pixels, got "
+                     f"{config.image_size!r}")
+  return int(size[0]), int(size[1])
 
 
 class _Transform(grain.transforms.Map):
@@ -367,13 +380,15 @@ class _Transform(grain.transforms.Map):
   satellite and poses canonicalised.
 
   Its randomness (how many views, where to crop) is a pure function of (seed, source, record
-  index), not of the sample's position in this host's stream: a sample is transformed alike on one
-  host or many, and after a resume.
+  index, pass), not of where the sample falls in this host's stream (the pass, the stream's epoch,
+  is the same on any number of hosts): a sample is transformed alike on one host or many, and
+  after a resume, and anew on every pass of a repeated stream (the pass joins the seed from the
+  second pass on, so a one-pass run keeps the draws it always had).
   """
 
   def __init__(self, config, seed: int):
     self._seed = int(seed)
-    self._size = tuple(config.image_size)
+    self._size = image_size(config)
     self._sat_size, self._mpp = int(config.satellite_size), float(config.meters_per_pixel)
     if not (math.isfinite(self._mpp) and self._mpp > 0):
       raise ValueError(f"config.data.meters_per_pixel must be finite and > 0, got {self._mpp}")
@@ -391,7 +406,8 @@ class _Transform(grain.transforms.Map):
   def map(self, element):
     if isinstance(element, _Skipped):
       return element
-    rng = np.random.default_rng([self._seed, int(element["source_id"]), int(element["index"])])
+    passes = [element["_pass"]] if element["_pass"] else []
+    rng = np.random.default_rng([self._seed, element["source_id"], element["index"], *passes])
     try:
       return self._transform(element, rng)
     except BadSampleError as e:
@@ -582,8 +598,10 @@ def build_dataset(sources: Mapping[str, Sequence] | Sequence, config, *,
     if config.shuffle:
       ds = ds.shuffle(seed=_derived_seed(config.seed, 0, k))  # the seed is folded with the epoch
     ds = ds[shard_index::shard_count]  # same permutation on every host -> disjoint shards
+    pass_length = len(ds)
     ds = ds.repeat(num_epochs)
-    per_source.append(ds.map(_Load(sources[name], k, name, bool(config.skip_bad_samples))))
+    per_source.append(ds.map_with_index(
+        _Load(sources[name], k, name, bool(config.skip_bad_samples), pass_length)))
   if len(per_source) == 1:
     ds = per_source[0]
   else:
@@ -607,7 +625,7 @@ def batch_shapes(config, sharding: jax.sharding.Sharding | None = None) -> dict[
   int32 as on device without x64), for lowering a step without data; `extra_keys` are not known
   here and left out."""
   B, N = int(config.batch_size), int(config.num_views)
-  H, W = (int(v) for v in config.image_size)
+  H, W = image_size(config)
   S = int(config.satellite_size)
   f32, i32 = np.float32, np.int32
   shapes = {"images": ((B, N, H, W, 3), f32), "depth": ((B, N, H, W), f32),
