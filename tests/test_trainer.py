@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from satjax import checkpoint, objective, optim, sharding, trainer
-from satjax.data import sources
+from satjax.data import BadSampleError, sources
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SMOKE = str(REPO / "configs" / "synthetic.py") + ":smoke"
@@ -66,6 +66,32 @@ def groups_of(config, params):
   return out
 
 
+synthetic_source = sources.KINDS["synthetic"]
+
+
+class CorruptSynthetic:
+  """The synthetic source with every eighth record unreadable, as a corrupt file would be: the
+  smoke run skips some before and some after its step 2, so a resume has skips to count."""
+
+  def __init__(self, **args):
+    self._source = synthetic_source(**args)
+
+  def __len__(self):
+    return len(self._source)
+
+  def __getitem__(self, index):
+    if index % 8 == 1:
+      raise BadSampleError(f"synthetic/{index:06d}.png: truncated")
+    return self._source[index]
+
+
+SKIPPING = {"data.skip_bad_samples": True}
+
+
+def with_corrupt_records(mp):
+  mp.setitem(sources.KINDS, "synthetic", CorruptSynthetic)
+
+
 @pytest.fixture(scope="module")
 def straight(tmp_path_factory):
   """Four steps straight through both stages, a checkpoint after each, traces counted."""
@@ -74,7 +100,8 @@ def straight(tmp_path_factory):
   real = objective.predict
   with pytest.MonkeyPatch.context() as mp:
     mp.setattr(objective, "predict", lambda *a, **k: (traces.append(1), real(*a, **k))[1])
-    trainer.train_and_evaluate(smoke(), str(workdir))
+    with_corrupt_records(mp)
+    trainer.train_and_evaluate(smoke(**SKIPPING), str(workdir))
   return workdir, len(traces)
 
 
@@ -126,23 +153,27 @@ def test_resume_is_bit_identical(straight, tmp_path, monkeypatch):
   frozen params (the trainable state is read into its shapes, never held twice) and refuses a
   config that would change the run's trajectory."""
   workdir, _ = straight
-  trainer.train_and_evaluate(smoke(), str(tmp_path), stop_after=2)
+  with_corrupt_records(monkeypatch)
+  trainer.train_and_evaluate(smoke(**SKIPPING), str(tmp_path), stop_after=2)
   assert checkpoint.Checkpointer(tmp_path / "checkpoints").latest_step() == 2
   with pytest.raises(ValueError, match=r"config.optim.groups.metric.learning_rate = 0.0\d+ there, "
                                        r"1.0 now"):
-    trainer.train_and_evaluate(smoke(**{"optim.groups.metric.learning_rate": 1.0}), str(tmp_path))
+    trainer.train_and_evaluate(
+        smoke(**SKIPPING, **{"optim.groups.metric.learning_rate": 1.0}), str(tmp_path))
   # What a run that died before its next save wrote: rows the resumed run must not keep.
   for name in ("metrics.jsonl", "eval_metrics.jsonl"):
     with open(tmp_path / name, "a") as f:
       f.write(json.dumps({"step": 3, "loss": -1.0}) + "\n")
   monkeypatch.setattr(trainer, "init_state", None)  # a resume must not build a trainable state
-  trainer.train_and_evaluate(smoke(), str(tmp_path))
+  trainer.train_and_evaluate(smoke(**SKIPPING), str(tmp_path))
   want, got = checkpoint_params(workdir, 4)[0], checkpoint_params(tmp_path, 4)[0]
   jax.tree.map(np.testing.assert_array_equal, got, want)
   rows = lambda d: [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines()]
   keep = ("step", "stage", "loss", "grad_norm", "num_skipped")
   assert [{k: r[k] for k in keep} for r in rows(tmp_path)] == [
       {k: r[k] for k in keep} for r in rows(workdir)]
+  skipped = [r["num_skipped"] for r in rows(workdir)]
+  assert 0 < skipped[1] < skipped[-1], skipped  # skips before and after the resume, all counted
   assert (tmp_path / "eval_metrics.jsonl").read_text() == ""
 
 
@@ -192,26 +223,30 @@ KILL_DURING_SAVE = textwrap.dedent("""
     import os, sys, threading
     sys.path.insert(0, {repo!r})
     from satjax import checkpoint, trainer
-    from tests.test_trainer import smoke
+    from tests.test_trainer import SKIPPING, CorruptSynthetic, smoke
+    from satjax.data import sources
+    sources.KINDS["synthetic"] = CorruptSynthetic
     real = checkpoint.Checkpointer.save
     def save(self, step, *args, **kwargs):
       real(self, step, *args, **kwargs)
       if step == 3:  # the asynchronous write of step 3 has started: die in the middle of it
         os._exit(17)
     checkpoint.Checkpointer.save = save
-    trainer.train_and_evaluate(smoke(), sys.argv[1])
+    trainer.train_and_evaluate(smoke(**SKIPPING), sys.argv[1])
 """)
 
 
-def test_a_process_killed_while_saving_resumes_from_the_previous_checkpoint(straight, tmp_path):
+def test_a_process_killed_while_saving_resumes_from_the_previous_checkpoint(straight, tmp_path,
+                                                                           monkeypatch):
   workdir, _ = straight
+  with_corrupt_records(monkeypatch)
   env = {**os.environ, "PYTHONPATH": str(REPO)}
   run = subprocess.run([sys.executable, "-c", KILL_DURING_SAVE.format(repo=str(REPO)),
                         str(tmp_path)], env=env, capture_output=True, text=True, timeout=600)
   assert run.returncode == 17, run.stderr[-3000:]
   latest = checkpoint.Checkpointer(tmp_path / "checkpoints").latest_step()
   assert latest in (2, 3)  # 3 only if the write had finished; a torn one is never "latest"
-  trainer.train_and_evaluate(smoke(), str(tmp_path))
+  trainer.train_and_evaluate(smoke(**SKIPPING), str(tmp_path))
   jax.tree.map(np.testing.assert_array_equal, checkpoint_params(tmp_path, 4)[0],
                checkpoint_params(workdir, 4)[0])
 
