@@ -432,9 +432,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
 
   data_it = iter(pipeline.build_dataset(train, config.data, weights=weights))
   bounds = optim.stage_bounds(setup.optim, total_steps)
+  pi3 = load_base(setup, config)  # before the checkpoint folder: a bad base leaves none behind
   ckpt = checkpoint.Checkpointer(os.path.join(workdir, "checkpoints"), config.checkpoint.keep,
                                  keep_steps=[end for _, end in bounds.values()][:-1])
-  pi3 = load_base(setup, config)
   meta = {**_run_meta(config, pi3), "task": task.kind, "total_steps": total_steps}
   start = ckpt.latest_step()
   skipped_before = 0  # samples the pipeline skipped before `start`, over all hosts

@@ -536,9 +536,12 @@ def test_the_base_loads_from_model_safetensors_or_a_converted_folder(pi3_fixture
   assert checkpoint.fingerprint(jax.tree.unflatten(tree, leaves)) != digests[0]
 
 
-def test_a_base_of_other_dims_is_refused_naming_them(pi3_fixtures):
+def test_a_base_of_other_dims_is_refused_naming_them(pi3_fixtures, tmp_path):
   config = smoke(**{"init.pi3_checkpoint": str(pi3_fixtures / "model.safetensors")})
   setup = trainer.make_setup(config, 4)  # the smoke Pi3 is not the fixture's
   with pytest.raises(ValueError, match="(?s)model.safetensors does not match the Pi3 config.*"
                      "Its shapes look like.*Set config.model.pi3 to the checkpoint's dims"):
     trainer.init_params(setup, config)
+  with pytest.raises(ValueError, match="does not match the Pi3 config"):
+    trainer.train_and_evaluate(config, str(tmp_path))
+  assert not (tmp_path / "checkpoints").exists()  # no empty run left to resume from
