@@ -16,7 +16,7 @@ import time
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from satjax import evaluate, trainer
+from satjax import cli, evaluate, trainer
 from satjax.data import sources
 
 config_flags.DEFINE_config_file("config", None, "the run's config file", lock_config=True)
@@ -75,4 +75,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  app.run(main, flags_parser=cli.parse_flags)

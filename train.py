@@ -11,7 +11,7 @@ import sys
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from satjax import trainer
+from satjax import cli, trainer
 from satjax.data import sources
 
 config_flags.DEFINE_config_file("config", None, "the training config file", lock_config=True)
@@ -50,4 +50,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  app.run(main, flags_parser=cli.parse_flags)

@@ -53,7 +53,7 @@ import jax
 import ml_collections
 import numpy as np
 
-from satjax import evaluate, objective, sharding, trainer, viz
+from satjax import cli, evaluate, objective, sharding, trainer, viz
 from satjax.data import geo, pipeline
 from satjax.models import satmetric
 
@@ -345,7 +345,7 @@ def main() -> None:
   flags.DEFINE_float("min_confidence", MIN_CONFIDENCE, "Pi3 confidence a valid pixel needs")
   flags.DEFINE_string("out", None, "the folder to write into")
   flags.mark_flags_as_required(["config", "workdir", "images", "satellite", "prior", "out"])
-  app.run(_main)
+  app.run(_main, flags_parser=cli.parse_flags)
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ import ml_collections
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from satjax import checkpoint, evaluate, trainer
+from satjax import checkpoint, cli, evaluate, trainer
 from satjax.data import sources as data_sources
 
 RUN_KEYS = ("name", "config", "overrides")
@@ -124,18 +124,9 @@ def build_runs(entries: list[dict[str, Any]], workdir: str, extra_flags: tuple[s
       if check_paths:
         data_sources.check_paths(config)
     except Exception as e:  # the message names the run; the cause stays chained
-      raise ValueError(f"sweep run {name!r} ({shlex.join(argv)}):\n{_message(e)}") from e
+      raise ValueError(f"sweep run {name!r} ({shlex.join(argv)}):\n{cli.error_text(e)}") from e
     runs.append(Run(name, argv, config, run_dir))
   return runs
-
-
-def _message(error: BaseException) -> str:
-  """The text of an error, unwrapped from config_flags' layers (an AttributeError holding a
-  KeyError holding the did-you-mean text)."""
-  while len(error.args) == 1 and isinstance(error.args[0], BaseException):
-    error = error.args[0]
-  text = error.args[0] if len(error.args) == 1 and isinstance(error.args[0], str) else str(error)
-  return f"no such config field {text}" if isinstance(error, KeyError) else text
 
 
 def check_config(config: ml_collections.ConfigDict) -> None:

@@ -496,6 +496,16 @@ def test_train_py_says_what_to_mend_in_one_line(tmp_path):
   (tmp_path / "a_file").write_text("")
   out = run(f"--workdir={tmp_path / 'a_file'}")
   assert out.returncode == 1 and "is a file" in out.stderr and "Traceback" not in out.stderr
+  # cli.parse_flags answers for every command line that takes a --config
+  for program in (["train.py"], ["eval.py"], ["-m", "satjax.predict"]):
+    out = subprocess.run(
+        [sys.executable, *program, f"--config={SMOKE}", f"--workdir={tmp_path / 'run'}",
+         "--config.data.imag_size=(1,2)"], cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
+        capture_output=True, text=True, timeout=300)
+    assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr[-2000:]
+    last = out.stderr.strip().splitlines()[-1]
+    assert last.endswith(".py: --config.data.imag_size: no such config field 'imag_size'; Did "
+                         "you mean \"image_size\" instead of \"imag_size\"?"), (program, last)
 
 
 def test_the_base_loads_from_model_safetensors_or_a_converted_folder(pi3_fixtures, tmp_path,
@@ -545,3 +555,31 @@ def test_a_base_of_other_dims_is_refused_naming_them(pi3_fixtures, tmp_path):
   with pytest.raises(ValueError, match="does not match the Pi3 config"):
     trainer.train_and_evaluate(config, str(tmp_path))
   assert not (tmp_path / "checkpoints").exists()  # no empty run left to resume from
+
+
+@pytest.mark.parametrize("flag, says", [
+    ("--config.data.imag_size=(1,2)", "--config.data.imag_size: no such config field 'imag_size'; "
+                                      "Did you mean \"image_size\""),
+    ("--config.optim.groups.metrc.learning_rate=1", "--config.optim.groups.metrc.learning_rate: "
+                                                    "no such config field 'metrc'"),
+    (f"--config={SMOKE[:-6]}:smok", "smok: ValueError: unknown config argument 'smok': variant "
+                                    "is one of metric, base; the bare words are smoke"),
+    ("--config=configs/nope.py", "--config: no such file 'configs/nope.py'"),
+    ("--config=configs/nope.py --config.total_steps=3", "--config: no such file 'configs/nope.py'"),
+    ("--config.total_steps=abc", "flag --config.total_steps=abc: invalid literal for int()"),
+    ("--config.data.image_size.x=1 --config.total_steps=3",
+     "one of --config.data.image_size.x, --config.total_steps: tuple indices must be")],
+    ids=["typo", "typo_in_a_group", "config_argument", "no_file", "no_file_and_an_override",
+         "bad_value", "not_a_field"])
+def test_a_bad_config_flag_is_said_in_one_line(flag, says):
+  from absl import flags
+  from ml_collections import config_flags
+  from satjax import cli
+  argv = ["train.py", f"--config={SMOKE}", *flag.split()]
+  values = flags.FlagValues()
+  config_flags.DEFINE_config_file("config", None, "", flag_values=values, lock_config=True,
+                                  sys_argv=argv)
+  with pytest.raises(SystemExit) as exit_:
+    cli.parse_flags(argv, values)
+  assert str(exit_.value).startswith("train.py: ") and says in str(exit_.value), exit_.value
+  assert "Traceback" not in str(exit_.value)

@@ -1,0 +1,72 @@
+"""What the command lines share: flag parsing that answers a bad `--config` in one line.
+
+ml_collections' config flags turn a misspelt override (`--config.data.imag_size=...`) into a
+50-line traceback, wrap a config argument's error (`:smok`) in a traceback of their own, and
+defer a missing config file until the config is first read. `parse_flags`, `app.run`'s
+flags_parser in train.py, eval.py and `python -m satjax.predict`, says each in one line naming
+the flag (absl's own flag errors keep its help hint after it), and exits 1.
+"""
+
+import os
+import sys
+
+from absl import flags
+
+
+def _unwrap(error: BaseException) -> tuple[BaseException, str]:
+  """The innermost error of config_flags' layers (an AttributeError holding a KeyError holding
+  the did-you-mean text) and its text."""
+  while len(error.args) == 1 and isinstance(error.args[0], BaseException):
+    error = error.args[0]
+  text = error.args[0] if len(error.args) == 1 and isinstance(error.args[0], str) else str(error)
+  return error, text
+
+
+def error_text(error: BaseException) -> str:
+  """The text of an error config_flags raised, unwrapped."""
+  error, text = _unwrap(error)
+  return f"no such config field {text}" if isinstance(error, KeyError) else text
+
+
+def _override(argv: list[str], error: BaseException) -> str:
+  """The --config.a.b flag of argv that an error is about: the one naming the field a KeyError's
+  text starts with, else the only override there is, else all of them."""
+  overrides = [arg.split("=")[0] for arg in argv if arg.startswith("--config.")]
+  field = _unwrap(error)[1].split("\n")[0].strip("'\" ")
+  candidates = [name for name in overrides if field in name.split(".")] or overrides
+  if len(candidates) == 1:
+    return candidates[0]
+  return f"one of {', '.join(candidates)}" if candidates else "--config"
+
+
+def _config_file(argv: list[str]) -> str:
+  """The file of argv's (last) --config, without its :arguments ("" without one)."""
+  path = ""
+  for arg, after in zip(argv, [*argv[1:], ""]):
+    if arg.startswith("--config="):
+      path = arg.split("=", 1)[1]
+    elif arg == "--config":
+      path = after
+  return path.partition(":")[0]
+
+
+def parse_flags(argv: list[str], values: flags.FlagValues | None = None) -> list[str]:
+  """absl's flag parsing of argv (program name first) into `values` (default: the process's
+  flags); returns what is left, as app.run wants."""
+  program = os.path.basename(argv[0])
+  values = flags.FLAGS if values is None else values
+  config_file = _config_file(argv)
+  if config_file and not os.path.isfile(config_file):  # else config_flags defers it: a traceback
+    sys.exit(f"{program}: --config: no such file {config_file!r}")
+  try:
+    rest = values(argv)
+  except flags.Error as e:
+    text = str(e)
+    if "Traceback (most recent call last)" in text:  # the config's own error, inside absl's
+      lines = [line for line in text.splitlines() if line.strip()]
+      text = f"{lines[0].split(': Error whilst')[0]}: {lines[-1]}"
+    sys.exit(f"{program}: {text}\nPass --helpshort or --helpfull to see help on flags.")
+  except (AttributeError, KeyError, TypeError, ValueError) as e:  # an override that does not fit
+    text = " ".join(error_text(e).replace("\n", "; ").split())
+    sys.exit(f"{program}: {_override(argv, e)}: {text}")
+  return rest
