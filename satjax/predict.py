@@ -244,11 +244,28 @@ def _depth_png(path: str, depth: np.ndarray, valid: np.ndarray) -> None:
     raise OSError(f"cv2 could not write {path}")
 
 
+def _remove_earlier_views(out_dir: str, count: int) -> None:
+  try:
+    with open(os.path.join(out_dir, "poses.json")) as f:
+      earlier = json.load(f)
+  except (OSError, ValueError):
+    return
+  if not isinstance(earlier, dict) or earlier.get("frame") != FRAME:
+    return  # not a poses.json of ours
+  for i in range(count, len(earlier.get("cameras", []))):
+    for name in (f"depth_{i}.png", f"depth_{i}_panel.png"):
+      if os.path.isfile(os.path.join(out_dir, name)):
+        os.remove(os.path.join(out_dir, name))
+
+
 def write_outputs(out_dir: str, inputs: Inputs, results: dict[str, Any], meta: dict[str, Any],
                   obj: objective.ObjectiveConfig) -> dict[str, Any]:
   """points.ply, poses.json, overlay.png, depth_<i>.png and depth_<i>_panel.png (module docstring);
-  returns the poses.json content."""
+  returns the poses.json content. The depth files of the views an earlier prediction into
+  out_dir had beyond this one's (its poses.json says how many) are removed, so OUT/ describes one
+  run; nothing predict did not write is touched."""
   os.makedirs(out_dir, exist_ok=True)
+  _remove_earlier_views(out_dir, len(inputs.paths))
   images = inputs.batch["images"][0]  # (N, H, W, 3)
   valid = results["valid"]
   viz.write_ply(os.path.join(out_dir, "points.ply"), results["points"][valid], images[valid])

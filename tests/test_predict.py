@@ -78,7 +78,13 @@ def _run(workdir, files, out, config=None, **overrides):
 
 
 def test_outputs_agree_with_each_other_in_the_tile_frame(trained, user_files, tmp_path):
+  # What an earlier prediction of three views left: its third view's depth files go.
+  (tmp_path / "poses.json").write_text(json.dumps({"frame": predict.FRAME, "cameras": [{}] * 3}))
+  for name in ("depth_2.png", "depth_2_panel.png", "depth_7.png"):
+    (tmp_path / name).write_text("earlier")
   poses = _run(trained, user_files, tmp_path)
+  assert not (tmp_path / "depth_2.png").exists() and not (tmp_path / "depth_2_panel.png").exists()
+  assert (tmp_path / "depth_7.png").read_text() == "earlier"  # not a view it wrote: kept
   assert poses == json.loads((tmp_path / "poses.json").read_text())
   for name in ("points.ply", "overlay.png", "depth_0.png", "depth_1.png", "depth_0_panel.png",
                "depth_1_panel.png"):
