@@ -107,8 +107,12 @@ def test_pi3_confidence_weights_the_splat(fixture_source):
   unweighted = jax.jit(lambda p: objective.predict(MODEL, obj, p, batch))(uniform)
   occupied = np.asarray(unweighted["bev_occupancy"]) > 1e-3
   assert occupied.any()
+  # Equal up to the rounding of two programs (two compiled Pi3 forwards place the points ~1e-6
+  # apart, and the splat's bilinear weights follow them): on an AMD EPYC (AVX2) 3e-5 in the
+  # features and 8e-5 relative in the occupancy. A weighting that did not cancel would move
+  # features of ~0.5 by ~0.1, and the occupancy by its factor 0.18.
   np.testing.assert_allclose(np.asarray(weighted["bev"])[occupied],
-                             np.asarray(unweighted["bev"])[occupied], rtol=1e-4, atol=1e-5)
+                             np.asarray(unweighted["bev"])[occupied], rtol=1e-4, atol=1e-4)
   np.testing.assert_allclose(weighted["bev_occupancy"],
-                             jax.nn.sigmoid(logit) * unweighted["bev_occupancy"], rtol=1e-5,
-                             atol=1e-7)
+                             jax.nn.sigmoid(logit) * unweighted["bev_occupancy"], rtol=5e-4,
+                             atol=1e-6)
