@@ -337,7 +337,7 @@ def _main(argv) -> None:
                 fov_deg=FLAGS.fov_deg, checkpoint_step=FLAGS.checkpoint_step,
                 min_confidence=FLAGS.min_confidence)
   except (ValueError, OSError) as e:  # bad input: the message names the flag or file
-    raise SystemExit(f"predict: {e}") from None
+    raise SystemExit(f"predict.py: {e}") from None  # as cli.parse_flags names it
   e, c = poses["estimate"], poses["correlation"]
   confidence = f", correlation confidence {c['confidence']:.3f}" if c else ""
   print(f"estimate: camera 0 at x={e['x']:.2f} m, y={e['y']:.2f} m, yaw "

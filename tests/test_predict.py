@@ -235,5 +235,5 @@ def test_the_command_line_writes_what_run_writes_and_names_bad_input(trained, us
 
   bad = _cli(trained, user_files, tmp_path / "bad", "--prior=1,2")
   assert bad.returncode == 1
-  assert "predict: --prior must be 3 finite numbers" in bad.stderr
+  assert "predict.py: --prior must be 3 finite numbers" in bad.stderr
   assert "Traceback" not in bad.stderr
