@@ -130,6 +130,7 @@ def test_the_ablation_sweep_takes_another_base_config():
 
 
 def test_a_tiny_sweep_trains_summarizes_and_resumes_without_redoing(tmp_path, monkeypatch):
+  train = trainer.train_and_evaluate
   common = {"eval.protocols": ("localization",), "mesh_shape": (1, 1), "total_steps": 2}
   spec = write_sweep(tmp_path / "sweep.py", [
       dict(name="a", config="configs/synthetic.py:smoke", overrides=common),
@@ -160,3 +161,16 @@ def test_a_tiny_sweep_trains_summarizes_and_resumes_without_redoing(tmp_path, mo
   (workdir / "b" / "eval" / "localization.json").unlink()  # b lost its results: b alone reruns
   sweep.run_sweep(spec, str(workdir))
   assert calls == [str(workdir / "b")]
+
+  # A finished run trained again by hand (train.py on its folder): no step is compiled or run,
+  # its final evaluation runs once more, and the logs keep one row of it, not two.
+  monkeypatch.setattr(trainer, "train_and_evaluate", train)
+  monkeypatch.setattr(trainer, "jit_train_step", None)
+  a = workdir / "a"
+  files = ("metrics.jsonl", "eval_metrics.jsonl", "eval/localization.json")
+  before = {name: (a / name).read_text() for name in files}
+  (a / "eval" / "localization.json").unlink()
+  run_a = sweep.build_runs(sweep.load_sweep(spec), str(workdir))[0]
+  train(run_a.config, run_a.workdir)
+  assert {name: (a / name).read_text() for name in files} == before
+  assert len(before["eval_metrics.jsonl"].splitlines()) == 1
