@@ -89,9 +89,14 @@ def pytest_generate_tests(metafunc):
     metafunc.parametrize("dataset_fixtures", roots, ids=[r.name for r in roots], scope="session")
 
 
-# The modules that take minutes (several trainings, subprocesses) start first, so that the workers
-# (pyproject's `-n 2`, one module at a time) finish together rather than one waiting on the last.
-SLOW_MODULES = ("test_trainer.py", "test_evaluate.py", "test_readme.py")
+# The modules that take minutes (trainings, subprocesses), slowest first, start before the rest, so
+# the workers (pyproject's `-n 2`, one module at a time) finish together rather than one waiting on
+# the last. pyproject turns off xdist's own order (most tests first), which would undo this one: it
+# started test_nuscenes' 235 quick tests first and left test_readme's 3 minutes for the end. Their
+# order is what a run of the suite took: test_trainer ~12 minutes of the ~36 both workers spend.
+SLOW_MODULES = ("test_trainer.py", "test_evaluate.py", "test_readme.py", "test_satmetric.py",
+                "test_sweep.py", "test_losses.py", "test_contract.py", "test_pi3.py",
+                "test_predict.py")
 
 
 def pytest_collection_modifyitems(items):
