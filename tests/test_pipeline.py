@@ -8,6 +8,7 @@ import re
 import cv2
 import grain
 import jax
+import ml_collections
 import numpy as np
 import pytest
 
@@ -408,10 +409,12 @@ def test_global_batch_is_sharded_over_data_axis():
   assert out["stats"] is batch["stats"]
 
 
-@pytest.mark.parametrize("size", [(28,), (28, 56.0), (0, 56)])
+@pytest.mark.parametrize("size", [(28,), 28, "28x56", (28, 56.0), (0, 56)])
 def test_image_size_must_be_height_and_width_in_pixels(size):
+  # A config of the user's own, whose image_size was never a tuple: its field is not typed.
+  cfg = ml_collections.ConfigDict({**_config().to_dict(), "image_size": size})
   with pytest.raises(ValueError, match=r"config.data.image_size must be \(height, width\)"):
-    pipeline.build_dataset(FakeSource(4), _config(image_size=size))
+    pipeline.build_dataset(FakeSource(4), cfg)
 
 
 def test_batch_size_must_divide_hosts():

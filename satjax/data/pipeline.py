@@ -367,7 +367,8 @@ class _Load(grain.transforms.MapWithIndex):
 
 def image_size(config) -> tuple[int, int]:
   """config.image_size as (height, width), refused naming the field unless two positive ints."""
-  size = tuple(config.image_size)
+  size = config.image_size
+  size = tuple(size) if np.ndim(size) == 1 else (size,)  # a scalar is refused below, not by tuple()
   if len(size) != 2 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool)
                                and v > 0 for v in size):
     raise ValueError(f"config.data.image_size must be (height, width) in pixels, got "
