@@ -208,6 +208,11 @@ def _world_points(pred: dict, which: str) -> np.ndarray:
   return np.einsum("bnij,bnhwj->bnhwi", rel[..., :3, :3], X) + rel[:, :, None, None, :3, 3]
 
 
+# The point-cloud protocols of a batch (pointcloud, ablation) measure the same scenes: while
+# `update_runs` updates them, the batch's pred holds under this key a memo per scene
+# (`metrics.scene_reconstruction_metrics`) that they share: the ground truth's k-d tree and
+# normals, and the rows both have ("Ours"), measured once.
+SCENE_MEMOS = "_scene_memos"
 RECONSTRUCTION_KEYS = tuple(f"{m}_{s}" for m in ("acc", "comp", "nc1", "nc2", "nc")
                             for s in ("mean", "median"))
 MIN_SCENE_POINTS = 32  # fewer valid GT points give no meaningful normals (k = 30 neighbours)
@@ -247,7 +252,10 @@ class PointCloud(_Protocol):
     rows = self.rows(pred)
     scenes = [({r: (points[b], scale) for r, (points, scale) in rows.items()}, gt[b],
                self._points_of(masks[b], int(index[b]))) for b in np.flatnonzero(ok)]
-    done = iter(metrics.batch_reconstruction_metrics(scenes, self.config.eval.icp_threshold))
+    memos = pred.get(SCENE_MEMOS)
+    memos = None if memos is None else [memos.setdefault(int(b), {}) for b in np.flatnonzero(ok)]
+    done = iter(metrics.batch_reconstruction_metrics(scenes, self.config.eval.icp_threshold,
+                                                     memos=memos))
     per = [next(done) if ok[b] else {} for b in range(len(sample))]
     for row in rows:
       values = {k: np.array([p[row][k] if p else 0.0 for p in per]) for k in RECONSTRUCTION_KEYS}
@@ -515,8 +523,7 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
         b = pipeline.make_global_batch(only_view_0(host_batch) if view0 else host_batch, batch_sh)
         held = held_for_inference(model, predict, params, b) if held is None else held
         outs[view0] = _host_rows(predict(held, b))
-      for run in runs.values():
-        run.update(host_batch, outs[run.view0_only])
+      update_runs(runs, host_batch, outs)
       if pictures is None:
         pictures = (host_batch, outs[min(outs)])  # all views where a protocol ran on them
     for name, run in runs.items():
@@ -536,6 +543,17 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
       with open(os.path.join(out_dir, f"{name}.md"), "w") as f:
         f.write(markdown_table(name, results[name]))
   return results
+
+
+def update_runs(runs: dict[str, "_Protocol"], host_batch: dict, outs: dict[bool, dict]) -> None:
+  """Every protocol's run updated with this host's batch and its prediction (outs: view0_only ->
+  the prediction's rows), the point-cloud protocols sharing what they both measure."""
+  for out in outs.values():
+    out[SCENE_MEMOS] = {}
+  for run in runs.values():
+    run.update(host_batch, outs[run.view0_only])
+  for out in outs.values():
+    del out[SCENE_MEMOS]  # the batch's trees and normals, not kept with its pictures
 
 
 def _pooled_sources(config: ml_collections.ConfigDict) -> dict[str, tuple[str, ...]]:

@@ -512,11 +512,16 @@ def reconstruction_metrics(pred_points, gt_points, mask, icp_threshold: Optional
 
 
 def scene_reconstruction_metrics(rows: Mapping[str, tuple[Any, bool]], gt_points, mask,
-                                 icp_threshold: Optional[float] = 0.1, normals_k: int = 30
-                                 ) -> dict[str, dict]:
+                                 icp_threshold: Optional[float] = 0.1, normals_k: int = 30,
+                                 memo: Optional[dict] = None) -> dict[str, dict]:
   """`reconstruction_metrics` of several predictions of one scene, {row: (pred_points,
   with_scale)} -> {row: its dict}: the ground truth's k-d tree and normals, the same for every
-  row, are computed once."""
+  row, are computed once.
+
+  memo: a dict kept for this scene (these gt_points, mask, icp_threshold and normals_k) across
+  calls, so that callers measuring other rows of the same scene share its ground truth's tree and
+  normals, and a row whose name it has already measured is taken from it, not measured again.
+  """
   gt, mask = np.asarray(gt_points), np.asarray(mask, bool)
   for pred in (np.asarray(p) for p, _ in rows.values()):
     if pred.shape != gt.shape or pred.shape[-1:] != (3,) or mask.shape != pred.shape[:-1]:
@@ -524,33 +529,41 @@ def scene_reconstruction_metrics(rows: Mapping[str, tuple[Any, bool]], gt_points
                        f"(..., 3) and mask {mask.shape} their leading shape")
   if not mask.any():
     raise ValueError("reconstruction_metrics: the mask has no valid point")
-  dst = gt[mask].astype(np.float64)  # (P, 3), row-major
-  tree = cKDTree(dst)
-  gt_normals = estimate_normals(dst, normals_k, tree)
-  out = {}
+  memo = {} if memo is None else memo
+  if "target" not in memo:
+    dst = gt[mask].astype(np.float64)  # (P, 3), row-major
+    tree = cKDTree(dst)
+    memo["target"] = dst, tree, estimate_normals(dst, normals_k, tree)
+  dst, tree, gt_normals = memo["target"]
+  done = memo.setdefault("rows", {})
   for row, (pred, with_scale) in rows.items():
+    if row in done:
+      continue
     src = np.asarray(pred)[mask].astype(np.float64)
     c, r, t = umeyama(src, dst, with_scale)
     src = c * src @ r.T + t
     if icp_threshold is not None:
       T, _, _ = icp_point_to_point(src, dst, icp_threshold, target_tree=tree)
       src = src @ T[:3, :3].T + T[:3, 3]
-    out[row] = accuracy_completion(src, dst, estimate_normals(src, normals_k), gt_normals, tree)
-  return out
+    done[row] = accuracy_completion(src, dst, estimate_normals(src, normals_k), gt_normals, tree)
+  return {row: done[row] for row in rows}
 
 
 def batch_reconstruction_metrics(scenes: Sequence[tuple[Mapping[str, tuple[Any, bool]], Any, Any]],
-                                 icp_threshold: Optional[float] = 0.1, normals_k: int = 30
-                                 ) -> list[dict[str, dict]]:
+                                 icp_threshold: Optional[float] = 0.1, normals_k: int = 30,
+                                 memos: Optional[Sequence[dict]] = None) -> list[dict[str, dict]]:
   """`scene_reconstruction_metrics` of every (rows, gt_points, mask) of `scenes`, in order, the
   scenes in threads: scipy's k-d tree queries and numpy's linear algebra release the GIL. One
   thread per scene up to the cores this process may use; each holds its scene's neighbourhoods,
-  (P, k, 3) float64 twice (0.5 GB at 5 x 224x336 points)."""
-  run = lambda scene: scene_reconstruction_metrics(*scene, icp_threshold, normals_k)
+  (P, k, 3) float64 twice (0.5 GB at 5 x 224x336 points). memos: one `memo` per scene."""
+  memos = [None] * len(scenes) if memos is None else memos
+  if len(memos) != len(scenes):
+    raise ValueError(f"batch_reconstruction_metrics: {len(memos)} memos for {len(scenes)} scenes")
+  run = lambda scene, memo: scene_reconstruction_metrics(*scene, icp_threshold, normals_k, memo)
   cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
   threads = max(1, min(len(scenes), cores or 1))
   with concurrent.futures.ThreadPoolExecutor(threads) as pool:
-    return list(pool.map(run, scenes))
+    return list(pool.map(run, scenes, memos))
 
 
 # --------------------------------------------------------------------------------------------------

@@ -23,7 +23,7 @@ import ml_collections
 import numpy as np
 import pytest
 
-from satjax import evaluate, objective, trainer
+from satjax import evaluate, metrics, objective, trainer
 from satjax.data import geo, pipeline, sources as data_sources
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -291,6 +291,25 @@ def test_ablation_rows_drop_the_satellite_and_the_correction():
   assert got["w/o Correction"]["acc_mean"] < 1e-4  # T' beta X: the moved GT
   assert got["Ours"]["acc_mean"] > 1e-2  # T' beta (X + 0.05 X): each view stretched by 5 %
   assert got["w/o Sat"]["acc_mean"] > 1e-2  # the baseline's points are 1.3 x the GT
+
+
+def test_pointcloud_and_ablation_on_one_batch_measure_ours_once_and_score_as_alone(monkeypatch):
+  config = hand_config()
+  batch, dense = hand_batch()
+  pred = hand_pred(config, batch, dense, dx=0.05, rigid=rigid_motion())
+  alone = {name: run_protocol(name, config, [(batch, dict(pred))])
+           for name in ("pointcloud", "ablation")}
+  normals = []  # one per cloud measured: a scene's ground truth, then a row's prediction
+  real = metrics.estimate_normals
+  monkeypatch.setattr(metrics, "estimate_normals", lambda *a: (normals.append(1), real(*a))[1])
+  runs = {name: evaluate.PROTOCOLS[name](config, {}) for name in alone}
+  evaluate.update_runs(runs, batch, {False: pred})
+  assert {name: run.result() for name, run in runs.items()} == alone
+  assert evaluate.SCENE_MEMOS not in pred
+  scenes = int(np.asarray(batch["sample_mask"]).sum())
+  # The ground truth, Ours, Ours GT scale, Pi3 GT scale, then w/o Sat and w/o Correction (alone:
+  # the ground truth and three rows each).
+  assert len(normals) == 6 * scenes
 
 
 # --------------------------------------------------------------------------------------------------

@@ -328,6 +328,33 @@ def test_the_rows_of_a_scene_share_the_ground_truth_and_score_as_alone(metric_fi
                                          mask)
 
 
+def test_a_scene_memo_shares_the_ground_truth_and_the_rows_measured(metric_fixtures, monkeypatch):
+  """Two calls on one scene with a memo (the pointcloud and ablation protocols of a batch): the
+  ground truth's normals once, a row both name measured once, every row as alone."""
+  _, arrays = _load(metric_fixtures, "mv_recon")
+  pred, gt, mask = arrays["pred_pts"].astype(np.float64), arrays["gt_pts"], arrays["valid_mask"]
+  alone = {name: metrics.reconstruction_metrics(points, gt, mask, with_scale=False)
+           for name, points in (("ours", pred), ("other", 0.9 * pred), ("third", 1.2 * pred))}
+  normals = []
+  real = metrics.estimate_normals
+  monkeypatch.setattr(metrics, "estimate_normals", lambda x, *a: (normals.append(len(x)),
+                                                                  real(x, *a))[1])
+  memo = {}
+  first = metrics.scene_reconstruction_metrics(
+      {"ours": (pred, False), "other": (0.9 * pred, False)}, gt, mask, memo=memo)
+  second = metrics.scene_reconstruction_metrics(
+      {"third": (1.2 * pred, False), "ours": (pred, False)}, gt, mask, memo=memo)
+  assert list(second) == ["third", "ours"] and second["ours"] is first["ours"]
+  assert len(normals) == 4  # the ground truth's, then one per row measured: ours, other, third
+  for name, got in {**first, **second}.items():
+    assert got == alone[name], name
+  both = metrics.batch_reconstruction_metrics([({"ours": (pred, False)}, gt, mask)] * 2,
+                                              memos=[memo, {}])
+  assert both[0]["ours"] is first["ours"] and both[1]["ours"] == alone["ours"]
+  with pytest.raises(ValueError, match="1 memos for 2 scenes"):
+    metrics.batch_reconstruction_metrics([({"ours": (pred, False)}, gt, mask)] * 2, memos=[memo])
+
+
 # --------------------------------------------------------------------------------------------------
 # Relative pose (Pi3 relpose)
 
