@@ -660,8 +660,13 @@ def _check_same_run(saved: dict, meta: dict, where: str, must_match: tuple[str, 
       seed = json.loads(m["config"]).get("seed") if "config" in m else "?"
       return repr(m["pi3_checkpoint"]) if m.get("pi3_checkpoint") else (
           f"a random base (config.seed = {seed})")
-    raise RunMismatchError(f"{where} was trained on {base(saved)}; this config's base, "
-                           f"{base(meta)}, has other weights (checkpoint.fingerprint)")
+    message = (f"{where} was trained on {base(saved)}; this config's base, {base(meta)}, has "
+               "other weights (checkpoint.fingerprint)")
+    if base(saved) == base(meta):  # both random, one seed: the draw itself came out otherwise
+      message += (". A random base is drawn again from the seed on every start, and its bits can "
+                  "differ with XLA_FLAGS, the jax version or the kind of machine: run where it "
+                  "was trained, or train on a base read from a file (config.init.pi3_checkpoint)")
+    raise RunMismatchError(message)
   if "config" not in saved:
     return
   flat = lambda c: {k: v for k, v in _flatten(json.loads(c)).items()
