@@ -14,7 +14,12 @@ alternated in one process `--repeats` times:
   rows together, scenes in threads   batch_reconstruction_metrics (what `evaluate` runs)
 
 Prints the median seconds per batch, the ratio to the first row, and whether every row's numbers
-equal the first's to the bit.
+equal the first's to the bit. A second table scores the batch as `pointcloud` and `ablation`
+together (their three rows each, "Ours" in both), alternated the same way:
+
+  apart              each protocol's batch_reconstruction_metrics on its own
+  sharing a memo     the two calls with one memo per scene (what `evaluate` runs): the GT's tree
+                     and normals once, "Ours" measured once
 """
 
 import argparse
@@ -32,6 +37,7 @@ from satjax import metrics  # noqa: E402
 from satjax.data import synthetic  # noqa: E402
 
 ROWS = {"Ours": (1.1, False), "Ours, GT scale": (0.3, True), "Pi3, GT scale": (0.25, True)}
+ABLATION_ROWS = {"w/o Sat": (1.3, False), "w/o Correction": (1.05, False)}  # and "Ours"
 
 
 def world_points(sample: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -49,7 +55,8 @@ def world_points(sample: dict) -> tuple[np.ndarray, np.ndarray]:
 
 
 def scenes(count: int, image_hw: tuple[int, int], views: int) -> list:
-  """[(rows, gt, mask)]: each row the truth under its own similarity, plus 2 % noise."""
+  """[(rows, gt, mask)]: each row (both protocols') the truth under its own similarity, plus 2 %
+  noise."""
   source = synthetic.SyntheticSource("test_cross_area", count, settings=synthetic.SyntheticSettings(
       image_hw=image_hw, num_frames=views))
   rng = np.random.default_rng(0)
@@ -57,7 +64,7 @@ def scenes(count: int, image_hw: tuple[int, int], views: int) -> list:
   for i in range(count):
     gt, mask = world_points(source[i])
     rows = {}
-    for name, (scale, with_scale) in ROWS.items():
+    for name, (scale, with_scale) in {**ROWS, **ABLATION_ROWS}.items():
       q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
       q *= np.sign(np.linalg.det(q))
       noise = 0.02 * np.abs(gt).mean() * rng.normal(size=gt.shape)
@@ -66,21 +73,51 @@ def scenes(count: int, image_hw: tuple[int, int], views: int) -> list:
   return out
 
 
+def protocol(batch, names):
+  """The batch with only the rows `names` of each scene: what one protocol scores."""
+  return [({name: rows[name] for name in names}, gt, mask) for rows, gt, mask in batch]
+
+
 def per_row(batch):
   return [{row: metrics.reconstruction_metrics(p, gt, mask, with_scale=s)
-           for row, (p, s) in rows.items()} for rows, gt, mask in batch]
+           for row, (p, s) in rows.items()} for rows, gt, mask in protocol(batch, ROWS)]
 
 
 def rows_together(batch):
-  return [metrics.scene_reconstruction_metrics(rows, gt, mask) for rows, gt, mask in batch]
+  return [metrics.scene_reconstruction_metrics(rows, gt, mask)
+          for rows, gt, mask in protocol(batch, ROWS)]
 
 
 def in_threads(batch):
-  return metrics.batch_reconstruction_metrics(batch)
+  return metrics.batch_reconstruction_metrics(protocol(batch, ROWS))
+
+
+def both(batch, memos=None):
+  """The pointcloud protocol's rows, then the ablation's, each call in threads."""
+  return [metrics.batch_reconstruction_metrics(protocol(batch, names), memos=memos)
+          for names in (ROWS, (*ABLATION_ROWS, "Ours"))]
 
 
 WAYS = {"per row, scene by scene": per_row, "rows together, scene by scene": rows_together,
         "rows together, scenes in threads": in_threads}
+BOTH = {"apart": both, "sharing a memo": lambda batch: both(batch, [{} for _ in batch])}
+
+
+def table(batch, ways: dict, repeats: int, header: str) -> None:
+  """Each way `repeats` times, alternated; its median, the ratio to the first and whether its
+  numbers are the first's."""
+  times, results = {w: [] for w in ways}, {}
+  for _ in range(repeats):
+    for way, fn in ways.items():
+      start = time.perf_counter()
+      results[way] = fn(batch)
+      times[way].append(time.perf_counter() - start)
+  anchor = statistics.median(times[next(iter(ways))])
+  first = results[next(iter(ways))]
+  print(f"| {header} | s / batch | ratio | numbers as the first row's |\n|---|---|---|---|")
+  for way in ways:
+    t = statistics.median(times[way])
+    print(f"| {way} | {t:.2f} | {t / anchor:.2f} | {'yes' if results[way] == first else 'NO'} |")
 
 
 def main(argv=None):
@@ -96,18 +133,9 @@ def main(argv=None):
   print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores; {args.scenes} "
         f"scenes of {args.views} x {image_hw[0]}x{image_hw[1]} ({points} GT points each), "
         f"{len(ROWS)} rows; median of {args.repeats}")
-  times, results = {w: [] for w in WAYS}, {}
-  for _ in range(args.repeats):
-    for way, fn in WAYS.items():
-      start = time.perf_counter()
-      results[way] = fn(batch)
-      times[way].append(time.perf_counter() - start)
-  anchor = statistics.median(times[next(iter(WAYS))])
-  first = results[next(iter(WAYS))]
-  print("| way | s / batch | ratio | numbers as the first row's |\n|---|---|---|---|")
-  for way in WAYS:
-    t = statistics.median(times[way])
-    print(f"| {way} | {t:.2f} | {t / anchor:.2f} | {'yes' if results[way] == first else 'NO'} |")
+  table(batch, WAYS, args.repeats, "way")
+  print()
+  table(batch, BOTH, args.repeats, "pointcloud and ablation")
 
 
 if __name__ == "__main__":
