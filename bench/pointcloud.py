@@ -1,6 +1,6 @@
 """The point-cloud protocols' metrics (`satjax.metrics`) on a batch of synthetic scenes.
 
-  python bench/pointcloud.py                  # 8 scenes of 2 x 112x224, 3 repeats (~2 min here)
+  python bench/pointcloud.py                  # 8 scenes of 2 x 112x224, 3 repeats (4-10 min)
   python bench/pointcloud.py --scenes=2 --repeats=1 --image=56,112
 
 The scenes are `test_cross_area` samples of the synthetic world; each has its ground-truth cloud
