@@ -533,7 +533,10 @@ def scene_reconstruction_metrics(rows: Mapping[str, tuple[Any, bool]], gt_points
   if "target" not in memo:
     dst = gt[mask].astype(np.float64)  # (P, 3), row-major
     tree = cKDTree(dst)
-    memo["target"] = dst, tree, estimate_normals(dst, normals_k, tree)
+    memo.update(scene=(gt, mask), target=(dst, tree, estimate_normals(dst, normals_k, tree)))
+  elif not all(np.array_equal(a, b) for a, b in zip(memo["scene"], (gt, mask))):
+    raise ValueError("scene_reconstruction_metrics: the memo is another scene's (its gt_points or "
+                     "mask differ)")
   dst, tree, gt_normals = memo["target"]
   done = memo.setdefault("rows", {})
   for row, (pred, with_scale) in rows.items():
