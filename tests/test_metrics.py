@@ -351,9 +351,10 @@ def test_a_scene_memo_shares_the_ground_truth_and_the_rows_measured(metric_fixtu
   both = metrics.batch_reconstruction_metrics([({"ours": (pred, False)}, gt, mask)] * 2,
                                               memos=[memo, {}])
   assert both[0]["ours"] is first["ours"] and both[1]["ours"] == alone["ours"]
+  other = mask.copy()
+  other.flat[np.flatnonzero(mask)[0]] = False  # one valid point fewer: another scene
   with pytest.raises(ValueError, match="the memo is another scene's"):
-    metrics.scene_reconstruction_metrics({"ours": (pred, False)}, gt, mask & (gt[..., 0] > 0),
-                                         memo=memo)
+    metrics.scene_reconstruction_metrics({"ours": (pred, False)}, gt, other, memo=memo)
   with pytest.raises(ValueError, match="1 memos for 2 scenes"):
     metrics.batch_reconstruction_metrics([({"ours": (pred, False)}, gt, mask)] * 2, memos=[memo])
 
