@@ -662,10 +662,12 @@ def _check_same_run(saved: dict, meta: dict, where: str, must_match: tuple[str, 
           f"a random base (config.seed = {seed})")
     message = (f"{where} was trained on {base(saved)}; this config's base, {base(meta)}, has "
                "other weights (checkpoint.fingerprint)")
-    if base(saved) == base(meta):  # both random, one seed: the draw itself came out otherwise
+    if base(saved) == base(meta) and not meta.get("pi3_checkpoint"):  # one seed, drawn otherwise
       message += (". A random base is drawn again from the seed on every start, and its bits can "
                   "differ with XLA_FLAGS, the jax version or the kind of machine: run where it "
                   "was trained, or train on a base read from a file (config.init.pi3_checkpoint)")
+    elif base(saved) == base(meta):
+      message += ": the file has changed since the run was trained"
     raise RunMismatchError(message)
   if "config" not in saved:
     return

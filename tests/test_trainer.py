@@ -196,6 +196,10 @@ def test_a_resume_checks_the_base_by_its_values_and_allows_moved_data():
   with pytest.raises(ValueError, match=r"trained on a random base \(config.seed = 0\); .* has other "
                                        r"weights .*drawn again from the seed.*XLA_FLAGS"):
     trainer._check_resumable(random, {**random, "base_fingerprint": "cd"}, "ckpts", 5)
+  with pytest.raises(ValueError, match=r"'/x/model.safetensors', has other weights "
+                                       r"\(checkpoint.fingerprint\): the file has changed") as info:
+    trainer._check_resumable(saved, {**saved, "base_fingerprint": "cd"}, "ckpts", 5)
+  assert "random base" not in str(info.value)
   moved["data"]["batch_size"] = 4
   with pytest.raises(ValueError,
                      match="step 5 in ckpts .* config.data.batch_size = 2 there, 4 now"):
