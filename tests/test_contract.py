@@ -56,6 +56,9 @@ def test_initial_model_pose_is_the_query_camera_without_noise(name, fixture_sour
   np.testing.assert_allclose(geo.ground_pose(pose), geo.ground_pose(truth), atol=1e-4)
   np.testing.assert_allclose(pose[2, 3], MODEL.height_prior, atol=1e-5)
   np.testing.assert_allclose(geo.ground_pose(truth), np.asarray(batch["gps_true"][0]), atol=1e-4)
+  # The ground plane is z = 0: camera 0 stands above it as high as a car's camera, where the
+  # height prior starts C and the BEV band expects the road (not on the road itself).
+  assert 0.5 < truth[2, 3] < 2 * MODEL.height_prior, f"{name}: camera 0 at z = {truth[2, 3]}"
   # Every term is finite and each counts what it should: no depth on Oxford (and KITTI here,
   # depth='none'), so no scale term; the rotation term counts the real views.
   assert np.isfinite(float(total))

@@ -48,6 +48,10 @@ ROTATION_MARGIN_PX = 1200                    # the peers crop this much before r
 FX, FY, CX, CY = 964.828979, 964.828979, 643.788025, 484.407990
 CROP_X0 = 40
 GROUND_WH = (1200, 800)
+# The Bumblebee rides on the roof of a Nissan LEAF (1.55 m tall); its height above the road is
+# not published, so the KITTI camera's 1.65 m (the model's height_prior) stands in for it. The
+# satellite frame's ground plane is z = 0 (docs/conventions.md): the BEV band keeps points near it.
+CAMERA_HEIGHT_M = 1.65
 DEFAULT_IMAGE_HW = (154, 231)                # Boosting's input size
 
 LIST_FILES = {"train": "training.txt", "val": "validation.txt", "test1": "test1_j.txt",
@@ -184,12 +188,13 @@ class CrossViewOxford:
     passes (len = n * epochs): fresh noise per pass.
   heading_up: rotate the patch by yaw_deg - 90 (OpenCV, CCW) so the vehicle faces up (known
     orientation, ECCV/Boosting); False keeps it north-up (CCVPE).
-  camera_height_m: the Bumblebee's height above the road is not published; z = this value.
+  camera_height_m: the camera's height above the road, the z of its pose (not published;
+    CAMERA_HEIGHT_M by default).
   """
 
   def __init__(self, root, split="train", satellite_size=SAT_SIZE, noise=None, seed=0, epochs=1, *,
                list_dir=None, image_hw=DEFAULT_IMAGE_HW, heading_up=True,
-               peer_compatible_intrinsics=False, camera_height_m=0.0):
+               peer_compatible_intrinsics=False, camera_height_m=CAMERA_HEIGHT_M):
     self.root = pathlib.Path(root)
     self.map_path = self.root / "satellite_map_new.png"
     if not self.map_path.is_file():
