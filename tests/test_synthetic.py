@@ -276,14 +276,18 @@ def test_cross_area_has_other_scales_and_buildings():
   assert height["test_cross_area"] > 2 * height["train"]
 
 
-def test_lat_lon_through_web_mercator(train0):
-  ref_lat, ref_lon = syn.REFERENCE_LAT_LON["train"]
-  mx, my = geo.latlon_to_mercator(*train0["lat_lon"])
-  rx, ry = geo.latlon_to_mercator(ref_lat, ref_lon)
-  k = math.cos(math.radians(ref_lat))                       # local metres per Mercator metre
-  np.testing.assert_allclose([(mx - rx) * k, (my - ry) * k], train0["cam_to_world"][0, :2, 3],
-                             atol=1e-3)
-  assert abs(train0["lat_lon"][0] - ref_lat) < 1e-3 and abs(train0["lat_lon"][1] - ref_lon) < 1e-3
+def test_lat_lon_is_the_true_camera_whatever_the_noise():
+  # The noise moves the patch, not the camera: every draw, and the cached source's, puts camera 0
+  # at the split's reference point.
+  want = syn.REFERENCE_LAT_LON["test_cross_area"]
+  src = syn.SyntheticSource("test_cross_area", num_samples=2, settings=SMALL, noise="train",
+                            epochs=2)
+  cached = syn.SyntheticSource("test_cross_area", num_samples=2, settings=SMALL, noise="train",
+                               epochs=2, cache=True)
+  draws = [s[i] for s in (src, cached) for i in (1, 3)]          # record 1, two noise draws
+  assert not np.allclose(draws[0]["gps_noisy"], draws[1]["gps_noisy"])
+  for s in draws:
+    np.testing.assert_array_equal(s["lat_lon"], want)
 
 
 def test_source_protocol_and_errors():

@@ -42,9 +42,9 @@ SPLITS = ("train", "test_same_area", "test_cross_area")
 _SPLIT_IDS = {name: i for i, name in enumerate(SPLITS)}
 _STREAM_SCENE, _STREAM_TRAIN_NOISE, _STREAM_EVAL_NOISE = 0, 1, 2
 
-# Reference origins (lat, lon degrees) of the satellite patch centre of every sample of a split. The
-# same area for train and test_same_area (Karlsruhe, where KITTI was driven), another for
-# test_cross_area.
+# Where camera 0 of every sample of a split truly stands (lat, lon degrees), wherever the GPS noise
+# puts the patch: each scene is a world of its own around it. The same area for train and
+# test_same_area (Karlsruhe, where KITTI was driven), another for test_cross_area.
 REFERENCE_LAT_LON = {
     "train": (49.015, 8.43),
     "test_same_area": (49.015, 8.43),
@@ -681,11 +681,6 @@ def render(scene: Scene, scale: float, noise: np.ndarray, settings: SyntheticSet
   sat, sat_labels = _render_satellite(scene, world, settings)
   sat = np.clip(sat, 0.0, 1.0).transpose(1, 2, 0)
 
-  # lat/lon of camera 0: W metres -> Mercator metres (stretched by 1 / cos lat_ref) around the
-  # reference origin.
-  mx, my = geo.latlon_to_mercator(*reference_lat_lon)
-  k = geo.mercator_scale(reference_lat_lon[0])
-  lat, lon = geo.mercator_to_latlon(mx + c2w[0, 0, 3] / k, my + c2w[0, 1, 3] / k)
   return {
       "images": images,
       "depth": depth,
@@ -695,7 +690,7 @@ def render(scene: Scene, scale: float, noise: np.ndarray, settings: SyntheticSet
       "meters_per_pixel": np.float32(settings.meters_per_pixel),
       "gps_noisy": np.array([0.0, 0.0, geo.wrap_angle(psi0 + noise[2])], np.float32),  # x, y m, rad
       "gps_true": geo.ground_pose(c2w[0]).astype(np.float32),
-      "lat_lon": np.array([lat, lon], np.float64),  # float64: a float32 degree step is ~0.4 m
+      "lat_lon": np.array(reference_lat_lon, np.float64),  # the truth: the noise moves the patch
       # Only the synthetic world has these.
       "scale": np.float32(scale),
       "noise": noise.astype(np.float32),          # forward m, left m, yaw rad: localisation label
