@@ -8,7 +8,9 @@ A sweep file defines `get_sweep(arg=None) -> list[dict]`, one dict per run:
   config     the config file and its argument, as --config takes them: "configs/synthetic.py:smoke"
   overrides  optional {dotted key: value}, each becoming --config.KEY=VALUE: a str as typed on a
              command line, any other value as its repr (so tuples stay tuples)
-Flags after `--` are appended to every run's command line (the last value of a key wins).
+Flags after `--` are added to every run's command line, and the last value of a key wins: a flag
+that a later one sets again, or sets a parent of, is left out, so each key is set once (a tuple is
+one value, --config.mesh_shape='(1, 1)', not a flag per item).
 
 Every run is a `python train.py` command line, and the sweep builds every run's config from it with
 train.py's own parser (config file, overrides, lock) before the first run starts, so a typo in any
@@ -88,6 +90,14 @@ def override_flag(key: str, value: Any) -> str:
   return f"--config.{key}={value if isinstance(value, str) else repr(value)}"
 
 
+def last_wins(overrides: list[str]) -> list[str]:
+  """The --config.KEY[=VALUE] flags less those a later one replaces (its key or a parent's):
+  ml_collections would join a tuple field's repeated values and refuse a parent after its child."""
+  keys = [f.partition("=")[0].removeprefix("--config.") for f in overrides]
+  return [f for i, (f, key) in enumerate(zip(overrides, keys))
+          if not any(key == later or key.startswith(later + ".") for later in keys[i + 1:])]
+
+
 def parse_train_flags(argv: list[str]) -> tuple[ml_collections.ConfigDict, str]:
   """(config, workdir) as train.py parses its flags `argv` (without the program name)."""
   argv = ["train.py", *argv]
@@ -110,8 +120,9 @@ def build_runs(entries: list[dict[str, Any]], workdir: str, extra_flags: tuple[s
   runs = []
   for entry in entries:
     name, run_dir = entry["name"], os.path.join(workdir, entry["name"])
+    overrides = [override_flag(k, v) for k, v in (entry.get("overrides") or {}).items()]
     argv = (f"--config={entry['config']}", f"--workdir={run_dir}",
-            *(override_flag(k, v) for k, v in (entry.get("overrides") or {}).items()), *extra_flags)
+            *last_wins([*overrides, *extra_flags]))
     try:
       config_file = entry["config"].partition(":")[0]
       if not os.path.isfile(config_file):

@@ -96,6 +96,27 @@ def test_overrides_of_every_type_survive_the_command_line():
   assert config.objective.meters_per_pixel == 2.0  # a FieldReference follows its source
 
 
+def test_the_last_flag_of_a_key_wins_and_each_key_is_set_once():
+  # Given twice, ml_collections joins a tuple field's values, ('localization', 'mono_depth'), and
+  # refuses a parent after its child; the sweep drops a flag that a later one replaces.
+  from configs import synthetic
+  group = {**synthetic.get_config("smoke").optim.groups.metric.to_dict(), "learning_rate": 2e-3}
+  overrides = {"eval.protocols": ("localization",), "mesh_shape": (1, 1), "seed": 3,
+               "optim.groups.metric.learning_rate": 3e-4}
+  extra = ("--config.eval.protocols=('mono_depth',)", "--config.mesh_shape=(1,1)",
+           "--config.total_steps=5", "--config.total_steps=7",
+           f"--config.optim.groups.metric={group!r}")
+  run, = sweep.build_runs([dict(name="a", config="configs/synthetic.py:smoke",
+                                overrides=overrides)], "out", extra, check_paths=False)
+  for config in (run.config, parse_like_train_py(shlex.split(run.command)[1:])[0]):
+    assert config.eval.protocols == ("mono_depth",) and config.mesh_shape == (1, 1)
+    assert config.total_steps == 7 and config.seed == 3
+    assert config.optim.groups.metric.to_dict() == group
+  keys = [a.partition("=")[0] for a in run.argv]
+  assert len(keys) == len(set(keys)), run.argv
+  assert run.argv[2:] == ("--config.seed=3", *extra[:2], *extra[3:])
+
+
 def test_printed_commands_parse_back_to_the_sweeps_configs(tmp_path):
   from configs import synthetic
   workdir = tmp_path / "a sweep"  # a space: the commands must quote
