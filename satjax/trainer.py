@@ -456,7 +456,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   start = int(start or 0)
   # (A run of an older version may have trained on past last_step: it is finished where it is.)
   end = max(start, last_step if stop_after is None else min(last_step, int(stop_after)))
-  log = writer.MetricWriter(workdir)
+  log = writer.MetricWriter(workdir, purge_step=start + 1 if start else None)
   log.write_config(config)
   # The logs hold what the steps up to `start` wrote (a run that died wrote more), and no
   # evaluation that will run again (a finished run's final one).

@@ -30,15 +30,18 @@ def _plain(value: Any) -> Any:
 
 
 class MetricWriter:
+  """purge_step: a resumed run's first step; TensorBoard hides what earlier event files hold of
+  it and later steps (a run that died after its last save wrote them), as metrics.jsonl drops
+  them."""
 
-  def __init__(self, workdir: str | os.PathLike):
+  def __init__(self, workdir: str | os.PathLike, purge_step: int | None = None):
     self.active = jax.process_index() == 0
     self.workdir = os.fspath(workdir)
     self._tb = None
     if self.active:
       os.makedirs(self.workdir, exist_ok=True)
       from tensorboardX import SummaryWriter
-      self._tb = SummaryWriter(os.path.join(self.workdir, "tensorboard"))
+      self._tb = SummaryWriter(os.path.join(self.workdir, "tensorboard"), purge_step=purge_step)
 
   def write_config(self, config) -> None:
     """The resolved config as config.json (what was run, overrides included)."""

@@ -175,11 +175,27 @@ def test_resume_is_bit_identical(straight, tmp_path, monkeypatch):
   skipped = [r["num_skipped"] for r in rows(workdir)]
   assert 0 < skipped[1] < skipped[-1], skipped  # skips before and after the resume, all counted
   assert (tmp_path / "eval_metrics.jsonl").read_text() == ""
+  # TensorBoard's events of the first run past step 2 are purged from step 3 on by the second's.
+  first, second = sorted((tmp_path / "tensorboard").iterdir(), key=lambda p: p.stat().st_mtime)
+  starts = [e.step for e in tensorboard_events(second) if e.session_log.status == 1]  # START
+  assert starts == [3] and not [e for e in tensorboard_events(first) if e.session_log.status]
+
+
+def tensorboard_events(path):
+  """The events of one TensorBoard file (TFRecord framing: length, its CRC, data, CRC)."""
+  from tensorboardX.proto import event_pb2
+  data, i, events = path.read_bytes(), 0, []
+  while i < len(data):
+    n = int.from_bytes(data[i:i + 8], "little")
+    events.append(event_pb2.Event.FromString(data[i + 12:i + 12 + n]))
+    i += 12 + n + 4
+  return events
 
 
 def test_a_resume_checks_the_base_by_its_values_and_allows_moved_data():
-  config = json.dumps({"seed": 0, "data": {"batch_size": 2}, "train_data": {"a": {"args": {
-      "root": "/old", "satmap_dir": "/old/sat"}}}, "eval": {"batch_size": 8}})
+  config = json.dumps({"seed": 0, "data": {"batch_size": 2, "meters_per_pixel": 0.2},
+                       "train_data": {"a": {"args": {"root": "/old", "satmap_dir": "/old/sat"}}},
+                       "eval": {"batch_size": 8}})
   saved = {"base_fingerprint": "ab", "pi3_checkpoint": "/x/model.safetensors", "total_steps": 10,
            "config": config}
   moved = json.loads(config)
