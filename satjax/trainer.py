@@ -622,11 +622,13 @@ def _run_meta(config: ml_collections.ConfigDict, pi3: Any) -> dict[str, Any]:
 
 # What a resumed run's config must share with its checkpoints' (blocks, and fields in them that
 # may change: speed and memory only; data that moved; the base is compared by its fingerprint),
-# and what an evaluation's must (the model it rebuilds around the checkpoint).
+# and what an evaluation's must (the model it rebuilds around the checkpoint, and the satellite
+# patch it was trained to read: the metres a patch pixel covers set the scale beta learns).
 RESUME_MUST_MATCH = ("task", "seed", "data", "train_data", "optim", "model", "objective")
 RESUME_MAY_CHANGE = ("data.num_threads", "data.prefetch_buffer_size", "data.worker_buffer_size",
                      "model.pi3.remat")
-EVAL_MUST_MATCH = ("task", "model")
+EVAL_MUST_MATCH = ("task", "model", "data.meters_per_pixel", "data.satellite_size",
+                   "data.satellite_alignment")
 EVAL_MAY_CHANGE = ("model.pi3.remat", "model.pi3.compute_dtype")
 
 
@@ -647,7 +649,7 @@ def _check_resumable(saved: dict, meta: dict, folder: str, step: int) -> None:
 
 def _check_evaluable(saved: dict, meta: dict, folder: str, step: int) -> None:
   """An evaluation rebuilds the run's model around its checkpoint: the same base, task and model
-  (its compute dtype may change)."""
+  (its compute dtype may change), fed the satellite patches it was trained on."""
   _check_same_run(saved, meta, f"the checkpoint of step {step} in {folder}", EVAL_MUST_MATCH,
                   EVAL_MAY_CHANGE,
                   "Evaluate with the config the run was trained with (DIR/config.json shows it)")
@@ -672,7 +674,7 @@ def _check_same_run(saved: dict, meta: dict, where: str, must_match: tuple[str, 
   if "config" not in saved:
     return
   flat = lambda c: {k: v for k, v in _flatten(json.loads(c)).items()
-                    if k.split(".")[0] in must_match}
+                    if any(k == m or k.startswith(m + ".") for m in must_match)}
   old, new = flat(saved["config"]), flat(meta["config"])
   moved = lambda k: k.endswith((".root", "_dir"))  # where data lives, not what it is
   differ = sorted(k for k in set(old) | set(new)

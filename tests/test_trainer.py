@@ -220,6 +220,10 @@ def test_a_resume_checks_the_base_by_its_values_and_allows_moved_data():
   with pytest.raises(ValueError,
                      match="step 5 in ckpts .* config.data.batch_size = 2 there, 4 now"):
     trainer._check_resumable(saved, {**now, "config": json.dumps(moved)}, "ckpts", 5)
+  trainer._check_evaluable(saved, {**now, "config": json.dumps(moved)}, "ckpts", 5)  # eval may
+  moved["data"]["meters_per_pixel"] = 0.4  # but not read patches of another ground resolution
+  with pytest.raises(ValueError, match="config.data.meters_per_pixel = 0.2 there, 0.4 now"):
+    trainer._check_evaluable(saved, {**now, "config": json.dumps(moved)}, "ckpts", 5)
 
 
 def test_training_ends_with_the_last_stage_that_trains_something():
