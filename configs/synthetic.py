@@ -10,10 +10,14 @@ line every 50 steps, then evaluates on test_cross_area and prints the tables and
   ablation=nosat|nocorrection   the paper's Table 6 switches
 """
 
+import os
+
 from configs import common
 from satjax.models import satmetric
 
-BASE_CHECKPOINT = "checkpoints/synthetic_base"
+# The shipped base, found from this file: train.py may run from any folder.
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+BASE_CHECKPOINT = os.path.join(REPO, "checkpoints", "synthetic_base")
 
 
 def get_config(arg=None):

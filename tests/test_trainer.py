@@ -495,6 +495,16 @@ def test_data_root_is_the_root_of_every_split_without_its_own(name):
   assert set(roots().values()) == {"/elsewhere", "/only/here"}
 
 
+def test_the_shipped_base_is_found_from_any_folder(tmp_path, monkeypatch):
+  from configs import synthetic
+  monkeypatch.chdir(tmp_path)
+  sources.check_paths(synthetic.get_config())
+  config = synthetic.get_config()
+  config.init.pi3_checkpoint = "checkpoints/other"
+  with pytest.raises(FileNotFoundError, match=f"relative to the current folder, {tmp_path}"):
+    sources.check_paths(config)
+
+
 def test_a_missing_dataset_root_stops_before_anything_compiles(tmp_path):
   from configs import kitti
   config = kitti.get_config("variant=tiny")

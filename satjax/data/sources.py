@@ -103,9 +103,10 @@ def check_paths(config: ml_collections.ConfigDict,
   init = config.get("init", {})
   path = init.get("pi3_checkpoint")
   if path and not os.path.exists(path):
+    relative = "" if os.path.isabs(path) else f" (relative to the current folder, {os.getcwd()})"
     raise FileNotFoundError(
-        f"config.init.pi3_checkpoint = {path!r} does not exist. Download model.safetensors from "
-        "https://huggingface.co/yyfz233/Pi3 (CC BY-NC 4.0) and pass "
+        f"config.init.pi3_checkpoint = {path!r} does not exist{relative}. Download "
+        "model.safetensors from https://huggingface.co/yyfz233/Pi3 (CC BY-NC 4.0) and pass "
         "--config.init.pi3_checkpoint=<its path> (or a folder that satjax.models.convert wrote).")
 
 
