@@ -16,7 +16,7 @@ import time
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from satjax import cli, evaluate, trainer
+from satjax import cli, evaluate, sharding, trainer
 from satjax.data import sources
 
 config_flags.DEFINE_config_file("config", None, "the run's config file", lock_config=True)
@@ -44,6 +44,10 @@ def main(argv):
     sys.exit(f"eval.py: unknown --protocol {unknown}; known: {sorted(evaluate.PROTOCOLS)}")
   if FLAGS.multihost or FLAGS.coordinator_address:
     trainer.initialize_distributed(FLAGS.coordinator_address, FLAGS.num_processes, FLAGS.process_id)
+  try:
+    evaluate.check_config(config, protocols, sharding.make_mesh(tuple(config.mesh_shape)))
+  except ValueError as e:
+    sys.exit(f"eval.py: {e}")
   # What restoring needs, checked first: a message and exit 1, not a traceback. Without opening
   # the checkpoints: Orbax would create a missing folder, and its clean-up thread, still running
   # at an early exit, prints one.

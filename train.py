@@ -39,8 +39,8 @@ def main(argv):
     sys.exit(f"train.py: {e}")
   try:
     trainer.train_and_evaluate(FLAGS.config, FLAGS.workdir)
-  except trainer.RunMismatchError as e:  # a resume with another config
-    sys.exit(f"train.py: {e}")
+  except (trainer.ConfigError, trainer.DataExhaustedError, FloatingPointError) as e:
+    sys.exit(f"train.py: {e}")  # a config that cannot run, data that ran out, a non-finite loss
   except KeyboardInterrupt:
     # XLA may be compiling on threads of its own: a normal interpreter exit tears them down
     # mid-work (a segfault). The step loop has already let a save in flight finish.

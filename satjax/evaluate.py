@@ -492,16 +492,11 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
   from satjax import sharding, static_config
   from satjax.data import sources as data_sources
   protocols = tuple(config.eval.protocols if protocols is None else protocols)
-  unknown = [p for p in protocols if p not in PROTOCOLS]
-  if unknown:
-    raise ValueError(f"unknown evaluation protocol(s) {unknown}; known: {sorted(PROTOCOLS)}")
+  mesh = sharding.make_mesh(tuple(config.mesh_shape)) if mesh is None else mesh
+  check_config(config, protocols, mesh)
   pooled = _pooled_sources(config)
   model = static_config.to_dataclass(satmetric.SatMetricConfig, config.model)
   obj = _objective_config(config)
-  mesh = sharding.make_mesh(tuple(config.mesh_shape)) if mesh is None else mesh
-  if config.eval.batch_size % mesh.devices.size:
-    raise ValueError(f"config.eval.batch_size ({config.eval.batch_size}) must be divisible by the "
-                     f"{mesh.devices.size} devices of the mesh {dict(mesh.shape)}")
   batch_sh = sharding.batch_sharding(mesh)
   predict = make_predict(model, obj, batch_sh)
   files = load_prediction_files(config)
@@ -554,6 +549,25 @@ def update_runs(runs: dict[str, "_Protocol"], host_batch: dict, outs: dict[bool,
     run.update(host_batch, outs[run.view0_only])
   for out in outs.values():
     del out[SCENE_MEMOS]  # the batch's trees and normals, not kept with its pictures
+
+
+def check_config(config: ml_collections.ConfigDict, protocols: tuple[str, ...],
+                 mesh: jax.sharding.Mesh) -> None:
+  """What `evaluate` would refuse, raised (ValueError naming the field) before a checkpoint is
+  read: a model to evaluate, known protocols, a batch the devices divide, pooled blocks."""
+  if config.task != "metric":
+    raise ValueError(f"config.task = {config.task!r}: only the metric model is evaluated (a "
+                     "base is what a metric config's init.pi3_checkpoint takes)")
+  if not protocols:
+    raise ValueError(f"no protocol to run: config.eval.protocols is empty; name some (known: "
+                     f"{sorted(PROTOCOLS)})")
+  unknown = [p for p in protocols if p not in PROTOCOLS]
+  if unknown:
+    raise ValueError(f"unknown evaluation protocol(s) {unknown}; known: {sorted(PROTOCOLS)}")
+  if config.eval.batch_size % mesh.devices.size:
+    raise ValueError(f"config.eval.batch_size ({config.eval.batch_size}) must be divisible by the "
+                     f"{mesh.devices.size} devices of the mesh {dict(mesh.shape)}")
+  _pooled_sources(config)
 
 
 def _pooled_sources(config: ml_collections.ConfigDict) -> dict[str, tuple[str, ...]]:

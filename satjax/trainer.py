@@ -380,10 +380,17 @@ def quiet_library_logs() -> None:
 def resolve_total_steps(config: ml_collections.ConfigDict, train: dict | None = None) -> int:
   """config.total_steps, or for -1 one pass over the training sources (their noise epochs
   included)."""
-  if int(config.total_steps) >= 0:
+  if int(config.total_steps) > 0:
     return int(config.total_steps)
+  if int(config.total_steps) == 0:
+    raise ValueError("config.total_steps = 0: nothing to train (-1 trains one pass over the data)")
   train = data_sources.train_sources(config)[0] if train is None else train
-  return sum(len(s) for s in train.values()) // config.data.batch_size
+  samples = sum(len(s) for s in train.values())
+  if samples < config.data.batch_size:
+    raise ValueError(f"config.total_steps = -1 (one pass) is no step: the training sources hold "
+                     f"{samples} samples, fewer than config.data.batch_size = "
+                     f"{config.data.batch_size}")
+  return samples // config.data.batch_size
 
 
 def trained_until(setup: Setup) -> int:
@@ -396,6 +403,10 @@ def trained_until(setup: Setup) -> int:
   stages = [s for s, (first, end) in bounds.items() if end > first]  # those with steps
   trains = {s: bool(held & set(optim.live_groups(setup.optim, s))) for s in stages}
   live = [s for s in stages if trains[s]]
+  starved = [s for s, fraction in setup.optim.stages if fraction > 0 and s not in stages]
+  if starved:  # a smoke test's few steps, rounded: said, not refused
+    logging.warning("stage(s) %s of config.optim.stages get no step of total_steps = %d",
+                    starved, setup.total_steps)
   if not live:
     raise ValueError("no stage of config.optim.stages with steps trains a parameter (every "
                      f"group of {stages} is empty)")
@@ -405,6 +416,28 @@ def trained_until(setup: Setup) -> int:
                      f"{[optim.live_groups(setup.optim, s) for s in empty]} match none) but come "
                      "before a stage that does: give them a parameter or a fraction of 0")
   return bounds[live[-1]][1]
+
+
+def check_intervals_and_batches(config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh
+                                ) -> None:
+  """The step intervals are positive and the batches split over the mesh's devices (a zero
+  interval or an odd eval batch would otherwise fail after the compile, or after training)."""
+  intervals = {"log_every_steps": config.log_every_steps,
+               "checkpoint.every_steps": config.checkpoint.every_steps}
+  for field, value in intervals.items():
+    if int(value) < 1:
+      raise ValueError(f"config.{field} must be >= 1, got {value}")
+  if int(config.eval_every_steps or 0) < 0:
+    raise ValueError(f"config.eval_every_steps must be >= 0 (0: only at the end), got "
+                     f"{config.eval_every_steps}")
+  devices = mesh.devices.size
+  batches = [("data.batch_size", config.data.batch_size)]
+  if config.task == "metric" and config.eval.protocols:
+    batches.append(("eval.batch_size", config.eval.batch_size))
+  for field, size in batches:
+    if int(size) % devices:
+      raise ValueError(f"config.{field} ({size}) must be divisible by the {devices} devices of "
+                       f"the mesh {dict(mesh.shape)}: the batch is split over them")
 
 
 def final_step(config: ml_collections.ConfigDict) -> int:
@@ -423,16 +456,19 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   t_start = time.perf_counter()
   workdir = os.path.abspath(workdir)
   data_sources.check_paths(config)  # missing data or checkpoints stop here, before compiling
-  train, weights = data_sources.train_sources(config)
-  total_steps = resolve_total_steps(config, train)
-  setup = make_setup(config, total_steps)
+  try:  # what only reads the config, opens the data and shapes the model: nothing written yet
+    train, weights = data_sources.train_sources(config)
+    total_steps = resolve_total_steps(config, train)
+    setup = make_setup(config, total_steps)
+    last_step = trained_until(setup)  # total_steps, unless the last stages train nothing
+    check_intervals_and_batches(config, setup.mesh)
+    data_it = iter(pipeline.build_dataset(train, config.data, weights=weights))
+    pi3 = load_base(setup, config)  # before the checkpoint folder: a bad base leaves none behind
+  except ValueError as e:
+    raise ConfigError(str(e)) from e
   task = setup.task
-  last_step = trained_until(setup)  # total_steps, unless the last stages train nothing
   logging.info("parameter groups:\n%s", optim.describe(setup.param_shapes, setup.labels))
-
-  data_it = iter(pipeline.build_dataset(train, config.data, weights=weights))
   bounds = optim.stage_bounds(setup.optim, total_steps)
-  pi3 = load_base(setup, config)  # before the checkpoint folder: a bad base leaves none behind
   ckpt = checkpoint.Checkpointer(os.path.join(workdir, "checkpoints"), config.checkpoint.keep,
                                  keep_steps=[end for _, end in bounds.values()][:-1])
   meta = {**_run_meta(config, pi3), "task": task.kind, "total_steps": total_steps}
@@ -465,8 +501,18 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   _truncate_log(os.path.join(workdir, "eval_metrics.jsonl"), start - (start == end and final))
 
   batch_sh = sharding.batch_sharding(setup.mesh)
-  next_batch = lambda: pipeline.make_global_batch(next(data_it), batch_sh)
-  batch = next_batch() if start < end else None
+
+  def next_batch(step: int) -> dict:
+    try:
+      return pipeline.make_global_batch(next(data_it), batch_sh)
+    except StopIteration:
+      raise DataExhaustedError(
+          f"the training data ran out before step {step + 1} of {last_step}: "
+          f"config.data.num_epochs = {config.data.num_epochs} passes over the "
+          f"{sum(len(s) for s in train.values())} training samples; raise it (-1 repeats "
+          "forever) or lower config.total_steps. Every checkpoint saved is complete.") from None
+
+  batch = next_batch(start) if start < end else None
   steps = {}  # every stage still to run, compiled before the first step
   to_run = [stage for stage, (first, stage_end) in bounds.items()
             if start < end and stage_end > max(first, start) and first < end]
@@ -512,16 +558,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
         ckpt.save(done, state.params, state.opt_state, _train_item(state), data_it,
                   {**meta, "step": done, "stage": stage, "num_skipped": skipped_total})
       if not finish:
-        batch = next_batch()
+        batch = next_batch(done)
       if eval_now:
         t_eval = time.perf_counter()
         _evaluate(config, workdir, optim.merge(state.params, frozen), done, setup.mesh, log)
         t_log += time.perf_counter() - t_eval  # the steps' rate leaves the evaluation out
-  except KeyboardInterrupt:  # a save in flight finishes: the next run resumes from it
+  finally:  # whatever stopped the loop, a save in flight completes: the next run resumes from it
     ckpt.wait()
-    raise
-  ckpt.wait()
-  ckpt.close()
+    ckpt.close()
   if jax.process_index() == 0 and os.path.exists(os.path.join(workdir, "metrics.jsonl")):
     viz.plot_curves(os.path.join(workdir, "metrics.jsonl"), os.path.join(workdir, "curves.png"))
   if task.kind == "base" and final:
@@ -607,8 +651,17 @@ def _check_finite(state: TrainState, task: Task, ckpt: checkpoint.Checkpointer) 
       f"evaluating anything of that step or later; {kept}.")
 
 
-class RunMismatchError(ValueError):
+class ConfigError(ValueError):
+  """A config that cannot run, found before anything is written or compiled; the message names
+  the field (the command lines print it in one line)."""
+
+
+class RunMismatchError(ConfigError):
   """A config that is not the one a run's checkpoints were made with (the message names what)."""
+
+
+class DataExhaustedError(RuntimeError):
+  """The training sources ended before config.total_steps (a finite config.data.num_epochs)."""
 
 
 def _run_meta(config: ml_collections.ConfigDict, pi3: Any) -> dict[str, Any]:

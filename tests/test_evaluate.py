@@ -531,7 +531,7 @@ def test_pooled_blocks_name_distinct_eval_sources_and_an_empty_one_is_off():
                         ({source: (source,)}, "also an eval_data source")):
     config.eval.pooled = pooled
     with pytest.raises(ValueError, match=match):
-      evaluate.evaluate(config, None, "/nonexistent")
+      evaluate.evaluate(config, None, "/nonexistent", ("localization",))
   config.eval.pooled = {"all": (), "one": source}
   assert evaluate._pooled_sources(config) == {"one": (source,)}
 
@@ -693,6 +693,13 @@ def test_eval_py_without_a_run_its_step_or_its_config_says_so_without_a_tracebac
   (tmp_path / "a_file").write_text("")
   run = run_eval_py(f"--workdir={tmp_path / 'a_file'}")
   assert run.returncode != 0 and "is a file" in run.stderr and "Traceback" not in run.stderr
+  # A config with nothing to evaluate, or a mesh this machine lacks: said before any restore.
+  for flag, says in (("--config.task=base", "config.task = 'base': only the metric model"),
+                     ("--config.eval.protocols=()", "no protocol to run: config.eval.protocols"),
+                     ("--config.mesh_shape=(2, 1)", "mesh (2, 1) needs 2 devices, there are 1")):
+    run = run_eval_py(f"--workdir={trained}", flag)
+    assert run.returncode == 1 and f"eval.py: {says}" in run.stderr, (flag, run.stderr[-2000:])
+    assert "Traceback" not in run.stderr, run.stderr[-2000:]
 
 
 @pytest.fixture(scope="module")

@@ -247,6 +247,36 @@ def test_a_batch_the_devices_do_not_divide_is_refused_naming_the_field():
     trainer.lower_train_step(smoke(**{"data.batch_size": 6, "mesh_shape": (8, 1)}))
 
 
+def test_a_config_that_cannot_run_is_refused_before_anything_is_written(tmp_path):
+  workdir = tmp_path / "run"
+  for overrides, says in (
+      ({"log_every_steps": 0}, r"config.log_every_steps must be >= 1, got 0"),
+      ({"checkpoint.every_steps": -1}, r"config.checkpoint.every_steps must be >= 1, got -1"),
+      ({"total_steps": 0}, r"config.total_steps = 0: nothing to train"),
+      ({"total_steps": -1, "data.batch_size": 400},  # 16 scenes x 20 noise epochs
+       r"config.total_steps = -1 \(one pass\) is no step: .* 320 samples, fewer than "),
+      ({"mesh_shape": (2, 1), "eval.protocols": ("localization",), "eval.batch_size": 3},
+       r"config.eval.batch_size \(3\) must be divisible by the 2 devices"),
+      ({"mesh_shape": (3, 1)}, r"config.data.batch_size \(2\) must be divisible by the 3 dev"),
+      ({"mesh_shape": (-1, 3)}, r"mesh \(-1, 3\): 8 devices are not divisible by 3")):
+    with pytest.raises(trainer.ConfigError, match=says):
+      trainer.train_and_evaluate(smoke(**overrides), str(workdir))
+    assert not workdir.exists(), overrides
+
+
+def test_data_that_runs_out_stops_naming_it_and_the_save_in_flight_completes(tmp_path):
+  """Two batches for four steps: step 2's save has started when the third batch is missing. It
+  completes (an error after a save used to leave a temporary folder), so a resume starts there."""
+  config = smoke(**{"train_data.synthetic.args.num_samples": 4,
+                    "train_data.synthetic.args.epochs": 1, "data.num_epochs": 1})
+  with pytest.raises(trainer.DataExhaustedError, match=r"ran out before step 3 of 4: config.data."
+                     r"num_epochs = 1 passes over the 4 training samples; .* saved is complete"):
+    trainer.train_and_evaluate(config, str(tmp_path))
+  assert sorted(os.listdir(tmp_path / "checkpoints")) == ["1", "2"]
+  params, meta = checkpoint_params(tmp_path, 2)
+  assert meta["step"] == 2
+
+
 KILL_DURING_SAVE = textwrap.dedent("""
     import os, sys, threading
     sys.path.insert(0, {repo!r})
@@ -544,6 +574,15 @@ def test_train_py_says_what_to_mend_in_one_line(tmp_path):
     last = out.stderr.strip().splitlines()[-1]
     assert last.endswith(".py: --config.data.imag_size: no such config field 'imag_size'; Did "
                          "you mean \"image_size\" instead of \"imag_size\"?"), (program, last)
+  # A config that cannot run (trainer.ConfigError): one line, before any folder is made.
+  out = subprocess.run([sys.executable, "train.py", f"--config={SMOKE}",
+                        f"--workdir={tmp_path / 'run'}", "--config.log_every_steps=0"], cwd=REPO,
+                       env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True,
+                       timeout=300)
+  assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr[-2000:]
+  last = out.stderr.strip().splitlines()[-1]
+  assert last == "train.py: config.log_every_steps must be >= 1, got 0", last
+  assert not (tmp_path / "run").exists()
 
 
 def test_the_base_loads_from_model_safetensors_or_a_converted_folder(pi3_fixtures, tmp_path,
