@@ -25,7 +25,16 @@ def _unwrap(error: BaseException) -> tuple[BaseException, str]:
 def error_text(error: BaseException) -> str:
   """The text of an error config_flags raised, unwrapped."""
   error, text = _unwrap(error)
-  return f"no such config field {text}" if isinstance(error, KeyError) else text
+  return f"no such config field {text}" if isinstance(error, KeyError) else _untraced(text)
+
+
+def _untraced(text: str) -> str:
+  """A config file's own error, which absl's message quotes with its traceback: the message's
+  first line and the error's last."""
+  if "Traceback (most recent call last)" not in text:
+    return text
+  lines = [line for line in text.splitlines() if line.strip()]
+  return f"{lines[0].split(': Error whilst')[0]}: {lines[-1]}"
 
 
 def _override(argv: list[str], error: BaseException) -> str:
@@ -61,11 +70,7 @@ def parse_flags(argv: list[str], values: flags.FlagValues | None = None) -> list
   try:
     rest = values(argv)
   except flags.Error as e:
-    text = str(e)
-    if "Traceback (most recent call last)" in text:  # the config's own error, inside absl's
-      lines = [line for line in text.splitlines() if line.strip()]
-      text = f"{lines[0].split(': Error whilst')[0]}: {lines[-1]}"
-    sys.exit(f"{program}: {text}\nPass --helpshort or --helpfull to see help on flags.")
+    sys.exit(f"{program}: {_untraced(str(e))}\nPass --helpshort or --helpfull to see help on flags.")
   except (AttributeError, KeyError, TypeError, ValueError) as e:  # an override that does not fit
     text = " ".join(error_text(e).replace("\n", "; ").split())
     sys.exit(f"{program}: {_override(argv, e)}: {text}")

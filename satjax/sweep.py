@@ -29,6 +29,7 @@ import json
 import os
 import re
 import shlex
+import sys
 from typing import Any
 
 import ml_collections
@@ -247,9 +248,12 @@ def summary_markdown(summary: dict[str, Any], runs: list[Run]) -> str:
 
 
 def run_sweep(sweep: str, workdir: str, extra_flags: tuple[str, ...] = (),
-              print_commands: bool = False) -> list[Run]:
-  """Builds every run, then prints their commands or runs the unfinished ones and summarizes."""
-  runs = build_runs(load_sweep(sweep), workdir, tuple(extra_flags), check_paths=not print_commands)
+              print_commands: bool = False, runs: list[Run] | None = None) -> list[Run]:
+  """Builds every run (unless given `runs`, built so), then prints their commands or runs the
+  unfinished ones and summarizes."""
+  if runs is None:
+    runs = build_runs(load_sweep(sweep), workdir, tuple(extra_flags),
+                      check_paths=not print_commands)
   if print_commands:
     for run in runs:
       print(run.command)
@@ -267,7 +271,12 @@ def run_sweep(sweep: str, workdir: str, extra_flags: tuple[str, ...] = (),
 def main(argv: list[str]) -> None:
   logging.set_verbosity(logging.INFO)
   trainer.quiet_library_logs()
-  run_sweep(FLAGS.sweep, FLAGS.workdir, tuple(argv[1:]), FLAGS.print_commands)
+  try:  # a bad sweep file or run is the user's to mend: said in one line, before any run starts
+    runs = build_runs(load_sweep(FLAGS.sweep), FLAGS.workdir, tuple(argv[1:]),
+                      check_paths=not FLAGS.print_commands)
+  except (AttributeError, FileNotFoundError, ValueError) as e:
+    sys.exit(f"satjax.sweep: {e}")
+  run_sweep(FLAGS.sweep, FLAGS.workdir, print_commands=FLAGS.print_commands, runs=runs)
 
 
 if __name__ == "__main__":

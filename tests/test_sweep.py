@@ -117,6 +117,18 @@ def test_the_last_flag_of_a_key_wins_and_each_key_is_set_once():
   assert run.argv[2:] == ("--config.seed=3", *extra[:2], *extra[3:])
 
 
+def test_a_bad_sweep_file_or_run_is_said_in_one_line(tmp_path):
+  for sweep, says in (("configs/sweeps/ablaton.py", "sweep file 'configs/sweeps/ablaton.py' not "
+                       "found"),
+                      ("configs/sweeps/ablation.py:configs/synthetic.py:smok",
+                       "unknown config argument 'smok'")):
+    out = subprocess.run([sys.executable, "-m", "satjax.sweep", f"--sweep={sweep}",
+                          f"--workdir={tmp_path}", "--print_commands"], cwd=REPO,
+                         capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr[-3000:]
+    assert out.stderr.startswith("satjax.sweep: ") and says in out.stderr, out.stderr[-3000:]
+
+
 def test_printed_commands_parse_back_to_the_sweeps_configs(tmp_path):
   from configs import synthetic
   workdir = tmp_path / "a sweep"  # a space: the commands must quote
