@@ -418,10 +418,13 @@ def trained_until(setup: Setup) -> int:
   return bounds[live[-1]][1]
 
 
-def check_intervals_and_batches(config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh
-                                ) -> None:
-  """The step intervals are positive and the batches split over the mesh's devices (a zero
-  interval or an odd eval batch would otherwise fail after the compile, or after training)."""
+def check_run_config(config: ml_collections.ConfigDict, setup: Setup) -> None:
+  """What would otherwise fail only in the compile or after training: the step intervals are
+  positive, the images' sides multiples of Pi3's patch, the batches split over the devices."""
+  patch, size = setup.task.model.pi3.encoder.patch_size, tuple(config.data.image_size)
+  if any(int(n) % patch for n in size):  # (the satellite's: SatMetricConfig checks it)
+    raise ValueError(f"config.data.image_size = {size}: Pi3 needs multiples of its patch, "
+                     f"{patch} px")
   intervals = {"log_every_steps": config.log_every_steps,
                "checkpoint.every_steps": config.checkpoint.every_steps}
   for field, value in intervals.items():
@@ -430,7 +433,7 @@ def check_intervals_and_batches(config: ml_collections.ConfigDict, mesh: jax.sha
   if int(config.eval_every_steps or 0) < 0:
     raise ValueError(f"config.eval_every_steps must be >= 0 (0: only at the end), got "
                      f"{config.eval_every_steps}")
-  devices = mesh.devices.size
+  mesh, devices = setup.mesh, setup.mesh.devices.size
   batches = [("data.batch_size", config.data.batch_size)]
   if config.task == "metric" and config.eval.protocols:
     batches.append(("eval.batch_size", config.eval.batch_size))
@@ -461,7 +464,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
     total_steps = resolve_total_steps(config, train)
     setup = make_setup(config, total_steps)
     last_step = trained_until(setup)  # total_steps, unless the last stages train nothing
-    check_intervals_and_batches(config, setup.mesh)
+    check_run_config(config, setup)
     data_it = iter(pipeline.build_dataset(train, config.data, weights=weights))
     pi3 = load_base(setup, config)  # before the checkpoint folder: a bad base leaves none behind
   except ValueError as e:
