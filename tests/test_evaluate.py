@@ -23,7 +23,7 @@ import ml_collections
 import numpy as np
 import pytest
 
-from satjax import evaluate, metrics, objective, trainer
+from satjax import evaluate, metrics, objective, sharding, trainer
 from satjax.data import geo, pipeline, sources as data_sources
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -693,13 +693,25 @@ def test_eval_py_without_a_run_its_step_or_its_config_says_so_without_a_tracebac
   (tmp_path / "a_file").write_text("")
   run = run_eval_py(f"--workdir={tmp_path / 'a_file'}")
   assert run.returncode != 0 and "is a file" in run.stderr and "Traceback" not in run.stderr
-  # A config with nothing to evaluate, or a mesh this machine lacks: said before any restore.
-  for flag, says in (("--config.task=base", "config.task = 'base': only the metric model"),
-                     ("--config.eval.protocols=()", "no protocol to run: config.eval.protocols"),
-                     ("--config.mesh_shape=(2, 1)", "mesh (2, 1) needs 2 devices, there are 1")):
-    run = run_eval_py(f"--workdir={trained}", flag)
-    assert run.returncode == 1 and f"eval.py: {says}" in run.stderr, (flag, run.stderr[-2000:])
-    assert "Traceback" not in run.stderr, run.stderr[-2000:]
+  # A config with nothing to evaluate (evaluate.check_config's refusals): before any restore.
+  run = run_eval_py(f"--workdir={trained}", "--config.eval.protocols=()")
+  assert run.returncode == 1 and "Traceback" not in run.stderr, run.stderr[-2000:]
+  assert "eval.py: no protocol to run: config.eval.protocols is empty" in run.stderr
+
+
+def test_what_evaluate_refuses_is_found_before_a_checkpoint_is_read():
+  mesh = sharding.make_mesh((2, 1))
+  evaluate.check_config(smoke_config(), ("localization",), mesh)
+  for change, protocols, says in (
+      (lambda c: c.update(task="base"), ("localization",), "config.task = 'base': only the metric"),
+      (lambda c: None, (), "no protocol to run"),
+      (lambda c: None, ("nope",), r"unknown evaluation protocol\(s\) \['nope'\]"),
+      (lambda c: c.eval.update(batch_size=3), ("localization",),
+       r"config.eval.batch_size \(3\) must be divisible by the 2 devices")):
+    config = smoke_config()
+    change(config)
+    with pytest.raises(ValueError, match=says):
+      evaluate.check_config(config, protocols, mesh)
 
 
 @pytest.fixture(scope="module")
