@@ -51,10 +51,12 @@ def trusted(conf: np.ndarray, min_confidence: float = MIN_CONFIDENCE) -> np.ndar
 
 
 def eval_data_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-  """The data block for evaluation: every sample once, in order, all its views, no augmentation."""
+  """The data block for evaluation: every sample once, in order, all its views, no augmentation;
+  a record that cannot be read stops it naming the file (training may skip such records)."""
   d = ml_collections.ConfigDict(config.data.to_dict())
   d.update(batch_size=int(config.eval.batch_size), shuffle=False, num_epochs=1,
-           drop_remainder=False, random_views=False, random_crop=False, min_views=1)
+           drop_remainder=False, random_views=False, random_crop=False, min_views=1,
+           skip_bad_samples=False)
   return d
 
 

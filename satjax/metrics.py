@@ -1,7 +1,9 @@
 """Evaluation metrics of the paper's tables, as pure functions, with exact aggregation.
 
 * Depth (Tables 1-2): `depth_metrics` (Pi3's `depth_evaluation`: five alignment modes, per frame
-  or one alignment per video sequence) and `kitti_eigen_metrics` (monodepth2's Eigen protocol).
+  or one alignment per video sequence), what the protocols score (docs/evaluation.md); and
+  `kitti_eigen_metrics` (monodepth2's Eigen protocol: crop, median scaling, per-image means), for
+  setting a result beside numbers published under it. No protocol uses it.
 * Multi-view point clouds (Table 3): `umeyama`, `icp_point_to_point`, `estimate_normals`,
   `accuracy_completion`, composed by `reconstruction_metrics` (Pi3's mv_recon protocol;
   `scene_reconstruction_metrics` for several predictions of one scene,
@@ -25,8 +27,8 @@ Padded samples (`sample_mask` False) count zero times. Pass stats that hold the 
 batch (e.g. after `multihost_utils.process_allgather`), or merge the hosts' accumulators.
 Means: every depth metric (`depth_stats`: weighted by valid pixels, or per image), every point-cloud
 metric (`sample_stats`: per scene, medians within a scene included), every relative-pose metric
-(per view pair), and the localisation means and recalls (per sample). Medians: the localisation
-medians, the only medians taken across samples.
+(per view pair), and the localisation means and recalls (per sample). Medians across samples:
+the localisation medians and the depth tables' scale error.
 
 Conventions follow the peers' code as described in `tests/fixtures/metrics/README.md`.
 """

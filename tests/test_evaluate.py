@@ -699,6 +699,28 @@ def test_eval_py_without_a_run_its_step_or_its_config_says_so_without_a_tracebac
   assert "eval.py: no protocol to run: config.eval.protocols is empty" in run.stderr
 
 
+def test_evaluation_reads_every_record_or_stops_naming_the_one_it_cannot():
+  from satjax.data import BadSampleError
+
+  class Corrupt:
+    def __init__(self, source):
+      self.source = source
+
+    def __len__(self):
+      return len(self.source)
+
+    def __getitem__(self, i):
+      if i == 1:
+        raise BadSampleError(f"{SOURCE}/{i:06d}.png: truncated")
+      return self.source[i]
+
+  config = smoke_config()
+  config.data.skip_bad_samples = True  # training's choice; an evaluation counts every record
+  source = Corrupt(data_sources.eval_sources(config)[SOURCE])
+  with pytest.raises(BadSampleError, match="000001.png: truncated"):
+    list(pipeline.build_dataset(source, evaluate.eval_data_config(config)))
+
+
 def test_what_evaluate_refuses_is_found_before_a_checkpoint_is_read():
   mesh = sharding.make_mesh((2, 1))
   evaluate.check_config(smoke_config(), ("localization",), mesh)
