@@ -60,18 +60,29 @@ def eval_data_config(config: ml_collections.ConfigDict) -> ml_collections.Config
   return d
 
 
+def gt_scale(X: jax.Array, gt_points: jax.Array, point_mask: jax.Array,
+             max_depth: float | None) -> jax.Array:
+  """(B,) beta-hat of the "GT scale" rows and the scale error: the L1-optimal scale of X (B, N, H,
+  W, 3) onto the ground truth over the pixels the depth columns score (0 < gt < max_depth), not
+  over depths the table leaves out."""
+  if max_depth:
+    point_mask = point_mask & (gt_points[..., 2] < max_depth)
+  return jax.vmap(losses.beta_hat)(X, gt_points, None, point_mask)
+
+
 @functools.lru_cache(maxsize=8)
 def make_predict(model: satmetric.SatMetricConfig, obj: objective.ObjectiveConfig,
-                 sharding: jax.sharding.Sharding | None = None) -> Callable:
+                 sharding: jax.sharding.Sharding | None = None,
+                 max_depth: float | None = None) -> Callable:
   """(params, batch) -> everything the protocols read, every output split over the batch like
-  `sharding`. Built once per (model, objective, sharding): the evaluations of a run share one
-  executable per batch shape."""
+  `sharding`. Built once per (model, objective, sharding, max_depth: config.eval's): the
+  evaluations of a run share one executable per batch shape."""
 
   def predict(params, batch):
     pred = objective.predict(model, obj, params, batch, localize=True)
     tgt = objective.targets(batch)
     X = pred["local_points"]
-    fit = lambda p: jax.vmap(losses.beta_hat)(p, tgt["gt_local_points"], None, tgt["point_mask"])
+    fit = lambda p: gt_scale(p, tgt["gt_local_points"], tgt["point_mask"], max_depth)
     out = {k: pred[k] for k in ("beta", "C_r", "C_t", "local_points", "delta_points",
                                 "metric_camera_poses", "relative_poses", "points_sat")}
     out["conf"] = pred["conf"][..., 0]  # (B, N, H, W) logits
@@ -500,7 +511,7 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
   model = static_config.to_dataclass(satmetric.SatMetricConfig, config.model)
   obj = _objective_config(config)
   batch_sh = sharding.batch_sharding(mesh)
-  predict = make_predict(model, obj, batch_sh)
+  predict = make_predict(model, obj, batch_sh, config.eval.max_depth or None)
   files = load_prediction_files(config)
   data_config = eval_data_config(config)
   max_samples = int(config.eval.get("max_samples", -1))

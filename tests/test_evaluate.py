@@ -205,6 +205,20 @@ def test_video_depth_rows_against_a_hand_computation():
                          "w/o Sat": 1.5 * dense[:2].reshape(2, -1)}, gt, valid)
 
 
+def test_the_gt_scale_is_fitted_on_the_pixels_the_depth_columns_score():
+  rng = np.random.default_rng(0)
+  gt = rng.uniform(-20.0, 20.0, (1, 2, 6, 8, 3))
+  gt[..., 2] = rng.uniform(2.0, 160.0, gt.shape[:-1])  # about half beyond the 80 m cap
+  far = gt[..., 2] >= 80.0
+  X = gt / 2.0
+  X[far] /= 1.5  # a base that squashes the far field the table leaves out
+  mask = np.ones(gt.shape[:-1], bool)
+  mask[0, 1, :2] = False  # a hole (or a padded view) stays out either way
+  X[0, 1, :2] = 1e3
+  np.testing.assert_allclose(evaluate.gt_scale(X, gt, mask, 80.0), [2.0], rtol=1e-6)
+  np.testing.assert_allclose(evaluate.gt_scale(X, gt, mask, None), [3.0], rtol=1e-6)  # the far
+
+
 def test_mono_depth_reads_view_0_and_separates_the_correction_from_the_scale():
   config = hand_config()
   batch, dense = hand_batch()
