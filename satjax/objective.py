@@ -23,8 +23,9 @@ sum_k weight_k * sum_k / max(count_k, 1).
 
 The points term is ours: the paper trains the correction dX in stage 2 but prints no loss for it
 beyond the triplet's. It compares the corrected points at the ground-truth scale, like the
-translation term, so the correction learns shape and not scale; weighted by 1/z_gt like Pi3's local
-point loss, so near and far points count alike.
+translation term, so the correction learns shape and not scale; weighted by 1/z_gt, as Pi3's local
+point loss is, so near and far points count alike (Pi3 floors z at a tenth of the scene's mean
+depth; this term does not).
 
 The BEV (docs/conventions.md): ground features f_ground are splatted at points_sat, each weighted by
 the sigmoid of Pi3's confidence, with the predicted camera 0 moved to the origin, on the
