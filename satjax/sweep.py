@@ -248,12 +248,15 @@ def summary_markdown(summary: dict[str, Any], runs: list[Run]) -> str:
 
 
 def run_sweep(sweep: str, workdir: str, extra_flags: tuple[str, ...] = (),
-              print_commands: bool = False, runs: list[Run] | None = None) -> list[Run]:
-  """Builds every run (unless given `runs`, built so), then prints their commands or runs the
-  unfinished ones and summarizes."""
-  if runs is None:
-    runs = build_runs(load_sweep(sweep), workdir, tuple(extra_flags),
-                      check_paths=not print_commands)
+              print_commands: bool = False) -> list[Run]:
+  """Builds every run, then prints their commands or runs the unfinished ones and summarizes."""
+  runs = build_runs(load_sweep(sweep), workdir, tuple(extra_flags), check_paths=not print_commands)
+  return run_built(runs, sweep, workdir, print_commands)
+
+
+def run_built(runs: list[Run], sweep: str, workdir: str, print_commands: bool = False
+              ) -> list[Run]:
+  """`run_sweep` once its runs are built."""
   if print_commands:
     for run in runs:
       print(run.command)
@@ -276,7 +279,7 @@ def main(argv: list[str]) -> None:
                       check_paths=not FLAGS.print_commands)
   except (AttributeError, FileNotFoundError, ValueError) as e:
     sys.exit(f"satjax.sweep: {e}")
-  run_sweep(FLAGS.sweep, FLAGS.workdir, print_commands=FLAGS.print_commands, runs=runs)
+  run_built(runs, FLAGS.sweep, FLAGS.workdir, FLAGS.print_commands)
 
 
 if __name__ == "__main__":
