@@ -420,7 +420,8 @@ def trained_until(setup: Setup) -> int:
 
 def check_run_config(config: ml_collections.ConfigDict, setup: Setup) -> None:
   """What would otherwise fail only in the compile or after training: the step intervals are
-  positive, the images' sides multiples of Pi3's patch, the batches split over the devices."""
+  positive, the images' sides multiples of Pi3's patch, the batch split over the devices, and
+  what the evaluation at the end would refuse (evaluate.check_config)."""
   patch, size = setup.task.model.pi3.encoder.patch_size, tuple(config.data.image_size)
   if any(int(n) % patch for n in size):  # (the satellite's: SatMetricConfig checks it)
     raise ValueError(f"config.data.image_size = {size}: Pi3 needs multiples of its patch, "
@@ -433,14 +434,13 @@ def check_run_config(config: ml_collections.ConfigDict, setup: Setup) -> None:
   if int(config.eval_every_steps or 0) < 0:
     raise ValueError(f"config.eval_every_steps must be >= 0 (0: only at the end), got "
                      f"{config.eval_every_steps}")
-  mesh, devices = setup.mesh, setup.mesh.devices.size
-  batches = [("data.batch_size", config.data.batch_size)]
+  devices = setup.mesh.devices.size
+  if config.data.batch_size % devices:
+    raise ValueError(f"config.data.batch_size ({config.data.batch_size}) must be divisible by the "
+                     f"{devices} devices of the mesh {dict(setup.mesh.shape)}: the batch is split "
+                     "over them")
   if config.task == "metric" and config.eval.protocols:
-    batches.append(("eval.batch_size", config.eval.batch_size))
-  for field, size in batches:
-    if int(size) % devices:
-      raise ValueError(f"config.{field} ({size}) must be divisible by the {devices} devices of "
-                       f"the mesh {dict(mesh.shape)}: the batch is split over them")
+    evaluate.check_config(config, tuple(config.eval.protocols), setup.mesh)
 
 
 def final_step(config: ml_collections.ConfigDict) -> int:
