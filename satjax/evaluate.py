@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from satjax import bev, geometry, losses, metrics, objective, viz
+from satjax import bev, geometry, losses, metrics, objective, sharding, viz
 from satjax.data import geo, pipeline
 from satjax.models import precision, satmetric
 
@@ -502,7 +502,7 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
   number, per source and row; null where a number is not defined) and <protocol>.md (the table),
   and pictures under DIR/eval/pictures. Returns {protocol: {source: {row: {metric: value}}}}.
   """
-  from satjax import sharding, static_config
+  from satjax import static_config
   from satjax.data import sources as data_sources
   protocols = tuple(config.eval.protocols if protocols is None else protocols)
   mesh = sharding.make_mesh(tuple(config.mesh_shape)) if mesh is None else mesh
@@ -577,9 +577,7 @@ def check_config(config: ml_collections.ConfigDict, protocols: tuple[str, ...],
   unknown = [p for p in protocols if p not in PROTOCOLS]
   if unknown:
     raise ValueError(f"unknown evaluation protocol(s) {unknown}; known: {sorted(PROTOCOLS)}")
-  if config.eval.batch_size % mesh.devices.size:
-    raise ValueError(f"config.eval.batch_size ({config.eval.batch_size}) must be divisible by the "
-                     f"{mesh.devices.size} devices of the mesh {dict(mesh.shape)}")
+  sharding.check_batch("eval.batch_size", config.eval.batch_size, mesh)
   _pooled_sources(config)
 
 

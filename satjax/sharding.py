@@ -49,6 +49,14 @@ def batch_sharding(mesh: jax.sharding.Mesh) -> NamedSharding:
   return NamedSharding(mesh, P(BATCH_AXES))
 
 
+def check_batch(field: str, size: int, mesh: jax.sharding.Mesh) -> None:
+  """A batch of `size` (config.`field`) splits over the mesh's devices, or a ValueError says so."""
+  devices = mesh.devices.size
+  if int(size) % devices:
+    raise ValueError(f"config.{field} ({size}) must be divisible by the {devices} devices of the "
+                     f"mesh {dict(mesh.shape)}: the batch is split over them")
+
+
 def replicated(mesh: jax.sharding.Mesh) -> NamedSharding:
   return NamedSharding(mesh, P())
 

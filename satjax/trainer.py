@@ -243,10 +243,7 @@ def init_state(setup: Setup, config: ml_collections.ConfigDict, pi3: Any = None
 
 def jit_train_step(setup: Setup, stage: str, batch_shapes: dict[str, Any]):
   """The jitted train step of `stage` (its groups live), shardings explicit, the state donated."""
-  devices, batch = setup.mesh.devices.size, jax.tree.leaves(batch_shapes)[0].shape[0]
-  if batch % devices:
-    raise ValueError(f"config.data.batch_size ({batch}) must be divisible by the {devices} "
-                     f"devices of the mesh {dict(setup.mesh.shape)}: the batch is split over them")
+  sharding.check_batch("data.batch_size", jax.tree.leaves(batch_shapes)[0].shape[0], setup.mesh)
   tx = optim.make_optimizer(setup.optim, setup.labels, setup.total_steps, stage)
   fn = functools.partial(train_step, task=setup.task, tx=tx, labels=setup.labels,
                          live=optim.live_groups(setup.optim, stage), optim_config=setup.optim,
@@ -434,11 +431,7 @@ def check_run_config(config: ml_collections.ConfigDict, setup: Setup) -> None:
   if int(config.eval_every_steps or 0) < 0:
     raise ValueError(f"config.eval_every_steps must be >= 0 (0: only at the end), got "
                      f"{config.eval_every_steps}")
-  devices = setup.mesh.devices.size
-  if config.data.batch_size % devices:
-    raise ValueError(f"config.data.batch_size ({config.data.batch_size}) must be divisible by the "
-                     f"{devices} devices of the mesh {dict(setup.mesh.shape)}: the batch is split "
-                     "over them")
+  sharding.check_batch("data.batch_size", config.data.batch_size, setup.mesh)
   if config.task == "metric" and config.eval.protocols:
     evaluate.check_config(config, tuple(config.eval.protocols), setup.mesh)
 
