@@ -4,7 +4,8 @@ ml_collections' config flags turn a misspelt override (`--config.data.imag_size=
 50-line traceback, wrap a config argument's error (`:smok`) in a traceback of their own, and
 defer a missing config file until the config is first read. `parse_flags`, `app.run`'s
 flags_parser in train.py, eval.py and `python -m satjax.predict`, says each in one line naming
-the flag (absl's own flag errors keep its help hint after it), and exits 1.
+the flag (absl's own flag errors keep its help hint after it), and exits 1; an override given
+twice takes its last value, as every other flag does.
 """
 
 import os
@@ -59,10 +60,23 @@ def _config_file(argv: list[str]) -> str:
   return path.partition(":")[0]
 
 
+def last_wins(args: list[str]) -> list[str]:
+  """args less the --config.KEY=VALUE flags a later --config. flag replaces (its key or a
+  parent's): given twice, ml_collections joins a tuple field's values and refuses a parent
+  after its child, where absl takes any other flag's last value."""
+  keys = [a.partition("=")[0] if a.startswith("--config.") else "" for a in args]
+  return [a for i, (a, key) in enumerate(zip(args, keys))
+          if not (key and "=" in a and any(
+              later and (key == later or key.startswith(later + ".")) for later in keys[i + 1:]))]
+
+
 def parse_flags(argv: list[str], values: flags.FlagValues | None = None) -> list[str]:
   """absl's flag parsing of argv (program name first) into `values` (default: the process's
-  flags); returns what is left, as app.run wants."""
+  flags); returns what is left, as app.run wants. A repeated --config override's last value wins:
+  argv loses the earlier ones in place, as config_flags reads the overrides' order from sys.argv
+  (which app.run passes here)."""
   program = os.path.basename(argv[0])
+  argv[1:] = last_wins(argv[1:])
   values = flags.FLAGS if values is None else values
   config_file = _config_file(argv)
   if config_file and not os.path.isfile(config_file):  # else config_flags defers it: a traceback

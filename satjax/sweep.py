@@ -91,14 +91,6 @@ def override_flag(key: str, value: Any) -> str:
   return f"--config.{key}={value if isinstance(value, str) else repr(value)}"
 
 
-def last_wins(overrides: list[str]) -> list[str]:
-  """The --config.KEY[=VALUE] flags less those a later one replaces (its key or a parent's):
-  ml_collections would join a tuple field's repeated values and refuse a parent after its child."""
-  keys = [f.partition("=")[0].removeprefix("--config.") for f in overrides]
-  return [f for i, (f, key) in enumerate(zip(overrides, keys))
-          if not any(key == later or key.startswith(later + ".") for later in keys[i + 1:])]
-
-
 def parse_train_flags(argv: list[str]) -> tuple[ml_collections.ConfigDict, str]:
   """(config, workdir) as train.py parses its flags `argv` (without the program name)."""
   argv = ["train.py", *argv]
@@ -123,7 +115,7 @@ def build_runs(entries: list[dict[str, Any]], workdir: str, extra_flags: tuple[s
     name, run_dir = entry["name"], os.path.join(workdir, entry["name"])
     overrides = [override_flag(k, v) for k, v in (entry.get("overrides") or {}).items()]
     argv = (f"--config={entry['config']}", f"--workdir={run_dir}",
-            *last_wins([*overrides, *extra_flags]))
+            *cli.last_wins([*overrides, *extra_flags]))
     try:
       config_file = entry["config"].partition(":")[0]
       if not os.path.isfile(config_file):

@@ -663,3 +663,24 @@ def test_a_bad_config_flag_is_said_in_one_line(flag, says):
     cli.parse_flags(argv, values)
   assert str(exit_.value).startswith("train.py: ") and says in str(exit_.value), exit_.value
   assert "Traceback" not in str(exit_.value)
+
+
+def test_an_override_given_twice_takes_its_last_value():
+  # ml_collections alone joins a tuple field's two values, (1, 1, 1, 2), and refuses a parent
+  # after its child; any other absl flag takes its last value, and so does every override.
+  from absl import flags
+  from ml_collections import config_flags
+  from satjax import cli
+  from configs import synthetic
+  group = {**synthetic.get_config("smoke").optim.groups.metric.to_dict(), "learning_rate": 2e-3}
+  argv = ["train.py", f"--config={SMOKE}", "--config.mesh_shape=(1,1)", "--config.seed=1",
+          "--config.optim.groups.metric.learning_rate=1.0", "--config.mesh_shape=(1,2)",
+          f"--config.optim.groups.metric={group!r}", "--config.seed", "5"]
+  values = flags.FlagValues()
+  config_flags.DEFINE_config_file("config", None, "", flag_values=values, lock_config=True,
+                                  sys_argv=argv)
+  cli.parse_flags(argv, values)
+  assert values.config.mesh_shape == (1, 2) and values.config.seed == 5
+  assert values.config.optim.groups.metric.to_dict() == group
+  assert argv == ["train.py", f"--config={SMOKE}", "--config.mesh_shape=(1,2)",
+                  f"--config.optim.groups.metric={group!r}", "--config.seed", "5"]
