@@ -325,9 +325,10 @@ def test_cached_source_is_the_same_world_rendered_once(monkeypatch):
     for key in ("gps_noisy", "gps_true", "cam_to_world"):
       np.testing.assert_allclose(ca[key], cb[key], atol=1e-4, err_msg=key)
     np.testing.assert_allclose(b["images"] / 255.0, a["images"], atol=1 / 255)
-    yy, xx = np.mgrid[:128, :128]
-    disc = (xx - 64) ** 2 + (yy - 64) ** 2 < 50 ** 2  # the uncached patch has no black corner here
-    diff = np.abs(ca["satellite"] - cb["satellite"] / 255.0).mean(-1)[disc]
+    # The whole patch, its black corners included (the heading turns the uncached square).
+    black = [np.all(c["satellite"] == 0, -1) for c in (ca, cb)]
+    assert 0.02 < black[0].mean() and np.mean(black[0] != black[1]) < 0.02  # was 0.14
+    diff = np.abs(ca["satellite"] - cb["satellite"] / 255.0).mean(-1)
     assert diff.mean() < 0.02, diff.mean()
   assert len(calls) == 3  # the uncached source rendered both items, the cached one its scene once
   assert not np.array_equal(cached[1]["gps_noisy"], cached[4]["gps_noisy"])  # fresh noise per epoch

@@ -766,9 +766,10 @@ class SyntheticSource:
 
   cache=True renders each scene once, noise-free, with a satellite patch wide enough for any prior
   (centred on the true camera 0, `settings.max_shift_m` sqrt 2 of margin), and keeps it in memory
-  (images as uint8); every item then only draws its noise into `gps_noisy`, and the pipeline cuts
-  the model's patch around that prior. The same distribution as rendering every item (the patch is
-  resampled once more), at the cost of one render per scene: what makes many epochs cheap.
+  (images as uint8); every item then only draws its noise into `gps_noisy`, blacks out the patch
+  outside the square an uncached render would have covered, and the pipeline cuts the model's
+  patch around that prior. The same distribution as rendering every item (the patch is resampled
+  once more), at the cost of one render per scene: what makes many epochs cheap.
   """
 
   def __init__(self, split: str, num_samples: int = 1000, seed: int = 0,
@@ -801,7 +802,18 @@ class SyntheticSource:
     c, s = math.cos(yaw), math.sin(yaw)
     prior = [x + noise[0] * c - noise[1] * s, y + noise[0] * s + noise[1] * c,
              geo.wrap_angle(yaw + noise[2])]
-    return {**base, "gps_noisy": np.array(prior, np.float32), "noise": noise.astype(np.float32)}
+    return {**base, "satellite": self._as_rendered_around(base["satellite"], prior),
+            "gps_noisy": np.array(prior, np.float32), "noise": noise.astype(np.float32)}
+
+  def _as_rendered_around(self, wide: np.ndarray, prior: list[float]) -> np.ndarray:
+    """The wide patch black outside the north-up square the uncached source renders around the
+    prior: the pipeline's heading-aligned cut then has the same black corners either way (as a
+    stored patch of the real datasets has), not a training patch full where the test one is not."""
+    W, S, m = wide.shape[0], self.settings.sat_size, self.settings.meters_per_pixel
+    offset = np.arange(W) - W / 2  # a pixel centre's metres / m from the wide centre, along x or -y
+    inside = lambda d: (d >= -S / 2 - 0.5) & (d < S / 2 - 0.5)  # the S pixels of that square
+    rows, cols = inside(-offset - prior[1] / m), inside(offset - prior[0] / m)
+    return wide * (rows[:, None] & cols[None, :])[..., None].astype(wide.dtype)
 
   def _render_wide(self, record: int) -> dict:
     st = self.settings
