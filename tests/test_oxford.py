@@ -113,8 +113,9 @@ def test_patch_content_is_the_map_around_the_camera(root, expected, sources):
   smp = eval_samples(expected)[0]
   split = LISTS[smp["list"]]
   i = locate(sources[split], smp["line"])
-  full = oxford.CrossViewOxford(root, split, heading_up=False,
-                               satellite_size=oxford.PATCH_SIZE_MAP_PX)[i]
+  full = oxford.CrossViewOxford(root, split, heading_up=False, satellite_size=None)[i]
+  assert full["satellite"].shape[:2] == (oxford.PATCH_SIZE_MAP_PX,) * 2  # the map's own pixels
+  np.testing.assert_allclose(full["meters_per_pixel"], oxford.MAP_METERS_PER_PIXEL)
   np.testing.assert_array_equal(np.round(full["satellite"][0, 0] * 255),
                                 smp["eccv_ccvpe_float"]["code_texture_at_crop_origin_rgb"])
   for s in (full, sources[split][i]):                     # north-up 800 px and heading-up 512 px

@@ -180,7 +180,7 @@ class CrossViewOxford:
 
   split: 'train', 'val', 'test1', 'test2', 'test3'; list_dir defaults to the root.
   satellite_size: the patch side in pixels; it always spans 800 map pixels (73.9 m); default 512,
-    the peers' size.
+    the peers' size; None: the map's own 800 pixels, as KITTI's and nuScenes' None keep theirs.
   noise: 'eval' (val/test default: the deterministic 400-px grid), 'train' (train default: the disc
     offset from (seed, index)), 'none' (patch centred on the rounded GT pixel, the peers' noise-free
     crop).
@@ -254,7 +254,7 @@ class CrossViewOxford:
                            f"{centre.tolist()} leaves {self.map_path} ({big.shape[1]}x{big.shape[0]})")
     heading_cw = heading_cw_from_north_deg(yaw)
     angle = (np.degrees(yaw) - 90.0) if self.heading_up else 0.0
-    size = self.satellite_size
+    size = self.satellite_size or PATCH_SIZE_MAP_PX
     sat, m = geo.cut_patch(big, centre, PATCH_SIZE_MAP_PX, size, angle)
     gt_px = geo.apply_affine(m, map_px)
     if not geo.inside(gt_px, size):
