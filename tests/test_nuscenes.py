@@ -497,13 +497,16 @@ def test_source_len_and_splits(root, version, nusc, expected):
                                                for t in expected["scenes"][n]["sample_tokens"]]
     by_list = nus.NuScenesSource(root, version, split=[name], nusc=nusc)
     assert [t[0] for _, t in by_list.samples] == s["sample_tokens"]
+  # Every keyframe, as KITTI keeps a drive's first frames: a scene's first has no earlier view.
   history = nus.NuScenesSource(root, version, history=1, nusc=nusc)
-  assert len(history) == len(everything) - len(expected["scenes"])
+  assert len(history) == len(everything)
   scene_tokens = next(iter(expected["scenes"].values()))["sample_tokens"]
   i = _index_of(history, scene_tokens[1])
   assert history.samples[i][1] == [scene_tokens[1], scene_tokens[0]]
   d = history[i]
   assert d["images"].shape[0] == 2 and d["timestamps"][0] > d["timestamps"][1]
+  assert history.samples[_index_of(history, scene_tokens[0])][1] == [scene_tokens[0]]
+  assert history[_index_of(history, scene_tokens[0])]["images"].shape[0] == 1
 
 
 def test_noise_protocol(root, version, nusc, expected):

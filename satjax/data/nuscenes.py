@@ -397,8 +397,9 @@ class NuScenesSource:
 
   One sample = a keyframe with `cameras` (and the same cameras at `history` previous keyframes), its
   north-up tile as stored (the world origin at its centre), lidar depth and the noisy prior of the
-  query camera (`cameras[0]` at the keyframe). Samples with fewer than `history` earlier keyframes
-  in their scene are left out.
+  query camera (`cameras[0]` at the keyframe). Every keyframe is a sample: one with fewer than
+  `history` earlier keyframes in its scene has the views there are (the pipeline pads them, as it
+  pads KITTI's first frames of a drive).
 
   Args:
     root: the devkit dataroot; version: "v1.0-trainval", "v1.0-mini", ...
@@ -438,8 +439,8 @@ class NuScenesSource:
     self.samples = []            # [(scene_name, [sample tokens, query first, then older])]
     for scene in self.scenes:
       tokens = scene_sample_tokens(self.nusc, scene["token"])
-      for i in range(self.history, len(tokens)):
-        self.samples.append((scene["name"], tokens[i - self.history:i + 1][::-1]))
+      for i in range(len(tokens)):
+        self.samples.append((scene["name"], tokens[max(0, i - self.history):i + 1][::-1]))
 
   def _select_scenes(self, split):
     scenes = self.nusc.scene
