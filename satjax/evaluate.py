@@ -392,8 +392,7 @@ def load_prediction_files(config: ml_collections.ConfigDict) -> dict[str, dict[s
   known = sorted((config.get("eval_data") or {}).keys())
   out = {}
   for method, path in (config.eval.get("baselines") or {}).items():
-    with np.load(path) as z:
-      arrays = {k: np.asarray(z[k]) for k in z.files}  # read once: NpzFile reloads on every z[k]
+    arrays = _read_npz(f"config.eval.baselines.{method}", path)
     if "index" not in arrays or "source" not in arrays:
       raise ValueError(f"{path}: a prediction file needs 'source' and 'index' arrays")
     keys = [k for k in ("depth", "pose") if k in arrays]
@@ -424,6 +423,22 @@ def load_prediction_files(config: ml_collections.ConfigDict) -> dict[str, dict[s
       by_index[int(idx)] = {k: arrays[k][j] for k in keys}
     out[method] = table
   return out
+
+
+def _read_npz(field: str, path: str) -> dict[str, np.ndarray]:
+  """Every array of the .npz at `path`; ValueError naming `field` and the path if it is none."""
+  if not os.path.isfile(path):
+    raise ValueError(f"{field} = {path!r}: no such file")
+  try:
+    z = np.load(path, allow_pickle=False)
+  except (OSError, ValueError) as e:
+    raise ValueError(f"{field} = {path!r}: not a prediction file (an .npz of np.savez): "
+                     f"{e}") from None
+  if not isinstance(z, np.lib.npyio.NpzFile):
+    raise ValueError(f"{field} = {path!r}: a prediction file is an .npz of named arrays "
+                     f"(np.savez), not one array")
+  with z:
+    return {k: np.asarray(z[k]) for k in z.files}  # read once: NpzFile reloads on every z[k]
 
 
 def _predictions_for(files: dict, config, source_name: str, num_records: int) -> dict:
@@ -567,7 +582,8 @@ def update_runs(runs: dict[str, "_Protocol"], host_batch: dict, outs: dict[bool,
 def check_config(config: ml_collections.ConfigDict, protocols: tuple[str, ...],
                  mesh: jax.sharding.Mesh) -> None:
   """What `evaluate` would refuse, raised (ValueError naming the field) before a checkpoint is
-  read: a model to evaluate, known protocols, a batch the devices divide, pooled blocks."""
+  read: a model to evaluate, known protocols, a batch the devices divide, pooled blocks, the
+  other methods' prediction files (read whole: before training, not after it)."""
   if config.task != "metric":
     raise ValueError(f"config.task = {config.task!r}: only the metric model is evaluated (a "
                      "base is what a metric config's init.pi3_checkpoint takes)")
@@ -579,6 +595,7 @@ def check_config(config: ml_collections.ConfigDict, protocols: tuple[str, ...],
     raise ValueError(f"unknown evaluation protocol(s) {unknown}; known: {sorted(PROTOCOLS)}")
   sharding.check_batch("eval.batch_size", config.eval.batch_size, mesh)
   _pooled_sources(config)
+  load_prediction_files(config)
 
 
 def _pooled_sources(config: ml_collections.ConfigDict) -> dict[str, tuple[str, ...]]:

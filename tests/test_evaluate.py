@@ -596,6 +596,13 @@ def test_prediction_files_that_do_not_fit_are_rejected_naming_the_file(tmp_path)
       files = evaluate.load_prediction_files(config)
       evaluate._predictions_for(files, config, SOURCE, 2)
     assert path in str(info.value)
+  np.save(tmp_path / "one.npy", dense[:2])
+  (tmp_path / "text.npz").write_text("source,index\n")
+  for path, message in ((tmp_path / "nowhere.npz", "no such file"),
+                        (tmp_path / "one.npy", "a prediction file is an .npz .*not one array"),
+                        (tmp_path / "text.npz", "not a prediction file")):
+    with pytest.raises(ValueError, match=rf"config.eval.baselines.Bad = '{path}': {message}"):
+      evaluate.load_prediction_files(hand_config(baselines={"Bad": str(path)}))
 
 
 # --------------------------------------------------------------------------------------------------

@@ -261,7 +261,9 @@ def test_a_config_that_cannot_run_is_refused_before_anything_is_written(tmp_path
       ({"mesh_shape": (-1, 3)}, r"mesh \(-1, 3\): 8 devices are not divisible by 3"),
       ({"data.image_size": (30, 56)}, r"config.data.image_size = \(30, 56\): Pi3 needs "
                                       r"multiples of its patch, 14 px"),
-      ({"model.satellite_input_size": 20}, r"satellite_input_size must be a multiple of 14")):
+      ({"model.satellite_input_size": 20}, r"satellite_input_size must be a multiple of 14"),
+      ({"eval.protocols": ("localization",), "eval.baselines": {"Other": str(tmp_path / "x.npz")}},
+       r"config.eval.baselines.Other = '.*x.npz': no such file")):
     with pytest.raises(trainer.ConfigError, match=says):
       trainer.train_and_evaluate(smoke(**overrides), str(workdir))
     assert not workdir.exists(), overrides
