@@ -337,6 +337,7 @@ class FileSource(FakeSource):
     (root / "005.png").write_bytes(b"not an image at all" * 10)  # corrupt
     (root / "007.png").unlink()  # missing
     (root / "009.jpg").write_bytes((root / "009.jpg").read_bytes()[:-200])  # truncated JPEG
+    (root / "011.png").write_bytes(b"")  # a half-copied dataset's empty file
 
   def __getitem__(self, i):
     sample = super().__getitem__(i)
@@ -350,17 +351,17 @@ def test_decode_from_files_and_bad_files(tmp_path):
   cfg = _config(num_epochs=1, drop_remainder=False, skip_bad_samples=True, image_size=(H, W),
                 random_crop=False, shuffle=False)
   batches = list(pipeline.build_dataset(src, cfg, shard_count=1))
-  assert sum(int(b["stats"]["num_skipped"]) for b in batches) == 4
+  assert sum(int(b["stats"]["num_skipped"]) for b in batches) == 5
   first = batches[0]
   expected = cv2.cvtColor(cv2.imread(str(tmp_path / "000.png")), cv2.COLOR_BGR2RGB) / 255.0
   np.testing.assert_allclose(first["images"][0, 0], expected, atol=1e-6)
   np.testing.assert_allclose(first["depth"][0, 0], 5.5)
   good = sum((b["index"][b["sample_mask"]].tolist() for b in batches), [])
-  assert good == [0, 1, 2, 4, 6, 8, 10, 11]
+  assert good == [0, 1, 2, 4, 6, 8, 10]
 
   strict = _config(num_epochs=1, shuffle=False, image_size=(H, W))
   for i, what in [(3, "truncated PNG"), (5, "cannot be decoded"), (7, "not found"),
-                  (9, "truncated JPEG")]:
+                  (9, "truncated JPEG"), (11, "empty file \\(0 bytes\\)")]:
     with pytest.raises(BadSampleError, match=rf"{i:03d}\.(png|jpg).*{what}"):
       pipeline.load_image(tmp_path / f"{i:03d}.{'jpg' if i == 9 else 'png'}")
   with pytest.raises(BadSampleError, match=r"source\[3\].*003\.png: truncated PNG"):

@@ -15,6 +15,8 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 def decode_image(data: bytes, name: str, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
   """PNG/JPEG bytes -> the array cv2 returns (BGR for colour); BadSampleError naming `name` if the
   file is truncated or cannot be decoded."""
+  if not data:  # cv2.imdecode asserts on an empty buffer instead of returning None
+    raise BadSampleError(f"{name}: empty file (0 bytes)")
   tail = data.rstrip(b"\x00")[-12:]
   if data[:2] == _JPEG_SOI and not tail.endswith(_JPEG_EOI):
     raise BadSampleError(f"{name}: truncated JPEG (no end-of-image marker), {len(data)} bytes")
