@@ -4,8 +4,8 @@ ml_collections' config flags turn a misspelt override (`--config.data.imag_size=
 50-line traceback, wrap a config argument's error (`:smok`) in a traceback of their own, and
 defer a missing config file until the config is first read. `parse_flags`, `app.run`'s
 flags_parser in train.py, eval.py and `python -m satjax.predict`, says each in one line naming
-the flag (absl's own flag errors keep its help hint after it), and exits 1; an override given
-twice takes its last value, as every other flag does.
+the flag (absl's own flag errors keep its help hint after it), and a stray positional argument,
+and exits 1; an override given twice takes its last value, as every other flag does.
 """
 
 import os
@@ -88,4 +88,7 @@ def parse_flags(argv: list[str], values: flags.FlagValues | None = None) -> list
   except (AttributeError, KeyError, TypeError, ValueError) as e:  # an override that does not fit
     text = " ".join(error_text(e).replace("\n", "; ").split())
     sys.exit(f"{program}: {_override(argv, e)}: {text}")
+  if len(rest) > 1:  # `--protocol a b` would drop b: no command here takes positional arguments
+    sys.exit(f"{program}: unexpected arguments {rest[1:]}: give every value with its own flag, "
+             "--name=value")
   return rest

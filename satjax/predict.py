@@ -326,10 +326,9 @@ def run(config: ml_collections.ConfigDict, workdir: str, images: Sequence[str], 
 
 
 def _main(argv) -> None:
-  from absl import app, flags
+  from absl import flags
+  del argv  # cli.parse_flags refused any positional one
   FLAGS = flags.FLAGS
-  if len(argv) > 1:
-    raise app.UsageError(f"unexpected arguments {argv[1:]}")
   trainer.quiet_library_logs()
   try:
     poses = run(FLAGS.config, FLAGS.workdir, FLAGS.images, FLAGS.satellite,

@@ -650,9 +650,10 @@ def test_a_base_of_other_dims_is_refused_naming_them(pi3_fixtures, tmp_path):
     ("--config=configs/nope.py --config.total_steps=3", "--config: no such file 'configs/nope.py'"),
     ("--config.total_steps=abc", "flag --config.total_steps=abc: invalid literal for int()"),
     ("--config.data.image_size.x=1 --config.total_steps=3",
-     "one of --config.data.image_size.x, --config.total_steps: tuple indices must be")],
+     "one of --config.data.image_size.x, --config.total_steps: tuple indices must be"),
+    ("stray", "unexpected arguments ['stray']: give every value with its own flag")],
     ids=["typo", "typo_in_a_group", "config_argument", "no_file", "no_file_and_an_override",
-         "bad_value", "not_a_field"])
+         "bad_value", "not_a_field", "positional"])
 def test_a_bad_config_flag_is_said_in_one_line(flag, says):
   from absl import flags
   from ml_collections import config_flags
