@@ -310,6 +310,9 @@ def run(config: ml_collections.ConfigDict, workdir: str, images: Sequence[str], 
   if config.task != "metric":
     raise ValueError(f"--config: predict needs the metric model, this config trains "
                      f"task={config.task!r}")
+  for flag, folder in (("--workdir", workdir), ("--out", out)):
+    if os.path.isfile(folder):
+      raise ValueError(f"{flag}={folder} is a file, not a folder")
   inputs = load_inputs(config, images, satellite, meters_per_pixel, prior, intrinsics, fov_deg)
   params, step, setup = trainer.restore_for_eval(config, workdir, checkpoint_step)
   obj = setup.task.objective

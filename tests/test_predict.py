@@ -199,6 +199,10 @@ BAD_INPUTS = {
                         rf"--images names 4 images, .*num_views = {smoke_config().data.num_views}"),
     "intrinsics and fov": (lambda f: {"intrinsics": "30,30,32,24"}, r"--intrinsics or --fov_deg"),
     "no checkpoint": (lambda f: {"workdir": f["folder"]}, r"no checkpoint under .*user"),
+    "workdir a file": (lambda f: {"workdir": _write(f["folder"], "run", b"")},
+                       r"--workdir=.*run is a file, not a folder"),
+    "out a file": (lambda f: {"out": _write(f["folder"], "out", b"")},
+                   r"--out=.*out is a file, not a folder"),
 }
 
 
@@ -208,7 +212,7 @@ def test_bad_input_is_named(case, trained, user_files, tmp_path):
   overrides = change(user_files)
   workdir = overrides.pop("workdir", trained)
   with pytest.raises((ValueError, FileNotFoundError), match=message):
-    _run(workdir, user_files, tmp_path / "out", **overrides)
+    _run(workdir, user_files, overrides.pop("out", tmp_path / "out"), **overrides)
   assert not (tmp_path / "out").exists()  # nothing half-written
 
 
