@@ -258,7 +258,10 @@ def run_built(runs: list[Run], sweep: str, workdir: str, print_commands: bool = 
       logging.info("sweep run %d/%d %s: finished before, skipped", i + 1, len(runs), run.name)
       continue
     logging.info("sweep run %d/%d %s: %s", i + 1, len(runs), run.name, run.command)
-    trainer.train_and_evaluate(run.config, run.workdir)
+    try:
+      trainer.train_and_evaluate(run.config, run.workdir)
+    except (trainer.ConfigError, trainer.DataExhaustedError, FloatingPointError) as e:
+      raise type(e)(f"sweep run {run.name!r}: {e}") from e  # what train.py says in one line
   print(summarize(runs, sweep, workdir)[1])
   return runs
 
@@ -271,7 +274,12 @@ def main(argv: list[str]) -> None:
                       check_paths=not FLAGS.print_commands)
   except (AttributeError, FileNotFoundError, ValueError) as e:
     sys.exit(f"satjax.sweep: {e}")
-  run_built(runs, FLAGS.sweep, FLAGS.workdir, FLAGS.print_commands)
+  if os.path.isfile(FLAGS.workdir):
+    sys.exit(f"satjax.sweep: --workdir={FLAGS.workdir} is a file, not a folder")
+  try:
+    run_built(runs, FLAGS.sweep, FLAGS.workdir, FLAGS.print_commands)
+  except (trainer.ConfigError, trainer.DataExhaustedError, FloatingPointError) as e:
+    sys.exit(f"satjax.sweep: {e}")  # the runs before it keep what they wrote
 
 
 if __name__ == "__main__":

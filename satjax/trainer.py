@@ -460,7 +460,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
     check_run_config(config, setup)
     data_it = iter(pipeline.build_dataset(train, config.data, weights=weights))
     pi3 = load_base(setup, config)  # before the checkpoint folder: a bad base leaves none behind
-  except ValueError as e:
+  except (ValueError, FileNotFoundError) as e:  # a folder that is no converted Pi3 is the latter
     raise ConfigError(str(e)) from e
   task = setup.task
   logging.info("parameter groups:\n%s", optim.describe(setup.param_shapes, setup.labels))

@@ -127,6 +127,15 @@ def test_a_bad_sweep_file_or_run_is_said_in_one_line(tmp_path):
                          capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
     assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr[-3000:]
     assert out.stderr.startswith("satjax.sweep: ") and says in out.stderr, out.stderr[-3000:]
+  # What train.py refuses in one line (trainer.ConfigError), said for the run it is about.
+  spec = write_sweep(tmp_path / "sweep.py", [dict(name="a", config="configs/synthetic.py:smoke",
+                                                  overrides={"log_every_steps": 0})])
+  out = subprocess.run([sys.executable, "-m", "satjax.sweep", f"--sweep={spec}",
+                        f"--workdir={tmp_path / 'runs'}"], cwd=REPO, capture_output=True, text=True,
+                       env={**os.environ, "PYTHONPATH": str(REPO)})
+  last = out.stderr.strip().splitlines()[-1]
+  assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr[-3000:]
+  assert last == "satjax.sweep: sweep run 'a': config.log_every_steps must be >= 1, got 0", last
 
 
 def test_printed_commands_parse_back_to_the_sweeps_configs(tmp_path):

@@ -263,7 +263,8 @@ def test_a_config_that_cannot_run_is_refused_before_anything_is_written(tmp_path
                                       r"multiples of its patch, 14 px"),
       ({"model.satellite_input_size": 20}, r"satellite_input_size must be a multiple of 14"),
       ({"eval.protocols": ("localization",), "eval.baselines": {"Other": str(tmp_path / "x.npz")}},
-       r"config.eval.baselines.Other = '.*x.npz': no such file")):
+       r"config.eval.baselines.Other = '.*x.npz': no such file"),
+      ({"init.pi3_checkpoint": str(tmp_path)}, r"holds no pi3_config.json: not a converted Pi3")):
     with pytest.raises(trainer.ConfigError, match=says):
       trainer.train_and_evaluate(smoke(**overrides), str(workdir))
     assert not workdir.exists(), overrides
