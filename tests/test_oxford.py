@@ -220,6 +220,16 @@ def test_yaw_array_that_does_not_match_the_lists(broken):
     oxford.CrossViewOxford(broken, "val")
 
 
+def test_a_yaw_that_is_not_finite_names_its_file_and_entry(broken):
+  yaws = np.load(broken / "val_yaw.npy")
+  yaws[-1] = np.nan
+  np.save(broken / "val_yaw.npy", yaws)
+  src = oxford.CrossViewOxford(broken, "val")
+  with pytest.raises(BadSampleError, match=rf"validation.txt:{len(yaws)}: .*yaw nan \(of "
+                                           r".*val_yaw.npy\)"):
+    src[len(yaws) - 1]
+
+
 def test_corrupt_ground_image(broken):
   src = oxford.CrossViewOxford(broken, "val")
   path = broken / src.entries[0][0]

@@ -206,6 +206,7 @@ class CrossViewOxford:
     lists = {s: read_list(list_dir / LIST_FILES[s]) for s in needed}
     self.entries = lists[split]
     self.yaws = read_yaws(list_dir, split, {s: len(v) for s, v in lists.items()})
+    self.yaw_path = list_dir / YAW_FILES[split]
     self.split = split
     self.noise = noise or ("train" if split == "train" else "eval")
     if self.noise not in ("train", "eval", "none"):
@@ -242,6 +243,9 @@ class CrossViewOxford:
   def __getitem__(self, index):
     ground, easting, northing, where = self.entries[index % len(self.entries)]
     yaw = self.yaws[index % len(self.entries)]
+    if not np.isfinite([easting, northing, yaw]).all():
+      raise BadSampleError(f"{where}: easting {easting}, northing {northing} and yaw {yaw} (of "
+                           f"{self.yaw_path}) must be finite")
     map_px = utm_to_map_px(easting, northing, self.affine)
     centre = self.patch_centre(index, map_px)
 
