@@ -27,8 +27,11 @@ confidence sigmoid(conf) >= --min_confidence, by default Pi3's own threshold):
   points.ply           the metric point cloud of every valid pixel, view after view, each in row-
                        major order, coloured by the model's input image (binary PLY, viz.read_ply)
   poses.json           per camera its pose (4x4 camera -> tile, OpenCV camera axes) and x, y, yaw,
-                       the pixel map from its file to the model's input, the input's intrinsics and
-                       the count of valid pixels; beta (metres per Pi3 unit); the correlation's
+                       the pixel map from its file to the model's input, the input's intrinsics
+                       (both in the contract's pixels, docs/conventions.md: pixel (j, i) centred at
+                       (j + 1/2, i + 1/2), so cx and cy are 1/2 more than the OpenCV values that
+                       --intrinsics takes) and the count of valid pixels; beta (metres per Pi3
+                       unit); the correlation's
                        pose (x, y, yaw) of camera 0, its confidence and the beta it found
                        (the points stay at the model's beta); C's own pose of camera 0
                        (regression); the estimate (camera 0's pose above); the prior. With the
