@@ -179,6 +179,8 @@ def _write(folder, name, data):
 BAD_INPUTS = {
     "missing image": (lambda f: {"images": [f["images"][0], str(f["folder"] / "nope.jpg")]},
                       r"--images: image file .*nope\.jpg not found"),
+    "a folder for an image": (lambda f: {"images": [str(f["folder"])]},
+                              r"--images: .* is a folder, not an image file"),
     "undecodable image": (lambda f: {"images": [_write(f["folder"], "junk.jpg", b"not a jpeg")]},
                           r"junk\.jpg: cannot be decoded"),
     "images of two sizes": (

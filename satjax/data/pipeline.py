@@ -100,6 +100,8 @@ def _read_bytes(item, what: str) -> tuple[bytes, str]:
         return f.read(), path
     except FileNotFoundError:
       raise BadSampleError(f"{what}: image file {path} not found") from None
+    except IsADirectoryError:
+      raise BadSampleError(f"{what}: {path} is a folder, not an image file") from None
   return bytes(item), what
 
 
