@@ -16,7 +16,7 @@ import time
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from satjax import cli, evaluate, sharding, trainer
+from satjax import checkpoint, cli, evaluate, sharding, trainer
 from satjax.data import sources
 
 config_flags.DEFINE_config_file("config", None, "the run's config file", lock_config=True)
@@ -69,7 +69,7 @@ def main(argv):
     sys.exit(f"eval.py: {e}")
   try:
     params, step, setup = trainer.restore_for_eval(config, FLAGS.workdir, FLAGS.checkpoint_step)
-  except trainer.RunMismatchError as e:
+  except (trainer.RunMismatchError, checkpoint.IncompleteCheckpointError) as e:
     sys.exit(f"eval.py: {e}")
   results = evaluate.evaluate(config, params, FLAGS.workdir, protocols, step, setup.mesh)
   for name in protocols:

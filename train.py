@@ -11,7 +11,7 @@ import sys
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from satjax import cli, trainer
+from satjax import checkpoint, cli, trainer
 from satjax.data import sources
 
 config_flags.DEFINE_config_file("config", None, "the training config file", lock_config=True)
@@ -39,7 +39,8 @@ def main(argv):
     sys.exit(f"train.py: {e}")
   try:
     trainer.train_and_evaluate(FLAGS.config, FLAGS.workdir)
-  except (trainer.ConfigError, trainer.DataExhaustedError, FloatingPointError) as e:
+  except (trainer.ConfigError, trainer.DataExhaustedError, FloatingPointError,
+          checkpoint.IncompleteCheckpointError) as e:
     sys.exit(f"train.py: {e}")  # a config that cannot run, data that ran out, a non-finite loss
   except KeyboardInterrupt:
     # XLA may be compiling on threads of its own: a normal interpreter exit tears them down

@@ -84,6 +84,10 @@ def wait_for_every_process(timeout_s: int = 3600) -> None:
   ocp.multihost.get_barrier_sync_fn()(key=f"satjax_{next(_BARRIERS)}", timeout_ms=timeout_s * 1000)
 
 
+class IncompleteCheckpointError(ValueError):
+  """A step's folder without the items a save writes (copied in part, or made by hand)."""
+
+
 class Checkpointer:
   """A training run's checkpoints under `directory`; every process calls every method.
 
@@ -128,20 +132,26 @@ class Checkpointer:
                  train=ocp.args.StandardRestore(abstract(train_state)), meta=ocp.args.JsonRestore())
     if data_iterator is not None:
       items["data"] = grain.checkpoint.CheckpointRestore(data_iterator)
-    out = self._manager.restore(int(step), args=ocp.args.Composite(**items))
+    out = self._restore(step, **items)
     return out["params"], out["opt_state"], out["train"], out["meta"]
 
   def meta(self, step: int) -> dict:
     """The JSON `meta` item of `step` alone (what a resume checks before reading any array)."""
-    return self._manager.restore(int(step), args=ocp.args.Composite(
-        meta=ocp.args.JsonRestore()))["meta"]
+    return self._restore(step, meta=ocp.args.JsonRestore())["meta"]
 
   def restore_params(self, step: int, params=None) -> tuple[Any, dict]:
     """(trainable params, meta) of `step` alone: what evaluation needs."""
     target = None if params is None else jax.tree.map(ocp.utils.to_shape_dtype_struct, params)
-    out = self._manager.restore(int(step), args=ocp.args.Composite(
-        params=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()))
+    out = self._restore(step, params=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore())
     return out["params"], out["meta"]
+
+  def _restore(self, step: int, **items) -> Any:
+    try:
+      return self._manager.restore(int(step), args=ocp.args.Composite(**items))
+    except KeyError as e:  # a folder named like a step that lacks what a save writes
+      raise IncompleteCheckpointError(
+          f"{os.path.join(self.directory, str(int(step)))} is not a complete checkpoint "
+          f"({e.args[0] if e.args else e}): delete that folder, or pick another step") from None
 
   def wait(self) -> None:
     self._manager.wait_until_finished()

@@ -23,7 +23,7 @@ import ml_collections
 import numpy as np
 import pytest
 
-from satjax import evaluate, metrics, objective, sharding, trainer
+from satjax import checkpoint, evaluate, metrics, objective, sharding, trainer
 from satjax.data import geo, pipeline, sources as data_sources
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -718,6 +718,15 @@ def test_eval_py_without_a_run_its_step_or_its_config_says_so_without_a_tracebac
   run = run_eval_py(f"--workdir={trained}", "--config.eval.protocols=()")
   assert run.returncode == 1 and "Traceback" not in run.stderr, run.stderr[-2000:]
   assert "eval.py: no protocol to run: config.eval.protocols is empty" in run.stderr
+
+
+def test_a_step_folder_that_holds_no_checkpoint_is_named(tmp_path, trained):
+  # Orbax takes any folder named like a step for one; restoring it was a KeyError traceback.
+  shutil.copytree(trained / "checkpoints", tmp_path / "run" / "checkpoints")
+  (tmp_path / "run" / "checkpoints" / "9").mkdir()
+  with pytest.raises(checkpoint.IncompleteCheckpointError,
+                     match=r"checkpoints/9 is not a complete checkpoint .*delete that folder"):
+    trainer.restore_for_eval(smoke_config(), str(tmp_path / "run"), None)
 
 
 def test_evaluation_reads_every_record_or_stops_naming_the_one_it_cannot():
