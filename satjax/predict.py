@@ -135,8 +135,8 @@ def load_inputs(config: ml_collections.ConfigDict, images: Sequence[str], satell
   prior = _numbers(prior, 3, "--prior", "x,y,yaw (metres from the tile centre along its columns "
                    "and against its rows, radians counter-clockwise from +x)")
   if abs(prior[2]) > 2 * math.pi:  # degrees, most likely: a heading in radians never needs it
-    raise ValueError(f"--prior: yaw {prior[2]:g} is beyond +-2 pi; it is in radians (in degrees "
-                     f"it would be {math.radians(prior[2]):.4f})")
+    raise ValueError(f"--prior: yaw {prior[2]:g} is beyond +-2 pi; it is in radians "
+                     f"({prior[2]:g} degrees would be {math.radians(prior[2]):.4f})")
   try:
     mpp = float(meters_per_pixel)
   except (TypeError, ValueError):
