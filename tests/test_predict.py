@@ -196,7 +196,7 @@ BAD_INPUTS = {
                              r"--prior must be 3 finite numbers x,y,yaw .*got '1.0,2.0'"),
     "prior not numbers": (lambda f: {"prior": "a,b,c"}, r"--prior must be 3 finite numbers"),
     "prior yaw in degrees": (lambda f: {"prior": (1.0, 2.0, 270.0)},
-                             r"--prior: yaw 270 is beyond \+-2 pi; .* 270 degrees would be 4.7124"),
+                             r"--prior: yaw 270 is beyond \+-2 pi; it is in radians \(270 degrees would be 4.7124"),
     "prior off the tile": (lambda f: {"prior": (60.0, 0.0, 0.0)},
                            r"--prior \(60, 0\) m lies outside the tile.*\+-51.2 m"),
     "too many images": (lambda f: {"images": f["images"] * 2},  # 4 > the smoke config's N
