@@ -224,8 +224,11 @@ def test_cli_writes_an_orbax_checkpoint_that_restores_exactly(pi3_fixtures, fixt
   again = cli(f"--config_json={out / 'pi3_config.json'}")
   assert again.returncode != 0
   refusal = f"{out} already holds a conversion (params, pi3_config.json); pass --overwrite"
-  assert refusal in again.stderr
+  assert again.stderr.startswith("satjax.models.convert: ") and refusal in again.stderr
   assert "Traceback" not in again.stderr
+  (tmp_path / "dims.txt").write_text("fx=1\n")
+  with pytest.raises(ValueError, match=r"dims.txt: not a JSON config"):
+    convert.load_config_json(tmp_path / "dims.txt")
   overwritten = cli(f"--config_json={out / 'pi3_config.json'}", "--overwrite")
   assert overwritten.returncode == 0, overwritten.stderr
   config, restored = convert.load_converted(out)

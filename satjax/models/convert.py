@@ -320,7 +320,10 @@ def load_config_json(path: str | os.PathLike) -> Pi3Config:
   """A Pi3Config from either JSON satjax reads: the pi3_config.json that `convert` writes
   (`Pi3Config.to_dict`) or an upstream-fixture config.json (its `dims` section)."""
   with open(path) as f:
-    d = json.load(f)
+    try:
+      d = json.load(f)
+    except json.JSONDecodeError as e:
+      raise ValueError(f"{path}: not a JSON config ({e})") from None
   return config_from_fixture_json(path) if "dims" in d else Pi3Config.from_dict(d)
 
 
@@ -413,7 +416,7 @@ def main(argv: list[str]) -> None:
     convert(argv[1], argv[2], load_config_json(config_json) if config_json else None,
             flags.FLAGS.overwrite)
   except (ValueError, FileExistsError, FileNotFoundError) as e:
-    raise SystemExit(f"error: {e}") from None  # the message says it all; no traceback
+    raise SystemExit(f"satjax.models.convert: {e}") from None  # the message says it all
   print(f"wrote {argv[2]}/params and {argv[2]}/pi3_config.json")
 
 
