@@ -12,7 +12,7 @@ Which parameters train when is data (`config.optim`, see satjax.optim).
 The train step is pure: `train_step(state, frozen, batch) -> (state, metrics)`, jitted with explicit
 shardings over a (data, fsdp) mesh, the state donated, the frozen params an undonated argument. One
 executable per stage (the stage's live groups are static: idle groups are not differentiated), all
-compiled before the first step. A non-finite loss or gradient is recorded in the state (its step
+compiled before the first step, and kept for another run of the same setup in the process. A non-finite loss or gradient is recorded in the state (its step
 and terms); the loop stops at the next log, checkpoint or evaluation, before anything of the state
 is written or evaluated, so the last checkpoint is the run's last good state. (The step does not
 keep the old state beside the new one to fall back on: that held new parameters and moments as
@@ -254,6 +254,25 @@ def jit_train_step(setup: Setup, stage: str, batch_shapes: dict[str, Any]):
                  donate_argnums=(0,))
 
 
+# The last few compiled steps of this process, by everything their program depends on: a second
+# run of the same setup here (a resume in a notebook, a rerun, the tests) traces and compiles none.
+_COMPILED_STEPS: dict[tuple, Any] = {}
+_KEEP_COMPILED = 4  # two runs of two stages
+
+
+def compiled_train_step(setup: Setup, stage: str, batch_shapes: dict[str, Any]):
+  """`jit_train_step` lowered on the setup's shapes and compiled, or the one compiled before."""
+  trees = (setup.state_shapes, setup.frozen_shapes, batch_shapes)
+  key = (setup.task, setup.optim, setup.total_steps, setup.mesh, stage,
+         tuple(sorted(setup.labels.items())),
+         *((jax.tree.structure(t), tuple(jax.tree.leaves(t))) for t in trees))
+  if key not in _COMPILED_STEPS:
+    if len(_COMPILED_STEPS) >= _KEEP_COMPILED:
+      del _COMPILED_STEPS[next(iter(_COMPILED_STEPS))]  # the oldest
+    _COMPILED_STEPS[key] = jit_train_step(setup, stage, batch_shapes).lower(*trees).compile()
+  return _COMPILED_STEPS[key]
+
+
 def first_batch(config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh
                 ) -> tuple[dict[str, jax.Array], dict[str, Any]]:
   """(the first global batch of the config's training data, stats dropped; its
@@ -436,6 +455,17 @@ def check_run_config(config: ml_collections.ConfigDict, setup: Setup) -> None:
     evaluate.check_config(config, tuple(config.eval.protocols), setup.mesh)
 
 
+def preflight(config: ml_collections.ConfigDict, train: dict | None = None) -> tuple[Setup, int]:
+  """Every check a run makes of its config before it writes or compiles anything (the model's
+  shapes traced, the data's index read, no weight loaded); a ValueError names the field. Returns
+  the setup and the step training ends at (`trained_until`). `train`: the training sources, if
+  open already."""
+  setup = make_setup(config, resolve_total_steps(config, train))
+  last_step = trained_until(setup)
+  check_run_config(config, setup)
+  return setup, last_step
+
+
 def final_step(config: ml_collections.ConfigDict) -> int:
   """The step of a finished run's last checkpoint and evaluation (`trained_until`)."""
   return trained_until(make_setup(config, resolve_total_steps(config)))
@@ -454,10 +484,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   data_sources.check_paths(config)  # missing data or checkpoints stop here, before compiling
   try:  # what only reads the config, opens the data and shapes the model: nothing written yet
     train, weights = data_sources.train_sources(config)
-    total_steps = resolve_total_steps(config, train)
-    setup = make_setup(config, total_steps)
-    last_step = trained_until(setup)  # total_steps, unless the last stages train nothing
-    check_run_config(config, setup)
+    setup, last_step = preflight(config, train)
+    total_steps = setup.total_steps
     data_it = iter(pipeline.build_dataset(train, config.data, weights=weights))
     pi3 = load_base(setup, config)  # before the checkpoint folder: a bad base leaves none behind
   except (ValueError, FileNotFoundError) as e:  # a folder that is no converted Pi3 is the latter
@@ -517,8 +545,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   t_compile = time.perf_counter()
   for stage in to_run:
     shapes = _abstract({k: v for k, v in batch.items() if k != pipeline.STATS_KEY})
-    steps[stage] = jit_train_step(setup, stage, shapes).lower(
-        setup.state_shapes, setup.frozen_shapes, shapes).compile()
+    steps[stage] = compiled_train_step(setup, stage, shapes)
   if to_run:
     logging.info("compiled in %.0f s", time.perf_counter() - t_compile)
   checkpoint.wait_for_every_process()  # the hosts start stepping together, whoever compiled slower

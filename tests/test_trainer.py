@@ -94,8 +94,10 @@ def with_corrupt_records(mp):
 
 @pytest.fixture(scope="module")
 def straight(tmp_path_factory):
-  """Four steps straight through both stages, a checkpoint after each, traces counted."""
+  """Four steps straight through both stages, a checkpoint after each, traces counted (after
+  the process's compiled steps are dropped: another module may have compiled these)."""
   workdir = tmp_path_factory.mktemp("straight")
+  trainer._COMPILED_STEPS.clear()
   traces = []
   real = objective.predict
   with pytest.MonkeyPatch.context() as mp:
@@ -165,6 +167,7 @@ def test_resume_is_bit_identical(straight, tmp_path, monkeypatch):
     with open(tmp_path / name, "a") as f:
       f.write(json.dumps({"step": 3, "loss": -1.0}) + "\n")
   monkeypatch.setattr(trainer, "init_state", None)  # a resume must not build a trainable state
+  monkeypatch.setattr(trainer, "jit_train_step", None)  # nor compile what `straight` compiled
   trainer.train_and_evaluate(smoke(**SKIPPING), str(tmp_path))
   want, got = checkpoint_params(workdir, 4)[0], checkpoint_params(tmp_path, 4)[0]
   jax.tree.map(np.testing.assert_array_equal, got, want)
@@ -367,9 +370,9 @@ def one_device_step(tmp_path_factory):
   return _one_step(tmp_path_factory.mktemp("mesh11"), (1, 1))
 
 
-@pytest.mark.parametrize("mesh_shape", [(8, 1), (4, 2)])
-def test_one_step_is_the_same_on_every_mesh(mesh_shape, one_device_step, tmp_path):
-  got = _one_step(tmp_path, mesh_shape)
+def test_one_step_is_the_same_on_a_data_and_fsdp_mesh(one_device_step, tmp_path):
+  # (8, 1), data parallel alone, is test_two_processes_train_like_one's mesh (over two hosts).
+  got = _one_step(tmp_path, (4, 2))
   jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=1e-5), got,
                one_device_step)
   # The regex list trains the ground Pi3 here: it moved.
