@@ -15,6 +15,9 @@ one value, --config.mesh_shape='(1, 1)', not a flag per item).
 Every run is a `python train.py` command line, and the sweep builds every run's config from it with
 train.py's own parser (config file, overrides, lock) before the first run starts, so a typo in any
 run fails at once, and a command printed for a cluster makes the config the sweep would have run.
+Runs trained here also pass, before the first starts, every check train.py makes before it trains
+(`trainer.preflight`: data and base paths, step intervals, the batch over this machine's devices),
+so a bad last run does not wait for the others to finish.
 
 Default: the runs in turn (train, then the evaluation that train_and_evaluate ends with) into
 DIR/<name>; a run whose workdir holds its final checkpoint and every protocol's results is skipped,
@@ -106,7 +109,8 @@ def parse_train_flags(argv: list[str]) -> tuple[ml_collections.ConfigDict, str]:
 def build_runs(entries: list[dict[str, Any]], workdir: str, extra_flags: tuple[str, ...] = (),
                check_paths: bool = True) -> list[Run]:
   """Every run's command line and config; the first bad one raises, naming its run.
-  check_paths: its data and checkpoints must exist here (not for commands run elsewhere)."""
+  check_paths: the runs train here: their data and checkpoints must exist, and their configs pass
+  `trainer.preflight` (not for commands run elsewhere)."""
   bad = [f for f in extra_flags if not f.startswith("--config.")]
   if bad:
     raise ValueError(f"flags for every run must be --config.KEY=VALUE overrides, got {bad}")
@@ -125,8 +129,9 @@ def build_runs(entries: list[dict[str, Any]], workdir: str, extra_flags: tuple[s
         raise TypeError(f"{config_file}: get_config() returned {type(config).__name__}, "
                         "not a ConfigDict")
       check_config(config)
-      if check_paths:
+      if check_paths:  # then every check train.py makes before it trains: on this machine's mesh
         data_sources.check_paths(config)
+        trainer.preflight(config)
     except Exception as e:  # the message names the run; the cause stays chained
       raise ValueError(f"sweep run {name!r} ({shlex.join(argv)}):\n{cli.error_text(e)}") from e
     runs.append(Run(name, argv, config, run_dir))

@@ -1,8 +1,8 @@
 """satjax.sweep: every run's config fails early, printed commands rebuild the same configs, and a
 tiny real sweep trains, summarizes and, run again, redoes nothing.
 
-The real sweep trains two runs of the synthetic smoke config that differ only in their seed, two
-steps each (stage 1 alone), so the second run reuses the compiled programs of the first.
+The real sweep trains two runs of the synthetic smoke config, two and three steps of stage 1 (one
+of them the nocorrection ablation, of another seed).
 """
 
 import json
@@ -31,6 +31,9 @@ def write_sweep(path, runs) -> str:
   return str(path)
 
 
+ONE = {"mesh_shape": (1, 1)}  # a mesh of one device: the smoke batch of 2 on any machine
+
+
 def no_training(monkeypatch):
   """Records the runs train_and_evaluate is called for, training none."""
   calls = []
@@ -47,12 +50,18 @@ def no_training(monkeypatch):
      r"sweep run 'third'.*\n(.*\n)*.*unknown ablation 'nosatt'"),
     (dict(config="configs/synthetic.py:smoke", overrides={"init.pi3_checkpoint": "nowhere"}),
      r"sweep run 'third'.*\nconfig.init.pi3_checkpoint = 'nowhere' does not exist"),
+    # what train.py refuses before it trains (trainer.preflight), refused before the first run
+    (dict(config="configs/synthetic.py:smoke", overrides={"checkpoint.every_steps": 0, **ONE}),
+     r"sweep run 'third'.*\nconfig.checkpoint.every_steps must be >= 1, got 0"),
+    (dict(config="configs/synthetic.py:smoke"),  # this suite's 8 devices do not divide 2 samples
+     r"sweep run 'third'.*\nconfig.data.batch_size \(2\) must be divisible by the 8 devices"),
 ])
 def test_a_bad_third_run_fails_before_the_first_trains(tmp_path, monkeypatch, third, error):
   calls = no_training(monkeypatch)
   spec = write_sweep(tmp_path / "sweep.py", [
-      dict(name="first", config="configs/synthetic.py:smoke"),
-      dict(name="second", config="configs/synthetic.py:smoke,ablation=nocorrection"),
+      dict(name="first", config="configs/synthetic.py:smoke", overrides=ONE),
+      dict(name="second", config="configs/synthetic.py:smoke,ablation=nocorrection",
+           overrides=ONE),
       dict(name="third", **third)])
   with pytest.raises(ValueError, match=error):
     sweep.run_sweep(spec, str(tmp_path / "runs"))
@@ -133,9 +142,9 @@ def test_a_bad_sweep_file_or_run_is_said_in_one_line(tmp_path):
   out = subprocess.run([sys.executable, "-m", "satjax.sweep", f"--sweep={spec}",
                         f"--workdir={tmp_path / 'runs'}"], cwd=REPO, capture_output=True, text=True,
                        env={**os.environ, "PYTHONPATH": str(REPO)})
-  last = out.stderr.strip().splitlines()[-1]
   assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr[-3000:]
-  assert last == "satjax.sweep: sweep run 'a': config.log_every_steps must be >= 1, got 0", last
+  assert out.stderr.startswith("satjax.sweep: sweep run 'a' (--config="), out.stderr
+  assert out.stderr.strip().splitlines()[-1] == "config.log_every_steps must be >= 1, got 0"
 
 
 def test_printed_commands_parse_back_to_the_sweeps_configs(tmp_path):
