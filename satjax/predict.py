@@ -55,6 +55,7 @@ import cv2
 import jax
 import ml_collections
 import numpy as np
+from absl import logging
 
 from satjax import cli, evaluate, objective, sharding, trainer, viz
 from satjax.data import geo, pipeline
@@ -116,6 +117,11 @@ def _intrinsics(intrinsics, fov_deg, height: int, width: int) -> np.ndarray | No
   return None
 
 
+# Below this share of the model's satellite patch on the tile, predict warns: the training patches
+# were mostly covered (black only in the corners their turn to the heading leaves).
+MIN_TILE_COVER = 0.5
+
+
 def load_inputs(config: ml_collections.ConfigDict, images: Sequence[str], satellite: str,
                 meters_per_pixel: float | None, prior, intrinsics=None, fov_deg=None) -> Inputs:
   """The files as one sample of the contract at the config's sizes, in the pipeline's frame.
@@ -137,6 +143,8 @@ def load_inputs(config: ml_collections.ConfigDict, images: Sequence[str], satell
   if abs(prior[2]) > 2 * math.pi:  # degrees, most likely: a heading in radians never needs it
     raise ValueError(f"--prior: yaw {prior[2]:g} is beyond +-2 pi; it is in radians "
                      f"({prior[2]:g} degrees would be {math.radians(prior[2]):.4f})")
+  if meters_per_pixel is None:
+    raise ValueError("--meters_per_pixel is missing: the tile needs its scale, metres per pixel")
   try:
     mpp = float(meters_per_pixel)
   except (TypeError, ValueError):
@@ -170,9 +178,16 @@ def load_inputs(config: ml_collections.ConfigDict, images: Sequence[str], satell
     pixel_maps.append(pixel_map.astype(np.float64))
   pixel_maps = np.stack(pixel_maps)  # (N, 3, 3)
 
-  sample = pipeline.canonicalize({"satellite": tile, "meters_per_pixel": mpp, "gps_noisy": prior},
-                                 data.satellite_size, data.meters_per_pixel,
-                                 data.satellite_alignment)
+  cut = lambda patch: pipeline.canonicalize(
+      {"satellite": patch, "meters_per_pixel": mpp, "gps_noisy": prior}, data.satellite_size,
+      data.meters_per_pixel, data.satellite_alignment)
+  sample = cut(tile)
+  covered = float(cut(np.ones_like(tile))["satellite"].mean())
+  if covered < MIN_TILE_COVER:
+    side = data.satellite_size * data.meters_per_pixel
+    logging.warning("--satellite %s: only %.0f %% of the model's %g m patch around the prior lies "
+                    "on the tile (%g m a side); the rest is black, as little of a training patch "
+                    "was", satellite, 100 * covered, side, tile.shape[0] * mpp)
   batch = {"images": np.stack(resized)[None], "view_mask": np.ones((1, len(paths)), bool),
            "satellite": sample["satellite"][None], "gps_noisy": sample["gps_noisy"][None]}
   satmetric.check_input_values(batch["images"], batch["satellite"], batch["gps_noisy"],

@@ -9,6 +9,7 @@ and one workdir holding the initial parameters serve every test; each predict co
 import json
 import os
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -187,7 +188,7 @@ BAD_INPUTS = {
         lambda f: {"images": [f["images"][0], _write(f["folder"], "small.png",
                                                      np.zeros((30, 50, 3), np.uint8))]},
         r"one size; got .*frame0\.png 48x64, .*small\.png 30x50"),
-    "no scale": (lambda f: {"meters_per_pixel": None}, r"--meters_per_pixel: .*> 0; got None"),
+    "no scale": (lambda f: {"meters_per_pixel": None}, r"--meters_per_pixel is missing: the tile "),
     "zero scale": (lambda f: {"meters_per_pixel": 0.0}, r"--meters_per_pixel: .*> 0; got 0.0"),
     "non-square tile": (lambda f: {"satellite": _write(f["folder"], "wide.png",
                                                        np.zeros((64, 80, 3), np.uint8))},
@@ -218,6 +219,21 @@ def test_bad_input_is_named(case, trained, user_files, tmp_path):
   with pytest.raises((ValueError, FileNotFoundError), match=message):
     _run(workdir, user_files, overrides.pop("out", tmp_path / "out"), **overrides)
   assert not (tmp_path / "out").exists()  # nothing half-written
+
+
+def test_a_tile_that_covers_little_of_the_models_patch_is_said(user_files, caplog):
+  config = smoke_config()  # a patch of 32 px at 3.2 m/px: 102.4 m, as the user's tile at 1.6
+  prior = (0.0, 0.0, 0.5)
+  args = dict(images=user_files["images"], prior=prior, fov_deg=FOV_DEG)
+  with caplog.at_level("WARNING"):
+    predict.load_inputs(config, satellite=user_files["satellite"], meters_per_pixel=TILE_MPP,
+                        **args)
+    assert not caplog.records  # turned to the heading, the patch loses only its corners
+    predict.load_inputs(config, satellite=user_files["satellite"], meters_per_pixel=TILE_MPP / 4,
+                        **args)  # the same pixels, a quarter of the metres: 1/16 of the patch
+  message, = [r.getMessage() for r in caplog.records]
+  assert re.search(r"tile\.png: only \d % of the model's 102.4 m patch around the prior lies on "
+                   r"the tile \(25.6 m a side\)", message), message
 
 
 def _cli(workdir, files, out, *extra):
