@@ -521,13 +521,12 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
   from satjax.data import sources as data_sources
   protocols = tuple(config.eval.protocols if protocols is None else protocols)
   mesh = sharding.make_mesh(tuple(config.mesh_shape)) if mesh is None else mesh
-  check_config(config, protocols, mesh)
+  files = check_config(config, protocols, mesh)
   pooled = _pooled_sources(config)
   model = static_config.to_dataclass(satmetric.SatMetricConfig, config.model)
   obj = _objective_config(config)
   batch_sh = sharding.batch_sharding(mesh)
   predict = make_predict(model, obj, batch_sh, config.eval.max_depth or None)
-  files = load_prediction_files(config)
   data_config = eval_data_config(config)
   max_samples = int(config.eval.get("max_samples", -1))
   out_dir = os.path.join(workdir, "eval")
@@ -580,10 +579,11 @@ def update_runs(runs: dict[str, "_Protocol"], host_batch: dict, outs: dict[bool,
 
 
 def check_config(config: ml_collections.ConfigDict, protocols: tuple[str, ...],
-                 mesh: jax.sharding.Mesh) -> None:
+                 mesh: jax.sharding.Mesh) -> dict[str, dict[str, Any]]:
   """What `evaluate` would refuse, raised (ValueError naming the field) before a checkpoint is
   read: a model to evaluate, known protocols, a batch the devices divide, pooled blocks, the
-  other methods' prediction files (read whole: before training, not after it)."""
+  other methods' prediction files (read whole: before training, not after it). Returns those
+  files (`load_prediction_files`)."""
   if config.task != "metric":
     raise ValueError(f"config.task = {config.task!r}: only the metric model is evaluated (a "
                      "base is what a metric config's init.pi3_checkpoint takes)")
@@ -595,7 +595,7 @@ def check_config(config: ml_collections.ConfigDict, protocols: tuple[str, ...],
     raise ValueError(f"unknown evaluation protocol(s) {unknown}; known: {sorted(PROTOCOLS)}")
   sharding.check_batch("eval.batch_size", config.eval.batch_size, mesh)
   _pooled_sources(config)
-  load_prediction_files(config)
+  return load_prediction_files(config)
 
 
 def _pooled_sources(config: ml_collections.ConfigDict) -> dict[str, tuple[str, ...]]:

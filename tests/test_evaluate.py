@@ -775,7 +775,7 @@ def restored(trained):
 
 
 def test_in_process_evaluation_matches_eval_py_and_scores_a_prediction_file(eval_py, restored,
-                                                                            tmp_path):
+                                                                            tmp_path, monkeypatch):
   _, workdir, _ = eval_py
   params, step, mesh = restored
   config = smoke_config()
@@ -791,8 +791,11 @@ def test_in_process_evaluation_matches_eval_py_and_scores_a_prediction_file(eval
                            index=index, depth=0.9 * np.stack([records[i][0] for i in index]),
                            pose=offset(np.stack([records[i][1] for i in index]), 0, 2))
   config.eval.baselines = {"Other": path}
+  reads, read = [], evaluate._read_npz
+  monkeypatch.setattr(evaluate, "_read_npz", lambda *a: reads.append(a) or read(*a))
   results = evaluate.evaluate(config, params, str(tmp_path), tuple(evaluate.PROTOCOLS), step,
                               mesh)
+  assert len(reads) == 1  # checked and used: a large file is read once
   for name, by_source in results.items():  # the synthetic world has dense depth: all defined
     for row, values in by_source[SOURCE].items():
       assert all(math.isfinite(v) for v in values.values()), (name, row, values)
