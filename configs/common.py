@@ -71,6 +71,17 @@ def skeleton(model: satmetric.SatMetricConfig) -> ml_collections.ConfigDict:
   return c
 
 
+def evaluate_on(config: ml_collections.ConfigDict, eval_data: ml_collections.ConfigDict,
+                data_root: str, protocols: tuple[str, ...]) -> None:
+  """The paper's cross-dataset evaluation: eval.py on this config's run scores another dataset's
+  splits (`eval_data`, under `data_root`) with `protocols`; the model, its input size and its
+  satellite patch stay the run's. Such a config trains nothing: its train_data is empty."""
+  config.train_data = ml_collections.ConfigDict()
+  config.eval_data = eval_data
+  config.data_root = data_root
+  config.eval.protocols = protocols
+
+
 def ablate(config: ml_collections.ConfigDict, ablation: str) -> None:
   """The paper's Table 6 switches: '' (full), 'nosat' (w/o Sat), 'nocorrection' (w/o Correction)."""
   if ablation == "nosat":

@@ -10,7 +10,12 @@ eval.protocols (localisation, mono depth, video depth) on test1 (same area) and 
 area). Variants (`--config=configs/kitti.py:<arg>`):
   variant=tiny        a tiny random-init model on small images: checks the data path end to end
   ablation=nosat|nocorrection   the paper's Table 6 switches
+  eval_on=nuscenes    for eval.py: this run's model on nuScenes val, the paper's Tables 3 and 6
+                      (the KITTI model on nuScenes): point cloud and ablation, with
+                      --config.data_root=<the nuScenes root>
 """
+
+import ml_collections
 
 from configs import common
 from satjax.models import satmetric
@@ -18,8 +23,16 @@ from satjax.models import satmetric
 KITTI_ROOT = "data/KITTI"
 
 
+def eval_splits() -> ml_collections.ConfigDict:
+  """KITTI's test1 (the training area) and test2 (cross area) as config.eval_data blocks, their
+  root config.data_root."""
+  split = lambda name: dict(kind="kitti", args=dict(root="", split=name, num_views=3,
+                                                    noise="eval", depth="auto"))
+  return ml_collections.ConfigDict({"test1": split("test1"), "test2": split("test2")})
+
+
 def get_config(arg=None):
-  arg = common.parse_arg(arg, variant=("large", "tiny"), ablation="")
+  arg = common.parse_arg(arg, variant=("large", "tiny"), ablation="", eval_on=("kitti", "nuscenes"))
   large = arg.variant == "large"
   model = (satmetric.SatMetricConfig.large(satellite_input_size=518) if large else
            satmetric.SatMetricConfig.tiny(satellite_input_size=126))
@@ -35,13 +48,13 @@ def get_config(arg=None):
   c.train_data.kitti = dict(kind="kitti", weight=1.0, args=dict(
       root="", split="train", num_views=3, noise="train", epochs=100,
       satellite_size=512, depth="auto"))
-  c.eval_data.test1 = dict(kind="kitti", args=dict(root="", split="test1", num_views=3,
-                                                   noise="eval", depth="auto"))
-  c.eval_data.test2 = dict(kind="kitti", args=dict(root="", split="test2", num_views=3,
-                                                   noise="eval", depth="auto"))
+  c.eval_data = eval_splits()
   c.init.pi3_checkpoint = "checkpoints/model.safetensors" if large else ""
   c.model.pi3.compute_dtype = "bfloat16" if large else "float32"
   c.model.pi3.remat = large
   c.eval.protocols = ("localization", "mono_depth", "video_depth")
   c.checkpoint.every_steps = 2000
+  if arg.eval_on == "nuscenes":
+    from configs import nuscenes  # here: each of the two modules imports the other
+    common.evaluate_on(c, nuscenes.eval_splits(), nuscenes.NUSCENES_ROOT, ("pointcloud", "ablation"))
   return c

@@ -1,4 +1,5 @@
-"""nuScenes with satellite tiles, the paper's setting for Tables 3 and 6, with Pi3-large.
+"""nuScenes with satellite tiles, with Pi3-large (the model of the paper's Tables 1 and 2, which
+score it on KITTI: `eval_on=kitti`).
 
   python train.py --config=configs/nuscenes.py --workdir=runs/nuscenes \
       --config.data_root=/data/nuscenes \
@@ -10,17 +11,29 @@ eval.protocols (point cloud, video depth, mono depth, localisation) on the val s
 (`--config=configs/nuscenes.py:<arg>`):
   variant=tiny        a tiny random-init model on small images: checks the data path end to end
   ablation=nosat|nocorrection   the paper's Table 6 rows
+  eval_on=kitti       for eval.py: this run's model on KITTI test1 and test2, the paper's Tables
+                      1 and 2 (the nuScenes model on KITTI): mono and video depth, with
+                      --config.data_root=<the KITTI root>
 """
+
+import ml_collections
 
 from configs import common
 from satjax.models import satmetric
 
 NUSCENES_ROOT = "data/nuscenes"
 CAMERAS = ("CAM_FRONT",)
+SPLIT_ARGS = dict(root="", version="v1.0-trainval", cameras=CAMERAS, history=2)
+
+
+def eval_splits() -> ml_collections.ConfigDict:
+  """nuScenes val as config.eval_data blocks, its root config.data_root."""
+  return ml_collections.ConfigDict({"val": dict(kind="nuscenes", args=dict(
+      SPLIT_ARGS, split="val", noise="eval"))})
 
 
 def get_config(arg=None):
-  arg = common.parse_arg(arg, variant=("large", "tiny"), ablation="")
+  arg = common.parse_arg(arg, variant=("large", "tiny"), ablation="", eval_on=("nuscenes", "kitti"))
   large = arg.variant == "large"
   model = (satmetric.SatMetricConfig.large(satellite_input_size=518) if large else
            satmetric.SatMetricConfig.tiny(satellite_input_size=126))
@@ -33,13 +46,15 @@ def get_config(arg=None):
   c.data.min_views = 1
   c.data.batch_size = 8
   c.data_root = NUSCENES_ROOT  # the root of every split whose own root is ""
-  common_args = dict(root="", version="v1.0-trainval", cameras=CAMERAS, history=2)
   c.train_data.nuscenes = dict(kind="nuscenes", weight=1.0, args=dict(
-      common_args, split="train", noise="train", epochs=100))
-  c.eval_data.val = dict(kind="nuscenes", args=dict(common_args, split="val", noise="eval"))
+      SPLIT_ARGS, split="train", noise="train", epochs=100))
+  c.eval_data = eval_splits()
   c.init.pi3_checkpoint = "checkpoints/model.safetensors" if large else ""
   c.model.pi3.compute_dtype = "bfloat16" if large else "float32"
   c.model.pi3.remat = large
   c.eval.protocols = ("pointcloud", "video_depth", "mono_depth", "localization")
   c.checkpoint.every_steps = 2000
+  if arg.eval_on == "kitti":
+    from configs import kitti  # here: each of the two modules imports the other
+    common.evaluate_on(c, kitti.eval_splits(), kitti.KITTI_ROOT, ("mono_depth", "video_depth"))
   return c

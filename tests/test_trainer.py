@@ -504,8 +504,9 @@ def test_a_bfloat16_models_frozen_pi3_is_held_in_bfloat16_and_steps_the_same():
 def test_every_config_builds_locks_and_rejects_typos(name):
   module = __import__(f"configs.{name}", fromlist=["get_config"])
   args = {"synthetic": ["", "base", "smoke", "ablation=nosat"],
-          "kitti": ["", "variant=tiny", "ablation=nocorrection"],
-          "nuscenes": ["", "variant=tiny,ablation=nosat"], "oxford": ["", "variant=tiny"]}[name]
+          "kitti": ["", "variant=tiny", "ablation=nocorrection", "ablation=nosat,eval_on=nuscenes"],
+          "nuscenes": ["", "variant=tiny,ablation=nosat", "eval_on=kitti"],
+          "oxford": ["", "variant=tiny"]}[name]
   for arg in args:
     config = module.get_config(arg or None)
     config.lock()
@@ -532,6 +533,29 @@ def test_data_root_is_the_root_of_every_split_without_its_own(name):
   block.args.root = "/only/here"
   assert roots()[key, split] == "/only/here" and config.data_root == "/elsewhere"
   assert set(roots().values()) == {"/elsewhere", "/only/here"}
+
+
+@pytest.mark.parametrize("name, other, protocols", [
+    ("kitti", "nuscenes", ("pointcloud", "ablation")),  # Tables 3 and 6
+    ("nuscenes", "kitti", ("mono_depth", "video_depth"))])  # Tables 1 and 2
+def test_eval_on_scores_a_run_on_the_other_dataset(name, other, protocols, tmp_path):
+  """The paper's cross-dataset protocol: `<name>.py:eval_on=<other>` is what eval.py takes for a
+  run of `<name>.py` (its model and patch) to score <other>'s own eval splits, and trains nothing."""
+  module, theirs = (importlib.import_module(f"configs.{n}") for n in (name, other))
+  meta = lambda c: {"config": c.to_json_best_effort(), "base_fingerprint": "ab",
+                    "pi3_checkpoint": None}
+  for variant in ("variant=large", "variant=tiny,ablation=nosat"):
+    cross = module.get_config(f"{variant},eval_on={other}")
+    trainer._check_evaluable(meta(module.get_config(variant)), meta(cross), "ckpts", 5)
+    with pytest.raises(trainer.RunMismatchError, match="trained with another config"):
+      trainer._check_evaluable(meta(theirs.get_config(variant)), meta(cross), "ckpts", 5)
+    assert cross.eval_data.to_dict() == theirs.get_config(variant).eval_data.to_dict()
+    assert cross.eval.protocols == protocols and cross.data_root == theirs.get_config().data_root
+    with pytest.raises(ValueError, match="config.train_data names no source"):
+      sources.train_sources(cross)
+  cross.data_root = str(tmp_path / "nowhere")  # its splits' root, as for the other's own config
+  with pytest.raises(FileNotFoundError, match=f"config.data_root = .*nowhere.*{other}"):
+    sources.check_paths(cross, data=("eval_data",))
 
 
 def test_the_shipped_base_is_found_from_any_folder(tmp_path, monkeypatch):
