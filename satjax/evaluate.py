@@ -19,9 +19,9 @@ The depth and point-cloud tables have the frozen base Pi3 aligned to the ground-
 "<method> (Pred)", when the config names files of them (docs/evaluation.md has the format).
 
 Rows of the depth tables: "Ours" (beta (X + dX)), "Ours, the correlation's β" (scale_corr (X + dX):
-beta refined by the localisation's scale search), "Ours, GT scale" (beta_hat (X + dX)), "w/o Sat"
-(the baseline's beta X), "Pi3, GT scale" (beta_hat X). The scale error of a sample is
-|beta / beta_hat - 1|, beta_hat its L1-optimal scale (the scale loss's target).
+beta refined by the localisation's scale search), "Ours, GT scale" (X + dX at its own L1-optimal
+scale), "w/o Sat" (the baseline's beta X), "Pi3, GT scale" (beta_hat X). The scale error of a
+sample is |beta / beta_hat - 1|, beta_hat the L1-optimal scale of X (the scale loss's target).
 """
 
 import functools
@@ -86,7 +86,8 @@ def make_predict(model: satmetric.SatMetricConfig, obj: objective.ObjectiveConfi
     out = {k: pred[k] for k in ("beta", "C_r", "C_t", "local_points", "delta_points",
                                 "metric_camera_poses", "relative_poses", "points_sat")}
     out["conf"] = pred["conf"][..., 0]  # (B, N, H, W) logits
-    out.update(beta_hat=fit(X), gt_local_points=tgt["gt_local_points"],
+    out.update(beta_hat=fit(X), beta_hat_corrected=fit(X + pred["delta_points"]),
+               gt_local_points=tgt["gt_local_points"],
                point_mask=tgt["point_mask"], view_mask=tgt["view_mask"],
                pose=jnp.concatenate([pred["C_t"][:, :2], geometry.heading(pred["C_r"])[:, None]],
                                     -1))
@@ -132,7 +133,8 @@ def _depth_rows(pred: dict) -> dict[str, np.ndarray]:
   rows = {"Ours": beta * (X + dX)[..., 2]}
   if "scale_corr" in pred:  # the localisation's scale search refines beta
     rows["Ours, the correlation's β"] = pred["scale_corr"][:, None, None, None] * (X + dX)[..., 2]
-  rows.update({"Ours, GT scale": bh * (X + dX)[..., 2], "Pi3, GT scale": bh * X[..., 2]})
+  bh_corrected = pred["beta_hat_corrected"][:, None, None, None]  # each row its own optimal scale
+  rows.update({"Ours, GT scale": bh_corrected * (X + dX)[..., 2], "Pi3, GT scale": bh * X[..., 2]})
   if "baseline" in pred:
     rows["w/o Sat"] = pred["baseline"]["beta"][:, None, None, None] * X[..., 2]
   return rows

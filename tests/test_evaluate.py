@@ -132,6 +132,7 @@ def hand_pred(config, batch, dense, beta=S0, dx=0.0, rigid=np.eye(4), garbage=50
   world = np.einsum("bnij,bnhwj->bnhwi", C[..., :3, :3], rays * dense[..., None]) + C[
       :, :, None, None, :3, 3]
   return {"local_points": X, "delta_points": dX, "beta": betas, "beta_hat": np.full(B, S0),
+          "beta_hat_corrected": np.full(B, S0 / (1 + dx)),  # X + dX = (1 + dx) X
           "C_r": T[:, 0, :3, :3], "C_t": T[:, 0, :3, 3], "relative_poses": rel,
           "metric_camera_poses": T, "points_sat": points_sat, "pose": pose,
           "gt_local_points": tgt["gt_local_points"], "point_mask": tgt["point_mask"],
@@ -227,13 +228,21 @@ def test_mono_depth_reads_view_0_and_separates_the_correction_from_the_scale():
     pred[key][:, 1:] *= 50
   got = run_protocol("mono_depth", config, [(batch, pred)])
   np.testing.assert_allclose(got["Ours"]["abs_rel"], 0.26, rtol=1e-5)
-  np.testing.assert_allclose(got["Ours, GT scale"]["abs_rel"], 0.05, rtol=1e-4)  # bh (X + dX)
+  assert got["Ours, GT scale"]["abs_rel"] < 1e-6  # X + dX at its own scale: dX's 5 % go too
   assert got["Pi3, GT scale"]["abs_rel"] < 1e-6  # bh X
+  pred["beta_hat_corrected"] = pred["beta_hat"]  # X + dX at the scale of X: 5 % too large
+  got = run_protocol("mono_depth", config, [(batch, pred)])
+  np.testing.assert_allclose(got["Ours, GT scale"]["abs_rel"], 0.05, rtol=1e-4)
   gt = batch["depth"][:2, 0].reshape(2, -1)
   valid = (gt > 0) & (gt < config.eval.max_depth)
   view0 = dense[:2, 0].reshape(2, -1)
   check_depth_rows(got, {"Ours": 1.26 * view0, "Ours, GT scale": 1.05 * view0,
                          "w/o Sat": 1.5 * view0}, gt, valid)
+  # make_predict's fit of X + dX is that scale: S0 / 1.05 of this hand-made model.
+  fitted = evaluate.gt_scale(pred["local_points"][:2, :1] + pred["delta_points"][:2, :1],
+                             pred["gt_local_points"][:2, :1], pred["point_mask"][:2, :1],
+                             config.eval.max_depth)
+  np.testing.assert_allclose(fitted, S0 / 1.05, rtol=1e-5)
 
 
 # --------------------------------------------------------------------------------------------------
