@@ -16,7 +16,8 @@ Protocols (an explicit table, `PROTOCOLS`):
                 model has one), "w/o Correction" (dX = 0) and the full model
 The depth and point-cloud tables have the frozen base Pi3 aligned to the ground-truth scale
 ("Pi3, GT scale"); the depth and localisation tables have other methods' predictions,
-"<method> (Pred)", when the config names files of them (docs/evaluation.md has the format).
+"<method> (Pred)" (and in the depth tables "<method> (GT scale)", its depth at its own optimal
+scale), when the config names files of them (docs/evaluation.md has the format).
 
 Rows of the depth tables: "Ours" (beta (X + dX)), "Ours, the correlation's β" (scale_corr (X + dX):
 beta refined by the localisation's scale search), "Ours, GT scale" (X + dX at its own L1-optimal
@@ -183,7 +184,8 @@ class MonoDepth(_Protocol):
     return self.config.eval.max_depth or None
 
   def rows(self, batch, pred) -> dict[str, np.ndarray]:
-    return {**_depth_rows(pred), **_file_rows(self.extra, batch, "depth")}
+    files = _file_rows(self.extra, batch, "depth")
+    return {**_depth_rows(pred), **files, **_at_gt_scale(files, pred, self.max_depth)}
 
   def add_scale_error(self, sample: np.ndarray, pred: dict) -> None:
     """|beta / beta_hat - 1| of the model and the baseline, a median over samples with GT depth."""
@@ -464,6 +466,24 @@ def _predictions_for(files: dict, config, source_name: str, num_records: int) ->
                          f"data.image_size), got {value.shape}")
     extra[method] = by_index
   return extra
+
+
+def _at_gt_scale(files: dict[str, np.ndarray], pred: dict, max_depth: float | None
+                 ) -> dict[str, np.ndarray]:
+  """{"<method> (GT scale)": its (B, N, H, W) depth at its own L1-optimal scale per sample}: the
+  fit of "Pi3, GT scale" (`gt_scale`), of the points its depth puts on the ground truth's pixel
+  rays, for the scale-free methods of Table 2's upper part."""
+  gt = np.asarray(pred["gt_local_points"])  # (B, N, H, W, 3), z = the truth's depth
+  z = gt[..., 2]
+  rays = np.where((z > 0)[..., None], gt / np.where(z > 0, z, 1)[..., None], 0)
+  rows = {}
+  for name, depth in files.items():
+    scale = np.asarray(_gt_scale(rays * depth[..., None], gt, pred["point_mask"], max_depth))
+    rows[name.replace("(Pred)", "(GT scale)")] = scale[:, None, None, None] * depth
+  return rows
+
+
+_gt_scale = jax.jit(gt_scale, static_argnums=3)
 
 
 def _file_rows(extra: dict, batch: dict, key: str) -> dict[str, np.ndarray]:

@@ -572,6 +572,7 @@ def test_prediction_file_rows_appear_with_their_numbers(tmp_path):
   for name in ("mono_depth", "video_depth"):
     got = run_protocol(name, config, [(batch, pred)], extra)
     np.testing.assert_allclose(got["Other (Pred)"]["abs_rel"], 0.1, rtol=1e-5)
+    assert got["Other (GT scale)"]["abs_rel"] < 1e-6  # 0.9 x GT, at its own scale: the GT
   got = run_protocol("localization", config, [(batch, pred)], extra)
   other = got["Other (Pred)"]
   np.testing.assert_allclose([other["lateral_mean"], other["longitudinal_mean"],
@@ -583,6 +584,14 @@ def test_prediction_file_rows_appear_with_their_numbers(tmp_path):
   config = hand_config(baselines={"Depth": path})
   extra = evaluate._predictions_for(evaluate.load_prediction_files(config), config, SOURCE, 2)
   assert "Depth (Pred)" not in run_protocol("localization", config, [(batch, pred)], extra)
+  # A scale-free method, each sample's depth off by its own factor: its GT-scale row finds them.
+  factor = np.array([0.3, 7.0])[:, None, None, None]
+  path = write_predictions(tmp_path / "free.npz", source=np.array([SOURCE] * 2),
+                           index=np.array([0, 1]), depth=factor * dense[:2])
+  config = hand_config(baselines={"Free": path})
+  extra = evaluate._predictions_for(evaluate.load_prediction_files(config), config, SOURCE, 2)
+  got = run_protocol("video_depth", config, [(batch, pred)], extra)
+  assert got["Free (Pred)"]["abs_rel"] > 0.6 and got["Free (GT scale)"]["abs_rel"] < 1e-6
 
 
 def test_prediction_files_that_do_not_fit_are_rejected_naming_the_file(tmp_path):
