@@ -15,9 +15,9 @@ Protocols (an explicit table, `PROTOCOLS`):
   ablation      Table 6: Acc / Comp / NC of "w/o Sat" (the in-run ground-only baseline, when the
                 model has one), "w/o Correction" (dX = 0) and the full model
 The depth and point-cloud tables have the frozen base Pi3 aligned to the ground-truth scale
-("Pi3, GT scale"); the depth and localisation tables have other methods' predictions,
-"<method> (Pred)" (and in the depth tables "<method> (GT scale)", its depth at its own optimal
-scale), when the config names files of them (docs/evaluation.md has the format).
+("Pi3, GT scale"); the depth, point-cloud and localisation tables have other methods'
+predictions, "<method> (Pred)" (and in the depth and point-cloud tables "<method> (GT scale)", at
+its own optimal scale), when the config names files of them (docs/evaluation.md has the format).
 
 Rows of the depth tables: "Ours" (beta (X + dX)), "Ours, the correlation's β" (scale_corr (X + dX):
 beta refined by the localisation's scale search), "Ours, GT scale" (X + dX at its own L1-optimal
@@ -256,9 +256,13 @@ class PointCloud(_Protocol):
     sel[keep] = True
     return sel.reshape(mask.shape)
 
-  def rows(self, pred):
-    return {row: (_world_points(pred, which), scale)
+  def rows(self, batch, pred):
+    """{row: ((B, N, H, W, 3) points, whether a Sim(3) aligns them, else a rigid motion)}."""
+    rows = {row: (_world_points(pred, which), scale)
             for row, (which, scale) in self.rows_of.items()}
+    for name, points in _file_rows(self.extra, batch, "points").items():  # as Ours and its GT row
+      rows.update({name: (points, False), name.replace("(Pred)", "(GT scale)"): (points, True)})
+    return rows
 
   def update(self, batch, pred):
     gt, masks = self._gt(batch, pred), np.asarray(pred["point_mask"])
@@ -266,7 +270,7 @@ class PointCloud(_Protocol):
     # Scenes with enough valid GT points count; every row is added on every host and batch (a
     # row with no scene yet is a zero count), so the hosts' gathers stay in step.
     ok = sample & (masks.reshape(len(sample), -1).sum(-1) >= MIN_SCENE_POINTS)
-    rows = self.rows(pred)
+    rows = self.rows(batch, pred)
     scenes = [({r: (points[b], scale) for r, (points, scale) in rows.items()}, gt[b],
                self._points_of(masks[b], int(index[b]))) for b in np.flatnonzero(ok)]
     memos = pred.get(SCENE_MEMOS)
@@ -283,8 +287,9 @@ class Ablation(PointCloud):
   name = "ablation"
   rows_of = {"w/o Correction": ("nocorr", False), "Ours": ("ours", False)}
 
-  def rows(self, pred):
-    rows = super().rows(pred)
+  def rows(self, batch, pred):
+    rows = {row: (_world_points(pred, which), scale)
+            for row, (which, scale) in self.rows_of.items()}  # ours alone: Table 6 has no files
     if "baseline" in pred:
       rows = {"w/o Sat": (pred["baseline"]["points_sat"], False), **rows}
     return rows
@@ -390,8 +395,8 @@ def load_prediction_files(config: ml_collections.ConfigDict) -> dict[str, dict[s
 
   A file is an .npz with `source` (M,) str names of config.eval_data entries, `index` (M,) record
   indices of that source, and `depth` (M, N, H, W) metric depth at the eval resolution and/or
-  `pose` (M, 3) the query camera's (x, y, yaw) in the pipeline's satellite frame
-  (docs/evaluation.md).
+  `pose` (M, 3) the query camera's (x, y, yaw) in the pipeline's satellite frame and/or `points`
+  (M, N, H, W, 3) every pixel's point, metres, in any one frame per record (docs/evaluation.md).
   """
   known = sorted((config.get("eval_data") or {}).keys())
   out = {}
@@ -399,11 +404,12 @@ def load_prediction_files(config: ml_collections.ConfigDict) -> dict[str, dict[s
     arrays = _read_npz(f"config.eval.baselines.{method}", path)
     if "index" not in arrays or "source" not in arrays:
       raise ValueError(f"{path}: a prediction file needs 'source' and 'index' arrays")
-    keys = [k for k in ("depth", "pose") if k in arrays]
+    keys = [k for k in ("depth", "pose", "points") if k in arrays]
     if not keys:
-      raise ValueError(f"{path}: a prediction file needs 'depth' and/or 'pose'")
+      raise ValueError(f"{path}: a prediction file needs 'depth', 'pose' and/or 'points'")
     m = len(arrays["index"])
-    want = {"source": (m,), "index": (m,), "depth": (m, None, None, None), "pose": (m, 3)}
+    want = {"source": (m,), "index": (m,), "depth": (m, None, None, None), "pose": (m, 3),
+            "points": (m, None, None, None, 3)}
     for k, shape in want.items():
       got = arrays.get(k)
       if got is not None and (got.ndim != len(shape) or any(
@@ -449,7 +455,8 @@ def _predictions_for(files: dict, config, source_name: str, num_records: int) ->
   """{method: {index: entry}} of one source; a method that has this source must cover every
   record evaluated, at the eval resolution (a row over a subset would not compare)."""
   data = config.data
-  want = {"depth": (int(data.num_views), *pipeline.image_size(data)), "pose": (3,)}
+  depth = (int(data.num_views), *pipeline.image_size(data))
+  want = {"depth": depth, "pose": (3,), "points": (*depth, 3)}
   extra = {}
   for method, table in files.items():
     by_index = table.get(source_name)

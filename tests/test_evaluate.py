@@ -279,7 +279,8 @@ def nearest(a, b):
   return np.sqrt(((a[:, None] - b[None]) ** 2).sum(-1)).min(1)
 
 
-def test_pointcloud_rigidly_moved_gt_is_perfect_and_a_scaled_one_shows_only_in_pred_rows():
+def test_pointcloud_rigidly_moved_gt_is_perfect_and_a_scaled_one_shows_only_in_pred_rows(
+    tmp_path):
   config = hand_config()
   batch, dense = hand_batch()
   pred = hand_pred(config, batch, dense, rigid=rigid_motion())
@@ -287,6 +288,17 @@ def test_pointcloud_rigidly_moved_gt_is_perfect_and_a_scaled_one_shows_only_in_p
   assert set(got) == {"Ours", "Ours, GT scale", "Pi3, GT scale"}
   for row, v in got.items():
     assert v["acc_mean"] < 1e-4 and v["comp_median"] < 1e-4 and v["nc_mean"] > 0.999, (row, v)
+  # Another method's points (in a frame of its own): rigidly aligned as Ours, and by Sim(3) in
+  # its GT-scale row. The GT moved and 1.5 times too large: the Pred row shows the scale.
+  points = 1.5 * pred["points_sat"][:2]
+  path = write_predictions(tmp_path / "pts.npz", source=np.array([SOURCE] * 2),
+                           index=np.array([0, 1]), points=points)
+  files = hand_config(baselines={"Cloud": path})
+  extra = evaluate._predictions_for(evaluate.load_prediction_files(files), files, SOURCE, 2)
+  with_file = run_protocol("pointcloud", files, [(batch, pred)], extra)
+  assert with_file["Cloud (GT scale)"]["acc_mean"] < 1e-4, with_file["Cloud (GT scale)"]
+  assert with_file["Cloud (Pred)"]["acc_mean"] > 0.1 and with_file["Ours"] == got["Ours"]
+  assert "Cloud (Pred)" not in run_protocol("ablation", files, [(batch, pred)], extra)
 
   # 1.5 x the (moved) cloud: a metric scale error. Without ICP the rigid alignment only moves the
   # centroid (a scaling does not change the best rotation), so Acc / Comp follow by hand.
@@ -598,7 +610,9 @@ def test_prediction_files_that_do_not_fit_are_rejected_naming_the_file(tmp_path)
   _, dense = hand_batch()
   good = dict(source=np.array([SOURCE] * 2), index=np.array([0, 1]), depth=dense[:2])
   cases = [({"index": None}, "needs 'source' and 'index'"),
-           ({"depth": None}, "needs 'depth' and/or 'pose'"),
+           ({"depth": None}, "needs 'depth', 'pose' and/or 'points'"),
+           ({"points": np.zeros((2, N, H, W))}, "'points' must be"),
+           ({"points": np.zeros((2, N, H, 4, 3))}, rf"each 'points' must be \({N}, {H}, {W}, 3\)"),
            ({"source": np.array(["nowhere", SOURCE])}, r"sources \['nowhere'\] are not in"),
            ({"index": np.array([1, 1])}, "record 1 of 'test_cross_area' appears twice"),
            ({"pose": np.zeros((2, 2))}, "'pose' must be"),
