@@ -56,5 +56,6 @@ def get_config(arg=None):
   c.checkpoint.every_steps = 2000
   if arg.eval_on == "nuscenes":
     from configs import nuscenes  # here: each of the two modules imports the other
-    common.evaluate_on(c, nuscenes.eval_splits(), nuscenes.NUSCENES_ROOT, ("pointcloud", "ablation"))
+    common.evaluate_on(c, nuscenes.eval_splits(), nuscenes.NUSCENES_ROOT,
+                       ("pointcloud", "ablation"))
   return c

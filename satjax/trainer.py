@@ -12,9 +12,10 @@ Which parameters train when is data (`config.optim`, see satjax.optim).
 The train step is pure: `train_step(state, frozen, batch) -> (state, metrics)`, jitted with explicit
 shardings over a (data, fsdp) mesh, the state donated, the frozen params an undonated argument. One
 executable per stage (the stage's live groups are static: idle groups are not differentiated), all
-compiled before the first step, and kept for another run of the same setup in the process. A non-finite loss or gradient is recorded in the state (its step
-and terms); the loop stops at the next log, checkpoint or evaluation, before anything of the state
-is written or evaluated, so the last checkpoint is the run's last good state. (The step does not
+compiled before the first step, and kept for another run of the same setup in the process. A
+non-finite loss or gradient is recorded in the state (its step and terms); the loop stops at the
+next log, checkpoint or evaluation, before anything of the state is written or evaluated, so the
+last checkpoint is the run's last good state. (The step does not
 keep the old state beside the new one to fall back on: that held new parameters and moments as
 temporaries, twice the trainable bytes, bench/RESULTS.md.)
 """

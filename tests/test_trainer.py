@@ -540,7 +540,7 @@ def test_data_root_is_the_root_of_every_split_without_its_own(name):
     ("nuscenes", "kitti", ("mono_depth", "video_depth"))])  # Tables 1 and 2
 def test_eval_on_scores_a_run_on_the_other_dataset(name, other, protocols, tmp_path):
   """The paper's cross-dataset protocol: `<name>.py:eval_on=<other>` is what eval.py takes for a
-  run of `<name>.py` (its model and patch) to score <other>'s own eval splits, and trains nothing."""
+  run of `<name>.py` (its model and patch) to score <other>'s own eval splits; it trains nothing."""
   module, theirs = (importlib.import_module(f"configs.{n}") for n in (name, other))
   meta = lambda c: {"config": c.to_json_best_effort(), "base_fingerprint": "ab",
                     "pi3_checkpoint": None}
