@@ -15,9 +15,9 @@ executable per stage (the stage's live groups are static: idle groups are not di
 compiled before the first step, and kept for another run of the same setup in the process. A
 non-finite loss or gradient is recorded in the state (its step and terms); the loop stops at the
 next log, checkpoint or evaluation, before anything of the state is written or evaluated, so the
-last checkpoint is the run's last good state. (The step does not
-keep the old state beside the new one to fall back on: that held new parameters and moments as
-temporaries, twice the trainable bytes, bench/RESULTS.md.)
+last checkpoint is the run's last good state. (The step does not keep the old state beside the
+new one to fall back on: that held new parameters and moments as temporaries, twice the trainable
+bytes, bench/RESULTS.md.)
 """
 
 import dataclasses
