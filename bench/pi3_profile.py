@@ -91,6 +91,7 @@ def op_scopes(hlo_text: str) -> dict[str, str]:
 
 def kind_of(scope: str) -> str:
   scope = re.sub(r"/cond/branch_\d+_fun", "", scope)  # inside lax.platform_dependent's branch
+  scope = scope.replace("/jit(_attention)", "")  # attention's core, a jitted function
   return next(kind for kind, belongs in KINDS if belongs(scope))
 
 

@@ -22,10 +22,6 @@ from absl import app, flags
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root
 
-_CONFIG = flags.DEFINE_string("config", "configs/kitti.py", "config file[:arg], as train.py's")
-_VARIANTS = flags.DEFINE_list("variants", ["plain", "jitted"], "jitted, plain")
-_ROUNDS = flags.DEFINE_integer("rounds", 2, "alternations of the variants")
-_ONE = flags.DEFINE_string("one", None, "internal: run one variant in this process")
 VARIANTS = ("jitted", "plain")
 
 
@@ -58,20 +54,21 @@ def measure(config_spec: str, variant: str) -> dict:
 
 def main(argv):
   del argv
-  if _ONE.value:
-    print("ROW " + json.dumps(measure(_CONFIG.value, _ONE.value)), flush=True)
+  FLAGS = flags.FLAGS
+  if FLAGS.one:
+    print("ROW " + json.dumps(measure(FLAGS.config, FLAGS.one)), flush=True)
     return
   rows = []
-  for _ in range(_ROUNDS.value):
-    for variant in _VARIANTS.value:
-      out = subprocess.run([sys.executable, __file__, f"--config={_CONFIG.value}",
+  for _ in range(FLAGS.rounds):
+    for variant in FLAGS.variants:
+      out = subprocess.run([sys.executable, __file__, f"--config={FLAGS.config}",
                             f"--one={variant}"], capture_output=True, text=True)
       line = [x for x in out.stdout.splitlines() if x.startswith("ROW ")]
       if out.returncode or not line:
         sys.exit(f"bench/startup.py: {variant} failed:\n{out.stderr[-3000:]}")
       rows.append((variant, json.loads(line[0][4:])))
   import jax
-  print(f"{_CONFIG.value}, stage 1, batch 1 on one device; {jax.devices()[0].device_kind}, "
+  print(f"{FLAGS.config}, stage 1, batch 1 on one device; {jax.devices()[0].device_kind}, "
         f"jax {jax.__version__}")
   print("| variant | make_setup s | trace s | lower s | total s |")
   print("|---|---|---|---|---|")
@@ -81,5 +78,9 @@ def main(argv):
           f"{total:.1f} |")
 
 
-if __name__ == "__main__":
+if __name__ == "__main__":  # flags defined here: the tests import this beside the other benches
+  flags.DEFINE_string("config", "configs/kitti.py", "config file[:arg], as train.py's")
+  flags.DEFINE_list("variants", ["plain", "jitted"], "jitted, plain")
+  flags.DEFINE_integer("rounds", 2, "alternations of the variants")
+  flags.DEFINE_string("one", None, "internal: run one variant in this process")
   app.run(main)
