@@ -256,11 +256,15 @@ class PointCloud(_Protocol):
     sel[keep] = True
     return sel.reshape(mask.shape)
 
-  def rows(self, batch, pred):
+  def model_rows(self, pred):
     """{row: ((B, N, H, W, 3) points, whether a Sim(3) aligns them, else a rigid motion)}."""
-    rows = {row: (_world_points(pred, which), scale)
+    return {row: (_world_points(pred, which), scale)
             for row, (which, scale) in self.rows_of.items()}
-    for name, points in _file_rows(self.extra, batch, "points").items():  # as Ours and its GT row
+
+  def rows(self, batch, pred):
+    """The model's rows, and each file's points as Ours and as a GT-scale row."""
+    rows = self.model_rows(pred)
+    for name, points in _file_rows(self.extra, batch, "points").items():
       rows.update({name: (points, False), name.replace("(Pred)", "(GT scale)"): (points, True)})
     return rows
 
@@ -288,8 +292,7 @@ class Ablation(PointCloud):
   rows_of = {"w/o Correction": ("nocorr", False), "Ours": ("ours", False)}
 
   def rows(self, batch, pred):
-    rows = {row: (_world_points(pred, which), scale)
-            for row, (which, scale) in self.rows_of.items()}  # ours alone: Table 6 has no files
+    rows = self.model_rows(pred)  # the model's alone: Table 6 has no other methods
     if "baseline" in pred:
       rows = {"w/o Sat": (pred["baseline"]["points_sat"], False), **rows}
     return rows
