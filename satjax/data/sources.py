@@ -114,7 +114,8 @@ def train_sources(config: ml_collections.ConfigDict) -> tuple[dict[str, Any], di
   """({name: source}, {name: weight}) of config.train_data."""
   blocks = _blocks(config, "train_data")
   if not blocks:
-    raise ValueError("config.train_data names no source")
+    raise ValueError("config.train_data names no source: this config trains nothing (an "
+                     "`eval_on=` variant scores a run's checkpoint: give it to eval.py)")
   sources = {n: make_source(b["kind"], source_args(config, b)) for n, b in blocks.items()}
   return sources, {n: float(b.get("weight", 1.0)) for n, b in blocks.items()}
 
