@@ -115,6 +115,7 @@ def run(spec: dict) -> dict:
   done()
   build_s = time.perf_counter() - t
   build_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+  memory_built = timing.memory_gib()
   bf16 = spec.get("dtype", "float32") == "bfloat16"
   if bf16 and not cuda:  # upstream turns autocast off for its heads on CUDA only
     for head in (model.point_head, model.conf_head, model.camera_head):
@@ -130,7 +131,7 @@ def run(spec: dict) -> dict:
               peak_device_gib=torch.cuda.max_memory_allocated() / 2 ** 30 if cuda else None,
               float32_matmul=torch.get_float32_matmul_precision(),
               threads=torch.get_num_threads(), cpus=len(os.sched_getaffinity(0)),
-              torch=torch.__version__)
+              torch=torch.__version__, memory_built=memory_built, memory_end=timing.memory_gib())
 
 
 if __name__ == "__main__":

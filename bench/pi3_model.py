@@ -21,14 +21,22 @@ def images(row: str):
   return jax.random.uniform(jax.random.key(101), (B, N, H, W, 3))
 
 
+def model_and_shapes(row: str, dtype: str):
+  """The row's model and its params as ShapeDtypeStructs (nothing allocated)."""
+  from satjax.models.convert import param_shapes
+  from satjax.models.pi3 import Pi3, Pi3Config
+
+  cfg = getattr(Pi3Config, ROWS[row][0])(compute_dtype=dtype)
+  return Pi3(cfg), param_shapes(cfg)
+
+
 def build(row: str, dtype: str):
   """The row's model, its random weights and images: (Pi3 module, params, (B, N, H, W, 3))."""
   import jax
   import numpy as np
-  from satjax.models.convert import empty_pages, param_shapes
-  from satjax.models.pi3 import Pi3, Pi3Config
+  from satjax.models.convert import empty_pages
 
-  cfg = getattr(Pi3Config, ROWS[row][0])(compute_dtype=dtype)
+  model, shapes = model_and_shapes(row, dtype)
   rng = np.random.default_rng(0)
 
   def draw(shape):  # uniform with std 0.02 (5x faster than numpy's normal), drawn into the buffer
@@ -40,8 +48,7 @@ def build(row: str, dtype: str):
 
   # Leaf by leaf on the host: `jit(model.init)` of the large model peaks at 2.4x the weights, and a
   # jitted normal per leaf compiles a program per distinct shape (18-22 s of the large build).
-  params = jax.tree.map(draw, param_shapes(cfg))
-  return Pi3(cfg), params, images(row)
+  return model, jax.tree.map(draw, shapes), images(row)
 
 
 def upstream_dims(preset: str) -> dict | None:

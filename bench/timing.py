@@ -43,6 +43,18 @@ def peak_device_gib() -> float | None:
   return stats["peak_bytes_in_use"] / 2 ** 30 if stats and "peak_bytes_in_use" in stats else None
 
 
+def memory_gib() -> dict[str, float]:
+  """This process's resident memory now, GiB, from Linux's /proc/self/status: "rss" (VmRSS), its
+  "anon" and "file" parts (RssAnon, RssFile: heap and maps; the libraries' code), "high_water"
+  (VmHWM: the most so far, what ru_maxrss reports). Empty where there is no such file."""
+  keys = {"VmRSS": "rss", "RssAnon": "anon", "RssFile": "file", "VmHWM": "high_water"}
+  if not os.path.exists("/proc/self/status"):
+    return {}
+  with open("/proc/self/status") as f:
+    fields = dict(line.split(":", 1) for line in f if ":" in line)
+  return {name: int(fields[key].split()[0]) / 2 ** 20 for key, name in keys.items()}  # kB
+
+
 def gib(x: float | None) -> str:
   """A table cell: GiB to two places, or "-" for no count."""
   return "-" if x is None else f"{x:.2f}"
