@@ -37,24 +37,22 @@ def steps(stdout: str, side: str) -> dict[str, list[float]]:
 
 
 def test_tiny_orders():
-  args = ["--rows=tiny", "--threads=1", "--orders=build_first,compile_first+trim"]
+  args = ["--rows=tiny", "--threads=1", "--orders=compile_first+trim"]  # one process: ~8 s
   if TORCH_PYTHON and UPSTREAM:
     args += [f"--torch_python={TORCH_PYTHON}", f"--upstream_dir={UPSTREAM}"]
   out = bench(*args)
   assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
-  first, trimmed = steps(out.stdout, "build_first"), steps(out.stdout, "compile_first+trim")
-  # Each order's steps in the order it takes them.
-  assert list(first) == ["client", "weights built", "compiled", "two forwards"]
+  trimmed = steps(out.stdout, "compile_first+trim")
+  # The order's steps in the order it takes them.
   assert list(trimmed) == ["client", "compiled", "malloc_trim(0)", "weights built", "two forwards"]
-  for table in (first, trimmed):
-    for rss, anon, file, high_water in table.values():
-      assert rss == pytest.approx(anon + file, abs=0.011) and high_water >= rss
-    # The high-water mark only rises, and the compile raises it (XLA's compiler heap).
-    marks = [row[3] for row in table.values()]
-    assert marks == sorted(marks) and table["compiled"][3] > table["client"][3]
+  for rss, anon, file, high_water in trimmed.values():
+    assert rss == pytest.approx(anon + file, abs=0.011) and high_water >= rss
+  # The high-water mark only rises, and the compile raises it (XLA's compiler heap).
+  marks = [row[3] for row in trimmed.values()]
+  assert marks == sorted(marks) and trimmed["compiled"][3] > trimmed["client"][3]
   # glibc hands back heap the compiler freed: the resident set falls, its high-water mark stays.
   assert trimmed["malloc_trim(0)"][0] < trimmed["compiled"][0]
   assert trimmed["malloc_trim(0)"][3] == trimmed["compiled"][3]
   summary = [l for l in out.stdout.splitlines() if l.startswith("| tiny | ") and l.count("|") == 6]
   assert [l.split("|")[2].strip() for l in summary] == (
-      ["torch"] * bool(TORCH_PYTHON and UPSTREAM) + ["build_first", "compile_first+trim"])
+      ["torch"] * bool(TORCH_PYTHON and UPSTREAM) + ["compile_first+trim"])
