@@ -8,8 +8,10 @@ Times, in a fresh process per variant and round (the variants alternated), `trai
 (the model's shapes, and for a 16-bit model the trace that finds which frozen weights the loss
 reads in 16 bits), then tracing and lowering stage 1's step (`jit_train_step`) on one device at a
 batch of 1: the Python work a run does on any platform, GPU hosts included, before XLA compiles.
-Variants: "jitted" is satjax as it is (attention's softmax(q k^T) v a jitted function, traced once
-per shape); "plain" calls its Python function in every head group, as before stop 35.
+Variants: "jitted" is satjax as it is (the stacks' transformer blocks and attention's
+softmax(q k^T) v jitted, each traced once per config and shape); "plain_blocks" traces every block
+of a stack anew, as before stop 36; "plain" also calls attention's Python function in every head
+group, as before stop 35.
 """
 
 import json
@@ -22,7 +24,7 @@ from absl import app, flags
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root
 
-VARIANTS = ("jitted", "plain")
+VARIANTS = ("jitted", "plain_blocks", "plain")
 
 
 def measure(config_spec: str, variant: str) -> dict:
@@ -30,9 +32,11 @@ def measure(config_spec: str, variant: str) -> dict:
   import importlib
   from satjax import sharding, trainer
   from satjax.data import pipeline
-  from satjax.models import attention
+  from satjax.models import attention, blocks
   if variant not in VARIANTS:
     raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
+  if variant != "jitted":
+    blocks._JittedBlock = blocks.Block
   if variant == "plain":
     attention._attention = attention._attention.__wrapped__
   path, _, arg = config_spec.partition(":")
@@ -80,7 +84,7 @@ def main(argv):
 
 if __name__ == "__main__":  # flags defined here: the tests import this beside the other benches
   flags.DEFINE_string("config", "configs/kitti.py", "config file[:arg], as train.py's")
-  flags.DEFINE_list("variants", ["plain", "jitted"], "jitted, plain")
+  flags.DEFINE_list("variants", ["plain_blocks", "jitted"], ", ".join(VARIANTS))
   flags.DEFINE_integer("rounds", 2, "alternations of the variants")
   flags.DEFINE_string("one", None, "internal: run one variant in this process")
   app.run(main)

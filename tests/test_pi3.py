@@ -215,3 +215,20 @@ def test_remat_changes_nothing_but_memory():
   np.testing.assert_allclose(remat[0], plain[0], rtol=1e-5)
   for a, b in zip(jax.tree.leaves(remat[1]), jax.tree.leaves(plain[1])):
     np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5 * np.abs(b).max())
+
+
+def test_a_stacks_blocks_are_traced_once_per_config_and_shape():
+  """Every transformer block of the encoder, the trunk and the head decoders is a jitted call
+  (flax's lifted jit, whose calls flax names core_fn), and blocks of one config and input shape
+  share one trace: the encoder's, the trunk's frame and global blocks, one per head config."""
+  config = Pi3Config.tiny()
+  p = config.encoder.patch_size
+  images = jax.ShapeDtypeStruct((1, 2, 4 * p, 6 * p, 3), jnp.float32)
+  closed = jax.make_jaxpr(lambda params, x: Pi3(config).apply({"params": params}, x))(
+      convert.param_shapes(config), images)
+  calls = [e for e in closed.jaxpr.eqns if e.primitive.name in ("pjit", "jit")
+           and e.params["name"] == "core_fn"]
+  heads = [getattr(config, name) for name in HEAD_DECODERS]
+  assert len(calls) == config.encoder.depth + config.dec_depth + sum(h.depth for h in heads)
+  head_configs = {(h.width, h.num_heads, h.mlp_dim) for h in heads}
+  assert len({id(e.params["jaxpr"]) for e in calls}) == 3 + len(head_configs)

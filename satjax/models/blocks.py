@@ -72,6 +72,19 @@ class Block(nn.Module):
     return x + scale("ls2")(mlp(layer_norm("norm2", self.dtype)(x)))
 
 
+# Flax's lifted jit, keyed on a block's fields (not its name): the tens of identical blocks of a
+# stack trace once per config and shape, and so do autodiff's and remat's passes over them. XLA
+# inlines the calls; the Pi3-large forward compiles to the same bits. A Pi3-large train step's
+# setup, trace and lowering: 50 -> 17 s (bench/startup.py). Its random init draws other values.
+_JittedBlock = nn.jit(Block)
+
+
+def stacked_block(remat: bool = False) -> type[nn.Module]:
+  """Block as the layer of a deep stack (the encoder, the trunk, the head decoders); `remat`
+  rematerialises each one in the backward pass."""
+  return nn.remat(_JittedBlock) if remat else _JittedBlock
+
+
 class BidirectionalBlock(nn.Module):
   """One layer of satellite <-> ground cross-attention, pre-norm, residual, then an MLP per stream.
 

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from satjax import geometry
 from satjax.models import precision, rope
-from satjax.models.blocks import Block
+from satjax.models.blocks import stacked_block
 from satjax.models.vit import DinoV2, ViTConfig
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -106,7 +106,7 @@ class TransformerDecoder(nn.Module):
   def __call__(self, x: jax.Array, pos: jax.Array) -> jax.Array:
     cfg = self.config
     x = precision.Dense(cfg.width, dtype=self.dtype, name="projects")(x)
-    block = nn.remat(Block) if self.remat else Block
+    block = stacked_block(self.remat)
     for i in range(cfg.depth):
       x = block(cfg.num_heads, cfg.mlp_dim, rope_base=self.rope_base, dtype=self.dtype,
                 name=f"blocks_{i}")(x, pos)
@@ -223,7 +223,7 @@ class Pi3(nn.Module):
     token_mask = jax.lax.optimization_barrier(jnp.repeat(view_mask, T, axis=1))  # (B, N*T)
     self.sow("intermediates", "dec_tokens_in", x)
     self.sow("intermediates", "pos", jnp.broadcast_to(pos, (B * N, T, 2)))
-    block = nn.remat(Block) if cfg.remat else Block
+    block = stacked_block(cfg.remat)
     last_two = []
     for i in range(cfg.dec_depth):
       if i % 2 == 0:

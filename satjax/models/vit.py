@@ -8,7 +8,10 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from satjax.models.blocks import Block, layer_norm
+from satjax.models.blocks import layer_norm, stacked_block
+
+# timm's ViT init, encoder only; one object, as the jitted blocks' trace cache keys on it
+ENCODER_INIT = nn.initializers.truncated_normal(0.02)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,11 +83,10 @@ class DinoV2(nn.Module):
                         axis=1)  # (B, 1+R+P, C)
     self.sow("intermediates", "enc_tokens_in", x)
 
-    block = nn.remat(Block) if self.remat else Block
-    linear_init = nn.initializers.truncated_normal(0.02)  # timm ViT init, encoder only
+    block = stacked_block(self.remat)
     for i in range(cfg.depth):
       x = block(cfg.num_heads, cfg.mlp_dim, layer_scale=1.0, dtype=self.dtype,
-                kernel_init=linear_init, name=f"blocks_{i}")(x)
+                kernel_init=ENCODER_INIT, name=f"blocks_{i}")(x)
       self.sow("intermediates", f"enc_block_{i}", x)
     x_norm = layer_norm("norm", self.dtype)(x)
     return {
