@@ -185,10 +185,7 @@ def main(argv):
     print(f"| {side} | {rs[0]['n_params']} | {med(side, 'build_s'):.2f} | {vs_torch('build_s')} | "
           f"{med(side, 'peak_rss_gib'):.2f} | {vs_torch('peak_rss_gib')} |")
   print(f"\nload average at end: {os.getloadavg()[0]:.2f}")
-  for f in failures:
-    print(f)
-  if failures:
-    sys.exit(1)
+  timing.exit_on_failures(failures)
 
 
 if __name__ == "__main__":

@@ -127,10 +127,7 @@ def main(argv):
     print(f"| {row} | {side} | {weights:.2f} | {peak:.2f} | "
           f"{'-' if torch is None else f'{peak / torch:.2f}'} |")
   print(f"\nload average at end: {os.getloadavg()[0]:.2f}")
-  for f in failures:
-    print(f)
-  if failures:
-    sys.exit(1)
+  timing.exit_on_failures(failures)
 
 
 if __name__ == "__main__":

@@ -164,10 +164,7 @@ def main(argv):
   print(f"torch {first(0, 'torch')} on {first(0, 'device')} (float32 matmul precision "
         f"{first(0, 'float32_matmul')}); satjax on {first(1, 'device')} (jax's default matmul "
         f"precision {first(1, 'float32_matmul')}); load average at end: {os.getloadavg()[0]:.2f}")
-  for f in failures:
-    print(f)
-  if failures:
-    sys.exit(1)
+  timing.exit_on_failures(failures)
 
 
 if __name__ == "__main__":

@@ -87,6 +87,14 @@ def run_isolated(script: str, args: list[str], xla_flags: str = "", python: str 
   return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def exit_on_failures(failures: list[str]) -> None:
+  """After a bench's tables: prints each failed measurement and exits 1 if there was one."""
+  for f in failures:
+    print(f)
+  if failures:
+    sys.exit(1)
+
+
 def git_commit(path: str) -> str:
   """The short commit of the git checkout at path, or "? (not a git checkout)": a copy without
   .git inside some other repository is not reported as that repository's commit."""
