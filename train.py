@@ -33,9 +33,10 @@ def main(argv):
   # What a user can mend, said in one line (exit 1), not a traceback.
   if os.path.exists(FLAGS.workdir) and not os.path.isdir(FLAGS.workdir):
     sys.exit(f"train.py: --workdir={FLAGS.workdir} is a file, not a folder")
-  try:
-    sources.check_paths(FLAGS.config)  # the data and the base, before anything is built
-  except FileNotFoundError as e:
+  try:  # a config that trains something, its data and its base, before anything is built
+    sources.check_trains(FLAGS.config)
+    sources.check_paths(FLAGS.config)
+  except (ValueError, FileNotFoundError) as e:
     sys.exit(f"train.py: {e}")
   try:
     trainer.train_and_evaluate(FLAGS.config, FLAGS.workdir)

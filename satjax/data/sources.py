@@ -110,12 +110,17 @@ def check_paths(config: ml_collections.ConfigDict,
         "--config.init.pi3_checkpoint=<its path> (or a folder that satjax.models.convert wrote).")
 
 
-def train_sources(config: ml_collections.ConfigDict) -> tuple[dict[str, Any], dict[str, float]]:
-  """({name: source}, {name: weight}) of config.train_data."""
-  blocks = _blocks(config, "train_data")
-  if not blocks:
+def check_trains(config: ml_collections.ConfigDict) -> None:
+  """ValueError unless config.train_data names a source (train.py asks before the data's paths)."""
+  if not _blocks(config, "train_data"):
     raise ValueError("config.train_data names no source: this config trains nothing (an "
                      "`eval_on=` variant scores a run's checkpoint: give it to eval.py)")
+
+
+def train_sources(config: ml_collections.ConfigDict) -> tuple[dict[str, Any], dict[str, float]]:
+  """({name: source}, {name: weight}) of config.train_data."""
+  check_trains(config)
+  blocks = _blocks(config, "train_data")
   sources = {n: make_source(b["kind"], source_args(config, b)) for n, b in blocks.items()}
   return sources, {n: float(b.get("weight", 1.0)) for n, b in blocks.items()}
 
