@@ -595,10 +595,10 @@ def test_train_py_says_what_to_mend_in_one_line(tmp_path):
   assert out.returncode == 1 and "train.py: config.data_root = " in out.stderr
   assert "Traceback" not in out.stderr and not (tmp_path / "run").exists(), out.stderr[-2000:]
   # A cross-dataset evaluation config is for eval.py: said before its (missing) data is.
-  out = subprocess.run([sys.executable, str(REPO / "train.py"),
-                        f"--config={REPO / 'configs' / 'kitti.py'}:variant=tiny,eval_on=nuscenes",
-                        f"--workdir={tmp_path / 'run'}"], env={**os.environ, "PYTHONPATH": str(REPO)},
-                       capture_output=True, text=True, timeout=300)
+  cross = f"--config={REPO / 'configs' / 'kitti.py'}:variant=tiny,eval_on=nuscenes"
+  out = subprocess.run([sys.executable, str(REPO / "train.py"), cross, f"--workdir={tmp_path}/run"],
+                       env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True,
+                       timeout=300)
   assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr[-2000:]
   assert out.stderr.strip().splitlines()[-1].startswith(
       "train.py: config.train_data names no source: this config trains nothing"), out.stderr[-500:]
