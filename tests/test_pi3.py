@@ -65,6 +65,21 @@ def test_view_mask_must_be_batch_by_views_bool(fixture_model):
       Pi3(config).apply({"params": params}, images, bad)
 
 
+@pytest.mark.parametrize("index, value, message", [
+    ((1, 0, 3, 5, 2), 255.0, r"images \(2, 1, 14, 14, 3\) reach 255 > 1: 0..255\? divide by 255"),
+    ((0, 0, 0, 0, 0), -0.2, r"images \(2, 1, 14, 14, 3\) go down to -0.2 < 0"),
+    ((0, 0, 7, 1, 1), np.nan, r"images \(2, 1, 14, 14, 3\): 1 non-finite values, the first at "
+     r"\(0, 0, 7, 1, 1\)"),
+])
+def test_an_eager_call_refuses_images_outside_0_1(fixture_model, index, value, message):
+  config, params = fixture_model
+  images = np.full((2, 1, 14, 14, 3), 0.5, np.float32)
+  Pi3(config).apply({"params": params}, images)  # the good ones pass
+  images[index] = value
+  with pytest.raises(ValueError, match=message):
+    Pi3(config).apply({"params": params}, images)
+
+
 def test_masked_attention_is_attention_over_the_true_keys():
   q, k, v = jax.random.normal(jax.random.key(4), (3, 2, 2, 7, 8))  # (B, heads, T, d)
   keep = np.array([[1, 0, 1, 1, 0, 1, 1], [0, 0, 1, 0, 0, 0, 0]], bool)

@@ -466,6 +466,12 @@ def test_check_input_values_names_the_bad_argument(arg, index, value, message):
   args[arg][index] = value
   with pytest.raises(ValueError, match=message):
     satmetric.check_input_values(*args)
+  with pytest.raises(ValueError, match=message):  # an eager forward checks its values itself
+    satmetric.forward(SatMetricConfig.tiny(), {}, *args)
+  # Under jit the values are the caller's to check: tracing gets past the checks, to the
+  # (empty) params.
+  with pytest.raises(KeyError):
+    jax.jit(functools.partial(satmetric.forward, SatMetricConfig.tiny(), {}))(*args)
 
 
 def test_alignment_features_resolve_single_pixels(model):

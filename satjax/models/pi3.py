@@ -10,6 +10,7 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from satjax import geometry
 from satjax.models import precision, rope
@@ -81,6 +82,34 @@ class Pi3Config:
 def normalize_images(images: jax.Array) -> jax.Array:
   """[0, 1] RGB -> ImageNet-normalised float32, the input of the DINOv2 encoder."""
   return (images.astype(jnp.float32) - jnp.array(IMAGENET_MEAN)) / jnp.array(IMAGENET_STD)
+
+
+def is_concrete(x) -> bool:
+  """True for an array with values (an eager call), False for a tracer (under jit or grad)."""
+  return x is not None and not isinstance(x, jax.core.Tracer)
+
+
+def check_finite(name: str, x) -> np.ndarray:
+  """Host-side: raises ValueError naming `name`, its shape and the first non-finite index."""
+  x = np.asarray(x)
+  bad = ~np.isfinite(x)
+  if bad.any():
+    raise ValueError(f"{name} {x.shape}: {int(bad.sum())} non-finite values, the first at "
+                     f"{tuple(int(i) for i in np.argwhere(bad)[0])}")
+  return x
+
+
+def check_image_values(name: str, x) -> None:
+  """Host-side: RGB finite and in [0, 1] (the model normalises by itself; 0..255 is refused)."""
+  x = check_finite(name, x)
+  if not x.size:
+    return
+  lo, hi = float(x.min()), float(x.max())
+  if hi > 1:
+    raise ValueError(f"{name} {x.shape} reach {hi:g} > 1: 0..255? divide by 255")
+  if lo < 0:
+    raise ValueError(f"{name} {x.shape} go down to {lo:g} < 0; the model takes RGB in [0, 1] "
+                     "(it normalises by itself)")
 
 
 def check_image_shape(shape: tuple[int, ...], patch_size: int = 14) -> None:
@@ -193,6 +222,8 @@ class Pi3(nn.Module):
     cfg = self.config
     p = cfg.encoder.patch_size
     check_image_shape(images.shape, p)
+    if is_concrete(images):  # an eager call; under jit the caller checks (the data pipeline does)
+      check_image_values("images", images)
     if cfg.encoder.width != cfg.dec_width:
       raise ValueError(f"Pi3 needs encoder.width == dec_width, got {cfg.encoder.width} and "
                        f"{cfg.dec_width}")

@@ -48,7 +48,8 @@ from satjax import geometry
 from satjax.models import precision
 from satjax.models.blocks import BidirectionalBlock, Block, gelu, layer_norm
 from satjax.models.heads import CorrectionHead, OffsetHead, ScaleHead
-from satjax.models.pi3 import (Pi3, Pi3Config, check_image_shape, flat_intermediates,
+from satjax.models.pi3 import (Pi3, Pi3Config, check_finite, check_image_shape,
+                               check_image_values, flat_intermediates, is_concrete,
                                normalize_images)
 from satjax.models.vit import DinoV2, ViTConfig
 
@@ -327,26 +328,15 @@ def check_inputs(config: SatMetricConfig, images: jax.Array, satellite: jax.Arra
 
 
 def check_input_values(images, satellite, prior, view_mask=None) -> None:
-  """Host-side (numpy) value checks of `forward`'s inputs, for debugging and the predict CLI:
-  everything finite (padded views too: a masked key's weight is 0, and 0 * NaN is NaN), images and
-  satellite in [0, 1], view 0 a real view. Raises ValueError naming the argument."""
-  arrays = {"images": images, "satellite": satellite, "prior": prior}
-  for name, x in arrays.items():
-    if x is None:
-      continue
-    x = np.asarray(x)
-    bad = ~np.isfinite(x)
-    if bad.any():
-      raise ValueError(f"{name} {x.shape}: {int(bad.sum())} non-finite values, the first at "
-                       f"{tuple(int(i) for i in np.argwhere(bad)[0])}")
-    if name == "prior" or not x.size:
-      continue
-    lo, hi = float(x.min()), float(x.max())
-    if hi > 1:
-      raise ValueError(f"{name} {x.shape} reach {hi:g} > 1: 0..255? divide by 255")
-    if lo < 0:
-      raise ValueError(f"{name} {x.shape} go down to {lo:g} < 0; the model takes RGB in [0, 1] "
-                       "(it normalises by itself)")
+  """Host-side (numpy) value checks of `forward`'s inputs, which `forward` runs itself on the
+  concrete ones (an eager call): everything finite (padded views too: a masked key's weight is 0,
+  and 0 * NaN is NaN), images and satellite in [0, 1], view 0 a real view. Raises ValueError
+  naming the argument. None skips an argument."""
+  for name, x in {"images": images, "satellite": satellite}.items():
+    if x is not None:
+      check_image_values(name, x)
+  if prior is not None:
+    check_finite("prior", prior)
   if view_mask is not None:
     first = np.asarray(view_mask)[:, 0]
     if not first.all():
@@ -401,6 +391,9 @@ def forward(config: SatMetricConfig, params: dict[str, Any], images: jax.Array,
   """
   cfg, enc = config, config.pi3.encoder
   check_inputs(cfg, images, satellite, prior, view_mask)
+  concrete = lambda x: x if is_concrete(x) else None  # tracers are the jitted caller's to check
+  check_input_values(concrete(images), concrete(satellite) if cfg.use_satellite else None,
+                     concrete(prior), concrete(view_mask))
   p, R = enc.patch_size, cfg.pi3.dec_registers
   B, N, H, W, _ = images.shape
   h, w = H // p, W // p
