@@ -55,8 +55,8 @@ def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array,
 
 # Jitted, so the head groups (and autodiff's and remat's passes over them) trace it once per shape,
 # not once a group; the forward compiles to the same program (a train step's backward may round an
-# ulp otherwise). A Pi3-large train step traced in 143 s, now 38 (bench/startup.py), on any
-# platform: GPU hosts trace the CPU branch too.
+# ulp otherwise). It cut a Pi3-large train step's trace over 3x (bench/RESULTS.md, start-up), on
+# any platform: GPU hosts trace the CPU branch too.
 @jax.jit
 def _attention(q: jax.Array, k: jax.Array, v: jax.Array, key_mask: jax.Array | None) -> jax.Array:
   logits = jnp.matmul(q, jnp.swapaxes(k, -1, -2), preferred_element_type=jnp.float32)
