@@ -327,8 +327,13 @@ def test_cached_source_is_the_same_world_rendered_once(monkeypatch):
     np.testing.assert_allclose(b["images"] / 255.0, a["images"], atol=1 / 255)
     # The whole patch, its black corners included (the heading turns the uncached square).
     black = [np.all(c["satellite"] == 0, -1) for c in (ca, cb)]
-    assert 0.02 < black[0].mean() and np.mean(black[0] != black[1]) < 0.02  # was 0.14
+    # Their edges resample otherwise (0.2-0.4 % of the pixels; 0.8-1.1 % a row off, 14 % unmasked).
+    assert 0.02 < black[0].mean() and np.mean(black[0] != black[1]) < 0.006
     diff = np.abs(ca["satellite"] - cb["satellite"] / 255.0).mean(-1)
     assert diff.mean() < 0.02, diff.mean()
+    # North up the square is the same to the pixel: no row of imagery more, none blacked out.
+    north_up = [np.all(pipeline.canonicalize(s, 128, 0.8, "none")["satellite"] == 0, -1)
+                for s in (a, b)]
+    np.testing.assert_array_equal(north_up[0], north_up[1])
   assert len(calls) == 3  # the uncached source rendered both items, the cached one its scene once
   assert not np.array_equal(cached[1]["gps_noisy"], cached[4]["gps_noisy"])  # fresh noise per epoch

@@ -810,9 +810,9 @@ class SyntheticSource:
     prior: the pipeline's heading-aligned cut then has the same black corners either way (as a
     stored patch of the real datasets has), not a training patch full where the test one is not."""
     W, S, m = wide.shape[0], self.settings.sat_size, self.settings.meters_per_pixel
-    offset = np.arange(W) - W / 2  # a pixel centre's metres / m from the wide centre, along x or -y
-    inside = lambda d: (d >= -S / 2 - 0.5) & (d < S / 2 - 0.5)  # the S pixels of that square
-    rows, cols = inside(-offset - prior[1] / m), inside(offset - prior[0] / m)
+    centre = np.arange(W) + 0.5 - W / 2  # pixel centres from the wide centre, pixels: x, or -y
+    inside = lambda d: (d >= -S / 2) & (d < S / 2)  # within the S-pixel square around the prior
+    rows, cols = inside(-centre - prior[1] / m), inside(centre - prior[0] / m)
     return wide * (rows[:, None] & cols[None, :])[..., None].astype(wide.dtype)
 
   def _render_wide(self, record: int) -> dict:
