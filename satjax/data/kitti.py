@@ -185,8 +185,8 @@ def velo_to_image_projection(calib_cam: dict, calib_velo: dict) -> np.ndarray:
 
 
 def project_points(points_xyz, projection) -> tuple[np.ndarray, np.ndarray]:
-  """(P, 3) points, (3, 4) projection -> (P, 2) pixel (u, v) in KITTI's pixel-index convention and
-  (P,) depth along the optical axis."""
+  """(P, 3) points, (3, 4) projection -> (P, 2) continuous pixel (u, v), in pixel (floor u, floor v)
+  as KITTI's depth maps store it (the module docstring), and (P,) depth along the optical axis."""
   pts = np.asarray(points_xyz, np.float64)
   x = np.concatenate([pts, np.ones((len(pts), 1))], 1) @ projection.T        # (P, 3)
   depth = x[:, 2]
