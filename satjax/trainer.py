@@ -496,7 +496,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   bounds = optim.stage_bounds(setup.optim, total_steps)
   ckpt = checkpoint.Checkpointer(os.path.join(workdir, "checkpoints"), config.checkpoint.keep,
                                  keep_steps=[end for _, end in bounds.values()][:-1])
-  meta = {**_run_meta(config, pi3), "task": task.kind, "total_steps": total_steps}
+  meta = {**_run_meta(config, pi3), "task": task.kind, "total_steps": total_steps,
+          "processes": jax.process_count()}
   start = ckpt.latest_step()
   skipped_before = 0  # samples the pipeline skipped before `start`, over all hosts
   if start is None:
@@ -526,17 +527,34 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   _truncate_log(os.path.join(workdir, "eval_metrics.jsonl"), start - (start == end and final))
 
   batch_sh = sharding.batch_sharding(setup.mesh)
+  # Finite data: each host's shard ends on its own (shards differ by a record, and by the bad
+  # samples skipped), so the hosts agree on every step that all of them have a batch.
+  finite = config.data.num_epochs is not None and config.data.num_epochs >= 0
 
   def next_batch(step: int) -> dict:
-    try:
-      return pipeline.make_global_batch(next(data_it), batch_sh)
-    except StopIteration:
+    host, skipped = next(data_it, None), 0
+    while host is not None and not host["sample_mask"].any():
+      # Padding only: the stream's last samples were bad. It trains nothing, and a resumed
+      # iterator ends there instead, so neither run takes that step.
+      skipped += int(host[pipeline.STATS_KEY]["num_skipped"])
+      host = next(data_it, None)
+    if finite and data_sources.sum_over_hosts(host is None):  # one host: no collective
+      host = None
+    if host is None:
       raise DataExhaustedError(
           f"the training data ran out before step {step + 1} of {last_step}: "
           f"config.data.num_epochs = {config.data.num_epochs} passes over the "
           f"{sum(len(s) for s in train.values())} training samples; raise it (-1 repeats "
-          "forever) or lower config.total_steps. Every checkpoint saved is complete.") from None
+          "forever) or lower config.total_steps. Every checkpoint saved is complete.")
+    host[pipeline.STATS_KEY]["num_skipped"] += skipped
+    return pipeline.make_global_batch(host, batch_sh)
 
+  evaluates = task.kind == "metric" and bool(config.eval.protocols)
+  # Every eval_every_steps, but the last step's, which the final evaluation is.
+  eval_due = lambda step: bool(evaluates and config.eval_every_steps
+                               and step % config.eval_every_steps == 0 and step != last_step)
+  if start and eval_due(start) and _eval_missing(workdir, start):  # it died evaluating `start`
+    _evaluate(config, workdir, optim.merge(state.params, frozen), start, setup.mesh, log)
   batch = next_batch(start) if start < end else None
   steps = {}  # every stage still to run, compiled before the first step
   to_run = [stage for stage, (first, stage_end) in bounds.items()
@@ -551,7 +569,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
     logging.info("compiled in %.0f s", time.perf_counter() - t_compile)
   checkpoint.wait_for_every_process()  # the hosts start stepping together, whoever compiled slower
 
-  evaluates = task.kind == "metric" and bool(config.eval.protocols)
   skipped, t_log, step_log, metrics = 0, time.perf_counter(), start, None
   try:
     for step in range(start, end):
@@ -564,8 +581,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
       log_now = done % config.log_every_steps == 0 or finish
       save_now = (done % config.checkpoint.every_steps == 0 or finish
                   or done in [e for _, e in bounds.values()])
-      eval_now = (evaluates and config.eval_every_steps and done % config.eval_every_steps == 0
-                  and not finish)
+      eval_now = eval_due(done)
       if log_now or save_now or eval_now:
         _check_finite(state, task, ckpt)
       if log_now or save_now:
@@ -604,6 +620,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   log.close()
   out = {} if metrics is None else {k: float(v) for k, v in jax.device_get(metrics).items()}
   return {"train": out, "eval": results}
+
+
+def _eval_missing(workdir: str, step: int) -> bool:
+  """Whether DIR/eval_metrics.jsonl lacks `step`'s row; process 0 reads it, every process agrees."""
+  path = os.path.join(workdir, "eval_metrics.jsonl")
+  missing = jax.process_index() == 0 and not any(
+      r["step"] == step for r in (writer.read_metrics(path) if os.path.exists(path) else ()))
+  return data_sources.sum_over_hosts(int(missing)) > 0
 
 
 def _evaluate(config, workdir, params, step, mesh, log) -> dict:
@@ -714,6 +738,11 @@ def _check_resumable(saved: dict, meta: dict, folder: str, step: int) -> None:
   length and config blocks that shape the trajectory; the error names the field. (Logging,
   checkpointing, evaluation and data folders may change.)"""
   where = f"the checkpoint of step {step} in {folder}"
+  if saved.get("processes", meta.get("processes")) != meta.get("processes"):
+    raise RunMismatchError(
+        f"{where} was written by {saved['processes']} processes, each with its shard of the data "
+        f"and its place in it; this run has {meta['processes']}: resume on "
+        f"{saved['processes']}, or train in another workdir")
   if saved.get("total_steps", meta["total_steps"]) != meta["total_steps"]:
     raise RunMismatchError(
         f"{where} was trained for total_steps={saved['total_steps']} (its schedules run to it), "

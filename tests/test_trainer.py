@@ -206,6 +206,9 @@ def test_a_resume_checks_the_base_by_its_values_and_allows_moved_data():
   moved["eval"]["batch_size"] = 4
   now = {**saved, "pi3_checkpoint": "/y/model.safetensors", "config": json.dumps(moved)}
   trainer._check_resumable(saved, now, "ckpts", 5)  # the same base elsewhere, data moved
+  with pytest.raises(ValueError, match="written by 2 processes, each with its shard of the data "
+                                       "and its place in it; this run has 1: resume on 2"):
+    trainer._check_resumable({**saved, "processes": 2}, {**now, "processes": 1}, "ckpts", 5)
   with pytest.raises(ValueError, match="total_steps=10 .* resolves to 12"):
     trainer._check_resumable(saved, {**now, "total_steps": 12}, "ckpts", 5)
   with pytest.raises(ValueError, match="trained on '/x/model.safetensors'; this config's base, "
@@ -284,6 +287,68 @@ def test_data_that_runs_out_stops_naming_it_and_the_save_in_flight_completes(tmp
   assert sorted(os.listdir(tmp_path / "checkpoints")) == ["1", "2"]
   params, meta = checkpoint_params(tmp_path, 2)
   assert meta["step"] == 2
+
+
+class BadTail(CorruptSynthetic):
+  """Six records, the last two unreadable: with batches of 2 in order, the third batch has no
+  sample, only padding."""
+
+  def __getitem__(self, index):
+    if index >= 4:
+      raise BadSampleError(f"synthetic/{index:06d}.png: truncated")
+    return self._source[index]
+
+
+def test_a_stream_ending_in_bad_samples_stops_at_the_same_step_straight_or_resumed(tmp_path,
+                                                                                   monkeypatch):
+  # The straight run's iterator pads a batch for the bad tail (its samples were counted), the
+  # resumed one has no sample to pad with: neither trains a step on padding, both stop at step 3.
+  monkeypatch.setitem(sources.KINDS, "synthetic", BadTail)
+  config = lambda: smoke(**SKIPPING, **{
+      "train_data.synthetic.args.num_samples": 6, "train_data.synthetic.args.epochs": 1,
+      "data.num_epochs": 1, "data.shuffle": False, "data.drop_remainder": False})
+  straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+  trainer.train_and_evaluate(config(), str(resumed), stop_after=2)
+  for workdir in (straight, resumed):
+    with pytest.raises(trainer.DataExhaustedError, match="ran out before step 3 of 4"):
+      trainer.train_and_evaluate(config(), str(workdir))
+  assert sorted(os.listdir(straight / "checkpoints")) == ["1", "2"]
+  jax.tree.map(np.testing.assert_array_equal, checkpoint_params(resumed, 2)[0],
+               checkpoint_params(straight, 2)[0])
+
+
+def test_hosts_stop_together_when_one_runs_out(tmp_path, monkeypatch):
+  # Finite data on several hosts: this host still has batches, another has none left (a shard a
+  # record shorter, or more bad samples skipped): it must not step into a collective alone.
+  config = smoke(**{"data.num_epochs": 1})
+  monkeypatch.setattr(sources, "sum_over_hosts", lambda value: int(value) + 1)  # another: out
+  with pytest.raises(trainer.DataExhaustedError, match="ran out before step 1 of 4"):
+    trainer.train_and_evaluate(config, str(tmp_path))
+
+
+def test_a_run_killed_while_evaluating_evaluates_that_step_when_resumed(tmp_path, monkeypatch):
+  """A periodic evaluation runs after its step's save: a run that dies in it resumes past that
+  step, so the resume evaluates it first, once; a run stopped at an evaluation step (stop_after)
+  evaluates it too."""
+  with_corrupt_records(monkeypatch)
+  evaluated = []
+
+  def evaluate(config, workdir, params, step, mesh, log):
+    evaluated.append(step)
+    if evaluated == [1, 2]:
+      raise KeyboardInterrupt  # preempted while evaluating step 2
+    log.write(step, {"x": float(step)}, "eval_metrics.jsonl")
+    return {}
+
+  monkeypatch.setattr(trainer, "_evaluate", evaluate)
+  config = lambda: smoke(**SKIPPING, eval_every_steps=1, **{"eval.protocols": ("localization",)})
+  with pytest.raises(KeyboardInterrupt):
+    trainer.train_and_evaluate(config(), str(tmp_path))
+  for _ in range(2):  # the second call finds step 3 trained and evaluated: nothing to do
+    trainer.train_and_evaluate(config(), str(tmp_path), stop_after=3)
+  assert evaluated == [1, 2, 2, 3]
+  rows = [json.loads(line) for line in (tmp_path / "eval_metrics.jsonl").read_text().splitlines()]
+  assert [r["step"] for r in rows] == [1, 2, 3]
 
 
 KILL_DURING_SAVE = textwrap.dedent("""

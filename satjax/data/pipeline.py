@@ -30,7 +30,7 @@ meters_per_pixel not > 0, ground-truth camera outside the satellite patch) is, w
 `skip_bad_samples`, skipped and counted: `batch["stats"]["num_skipped"]` is the number of samples
 dropped while filling that batch (sum it on the host; with mp workers it is still exact;
 if only bad samples are left at the end of a finite stream, a batch of padding, `sample_mask` all
-False, still reports them).
+False, still reports them; training takes no step on it).
 Without `skip_bad_samples` the error propagates, its message naming the source, index and file.
 
 State. Everything is a pure function of (seed, position), so `iterator.get_state()` (a small JSON dict)
