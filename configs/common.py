@@ -71,14 +71,18 @@ def skeleton(model: satmetric.SatMetricConfig) -> ml_collections.ConfigDict:
   return c
 
 
-def evaluate_on(config: ml_collections.ConfigDict, eval_data: ml_collections.ConfigDict,
-                data_root: str, protocols: tuple[str, ...]) -> None:
-  """The paper's cross-dataset evaluation: eval.py on this config's run scores another dataset's
-  splits (`eval_data`, under `data_root`) with `protocols`; the model, its input size and its
-  satellite patch stay the run's. Such a config trains nothing: its train_data is empty."""
+def evaluate_on(config: ml_collections.ConfigDict, other: ml_collections.ConfigDict,
+                protocols: tuple[str, ...]) -> None:
+  """The paper's cross-dataset evaluation: eval.py on this config's run scores the eval splits of
+  `other` (another dataset's config) with `protocols`. The model and its satellite patch stay the
+  run's; the images come at the other's size, their whole frame as its own runs see them (a
+  centre crop to this run's aspect would score 45 % of KITTI's columns, 44 % of nuScenes' rows),
+  and depth counts to the other's cap. Such a config trains nothing: its train_data is empty."""
   config.train_data = ml_collections.ConfigDict()
-  config.eval_data = eval_data
-  config.data_root = data_root
+  config.eval_data = other.eval_data
+  config.data_root = other.data_root
+  config.data.image_size = other.data.image_size
+  config.eval.max_depth = other.eval.max_depth
   config.eval.protocols = protocols
 
 

@@ -53,9 +53,10 @@ def get_config(arg=None):
   c.model.pi3.compute_dtype = "bfloat16" if large else "float32"
   c.model.pi3.remat = large
   c.eval.protocols = ("localization", "mono_depth", "video_depth")
+  c.eval.max_depth = 0.0  # Pi3's KITTI depth protocol has no cap
   c.checkpoint.every_steps = 2000
   if arg.eval_on == "nuscenes":
     from configs import nuscenes  # here: each of the two modules imports the other
-    common.evaluate_on(c, nuscenes.eval_splits(), nuscenes.NUSCENES_ROOT,
+    common.evaluate_on(c, nuscenes.get_config(f"variant={arg.variant}"),
                        ("pointcloud", "ablation"))
   return c

@@ -56,5 +56,6 @@ def get_config(arg=None):
   c.checkpoint.every_steps = 2000
   if arg.eval_on == "kitti":
     from configs import kitti  # here: each of the two modules imports the other
-    common.evaluate_on(c, kitti.eval_splits(), kitti.KITTI_ROOT, ("mono_depth", "video_depth"))
+    common.evaluate_on(c, kitti.get_config(f"variant={arg.variant}"),
+                       ("mono_depth", "video_depth"))
   return c
