@@ -6,8 +6,8 @@
 
 Protocols (an explicit table, `PROTOCOLS`):
   mono_depth    paper Table 1: the model on view 0 alone (the others masked out), metric depth
-  video_depth   Table 2: every view; rows "GT scale" (one scale per sequence, the L1-optimal
-                beta_hat) and "Ours" (metric as predicted: the paper's "Pred")
+  video_depth   Table 2: every view; rows "GT scale" (one scale per sequence, Pi3's L1 fit of
+                the depth) and "Ours" (metric as predicted: the paper's "Pred")
   pointcloud    Table 3: Accuracy / Completion / Normal Consistency of the satellite-frame point
                 cloud; "GT scale" rows align by Sim(3), "Ours" rigidly (scale errors show)
   localization  Tables 4-5: position, lateral, longitudinal, yaw errors and recalls from the prior,
@@ -20,9 +20,10 @@ predictions, "<method> (Pred)" (and in the depth and point-cloud tables "<method
 its own optimal scale), when the config names files of them (docs/evaluation.md has the format).
 
 Rows of the depth tables: "Ours" (beta (X + dX)), "Ours, the correlation's β" (scale_corr (X + dX):
-beta refined by the localisation's scale search), "Ours, GT scale" (X + dX at its own L1-optimal
-scale), "w/o Sat" (the baseline's beta X), "Pi3, GT scale" (beta_hat X). The scale error of a
-sample is |beta / beta_hat - 1|, beta_hat the L1-optimal scale of X (the scale loss's target).
+beta refined by the localisation's scale search), "w/o Sat" (the baseline's beta X), and at their
+own optimal scales, fitted to the depth as Pi3's depth protocols fit it, "Ours, GT scale" (X + dX)
+and "Pi3, GT scale" (X). The scale error of a sample is |beta / beta_hat - 1|, beta_hat the
+L1-optimal scale of the points X (the scale loss's target).
 """
 
 import functools
@@ -63,9 +64,9 @@ def eval_data_config(config: ml_collections.ConfigDict) -> ml_collections.Config
 
 def gt_scale(X: jax.Array, gt_points: jax.Array, point_mask: jax.Array,
              max_depth: float | None) -> jax.Array:
-  """(B,) beta-hat of the "GT scale" rows and the scale error: the L1-optimal scale of X (B, N, H,
-  W, 3) onto the ground truth over the pixels the depth columns score (0 < gt < max_depth), not
-  over depths the table leaves out."""
+  """(B,) beta-hat of the scale error: the L1-optimal scale of X (B, N, H, W, 3) onto the ground
+  truth over the pixels the depth columns score (0 < gt < max_depth), not over depths the table
+  leaves out."""
   if max_depth:
     point_mask = point_mask & (gt_points[..., 2] < max_depth)
   return jax.vmap(losses.beta_hat)(X, gt_points, None, point_mask)
@@ -87,8 +88,7 @@ def make_predict(model: satmetric.SatMetricConfig, obj: objective.ObjectiveConfi
     out = {k: pred[k] for k in ("beta", "C_r", "C_t", "local_points", "delta_points",
                                 "metric_camera_poses", "relative_poses", "points_sat")}
     out["conf"] = pred["conf"][..., 0]  # (B, N, H, W) logits
-    out.update(beta_hat=fit(X), beta_hat_corrected=fit(X + pred["delta_points"]),
-               gt_local_points=tgt["gt_local_points"],
+    out.update(beta_hat=fit(X), gt_local_points=tgt["gt_local_points"],
                point_mask=tgt["point_mask"], view_mask=tgt["view_mask"],
                pose=jnp.concatenate([pred["C_t"][:, :2], geometry.heading(pred["C_r"])[:, None]],
                                     -1))
@@ -128,17 +128,25 @@ def only_view_0(batch: dict[str, Any]) -> dict[str, Any]:
 
 
 def _depth_rows(pred: dict) -> dict[str, np.ndarray]:
-  """{row: (B, N, H, W) depth}: the model's metric prediction and the GT-scale rows."""
+  """{row: (B, N, H, W) depth}: the model's metric predictions, and the scale-free depth of the
+  GT-scale rows (`_depth_alignment` scales each)."""
   X, dX = pred["local_points"], pred["delta_points"]
-  beta, bh = pred["beta"][:, None, None, None], pred["beta_hat"][:, None, None, None]
+  beta = pred["beta"][:, None, None, None]
   rows = {"Ours": beta * (X + dX)[..., 2]}
   if "scale_corr" in pred:  # the localisation's scale search refines beta
     rows["Ours, the correlation's β"] = pred["scale_corr"][:, None, None, None] * (X + dX)[..., 2]
-  bh_corrected = pred["beta_hat_corrected"][:, None, None, None]  # each row its own optimal scale
-  rows.update({"Ours, GT scale": bh_corrected * (X + dX)[..., 2], "Pi3, GT scale": bh * X[..., 2]})
+  rows.update({"Ours, GT scale": (X + dX)[..., 2], "Pi3, GT scale": X[..., 2]})
   if "baseline" in pred:
     rows["w/o Sat"] = pred["baseline"]["beta"][:, None, None, None] * X[..., 2]
   return rows
+
+
+def _depth_alignment(row: str) -> str:
+  """A depth row's alignment in `metrics.depth_metrics`: a "GT scale" row is scored at its optimal
+  scale as Pi3's depth protocols fit it (10 IRLS steps towards the L1 scale of the depth, per frame
+  for mono, per sequence for video: Pi3's monodepth `median-scale` and videodepth `align=scale`);
+  the others as they come (metric)."""
+  return "irls_scale" if "GT scale" in row else "metric"
 
 
 class _Protocol:
@@ -175,7 +183,7 @@ class MonoDepth(_Protocol):
     sample = np.asarray(batch["sample_mask"])
     gt = np.asarray(batch["depth"])[:, :1]  # (B, 1, H, W)
     for row, depth in self.rows(batch, pred).items():
-      m = metrics.depth_metrics(depth[:, :1], gt, "metric", max_depth=self.max_depth)
+      m = metrics.depth_metrics(depth[:, :1], gt, _depth_alignment(row), max_depth=self.max_depth)
       self.add(row, metrics.depth_stats(m, sample[:, None]))
     self.add_scale_error(sample, pred)
 
@@ -185,7 +193,8 @@ class MonoDepth(_Protocol):
 
   def rows(self, batch, pred) -> dict[str, np.ndarray]:
     files = _file_rows(self.extra, batch, "depth")
-    return {**_depth_rows(pred), **files, **_at_gt_scale(files, pred, self.max_depth)}
+    at_gt_scale = {name.replace("(Pred)", "(GT scale)"): d for name, d in files.items()}
+    return {**_depth_rows(pred), **files, **at_gt_scale}
 
   def add_scale_error(self, sample: np.ndarray, pred: dict) -> None:
     """|beta / beta_hat - 1| of the model and the baseline, a median over samples with GT depth."""
@@ -207,7 +216,8 @@ class VideoDepth(MonoDepth):
     view_mask = np.asarray(pred["view_mask"])  # real views of real samples
     gt = np.where(view_mask[..., None, None], np.asarray(batch["depth"]), 0)  # (B, N, H, W)
     for row, depth in self.rows(batch, pred).items():  # one unit per sequence
-      m = metrics.depth_metrics(depth, gt, "metric", max_depth=self.max_depth, pooled_ndim=3)
+      m = metrics.depth_metrics(depth, gt, _depth_alignment(row), max_depth=self.max_depth,
+                                pooled_ndim=3)
       self.add(row, metrics.depth_stats(m, sample))
     self.add_scale_error(sample, pred)
 
@@ -476,24 +486,6 @@ def _predictions_for(files: dict, config, source_name: str, num_records: int) ->
                          f"data.image_size), got {value.shape}")
     extra[method] = by_index
   return extra
-
-
-def _at_gt_scale(files: dict[str, np.ndarray], pred: dict, max_depth: float | None
-                 ) -> dict[str, np.ndarray]:
-  """{"<method> (GT scale)": its (B, N, H, W) depth at its own L1-optimal scale per sample}: the
-  fit of "Pi3, GT scale" (`gt_scale`), of the points its depth puts on the ground truth's pixel
-  rays, for the scale-free methods of Table 2's upper part."""
-  gt = np.asarray(pred["gt_local_points"])  # (B, N, H, W, 3), z = the truth's depth
-  z = gt[..., 2]
-  rays = np.where((z > 0)[..., None], gt / np.where(z > 0, z, 1)[..., None], 0)
-  rows = {}
-  for name, depth in files.items():
-    scale = np.asarray(_gt_scale(rays * depth[..., None], gt, pred["point_mask"], max_depth))
-    rows[name.replace("(Pred)", "(GT scale)")] = scale[:, None, None, None] * depth
-  return rows
-
-
-_gt_scale = jax.jit(gt_scale, static_argnums=3)
 
 
 def _file_rows(extra: dict, batch: dict, key: str) -> dict[str, np.ndarray]:

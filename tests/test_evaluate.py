@@ -132,7 +132,6 @@ def hand_pred(config, batch, dense, beta=S0, dx=0.0, rigid=np.eye(4), garbage=50
   world = np.einsum("bnij,bnhwj->bnhwi", C[..., :3, :3], rays * dense[..., None]) + C[
       :, :, None, None, :3, 3]
   return {"local_points": X, "delta_points": dX, "beta": betas, "beta_hat": np.full(B, S0),
-          "beta_hat_corrected": np.full(B, S0 / (1 + dx)),  # X + dX = (1 + dx) X
           "C_r": T[:, 0, :3, :3], "C_t": T[:, 0, :3, 3], "relative_poses": rel,
           "metric_camera_poses": T, "points_sat": points_sat, "pose": pose,
           "gt_local_points": tgt["gt_local_points"], "point_mask": tgt["point_mask"],
@@ -229,20 +228,37 @@ def test_mono_depth_reads_view_0_and_separates_the_correction_from_the_scale():
   got = run_protocol("mono_depth", config, [(batch, pred)])
   np.testing.assert_allclose(got["Ours"]["abs_rel"], 0.26, rtol=1e-5)
   assert got["Ours, GT scale"]["abs_rel"] < 1e-6  # X + dX at its own scale: dX's 5 % go too
-  assert got["Pi3, GT scale"]["abs_rel"] < 1e-6  # bh X
-  pred["beta_hat_corrected"] = pred["beta_hat"]  # X + dX at the scale of X: 5 % too large
-  got = run_protocol("mono_depth", config, [(batch, pred)])
-  np.testing.assert_allclose(got["Ours, GT scale"]["abs_rel"], 0.05, rtol=1e-4)
+  assert got["Pi3, GT scale"]["abs_rel"] < 1e-6
   gt = batch["depth"][:2, 0].reshape(2, -1)
   valid = (gt > 0) & (gt < config.eval.max_depth)
   view0 = dense[:2, 0].reshape(2, -1)
-  check_depth_rows(got, {"Ours": 1.26 * view0, "Ours, GT scale": 1.05 * view0,
-                         "w/o Sat": 1.5 * view0}, gt, valid)
-  # make_predict's fit of X + dX is that scale: S0 / 1.05 of this hand-made model.
-  fitted = evaluate.gt_scale(pred["local_points"][:2, :1] + pred["delta_points"][:2, :1],
-                             pred["gt_local_points"][:2, :1], pred["point_mask"][:2, :1],
-                             config.eval.max_depth)
-  np.testing.assert_allclose(fitted, S0 / 1.05, rtol=1e-5)
+  check_depth_rows(got, {"Ours": 1.26 * view0, "w/o Sat": 1.5 * view0}, gt, valid)
+
+
+def test_the_gt_scale_rows_fit_the_depth_per_frame_or_per_sequence_as_pi3_does():
+  # A base whose view 1 comes 1.5x too deep: mono's fit, one scale per frame, takes it out;
+  # video's, one per sequence, cannot. The fit is Pi3's (IRLS towards the L1 scale of the depth,
+  # metrics.depth_metrics' "irls_scale"), whatever scale the row's depth comes in.
+  config = hand_config()
+  batch, dense = hand_batch()
+  pred = hand_pred(config, batch, dense)
+  pred["local_points"][:, 1] *= 1.5
+  mono = run_protocol("mono_depth", config, [(batch, pred)])
+  video = run_protocol("video_depth", config, [(batch, pred)])
+  assert mono["Pi3, GT scale"]["abs_rel"] < 1e-6
+  assert video["Pi3, GT scale"]["abs_rel"] > 0.05
+  view_mask = batch["view_mask"][:2, :, None, None]
+  gt, z = (np.where(view_mask, x[:2], 0) for x in (batch["depth"], pred["local_points"][..., 2]))
+  scale = np.asarray(metrics.depth_metrics(z, gt, "irls_scale", max_depth=config.eval.max_depth,
+                                           pooled_ndim=3)["scale"])  # (2,) one per sequence
+  assert np.all((S0 / 1.5 < scale) & (scale < S0)), scale
+  valid = (gt > 0) & (gt < config.eval.max_depth)
+  check_depth_rows(video, {"Pi3, GT scale": (scale[:, None, None, None] * z).reshape(2, -1)},
+                   gt.reshape(2, -1), valid.reshape(2, -1))
+  pred["local_points"] *= 7.0  # the row's own scale is fitted away
+  again = run_protocol("video_depth", config, [(batch, pred)])
+  np.testing.assert_allclose(again["Pi3, GT scale"]["abs_rel"], video["Pi3, GT scale"]["abs_rel"],
+                             rtol=1e-5)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -724,8 +740,9 @@ def test_eval_py_on_two_hosts_is_the_one_host_evaluation(eval_py, tmp_path):
         mine = got["results"][SOURCE][row][k]
         if v is None:  # not defined on this split (nothing counted)
           assert mine is None, (name, row, k)
-        else:
-          np.testing.assert_allclose(mine, v, rtol=1e-4, atol=1e-6, err_msg=f"{name} {row} {k}")
+        else:  # Pi3's IRLS fit (weights 1 / residual) amplifies the forward's last bits
+          tol = dict(rtol=1e-3, atol=1e-3) if "GT scale" in row else dict(rtol=1e-4, atol=1e-6)
+          np.testing.assert_allclose(mine, v, **tol, err_msg=f"{name} {row} {k}")
 
 
 def test_eval_py_without_a_run_its_step_or_its_config_says_so_without_a_traceback(tmp_path,
