@@ -218,8 +218,10 @@ def triplet_positive(config: ObjectiveConfig, satellite_size: int, gps_true: jax
 def _pose_terms(C_r: jax.Array, C_t: jax.Array, pred: dict, tgt: dict, beta_hat: jax.Array,
                 config: ObjectiveConfig, rotate: bool) -> dict:
   """rot and trans (sum, count) pairs of one set of (beta, C) predictions."""
-  T = pred["relative_poses"]
   view_mask = tgt["view_mask"]
+  # A padded view's pose is the identity before any term reads it: masked_sum keeps its values
+  # out of the loss, and this its non-finite ones out of the gradients (0 * NaN is NaN).
+  T = jnp.where(view_mask[..., None, None], pred["relative_poses"], jnp.eye(4))
   rot = losses.rotation_loss(C_r, T[..., :3, :3], tgt["gt_poses"][..., :3, :3])  # (B, N)
   trans = losses.translation_loss(T[..., :3, 3], C_t, beta_hat, tgt["gt_poses"][..., :3, 3],
                                   config.huber_delta, C_r if rotate else None)  # (B, N)
@@ -229,7 +231,8 @@ def _pose_terms(C_r: jax.Array, C_t: jax.Array, pred: dict, tgt: dict, beta_hat:
 
 
 def masked_sum(values: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """(sum of values where mask, count of mask), both float32 scalars; masked NaNs stay out."""
+  """(sum of values where mask, count of mask), both float32 scalars; masked NaNs stay out of the
+  value (their gradients are the caller's: mask the inputs too)."""
   mask = jnp.broadcast_to(mask, values.shape)
   return (jnp.sum(jnp.where(mask, values, 0.0)).astype(jnp.float32),
           jnp.sum(mask).astype(jnp.float32))
@@ -257,7 +260,8 @@ def loss(model_config: satmetric.SatMetricConfig, config: ObjectiveConfig, pred:
                                config.triplet_include_positive)  # (B,)
     terms["triplet"] = masked_sum(trip, inside & tgt["view_mask"][:, 0])
   z = tgt["gt_local_points"][..., 2:]
-  err = jnp.abs(bh[:, None, None, None, None] * (X + pred["delta_points"]) - tgt["gt_local_points"])
+  corrected = jnp.where(tgt["point_mask"][..., None], X + pred["delta_points"], 0.0)  # as T above
+  err = jnp.abs(bh[:, None, None, None, None] * corrected - tgt["gt_local_points"])
   per_pixel = jnp.mean(err / jnp.where(tgt["point_mask"][..., None], z, 1.0), axis=-1)
   terms["points"] = masked_sum(per_pixel, tgt["point_mask"])
   if "baseline" in pred:

@@ -133,6 +133,13 @@ def test_padded_views_and_samples_change_nothing():
   close(float(got_total), float(want_total), rtol=1e-5)
   for key in want:
     close(np.asarray(got[key]), np.asarray(want[key]), rtol=1e-5, err_msg=key)
+  # Nor any gradient: every one finite, the real views' those of the two-view batch.
+  grad = lambda p, t: jax.grad(lambda q: objective.loss(_Model(), CFG, q, t)[0])(p)
+  want_grad, got_grad = grad(two, objective.targets(two_views)), grad(garbage, padded)
+  for key, g in got_grad.items():
+    assert np.isfinite(np.asarray(g)).all(), key
+    g = g[:, :2] if key in per_view else g
+    close(np.asarray(g), np.asarray(want_grad[key]), rtol=1e-5, atol=1e-7, err_msg=key)
   # A padded sample (sample_mask False) counts zero times.
   _, one = objective.loss(_Model(), CFG, jax.tree.map(lambda a: a[:1], pred),
                           jax.tree.map(lambda a: a[:1], tgt))
