@@ -14,7 +14,7 @@ a fresh bias correction, and its own warmup + cosine schedule counted from the s
 The train step differentiates only the groups of the current stage (`live_groups`), so in stage 2
 the stage-1 groups cost no gradient work, and its optimiser (`make_optimizer(..., stage=)`) knows
 the stage when traced, so nothing branches at run time. Gradients are clipped by their global norm
-first.
+first, the in-run baseline's by its own (CLIPPED_APART).
 """
 
 import dataclasses
@@ -208,17 +208,30 @@ def _decay_mask(params: Any) -> Any:
   return jax.tree.map(lambda p: p.ndim > 1, params)
 
 
-def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
-  """Scales the updates by min(1, max_norm / their global norm).
+# Top-level params trained beside the model, on a loss of their own: the in-run "w/o Sat" baseline
+# (SatMetricConfig.ground_only_baseline). Clipped by their own norm, so the model steps as it would
+# without them.
+CLIPPED_APART = ("baseline",)
+
+
+def clip_by_global_norm(max_norm: float,
+                        apart: Sequence[str] = ()) -> optax.GradientTransformation:
+  """Scales the updates by min(1, max_norm / their global norm); `apart` names top-level subtrees
+  scaled by their own norm instead of sharing the rest's.
 
   What optax.clip_by_global_norm does, as one multiply by a scalar: XLA fuses that into each of
   its consumers (Adam's two moments), where optax's divide-then-select is computed once and held,
   a second gradient-sized buffer in the train step (bench/RESULTS.md, "Train step").
   """
+  def clip(tree):
+    scale = jnp.minimum(1.0, max_norm / optax.tree.norm(tree))
+    return jax.tree.map(lambda u: u * scale.astype(u.dtype), tree)
+
   def update(updates, state, params=None):
     del params
-    scale = jnp.minimum(1.0, max_norm / optax.tree.norm(updates))
-    return jax.tree.map(lambda u: u * scale.astype(u.dtype), updates), state
+    own = {k: clip(updates[k]) for k in apart if k in updates}
+    rest = {k: v for k, v in updates.items() if k not in own}
+    return {**(clip(rest) if rest else {}), **own}, state
 
   return optax.GradientTransformation(optax.init_empty_state, update)
 
@@ -245,5 +258,5 @@ def make_optimizer(cfg: OptimConfig, labels: dict[str, str], total_steps: int,
       in_stage = lambda count, live=g.stage == stage: live
     transforms[name] = optax.transforms.conditionally_mask(adamw, in_stage)
   trainable = {path: label for path, label in labels.items() if label != FROZEN}
-  return optax.chain(clip_by_global_norm(cfg.clip_norm),
+  return optax.chain(clip_by_global_norm(cfg.clip_norm, CLIPPED_APART),
                      optax.partition(transforms, unflat(trainable)))

@@ -126,6 +126,32 @@ def test_clip_by_global_norm_is_optaxs():
   jax.tree.map(np.testing.assert_array_equal, ours, grads)
 
 
+def test_the_in_run_baseline_is_clipped_apart_from_the_model():
+  """With the "w/o Sat" baseline trained beside it, the model's updates are those of a run
+  without it, while clipping acts (the baseline's loss trains only the baseline's params)."""
+  cfg = optim.OptimConfig(clip_norm=0.5)
+  params = {"fusion": {"w": jnp.ones((3, 2))}, "beta_head": {"w": jnp.ones((2, 2))},
+            "baseline": {"fusion": {"w": jnp.ones((3, 2))}}}
+  alone = {k: v for k, v in params.items() if k != "baseline"}
+  keys = jax.random.split(jax.random.key(0), 3)
+  grads = [jax.tree.map(lambda p, k=k: jax.random.normal(k, p.shape) * 3.0 ** i, params)
+           for i, k in enumerate(keys)]  # Adam is blind to one scale, not to a varying one
+
+  def updates(tree):
+    tx = optim.make_optimizer(cfg, optim.group_labels(cfg, tree), total_steps=10)
+    state, out = tx.init(tree), []
+    for g in grads:
+      update, state = tx.update({k: g[k] for k in tree}, state, tree)
+      out.append({k: update[k] for k in alone})
+    return out
+
+  jax.tree.map(np.testing.assert_array_equal, updates(params), updates(alone))
+  clipped, _ = optim.clip_by_global_norm(cfg.clip_norm, optim.CLIPPED_APART).update(
+      grads[2], optax.EmptyState())
+  for part in ({k: clipped[k] for k in alone}, clipped["baseline"]):
+    assert float(optax.tree.norm(part)) == pytest.approx(cfg.clip_norm, rel=1e-6)
+
+
 def test_config_round_trip_and_errors():
   c = optim.default_config()
   assert optim.from_config(c) == optim.OptimConfig()
