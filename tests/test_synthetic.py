@@ -301,6 +301,14 @@ def test_source_protocol_and_errors():
     syn.sample("val", 0)
   with pytest.raises(ValueError, match="split"):
     syn.SyntheticSource("testing")
+  # Refused when built, whatever the noise, not when the pipeline asks for the first item.
+  for noise in ("train", "eval", "none"):
+    with pytest.raises(ValueError, match="split"):
+      syn.SyntheticSource("val", num_samples=3, noise=noise)
+  with pytest.raises(ValueError, match="num_samples"):
+    syn.SyntheticSource("train", num_samples=-1)
+  with pytest.raises(ValueError, match="epochs"):
+    syn.SyntheticSource("train", num_samples=3, epochs=0)
   # A patch smaller than the noise square cannot hold every camera: named, never silently wrong.
   tiny = syn.SyntheticSettings(image_hw=(14, 28), num_frames=1, sat_size=8)
   with pytest.raises(BadSampleError, match="outside"):

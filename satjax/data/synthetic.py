@@ -775,6 +775,9 @@ class SyntheticSource:
   def __init__(self, split: str, num_samples: int = 1000, seed: int = 0,
                settings: SyntheticSettings = SyntheticSettings(), noise: str | None = None,
                epochs: int = 1, cache: bool = False):
+    _check_split(split)  # here, not at the first item: an explicit noise skips default_noise
+    if num_samples < 0 or epochs < 1:
+      raise ValueError(f"need num_samples >= 0 and epochs >= 1, got {num_samples}, {epochs}")
     self.noise = default_noise(split) if noise is None else noise
     if self.noise not in NOISE_MODES:
       raise ValueError(f"noise must be one of {NOISE_MODES}, got {self.noise!r}")
