@@ -534,6 +534,8 @@ def test_noise_protocol(root, version, nusc, expected):
     tr[len(tr)]
   with pytest.raises(ValueError, match="epochs"):
     nus.NuScenesSource(root, version, nusc=nusc, epochs=2)
+  with pytest.raises(ValueError, match="nuScenes: epochs must be a whole number >= 1"):
+    nus.NuScenesSource(root, version, nusc=nusc, noise="train", epochs=0)
   # Spread: uniform on [-1, 1) per component, over many tokens.
   draws = np.stack([nus.eval_noise(f"{k:032x}", 0) for k in range(2000)])
   assert np.all(np.abs(draws) <= 1) and np.all(np.abs(draws.mean(0)) < 0.05)

@@ -153,6 +153,8 @@ def test_training_crops_and_noise(root, expected):
                                                         b["patch_centre_map_px"])
   with pytest.raises(ValueError, match="fixed per sample; epochs must be 1"):
     oxford.CrossViewOxford(root, "val", epochs=2)
+  with pytest.raises(ValueError, match="Oxford: epochs must be a whole number >= 1"):
+    oxford.CrossViewOxford(root, split, epochs=0)
   offs = np.stack([oxford.train_offset(0, i) for i in range(3000)])
   assert np.linalg.norm(offs, axis=1).max() < oxford.TRAIN_MAX_OFFSET_PX
   np.testing.assert_allclose(offs.mean(0), 0, atol=6)

@@ -27,6 +27,21 @@ def check_index(index, length: int, what: str) -> int:
   return index
 
 
+NOISE_MODES = ("train", "eval", "none")
+
+
+def check_noise(noise: str, epochs: int, what: str) -> int:
+  """`epochs` as an int, once `noise` is a mode and `epochs` fits it: >= 1 passes, and only the
+  train noise, drawn afresh per pass, has more than one."""
+  if noise not in NOISE_MODES:
+    raise ValueError(f"{what}: noise must be one of {NOISE_MODES}, got {noise!r}")
+  if int(epochs) != epochs or epochs < 1:
+    raise ValueError(f"{what}: epochs must be a whole number >= 1, got {epochs!r}")
+  if noise != "train" and epochs != 1:
+    raise ValueError(f"{what}: noise={noise!r} is fixed per sample; epochs must be 1, got {epochs}")
+  return int(epochs)
+
+
 class BadSampleError(ValueError):
   """A sample that cannot be used (corrupt file, ground truth outside the satellite patch...).
 

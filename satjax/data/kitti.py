@@ -28,7 +28,7 @@ import re
 import cv2
 import numpy as np
 
-from satjax.data import BadSampleError, check_index
+from satjax.data import BadSampleError, check_index, check_noise
 from satjax.data import geo, imageio
 from satjax.data.depth import resize_depth, splat_depth
 
@@ -326,14 +326,10 @@ class CrossViewKitti:
     self.entries = read_split(split_dir / SPLIT_FILES[split])
     self.split = split
     self.noise = noise or ("train" if split == "train" else "eval")
-    if self.noise not in ("train", "eval", "none"):
-      raise ValueError(f"noise must be 'train', 'eval' or 'none', got {self.noise!r}")
+    self.epochs = check_noise(self.noise, epochs, "KITTI")
     if self.noise == "eval" and any(e.offsets is None for e in self.entries):
       bad = next(e for e in self.entries if e.offsets is None)
       raise ValueError(f"{bad.where}: noise='eval' needs offsets u v theta on every line")
-    if self.noise != "train" and epochs != 1:
-      raise ValueError(f"noise={self.noise!r} is fixed per sample; epochs must be 1, got {epochs}")
-    self.epochs = epochs
     self.image_hw, self.satellite_size = tuple(image_hw), satellite_size
     self.num_views, self.view_stride = num_views, view_stride
     self.depth, self.peer_compatible_intrinsics, self.seed = depth, peer_compatible_intrinsics, seed

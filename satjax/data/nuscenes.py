@@ -50,7 +50,7 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
-from satjax.data import BadSampleError, check_index
+from satjax.data import BadSampleError, check_index, check_noise
 from satjax.data import geo, imageio
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT",
@@ -427,12 +427,7 @@ class NuScenesSource:
       raise ValueError(f"nuScenes: unknown cameras {bad}; choose from {CAMERAS}")
     if noise is None:
       noise = "train" if isinstance(split, str) and "train" in split else "eval"
-    if noise not in ("train", "eval", "none"):
-      raise ValueError(f"nuScenes: noise must be 'train', 'eval' or 'none', got {noise!r}")
-    if noise != "train" and epochs != 1:
-      raise ValueError(f"nuScenes: noise={noise!r} is fixed per sample; epochs must be 1, "
-                       f"got {epochs}")
-    self.noise, self.seed, self.epochs = noise, int(seed), int(epochs)
+    self.noise, self.seed, self.epochs = noise, int(seed), check_noise(noise, epochs, "nuScenes")
     self.history, self.nsweeps, self.min_dist = int(history), int(nsweeps), float(min_dist)
     self.satellite_size, self.earth_radius_m = satellite_size, float(earth_radius_m)
     self.scenes = self._select_scenes(split)

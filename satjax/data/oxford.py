@@ -29,7 +29,7 @@ import re
 import cv2
 import numpy as np
 
-from satjax.data import BadSampleError, check_index
+from satjax.data import BadSampleError, check_index, check_noise
 from satjax.data import geo, imageio
 
 UTM_ZONE = 30
@@ -222,11 +222,7 @@ class CrossViewOxford:
     self.yaw_path = list_dir / YAW_FILES[split]
     self.split = split
     self.noise = noise or ("train" if split == "train" else "eval")
-    if self.noise not in ("train", "eval", "none"):
-      raise ValueError(f"noise must be 'train', 'eval' or 'none', got {self.noise!r}")
-    if self.noise != "train" and epochs != 1:
-      raise ValueError(f"noise={self.noise!r} is fixed per sample; epochs must be 1, got {epochs}")
-    self.epochs = epochs
+    self.epochs = check_noise(self.noise, epochs, "Oxford")
     self.image_hw, self.satellite_size = tuple(image_hw), satellite_size
     self.heading_up = heading_up
     self.peer_compatible_intrinsics, self.seed = peer_compatible_intrinsics, seed

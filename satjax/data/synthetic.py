@@ -36,7 +36,7 @@ import math
 
 import numpy as np
 
-from satjax.data import BadSampleError, check_index, geo
+from satjax.data import NOISE_MODES, BadSampleError, check_index, check_noise, geo
 
 SPLITS = ("train", "test_same_area", "test_cross_area")
 _SPLIT_IDS = {name: i for i, name in enumerate(SPLITS)}
@@ -699,9 +699,6 @@ def render(scene: Scene, scale: float, noise: np.ndarray, settings: SyntheticSet
   }
 
 
-NOISE_MODES = ("train", "eval", "none")
-
-
 def default_noise(split: str) -> str:
   """"train" for the train split, "eval" (the fixed draw per sample) for the test splits."""
   _check_split(split)
@@ -776,13 +773,10 @@ class SyntheticSource:
                settings: SyntheticSettings = SyntheticSettings(), noise: str | None = None,
                epochs: int = 1, cache: bool = False):
     _check_split(split)  # here, not at the first item: an explicit noise skips default_noise
-    if num_samples < 0 or epochs < 1:
-      raise ValueError(f"need num_samples >= 0 and epochs >= 1, got {num_samples}, {epochs}")
+    if num_samples < 0:
+      raise ValueError(f"synthetic: num_samples must be >= 0, got {num_samples}")
     self.noise = default_noise(split) if noise is None else noise
-    if self.noise not in NOISE_MODES:
-      raise ValueError(f"noise must be one of {NOISE_MODES}, got {self.noise!r}")
-    if self.noise != "train" and epochs != 1:
-      raise ValueError(f"noise={self.noise!r} is fixed per sample; epochs must be 1, got {epochs}")
+    epochs = check_noise(self.noise, epochs, "synthetic")
     self.split, self.num_samples, self.seed = split, num_samples, seed
     self.settings, self.epochs, self.cache = settings, epochs, bool(cache)
     self._renders: dict[int, dict] = {}
