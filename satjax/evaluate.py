@@ -428,6 +428,10 @@ def load_prediction_files(config: ml_collections.ConfigDict) -> dict[str, dict[s
       if got is not None and (got.ndim != len(shape) or any(
           w is not None and w != g for w, g in zip(shape, got.shape))):
         raise ValueError(f"{path}: '{k}' must be {shape} (None: any), got {got.shape}")
+    for k in keys:  # as the pipeline refuses integer depth: a scale-free unit (mm) would pass
+      if not np.issubdtype(arrays[k].dtype, np.floating):
+        raise ValueError(f"{path}: '{k}' must be a float array (metres, radians), got "
+                         f"{arrays[k].dtype}")
     for k in keys:  # a NaN would blank the row's means and still count in its deltas
       finite = np.isfinite(arrays[k]).all(axis=tuple(range(1, arrays[k].ndim)))
       if not finite.all():

@@ -261,11 +261,16 @@ def _depth_batch(pred, gt, max_depth, post_clip_max, adam_lr, mode_index):
       pred, gt, max_depth, post_clip_max, adam_lr, mode_index)
 
 
-def _check_depth_pair(name, pred, gt, pooled_ndim):
+def _depth_pair(name, pred, gt, pooled_ndim):
+  """pred and gt checked and cast to one float dtype of at least float32: a float16 (or integer)
+  prediction would otherwise set the dtype of every sum (a float16 one overflows at 65504)."""
+  pred, gt = jnp.asarray(pred), jnp.asarray(gt)
   if pred.shape != gt.shape:
     raise ValueError(f"{name}: pred {pred.shape} and gt {gt.shape} must have the same shape")
   if not 1 <= pooled_ndim <= pred.ndim:
     raise ValueError(f"{name}: pooled_ndim={pooled_ndim} needs 1..{pred.ndim} for {pred.shape}")
+  dtype = jnp.promote_types(jnp.result_type(pred, gt), jnp.float32)
+  return pred.astype(dtype), gt.astype(dtype)
 
 
 def depth_metrics(pred, gt, mode: str = "median", *, max_depth: Optional[float] = 80.0,
@@ -294,8 +299,7 @@ def depth_metrics(pred, gt, mode: str = "median", *, max_depth: Optional[float] 
     valid_pixels, scale, shift}, each (*batch). Deltas are fractions (delta_1.0 is the peer's
     extra "< 1", almost always 0); every metric is 0 for a unit without a valid pixel.
   """
-  pred, gt = jnp.asarray(pred), jnp.asarray(gt)
-  _check_depth_pair("depth_metrics", pred, gt, pooled_ndim)
+  pred, gt = _depth_pair("depth_metrics", pred, gt, pooled_ndim)
   if mode not in DEPTH_MODES:
     raise ValueError(f"depth_metrics: mode must be one of {DEPTH_MODES}, got {mode!r}")
   batch = pred.shape[:pred.ndim - pooled_ndim]
@@ -359,8 +363,7 @@ def kitti_eigen_metrics(pred, gt, median_scaling: bool = True) -> dict:
     {abs_rel, sq_rel, rmse, log_rmse, delta_1.25, delta_1.25^2, delta_1.25^3, valid_pixels,
     scale}, each (*batch); zeros for an image without a valid pixel.
   """
-  pred, gt = jnp.asarray(pred), jnp.asarray(gt)
-  _check_depth_pair("kitti_eigen_metrics", pred, gt, 2)
+  pred, gt = _depth_pair("kitti_eigen_metrics", pred, gt, 2)
   h, w = pred.shape[-2:]
   (r0, r1), (c0, c1) = eigen_crop(h, w)
   crop = np.zeros((h, w), bool)

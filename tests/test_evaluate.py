@@ -634,6 +634,7 @@ def test_prediction_files_that_do_not_fit_are_rejected_naming_the_file(tmp_path)
            ({"pose": np.zeros((2, 2))}, "'pose' must be"),
            ({"index": np.array([0, 2])}, r"no prediction of 'test_cross_area' records \[1\]"),
            ({"depth": dense[:2, :, :4]}, rf"each 'depth' must be \({N}, {H}, {W}\)"),
+           ({"depth": (1000 * dense[:2]).astype(np.uint16)}, "'depth' must be a float array"),
            ({"depth": np.where(np.arange(2)[:, None, None, None] == 1, np.nan, dense[:2])},
             "'depth' of record 1 of 'test_cross_area' is not finite")]
   for k, (change, message) in enumerate(cases):

@@ -188,6 +188,23 @@ def test_depth_bad_input():
     metrics.depth_metrics(np.ones((2, 4, 4)), np.ones((2, 4, 4)), pooled_ndim=4)
 
 
+def test_depth_half_precision_or_integer_prediction_scores_as_float32(metric_fixtures):
+  # A prediction file may hold float16 (or integer) depth: it is scored as its values in float32,
+  # not with float16 sums (which overflow) or a dtype clash in the Adam fit.
+  _, arrays = _load(metric_fixtures, "depth_mono")
+  pred, gt = arrays["pred"], arrays["gt"]
+  for dtype in (np.float16, np.int32):
+    low = pred.astype(dtype)
+    for mode in metrics.DEPTH_MODES:
+      got = metrics.depth_metrics(low, gt, mode)
+      want = metrics.depth_metrics(low.astype(np.float32), gt, mode)
+      for k in want:
+        close(got[k], want[k], rtol=1e-6, err_msg=f"{dtype.__name__} {mode}: {k}")
+    got, want = (metrics.kitti_eigen_metrics(p, gt) for p in (low, low.astype(np.float32)))
+    for k in want:
+      close(got[k], want[k], rtol=1e-6, err_msg=f"{dtype.__name__} eigen: {k}")
+
+
 # --------------------------------------------------------------------------------------------------
 # KITTI Eigen (monodepth2)
 
