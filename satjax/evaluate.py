@@ -240,8 +240,7 @@ def _world_points(pred: dict, which: str) -> np.ndarray:
 # (`metrics.scene_reconstruction_metrics`) that they share: the ground truth's k-d tree and
 # normals, and the rows both have ("Ours"), measured once.
 SCENE_MEMOS = "_scene_memos"
-RECONSTRUCTION_KEYS = tuple(f"{m}_{s}" for m in ("acc", "comp", "nc1", "nc2", "nc")
-                            for s in ("mean", "median"))
+RECONSTRUCTION_KEYS = metrics.RECONSTRUCTION_KEYS
 MIN_SCENE_POINTS = 32  # fewer valid GT points give no meaningful normals (k = 30 neighbours)
 
 

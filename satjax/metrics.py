@@ -493,6 +493,10 @@ def accuracy_completion(pred, gt, pred_normals, gt_normals, gt_tree: cKDTree | N
   return out
 
 
+RECONSTRUCTION_KEYS = tuple(f"{m}_{s}" for m in ("acc", "comp", "nc1", "nc2", "nc")
+                            for s in ("mean", "median"))  # accuracy_completion's
+
+
 def reconstruction_metrics(pred_points, gt_points, mask, icp_threshold: Optional[float] = 0.1,
                            normals_k: int = 30, with_scale: bool = True) -> dict:
   """Pi3's multi-view reconstruction metrics of one scene.
@@ -510,7 +514,8 @@ def reconstruction_metrics(pred_points, gt_points, mask, icp_threshold: Optional
       whose scale error must show ("Pred" rows); True is Pi3's Sim(3) ("GT scale" rows).
 
   Returns:
-    `accuracy_completion`'s dict.
+    `accuracy_completion`'s dict; nan in every key when the aligned prediction is not finite (a
+    non-finite point, or a cloud collapsed to one point, which Sim(3) scales by 0 / 0).
   """
   return scene_reconstruction_metrics({"": (pred_points, with_scale)}, gt_points, mask,
                                       icp_threshold, normals_k)[""]
@@ -548,8 +553,13 @@ def scene_reconstruction_metrics(rows: Mapping[str, tuple[Any, bool]], gt_points
     if row in done:
       continue
     src = np.asarray(pred)[mask].astype(np.float64)
-    c, r, t = umeyama(src, dst, with_scale)
-    src = c * src @ r.T + t
+    if np.isfinite(src).all():  # numpy's SVD raises on a nan, the k-d tree on an inf
+      with np.errstate(invalid="ignore", divide="ignore"):
+        c, r, t = umeyama(src, dst, with_scale)
+        src = c * src @ r.T + t
+    if not np.isfinite(src).all():
+      done[row] = dict.fromkeys(RECONSTRUCTION_KEYS, math.nan)
+      continue
     if icp_threshold is not None:
       T, _, _ = icp_point_to_point(src, dst, icp_threshold, target_tree=tree)
       src = src @ T[:3, :3].T + T[:3, 3]

@@ -331,6 +331,31 @@ def test_reconstruction_is_similarity_invariant(metric_fixtures):
     metrics.reconstruction_metrics(pred, gt, np.zeros_like(mask))
 
 
+def test_reconstruction_of_a_non_finite_or_collapsed_prediction_is_nan(metric_fixtures):
+  # A nan or inf point (numpy's SVD and scipy's k-d tree raise on them) or a cloud collapsed to
+  # one point under Sim(3) (scale 0 / 0) gives nan for its row, as a nan depth does, not an error
+  # that ends the whole evaluation; the other rows of the scene are scored as alone.
+  _, arrays = _load(metric_fixtures, "mv_recon")
+  pred, gt, mask = arrays["pred_pts"].astype(np.float64), arrays["gt_pts"], arrays["valid_mask"]
+  first = tuple(np.argwhere(mask)[0])
+  broken = {}
+  for bad in (np.nan, np.inf):
+    broken[f"{bad}"] = pred.copy()
+    broken[f"{bad}"][first] = bad
+  collapsed = np.broadcast_to(pred[first], pred.shape)
+  rows = {**{k: (v, True) for k, v in broken.items()},
+          "collapsed, Sim(3)": (collapsed, True), "good": (pred, True)}
+  got = metrics.scene_reconstruction_metrics(rows, gt, mask, icp_threshold=None)
+  for row in rows:
+    if row != "good":
+      assert set(got[row]) == set(metrics.RECONSTRUCTION_KEYS), row
+      assert all(np.isnan(v) for v in got[row].values()), row
+  alone = metrics.reconstruction_metrics(pred, gt, mask, icp_threshold=None)
+  assert got["good"] == alone
+  rigid = metrics.reconstruction_metrics(collapsed, gt, mask, icp_threshold=None, with_scale=False)
+  assert all(np.isfinite(v) for v in rigid.values())  # rigidly a point is a cloud that scores
+
+
 def test_the_rows_of_a_scene_share_the_ground_truth_and_score_as_alone(metric_fixtures):
   _, arrays = _load(metric_fixtures, "mv_recon")
   pred, gt, mask = arrays["pred_pts"].astype(np.float64), arrays["gt_pts"], arrays["valid_mask"]
