@@ -9,9 +9,12 @@ restores the run in DIR as eval.py does, turns the files into one sample of the 
 
 Inputs. The images are N <= config.data.num_views frames of one camera (one size), the first being
 the query camera, the one the prior belongs to; each is resized to cover config.data.image_size and
-centre-cropped to it, as the pipeline does. The tile is a square RGB satellite image of
---meters_per_pixel metres per pixel; it and the prior go through `pipeline.canonicalize` to the
-config's satellite_size, meters_per_pixel and alignment, the frame the model was trained in.
+centre-cropped to it, as the pipeline does. Every file is read as image viewers show it, its EXIF
+orientation applied (a phone's portrait photo comes upright, as the model needs it), so sizes,
+--intrinsics, --fov_deg and pixel maps are those of the upright images. The tile is a square RGB
+satellite image of --meters_per_pixel metres per pixel; it and the prior go through
+`pipeline.canonicalize` to the config's satellite_size, meters_per_pixel and alignment, the frame
+the model was trained in.
 
 The tile's frame, in which every input and output pose is given: metres, origin on the ground under
 the tile's centre, x along its columns (image right), y against its rows (image up), z up; a yaw is
@@ -153,7 +156,7 @@ def load_inputs(config: ml_collections.ConfigDict, images: Sequence[str], satell
     raise ValueError(f"--meters_per_pixel: the tile needs its scale, metres per pixel > 0; got "
                      f"{meters_per_pixel!r}")
 
-  tile = pipeline.load_image(satellite, "--satellite")
+  tile = pipeline.load_image(satellite, "--satellite", upright=True)
   if tile.shape[0] != tile.shape[1]:
     raise ValueError(f"--satellite {satellite}: the tile is {tile.shape[0]}x{tile.shape[1]} px "
                      "(rows x columns); it must be square (its centre is the frame's origin)")
@@ -163,7 +166,7 @@ def load_inputs(config: ml_collections.ConfigDict, images: Sequence[str], satell
     raise ValueError(f"--prior ({prior[0]:g}, {prior[1]:g}) m lies outside the tile, whose x and y "
                      f"span +-{half:g} m ({tile.shape[0]} px at {mpp:g} m/px)")
 
-  views = [pipeline.load_image(p, "--images") for p in paths]
+  views = [pipeline.load_image(p, "--images", upright=True) for p in paths]
   for path, view in zip(paths, views):
     pipeline.check_range(view, f"--images {path}", 1.0)
   sizes = [v.shape[:2] for v in views]

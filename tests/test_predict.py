@@ -236,6 +236,23 @@ def test_a_tile_that_covers_little_of_the_models_patch_is_said(user_files, caplo
                    r"the tile \(25.6 m a side\)", message), message
 
 
+def test_a_photo_with_an_exif_orientation_is_read_upright(user_files, tmp_path):
+  """A phone's portrait photo is stored sideways with an EXIF orientation; the model gets it as
+  viewers show it (the pipeline's datasets keep the stored grid their K describes)."""
+  from tests.test_pipeline import _with_exif_orientation
+  stored = np.zeros((40, 80, 3), np.uint8)
+  stored[:, :40, 2] = 255  # the left half red (BGR); turned 90 degrees clockwise: the top half
+  path = tmp_path / "portrait.jpg"
+  path.write_bytes(_with_exif_orientation(cv2.imencode(".jpg", stored)[1].tobytes(), 6))
+  inputs = predict.load_inputs(smoke_config(), [str(path)], user_files["satellite"], TILE_MPP,
+                               (0.0, 0.0, 0.0), fov_deg=FOV_DEG)
+  # 80x40 upright -> x 1.4 -> 112x56 -> rows 42..69: the red half's last 14 rows, then the rest.
+  np.testing.assert_allclose(inputs.pixel_maps[0], [[1.4, 0, 0], [0, 1.4, -42], [0, 0, 1]],
+                             rtol=1e-6)
+  red = inputs.batch["images"][0, 0, ..., 0]  # (28, 56)
+  assert red[:13].mean() > 0.9 and red[15:].mean() < 0.1
+
+
 def _cli(workdir, files, out, *extra):
   env = {**os.environ, "PYTHONPATH": str(REPO)}
   args = [sys.executable, "-m", "satjax.predict",

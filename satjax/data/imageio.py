@@ -12,9 +12,11 @@ _JPEG_SOI, _JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
-def decode_image(data: bytes, name: str, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
+def decode_image(data: bytes, name: str, flags: int = cv2.IMREAD_COLOR,
+                 upright: bool = False) -> np.ndarray:
   """PNG/JPEG bytes -> the array cv2 returns (BGR for colour); BadSampleError naming `name` if the
-  file is truncated or cannot be decoded."""
+  file is truncated or cannot be decoded. The pixels as stored, or with `upright` turned by the
+  file's EXIF orientation as image viewers show them (a phone's portrait photo)."""
   if not data:  # cv2.imdecode asserts on an empty buffer instead of returning None
     raise BadSampleError(f"{name}: empty file (0 bytes)")
   tail = data.rstrip(b"\x00")[-12:]
@@ -22,7 +24,7 @@ def decode_image(data: bytes, name: str, flags: int = cv2.IMREAD_COLOR) -> np.nd
     raise BadSampleError(f"{name}: truncated JPEG (no end-of-image marker), {len(data)} bytes")
   if data[:8] == _PNG_SIGNATURE and b"IEND" not in tail:
     raise BadSampleError(f"{name}: truncated PNG (no IEND chunk), {len(data)} bytes")
-  if flags != cv2.IMREAD_UNCHANGED:  # which keeps the stored grid already
+  if flags != cv2.IMREAD_UNCHANGED and not upright:  # UNCHANGED keeps the stored grid already
     flags |= cv2.IMREAD_IGNORE_ORIENTATION  # the pixels as stored: K and depth describe them
   image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
   if image is None:

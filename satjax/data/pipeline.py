@@ -110,11 +110,13 @@ def _is_encoded(item) -> bool:
   return isinstance(item, (str, os.PathLike, bytes, bytearray, memoryview))
 
 
-def load_image(item, what: str = "image") -> Array:
-  """An RGB image as float32 (H, W, 3) in [0, 1] from a path, encoded bytes or an array."""
+def load_image(item, what: str = "image", upright: bool = False) -> Array:
+  """An RGB image as float32 (H, W, 3) in [0, 1] from a path, encoded bytes or an array; a file's
+  pixels as stored (what K and depth describe), or with `upright` as viewers show them (its EXIF
+  orientation applied)."""
   if _is_encoded(item):
     data, name = _read_bytes(item, what)
-    image = decode_image(data, name, cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
+    image = decode_image(data, name, cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH, upright)
     image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
   else:
     image, name = np.asarray(item), what
