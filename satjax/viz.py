@@ -154,6 +154,8 @@ def _splat(canvas: np.ndarray, rows, cols, key, colors, radius: int):
   owner = np.repeat(np.arange(len(key)), len(dr))  # (P k,) the point of each painted pixel
   inside = (rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)
   flat, owner = rows[inside] * W + cols[inside], owner[inside]
+  if not flat.size:  # no point on the canvas (none, or all off it): nothing to paint
+    return
   order = np.lexsort((np.asarray(key)[owner], flat))  # by pixel, then key ascending (stable)
   flat, owner = flat[order], owner[order]
   last = np.append(flat[1:] != flat[:-1], True)  # the largest key of each pixel

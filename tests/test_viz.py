@@ -90,6 +90,17 @@ def test_point_is_painted_at_its_pixel_and_the_highest_point_wins():
                         [[r, c] for r in (34, 35, 36) for c in (35, 36, 37)])
 
 
+def test_points_of_which_none_lands_on_the_patch_leave_it_as_it_is():
+  # A prediction may have no trusted point, or all of them off the patch or out of the band
+  # (predict's overlay, eval's pictures): the patch is drawn without them.
+  plain = viz.localization_overlay(GREY, M)
+  for points in (np.zeros((0, 3)), np.array([[500.0, 0.0, 1.0]]), np.array([[0.0, 0.0, 50.0]])):
+    img = viz.localization_overlay(GREY, M, points, np.ones_like(points), z_band=(-0.5, 3.0))
+    np.testing.assert_array_equal(img, plain)
+  figure = viz.localization_figure(GREY, GREY, M, np.zeros((0, 3)), np.zeros((0, 3)))
+  assert figure.shape[1] == 2 * S + 4  # both panels of the patch, side by side
+
+
 def test_localization_figure_holds_the_reconstruction_and_the_poses_panels():
   rng = np.random.default_rng(1)
   points = rng.uniform(-10, 10, (500, 3))
