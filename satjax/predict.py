@@ -337,6 +337,9 @@ def run(config: ml_collections.ConfigDict, workdir: str, images: Sequence[str], 
   for flag, folder in (("--workdir", workdir), ("--out", out)):
     if os.path.isfile(folder):
       raise ValueError(f"{flag}={folder} is a file, not a folder")
+  if not 0 <= min_confidence <= 1:  # NaN too: either would leave no valid pixel, silently
+    raise ValueError(f"--min_confidence is a threshold on sigmoid(conf), in [0, 1]; got "
+                     f"{min_confidence!r}")
   inputs = load_inputs(config, images, satellite, meters_per_pixel, prior, intrinsics, fov_deg)
   params, step, setup = trainer.restore_for_eval(config, workdir, checkpoint_step)
   obj = setup.task.objective

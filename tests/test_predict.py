@@ -221,6 +221,16 @@ def test_bad_input_is_named(case, trained, user_files, tmp_path):
   assert not (tmp_path / "out").exists()  # nothing half-written
 
 
+@pytest.mark.parametrize("value", [2.0, -0.5, float("nan")])
+def test_a_confidence_threshold_outside_0_1_is_named_before_the_model_runs(value, user_files,
+                                                                            tmp_path):
+  # 2 or NaN left no valid pixel and wrote an empty point cloud without a word.
+  with pytest.raises(ValueError, match=r"--min_confidence is a threshold on sigmoid\(conf\), in "
+                                       r"\[0, 1\]; got"):
+    _run(tmp_path / "no_run", user_files, tmp_path / "out", min_confidence=value)
+  assert not (tmp_path / "out").exists()
+
+
 def test_a_tile_that_covers_little_of_the_models_patch_is_said(user_files, caplog):
   config = smoke_config()  # a patch of 32 px at 3.2 m/px: 102.4 m, as the user's tile at 1.6
   prior = (0.0, 0.0, 0.5)
