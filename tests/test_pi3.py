@@ -12,7 +12,8 @@ import pytest
 
 from satjax.models import attention, convert, precision
 from satjax.models.attention import dot_product_attention
-from satjax.models.pi3 import HEAD_DECODERS, Pi3, Pi3Config, check_image_shape
+from satjax.models.pi3 import (HEAD_DECODERS, Pi3, Pi3Config, check_image_shape,
+                               flat_intermediates)
 
 
 @pytest.fixture(scope="module")
@@ -189,6 +190,23 @@ def test_bfloat16_compute_keeps_float32_params_and_heads(fixture_model):
   assert rel < 0.05, rel
   assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(params))
 
+
+
+def test_bfloat16_keeps_float32_residual_streams_as_upstream_autocast():
+  """Under torch autocast upstream, the encoder's and the trunk's residual streams are float32 (the
+  cat with the float32 cls token, the float32 LayerScale and LayerNorm promote them) and only the
+  head decoders' are 16-bit: a bfloat16 stream rounds each 0.01-scaled update away."""
+  config = dataclasses.replace(Pi3Config.tiny(), compute_dtype="bfloat16")
+  p = config.encoder.patch_size
+  images = jax.ShapeDtypeStruct((1, 2, p, 2 * p, 3), jnp.float32)
+  params = jax.eval_shape(Pi3(config).init, jax.random.key(0), images)["params"]
+  _, state = jax.eval_shape(
+      lambda p, x: Pi3(config).apply({"params": p}, x, mutable="intermediates"), params, images)
+  dtypes = {name: x.dtype for name, x in flat_intermediates(state).items()}
+  float32 = ["enc_tokens_in", f"enc_block_{config.encoder.depth - 1}", "x_norm_patchtokens",
+             "dec_tokens_in", f"dec_block_{config.dec_depth - 1}", "hidden"]
+  assert {name: dtypes[name] for name in float32} == dict.fromkeys(float32, jnp.float32)
+  assert dtypes["enc_patch_embed"] == dtypes["point_decoder_out"] == jnp.bfloat16
 
 
 def test_bfloat16_weights_held_as_read_change_no_output(fixture_model):

@@ -40,7 +40,7 @@ class LayerScale(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     gamma = self.param("gamma", nn.initializers.constant(self.init_value), (x.shape[-1],))
-    return x * gamma.astype(x.dtype)
+    return x * gamma  # a 16-bit x is promoted to float32, as under torch autocast
 
 
 class Block(nn.Module):
@@ -50,6 +50,9 @@ class Block(nn.Module):
     DINOv2 encoder   layer_scale=1.0,  no qk-norm, no RoPE;
     Pi3 decoder      layer_scale=0.01, qk-norm,    RoPE;
     head decoders    layer_scale=None, no qk-norm, RoPE.
+  With a 16-bit `dtype` the norms' outputs and the attention and MLP run in it; the residual x
+  keeps its own dtype where a float32 LayerScale promotes the update (the encoder and the trunk,
+  float32 as under torch autocast upstream; the head decoders' stay 16-bit, as upstream's do).
   """
   num_heads: int
   mlp_dim: int

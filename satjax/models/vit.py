@@ -76,8 +76,10 @@ class DinoV2(nn.Module):
     self.sow("intermediates", "enc_patch_embed", patches)
     pos = interpolate_pos_embed(pos_embed, h, w, square_image=H == W)  # (1, 1+P, C)
     self.sow("intermediates", "enc_pos_embed", pos)
-    x = jnp.concatenate([jnp.broadcast_to(cls_token, (B, 1, C)).astype(patches.dtype), patches], 1)
-    x = (x + pos).astype(self.dtype)  # (B, 1+P, C)
+    # The residual stream is float32 whatever the compute dtype, as torch autocast keeps it
+    # upstream: a bf16 one rounds away a layer's update (3x the error at Pi3-large's depth).
+    x = jnp.concatenate([jnp.broadcast_to(cls_token, (B, 1, C)), patches.astype(jnp.float32)], 1)
+    x = x + pos  # (B, 1+P, C)
     # Registers go in after the position embedding, between cls and patches, with no embedding.
     x = jnp.concatenate([x[:, :1], jnp.broadcast_to(registers, (B, R, C)).astype(x.dtype), x[:, 1:]],
                         axis=1)  # (B, 1+R+P, C)
@@ -88,7 +90,7 @@ class DinoV2(nn.Module):
       x = block(cfg.num_heads, cfg.mlp_dim, layer_scale=1.0, dtype=self.dtype,
                 kernel_init=ENCODER_INIT, name=f"blocks_{i}")(x)
       self.sow("intermediates", f"enc_block_{i}", x)
-    x_norm = layer_norm("norm", self.dtype)(x)
+    x_norm = layer_norm("norm", jnp.float32)(x)  # float32 out, as a LayerNorm under autocast
     return {
         "x_norm_clstoken": x_norm[:, 0],          # (B, C)
         "x_norm_regtokens": x_norm[:, 1:1 + R],   # (B, R, C)
