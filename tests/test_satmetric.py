@@ -399,8 +399,18 @@ def test_config_round_trip_and_its_errors():
   del old["satellite_input_size"]
   with pytest.raises(ValueError, match="satellite_size is now satellite_input_size"):
     SatMetricConfig.from_dict(old)
-  with pytest.raises(ValueError, match="satellite_input_size must be a multiple of 14"):
-    SatMetricConfig.tiny(satellite_input_size=40)
+  for size in (40, 0):
+    with pytest.raises(ValueError, match="satellite_input_size must be a multiple of 14 and > 0"):
+      SatMetricConfig.tiny(satellite_input_size=size)
+  # beta = exp(. + log beta_prior): 0 gave beta 0 and a negative prior NaN, accepted silently.
+  for name, value in (("beta_prior", 0.0), ("beta_prior", -10.0), ("beta_prior", float("nan")),
+                      ("translation_scale", 0.0)):
+    with pytest.raises(ValueError, match=f"{name} must be a finite number > 0"):
+      SatMetricConfig.tiny(**{name: value})
+  with pytest.raises(ValueError, match="height_prior must be finite"):
+    SatMetricConfig.tiny(height_prior=float("inf"))
+  with pytest.raises(ValueError, match="fusion_dim 30 must be a multiple of fusion_heads 4"):
+    SatMetricConfig.tiny(fusion_dim=30, fusion_heads=4)
   with pytest.raises(ValueError, match="use_satellite=False the model is that baseline"):
     SatMetricConfig.tiny(use_satellite=False, ground_only_baseline=True)
 

@@ -37,6 +37,7 @@ the frozen ground tokens, so one training run reports both rows.
 
 import dataclasses
 import functools
+import math
 from typing import Any
 
 import flax.linen as nn
@@ -80,9 +81,20 @@ class SatMetricConfig:
 
   def __post_init__(self):
     p = self.pi3.encoder.patch_size
-    if self.satellite_input_size % p:
-      raise ValueError(f"satellite_input_size must be a multiple of {p}, got "
+    if self.satellite_input_size % p or self.satellite_input_size <= 0:
+      raise ValueError(f"satellite_input_size must be a multiple of {p} and > 0, got "
                        f"{self.satellite_input_size}")
+    # log(beta_prior) is D_beta's offset: 0 made beta 0 and a negative one NaN, silently; a zero
+    # translation_scale froze C_t at the prior.
+    for name in ("beta_prior", "translation_scale"):
+      value = getattr(self, name)
+      if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite number > 0 (metres), got {value}")
+    if not math.isfinite(self.height_prior):
+      raise ValueError(f"height_prior must be finite (metres), got {self.height_prior}")
+    if self.fusion_heads <= 0 or self.fusion_dim % self.fusion_heads:
+      raise ValueError(f"fusion_dim {self.fusion_dim} must be a multiple of fusion_heads "
+                       f"{self.fusion_heads} > 0")
     if len(self.align_blocks) != len(self.align_scales) or not self.align_blocks:
       raise ValueError(f"align_blocks {self.align_blocks} and align_scales {self.align_scales} "
                        "must be non-empty and of the same length")
