@@ -433,6 +433,11 @@ def _good():
     (0, np.zeros((B, N, H, W, 3), np.uint8),
      r"images \(4, 3, 28, 42, 3\) has dtype uint8.*divide by 255"),
     (0, np.zeros((B, N, 30, W, 3), np.float32), r"multiples of 14.*nearest valid size is 28x42"),
+    # Empty axes passed the checks and crashed in the attention (integer modulo by zero).
+    (0, np.zeros((B, 0, H, W, 3), np.float32), r"images \(4, 0, 28, 42, 3\) is empty"),
+    (0, np.zeros((B, N, 0, W, 3), np.float32), r"images \(4, 3, 0, 42, 3\) is empty"),
+    (1, np.zeros((B, 0, 0, 3), np.float32),
+     r"satellite must be \(B, S, S, 3\).*got \(4, 0, 0, 3\)"),
     (1, np.zeros((B, 3, S, S), np.float32),
      r"satellite must be \(B, S, S, 3\).*got \(4, 3, 42, 42\); it looks channels-first: "
      r"move axis 1 last"),

@@ -320,12 +320,15 @@ def check_inputs(config: SatMetricConfig, images: jax.Array, satellite: jax.Arra
     raise ValueError(f"images must be (B, N, H, W, 3) RGB, channels last; got {shape}{hint}")
   _check_float("images", images)
   check_image_shape(shape, config.pi3.encoder.patch_size)
+  if 0 in shape:  # an empty axis passed the checks above, then divided by zero in the attention
+    raise ValueError(f"images {shape} is empty: the model takes B >= 1 samples of N >= 1 views "
+                     "(view 0 the query camera), H and W >= the patch size")
   B, N = shape[:2]
   if config.use_satellite:  # without it the satellite is ignored
     if satellite is None:
       raise ValueError("satellite is None, but the model uses it (use_satellite=True)")
     sat = tuple(satellite.shape)
-    if len(sat) != 4 or sat[-1] != 3 or sat[1] != sat[2]:
+    if len(sat) != 4 or sat[-1] != 3 or sat[1] != sat[2] or not sat[1]:
       raise ValueError(f"satellite must be (B, S, S, 3), a square RGB patch, channels last; got "
                        f"{sat}{_channels_hint(sat)}")
     _check_float("satellite", satellite)
