@@ -34,9 +34,11 @@ def rotation_from_6d(x: jax.Array) -> jax.Array:
   """(..., 6) -> (..., 3, 3): Gram-Schmidt on two 3-vectors a1 = x[:3], a2 = x[3:] (Zhou et al. 2019).
 
   The columns of the result are b1 = a1/|a1|, b2 = the unit part of a2 orthogonal to b1, b3 = b1 x b2,
-  so x = (1, 0, 0, 0, 1, 0) gives the identity and the result is always a proper rotation.
-  The norms are floored under the square root: a zero vector (a2 parallel to a1) has a finite
-  gradient, where sqrt's at 0 is infinite and made the whole gradient NaN.
+  so x = (1, 0, 0, 0, 1, 0) gives the identity and the result is a proper rotation wherever a1 and
+  the part of a2 orthogonal to it are longer than 1e-8. The norms are floored there, under the
+  square root: a zero vector (a2 parallel to a1) has a finite gradient, where sqrt's at 0 is
+  infinite and made the whole gradient NaN; the price is that such a degenerate input gives a
+  singular matrix (x = (1, 0, 0, 2, 0, 0): columns (1, 0, 0), 0, 0), not a rotation.
   """
   norm = lambda a: jnp.sqrt(jnp.maximum(jnp.sum(a * a, axis=-1, keepdims=True), 1e-16))
   a1, a2 = x[..., :3], x[..., 3:]
