@@ -66,6 +66,12 @@ def test_view_mask_must_be_batch_by_views_bool(fixture_model):
       Pi3(config).apply({"params": params}, images, bad)
 
 
+def test_a_compute_dtype_it_cannot_run_is_refused_by_name():
+  for bad in ("bf16", "int8", "float64"):  # a typo, an integer, a dtype no checkpoint runs in
+    with pytest.raises(ValueError, match=rf"compute_dtype must be one of .*got '{bad}'"):
+      Pi3Config.tiny(compute_dtype=bad)
+
+
 @pytest.mark.parametrize("index, value, message", [
     ((1, 0, 3, 5, 2), 255.0, r"images \(2, 1, 14, 14, 3\) reach 255 > 1: 0..255\? divide by 255"),
     ((0, 0, 0, 0, 0), -0.2, r"images \(2, 1, 14, 14, 3\) go down to -0.2 < 0"),

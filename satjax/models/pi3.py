@@ -35,6 +35,9 @@ class HeadDecoderConfig:
 HEAD_DECODERS = ("point_decoder", "conf_decoder", "camera_decoder")  # Pi3Config fields, param names
 
 
+COMPUTE_DTYPES = ("float32", "bfloat16", "float16")
+
+
 @dataclasses.dataclass(frozen=True)
 class Pi3Config:
   encoder: ViTConfig = dataclasses.field(default_factory=ViTConfig)
@@ -50,6 +53,11 @@ class Pi3Config:
       default_factory=lambda: HeadDecoderConfig(out_dim=512))
   compute_dtype: str = "float32"  # "bfloat16" on accelerators; params stay float32
   remat: bool = False         # rematerialise every transformer block in the backward pass
+
+  def __post_init__(self):
+    if self.compute_dtype not in COMPUTE_DTYPES:
+      raise ValueError(f"Pi3Config.compute_dtype must be one of {COMPUTE_DTYPES}, got "
+                       f"{self.compute_dtype!r}")
 
   @classmethod
   def large(cls, **overrides) -> "Pi3Config":
