@@ -522,7 +522,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   end = max(start, last_step if stop_after is None else min(last_step, int(stop_after)))
   final = end >= last_step
   again = start == end and final  # a finished run run again: its final evaluation runs again
-  log = writer.MetricWriter(workdir, purge_step=(start + (not again)) if start else None)
+  # A run that died before its first save left TensorBoard events that metrics.jsonl drops (below):
+  # hidden too, from step 1 on. A first run purges nothing.
+  tensorboard = os.path.join(workdir, "tensorboard")
+  earlier = bool(start) or (os.path.isdir(tensorboard) and bool(os.listdir(tensorboard)))
+  log = writer.MetricWriter(workdir, purge_step=start + (not again) if earlier else None)
   log.write_config(config)
   # The logs hold what the steps up to `start` wrote (a run that died wrote more), and no
   # evaluation that will run again (a finished run's final one).

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from satjax import checkpoint, objective, optim, sharding, sweep, trainer
+from satjax import checkpoint, objective, optim, sharding, sweep, trainer, writer
 from satjax.data import BadSampleError, sources
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -184,6 +184,19 @@ def test_resume_is_bit_identical(straight, tmp_path, monkeypatch):
   first, second = sorted((tmp_path / "tensorboard").iterdir(), key=lambda p: p.stat().st_mtime)
   starts = [e.step for e in tensorboard_events(second) if e.session_log.status == 1]  # START
   assert starts == [3] and not [e for e in tensorboard_events(first) if e.session_log.status]
+
+
+def test_a_run_killed_before_its_first_save_leaves_no_tensorboard_steps_behind(tmp_path):
+  """It starts again from step 0: metrics.jsonl drops the dead run's rows, TensorBoard hides
+  them (a START at step 1), not a second curve over the new one."""
+  from conftest import tensorboard_scalars
+  dead = writer.MetricWriter(tmp_path)  # what the run killed at step 2 had logged
+  for step in (1, 2):
+    dead.write(step, {"loss": -1.0})
+  dead.close()
+  trainer.train_and_evaluate(smoke(), str(tmp_path), stop_after=1)
+  assert [r["step"] for r in writer.read_metrics(tmp_path / "metrics.jsonl")] == [1]
+  assert [s for tag, s in tensorboard_scalars(tmp_path / "tensorboard") if tag == "loss"] == [1]
 
 
 def test_a_resume_checks_the_base_by_its_values_and_allows_moved_data():
