@@ -522,21 +522,22 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   end = max(start, last_step if stop_after is None else min(last_step, int(stop_after)))
   final = end >= last_step
   again = start == end and final  # a finished run run again: its final evaluation runs again
-  # A run that died before its first save left TensorBoard events that metrics.jsonl drops (below):
-  # hidden too, from step 1 on. A first run purges nothing.
+  # TensorBoard shows what the logs hold: an earlier run's event files are hidden from step 1 on
+  # and the rows kept are written again. (Those files may lack rows the logs have: a killed
+  # process loses the events its writer had not flushed yet, up to two minutes of them.)
   tensorboard = os.path.join(workdir, "tensorboard")
   earlier = bool(start) or (os.path.isdir(tensorboard) and bool(os.listdir(tensorboard)))
-  log = writer.MetricWriter(workdir, purge_step=start + (not again) if earlier else None)
+  log = writer.MetricWriter(workdir, purge_step=1 if earlier else None)
   log.write_config(config)
   # The logs hold what the steps up to `start` wrote (a run that died wrote more), and no
   # evaluation that will run again (a finished run's final one).
   metrics_path = os.path.join(workdir, "metrics.jsonl")
   _truncate_log(metrics_path, start)
   _truncate_log(os.path.join(workdir, "eval_metrics.jsonl"), start - again)
-  if again and log.active:  # TensorBoard hides step `start` for the evaluation: its train row back
-    for row in writer.read_metrics(metrics_path):
-      if row["step"] == start:
-        log.tensorboard(row)
+  for name in ("metrics.jsonl", "eval_metrics.jsonl") if earlier and log.active else ():
+    path = os.path.join(workdir, name)
+    for row in writer.read_metrics(path) if os.path.exists(path) else ():
+      log.tensorboard(row, name)
 
   batch_sh = sharding.batch_sharding(setup.mesh)
   # Finite data: each host's shard ends on its own (shards differ by a record, and by the bad

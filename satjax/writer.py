@@ -30,9 +30,9 @@ def _plain(value: Any) -> Any:
 
 
 class MetricWriter:
-  """purge_step: a resumed run's first step; TensorBoard hides what earlier event files hold of
-  it and later steps (a run that died after its last save wrote them), as metrics.jsonl drops
-  them."""
+  """purge_step: TensorBoard hides what earlier event files hold of that step and later ones. A
+  resumed run passes 1 and writes the rows it keeps again (`tensorboard`): a killed process's
+  files may lack the events its writer had not flushed, and hold rows metrics.jsonl drops."""
 
   def __init__(self, workdir: str | os.PathLike, purge_step: int | None = None):
     import jax  # here: json_lines also serves satjax.viz, which imports no jax

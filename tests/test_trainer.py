@@ -167,6 +167,8 @@ def test_resume_is_bit_identical(straight, tmp_path, monkeypatch):
   for name in ("metrics.jsonl", "eval_metrics.jsonl"):
     with open(tmp_path / name, "a") as f:
       f.write(json.dumps({"step": 3, "loss": -1.0}) + "\n" + '{"step": 3, "lo')
+  for events in (tmp_path / "tensorboard").iterdir():  # a kill loses what was not flushed yet
+    events.write_bytes(b"")
   monkeypatch.setattr(trainer, "init_state", None)  # a resume must not build a trainable state
   monkeypatch.setattr(trainer, "jit_train_step", None)  # nor compile what `straight` compiled
   trainer.train_and_evaluate(smoke(**SKIPPING), str(tmp_path))
@@ -179,11 +181,11 @@ def test_resume_is_bit_identical(straight, tmp_path, monkeypatch):
   skipped = [r["num_skipped"] for r in rows(workdir)]
   assert 0 < skipped[1] < skipped[-1], skipped  # skips before and after the resume, all counted
   assert (tmp_path / "eval_metrics.jsonl").read_text() == ""
-  # TensorBoard's events of the first run past step 2 are purged from step 3 on by the second's.
-  from conftest import tensorboard_events  # (here: the subprocess scripts import this module)
-  first, second = sorted((tmp_path / "tensorboard").iterdir(), key=lambda p: p.stat().st_mtime)
-  starts = [e.step for e in tensorboard_events(second) if e.session_log.status == 1]  # START
-  assert starts == [3] and not [e for e in tensorboard_events(first) if e.session_log.status]
+  # TensorBoard shows the rows metrics.jsonl keeps, once: the first run's events are hidden and
+  # its kept rows written again, so none is lost with the events it had not flushed.
+  from conftest import tensorboard_scalars  # (here: the subprocess scripts import this module)
+  assert [s for tag, s in tensorboard_scalars(tmp_path / "tensorboard") if tag == "loss"] == [
+      1, 2, 3, 4]
 
 
 def test_a_run_killed_before_its_first_save_leaves_no_tensorboard_steps_behind(tmp_path):
