@@ -54,7 +54,8 @@ class OptimConfig:
   param_groups: tuple[tuple[str, str], ...] = (
       (r"^ground/", FROZEN),
       (r"^satellite/", "clone"),
-      (r"^correction_head/", "correction"),
+      # F~_G's own part of the fusion (its last ground update, its norm): only D_dX reads it.
+      (r"^(correction_head/|fusion/(layers_\d+/)?correction_)", "correction"),
       (r"^(fusion|beta_head|offset_head|align|baseline)/", "metric"),
   )
   clip_norm: float = 1.0

@@ -15,7 +15,7 @@ import numpy as np
 import optax
 import pytest
 
-from satjax import geometry
+from satjax import geometry, optim
 from satjax.data.geo import level_camera_to_world
 from satjax.models import convert, satmetric
 from satjax.models.heads import OffsetHead, ScaleHead, masked_mean
@@ -364,6 +364,28 @@ def test_gradients_reach_heads_fusion_and_satellite_clone(model, grad_fn):
   _, grads = grad_fn(trainable, frozen, *args, 0 * weights, 1.0)
   assert norm(grads["baseline"]["offset_head"]) > 0 and norm(grads["baseline"]["fusion"]) > 0
   assert norm({k: v for k, v in grads.items() if k != "baseline"}) == 0
+
+
+def test_every_fusion_leaf_trains_in_its_stage(model, grad_fn):
+  """With optim's default groups each fusion leaf gets a gradient in the stage that trains it. In
+  stage 1 D_dX is at its zero init, so F~_G's own part of the fusion (the last layer's ground
+  update, the ground norm) gets none: it must be D_dX's stage-2 group, not stage 1's."""
+  config, params, _ = model
+  trainable, frozen = split_ground(perturb_heads(params, seed=7))
+  labels = optim.group_labels(optim.OptimConfig(), {**frozen, **trainable})
+  stage = {name: g.stage for name, g in optim.OptimConfig().groups}
+  weights = jax.random.normal(jax.random.key(8), (B, N, H, W, 3))
+  stage1 = {**trainable, "correction_head": jax.tree.map(jnp.zeros_like,
+                                                          trainable["correction_head"])}
+  _, g1 = grad_fn(stage1, frozen, *inputs(seed=9), weights, 0.0)
+  _, g2 = grad_fn(trainable, frozen, *inputs(seed=9), weights, 0.0)
+  g1, g2 = optim.flat({"fusion": g1["fusion"]}), optim.flat({"fusion": g2["fusion"]})
+  for path in g1:
+    live = g1 if stage[labels[path]] == "stage1" else g2
+    assert np.abs(live[path]).max() > 0, (path, labels[path])
+  idle_in_stage1 = [k for k, v in g1.items() if not np.abs(v).max() > 0]
+  assert f"fusion/layers_{config.fusion_layers - 1}/correction_attn/q/kernel" in idle_in_stage1
+  assert {labels[k] for k in idle_in_stage1} == {"correction"}
 
 
 def test_ablations_drop_their_modules_and_the_baseline_is_the_ground_only_model(model, pi3_model):

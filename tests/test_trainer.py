@@ -129,7 +129,10 @@ def test_stage_two_trains_only_the_correction(straight):
   end1, end2 = (optim.flat(checkpoint_params(workdir, s)[0]) for s in (3, 4))
   for path in end1:
     same = np.array_equal(end1[path], end2[path])
-    assert same == (labels[path] != "correction"), path
+    # The fusion's correction_* part is behind D_dX's zero init at stage 2's first step: it learns
+    # from the second on (test_satmetric: every fusion leaf trains in its stage).
+    if labels[path] != "correction" or path.startswith("correction_head/"):
+      assert same == (labels[path] != "correction"), path
 
 
 def test_one_trace_per_stage(straight):

@@ -96,10 +96,14 @@ class BidirectionalBlock(nn.Module):
   both computed from the features before this layer (each direction has its own projections, as
   W^S_{Q,K,V} and W^G_{Q,K,V} in the paper), then F <- F + MLP(LN(F)) for each stream.
   `ground_mask` (B, N*P) bool hides the tokens of padded views from the satellite queries.
+  `ground_update` names the modules only the ground stream's update reads (its attention, MLP and
+  the MLP's norm; ground_norm1 feeds the satellite queries too): the last layer's are read by D_dX
+  alone, and are named for it so the optimiser trains them with it (satmetric.Fusion).
   """
   num_heads: int
   mlp_dim: int
   dtype: Any = jnp.float32
+  ground_update: str = "ground"
 
   @nn.compact
   def __call__(self, sat: jax.Array, ground: jax.Array,
@@ -109,8 +113,9 @@ class BidirectionalBlock(nn.Module):
     ground_n = layer_norm("ground_norm1", self.dtype)(ground)
     sat = sat + CrossAttention(self.num_heads, self.dtype, name="sat_attn")(sat_n, ground_n,
                                                                             ground_mask)
-    ground = ground + CrossAttention(self.num_heads, self.dtype, name="ground_attn")(ground_n, sat_n)
+    g = self.ground_update
+    ground = ground + CrossAttention(self.num_heads, self.dtype, name=f"{g}_attn")(ground_n, sat_n)
     sat = sat + Mlp(self.mlp_dim, self.dtype, name="sat_mlp")(layer_norm("sat_norm2", self.dtype)(sat))
-    ground = ground + Mlp(self.mlp_dim, self.dtype, name="ground_mlp")(
-        layer_norm("ground_norm2", self.dtype)(ground))
+    ground = ground + Mlp(self.mlp_dim, self.dtype, name=f"{g}_mlp")(
+        layer_norm(f"{g}_norm2", self.dtype)(ground))
     return sat, ground

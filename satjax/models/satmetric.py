@@ -142,6 +142,12 @@ class Fusion(nn.Module):
   With the satellite, the blocks are bidirectional cross-attention (the paper's fusion); without it
   (`use_satellite=False`: "w/o Sat" and the in-run baseline) they are pre-norm self-attention over
   the ground tokens of all views. Either way the tokens of padded views are masked as keys.
+
+  With the satellite, beta and C read the satellite stream only: the last layer's ground update and
+  the final ground norm feed F~_G, which only D_dX reads. With `correction` they are named
+  `correction_*` (fusion/layers_{L-1}/correction_attn, .../correction_mlp, .../correction_norm2,
+  fusion/correction_norm), so optim's default groups train them in stage 2 with D_dX: in stage 1
+  the zero-initialised D_dX passes them no gradient, and as "metric" they would never train.
   """
   dim: int
   num_heads: int
@@ -149,6 +155,7 @@ class Fusion(nn.Module):
   mlp_dim: int
   use_satellite: bool = True
   dtype: Any = jnp.float32
+  correction: bool = False
 
   @nn.compact
   def __call__(self, ground: jax.Array, view_mask: jax.Array,
@@ -168,10 +175,12 @@ class Fusion(nn.Module):
             ground, key_mask=mask)
       return None, layer_norm("ground_norm", self.dtype)(ground)
     sat = precision.Dense(self.dim, dtype=self.dtype, name="sat_proj")(sat)  # (B, M, d)
+    tail = "correction" if self.correction else "ground"  # what only F~_G, D_dX's input, reads
     for i in range(self.layers):
       sat, ground = BidirectionalBlock(self.num_heads, self.mlp_dim, self.dtype,
+                                       tail if i == self.layers - 1 else "ground",
                                        name=f"layers_{i}")(sat, ground, mask)
-    return layer_norm("sat_norm", self.dtype)(sat), layer_norm("ground_norm", self.dtype)(ground)
+    return layer_norm("sat_norm", self.dtype)(sat), layer_norm(f"{tail}_norm", self.dtype)(ground)
 
 
 class AlignmentFPN(nn.Module):
@@ -216,7 +225,8 @@ def _modules(config: SatMetricConfig, use_satellite: bool) -> dict[str, nn.Modul
   """The modules besides the two Pi3s, by their params key."""
   mods = {
       "fusion": Fusion(config.fusion_dim, config.fusion_heads, config.fusion_layers,
-                       config.fusion_mlp_dim, use_satellite, jnp.dtype(config.pi3.compute_dtype)),
+                       config.fusion_mlp_dim, use_satellite, jnp.dtype(config.pi3.compute_dtype),
+                       correction=use_satellite and config.use_correction),
       "beta_head": ScaleHead(config.beta_prior),
       "offset_head": OffsetHead(config.offset_hidden, config.rotation, config.translation_scale,
                                 config.height_prior),
