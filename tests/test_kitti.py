@@ -407,6 +407,18 @@ def test_corrupt_and_truncated_images(broken):
     src[0]
 
 
+def test_a_depth_map_of_another_size_than_its_image_is_refused(broken):
+  # Stretched to the image's grid it would put every depth on the wrong pixel.
+  e = kitti.CrossViewKitti(broken, "test1", depth="png").entries[0]
+  path = (broken / "depth" / "data_depth_annotated" / "train" / e.drive / "proj_depth" /
+          "groundtruth" / "image_02" / f"{e.frame:010d}.png")
+  depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+  h, w = depth.shape
+  cv2.imwrite(str(path), depth[:, :w // 2])
+  with pytest.raises(BadSampleError, match=re.escape(f"{path} is {w // 2}x{h} px, its image {w}x{h}")):
+    kitti.CrossViewKitti(broken, "test1", depth="png")[0]
+
+
 def test_calibration_without_p_rect_02_names_the_file(broken):
   e = kitti.CrossViewKitti(broken, "test1", depth="none").entries[0]
   path = broken / "raw_data" / e.date / "calib_cam_to_cam.txt"

@@ -381,7 +381,11 @@ class CrossViewKitti:
         p = (self.root / "depth" / "data_depth_annotated" / sub / e.drive / "proj_depth" /
              "groundtruth" / "image_02" / f"{frame:010d}.png")
         if p.is_file():
-          return resize_depth(read_depth_png(p), out_hw), "png"
+          depth = read_depth_png(p)
+          if depth.shape != (image_wh[1], image_wh[0]):  # a map of another grid would misalign
+            raise BadSampleError(f"depth map {p} is {depth.shape[1]}x{depth.shape[0]} px, its "
+                                 f"image {image_wh[0]}x{image_wh[1]}: they must share one grid")
+          return resize_depth(depth, out_hw), "png"
       if self.depth == "png":
         return np.zeros(out_hw, np.float32), "none"
     if self.depth in ("auto", "velodyne"):
