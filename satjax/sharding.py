@@ -52,6 +52,8 @@ def batch_sharding(mesh: jax.sharding.Mesh) -> NamedSharding:
 def check_batch(field: str, size: int, mesh: jax.sharding.Mesh) -> None:
   """A batch of `size` (config.`field`) splits over the mesh's devices, or a ValueError says so."""
   devices = mesh.devices.size
+  if int(size) < 1:  # 0 % devices == 0: an empty or negative batch would pass the split
+    raise ValueError(f"config.{field} must be >= 1 samples, got {size}")
   if int(size) % devices:
     raise ValueError(f"config.{field} ({size}) must be divisible by the {devices} devices of the "
                      f"mesh {dict(mesh.shape)}: the batch is split over them")

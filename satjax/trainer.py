@@ -403,6 +403,8 @@ def resolve_total_steps(config: ml_collections.ConfigDict, train: dict | None = 
     return int(config.total_steps)
   if int(config.total_steps) == 0:
     raise ValueError("config.total_steps = 0: nothing to train (-1 trains one pass over the data)")
+  if int(config.data.batch_size) < 1:  # one pass is samples // batch_size steps
+    raise ValueError(f"config.data.batch_size must be >= 1 samples, got {config.data.batch_size}")
   train = data_sources.train_sources(config)[0] if train is None else train
   samples = sum(len(s) for s in train.values())
   if samples < config.data.batch_size:

@@ -273,6 +273,11 @@ def test_a_config_that_cannot_run_is_refused_before_anything_is_written(tmp_path
       ({"mesh_shape": (2, 1), "eval.protocols": ("localization",), "eval.batch_size": 3},
        r"config.eval.batch_size \(3\) must be divisible by the 2 devices"),
       ({"mesh_shape": (3, 1)}, r"config.data.batch_size \(2\) must be divisible by the 3 dev"),
+      ({"data.batch_size": -2}, r"config.data.batch_size must be >= 1 samples, got -2"),
+      ({"data.batch_size": 0}, r"config.data.batch_size must be >= 1 samples, got 0"),
+      ({"data.batch_size": 0, "total_steps": -1}, r"data.batch_size must be >= 1 samples, got 0"),
+      ({"eval.protocols": ("localization",), "eval.batch_size": 0},
+       r"config.eval.batch_size must be >= 1 samples, got 0"),
       ({"mesh_shape": (-1, 3)}, r"mesh \(-1, 3\): 8 devices are not divisible by 3"),
       ({"data.image_size": (30, 56)}, r"config.data.image_size = \(30, 56\): Pi3 needs "
                                       r"multiples of its patch, 14 px"),
