@@ -498,7 +498,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   task = setup.task
   logging.info("parameter groups:\n%s", optim.describe(setup.param_shapes, setup.labels))
   bounds = optim.stage_bounds(setup.optim, total_steps)
-  ckpt = checkpoint.Checkpointer(os.path.join(workdir, "checkpoints"), config.checkpoint.keep,
+  folder = os.path.join(workdir, "checkpoints")
+  try:  # the run's first write: a workdir below a file or on a read-only disk, said in one line
+    os.makedirs(folder, exist_ok=True)
+    if not os.access(folder, os.W_OK | os.X_OK):
+      raise PermissionError(13, "not writable", folder)
+  except OSError as e:
+    raise ConfigError(f"workdir {workdir}: cannot write {e.filename}: {e.strerror}") from None
+  ckpt = checkpoint.Checkpointer(folder, config.checkpoint.keep,
                                  keep_steps=[end for _, end in bounds.values()][:-1])
   meta = {**_run_meta(config, pi3), "task": task.kind, "total_steps": total_steps,
           "processes": jax.process_count()}
@@ -509,7 +516,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   else:  # only the frozen params are built: the trainable state is read into its shapes
     shapes = setup.state_shapes
     try:
-      _check_resumable(ckpt.meta(start), meta, os.path.join(workdir, "checkpoints"), start)
+      _check_resumable(ckpt.meta(start), meta, folder, start)
     except RunMismatchError:
       ckpt.close()
       raise

@@ -290,6 +290,14 @@ def test_a_config_that_cannot_run_is_refused_before_anything_is_written(tmp_path
     assert not workdir.exists(), overrides
 
 
+def test_a_workdir_that_cannot_be_written_is_refused_in_one_line(tmp_path):
+  """A workdir below a file: Orbax's makedirs raised NotADirectoryError through train.py."""
+  (tmp_path / "file").write_text("")
+  with pytest.raises(trainer.ConfigError, match=r"workdir .*file/run: cannot write .*file/run: "
+                                                r"Not a directory"):
+    trainer.train_and_evaluate(smoke(), str(tmp_path / "file" / "run"))
+
+
 def test_data_that_runs_out_stops_naming_it_and_the_save_in_flight_completes(tmp_path):
   """Two batches for four steps: step 2's save has started when the third batch is missing. It
   completes (an error after a save used to leave a temporary folder), so a resume starts there."""
