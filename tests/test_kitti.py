@@ -432,6 +432,14 @@ def test_calibration_without_p_rect_02_names_the_file(broken):
     kitti.CrossViewKitti(broken, "test1", depth="none")[0]
 
 
+@pytest.mark.parametrize("word, value", [("num_views", 0), ("num_views", -1), ("view_stride", 0),
+                                         ("view_stride", -1), ("satellite_size", 0)])
+def test_counts_below_one_are_refused_naming_the_word(root, word, value):
+  """num_views=0 read every earlier frame of the drive but one; a stride < 1 read none."""
+  with pytest.raises(ValueError, match=rf"{word} must be an integer >= 1.*, got {value}"):
+    kitti.CrossViewKitti(root, "test1", **{word: value})
+
+
 def test_split_line_that_does_not_parse(broken):
   path = broken / "splits" / "test1_files.txt"
   lines = path.read_text().splitlines()

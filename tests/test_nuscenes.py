@@ -572,6 +572,17 @@ def copy(root, writable_copy):
   return writable_copy(root, "nus")
 
 
+def test_view_words_that_name_no_view_are_refused(root, version, nusc):
+  for args, says in (({"history": -1}, r"history must be an integer >= 0, got -1"),
+                     ({"cameras": ()}, r"cameras names none"),
+                     ({"nsweeps": 0}, r"nsweeps must be an integer >= 1, got 0"),
+                     ({"satellite_size": 0}, r"satellite_size must be an integer >= 1 or None")):
+    with pytest.raises(ValueError, match=says):
+      nus.NuScenesSource(root, version, nusc=nusc, **args)
+  one = nus.NuScenesSource(root, version, nusc=nusc, cameras="CAM_FRONT")  # one name, not letters
+  assert one.cameras == ("CAM_FRONT",)
+
+
 def test_missing_dataroot_names_path_and_layout(tmp_path, version):
   with pytest.raises(FileNotFoundError, match="expected nuScenes layout") as e:
     nus.NuScenesSource(tmp_path / "nowhere", version)

@@ -203,6 +203,13 @@ def broken(root, writable_copy):
   return writable_copy(root, "oxford")
 
 
+@pytest.mark.parametrize("size", [0, -5, 2.5])
+def test_a_satellite_size_that_is_no_size_is_refused(root, size):
+  with pytest.raises(ValueError, match=rf"satellite_size must be an integer >= 1 or None, got "
+                                       rf"{size}"):
+    oxford.CrossViewOxford(root, "test1", satellite_size=size)
+
+
 def test_missing_root_and_files(tmp_path, broken):
   with pytest.raises(FileNotFoundError, match=r"(?s)nowhere.*satellite_map_new\.png"):
     oxford.CrossViewOxford(tmp_path / "nowhere", "val")

@@ -17,6 +17,18 @@ with a fresh train-noise draw per pass). The pipeline then brings every sample i
 resolution (`pipeline.canonicalize`).
 """
 
+import numbers
+
+
+def check_int(value, name: str, minimum: int = 1, none_ok: bool = False):
+  """`value` as an int >= minimum (or None, with none_ok), else ValueError naming the constructor
+  word: a source must not read 0 or -1 views as some other number of them."""
+  if none_ok and value is None:
+    return None
+  if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+    raise ValueError(f"{name} must be an integer >= {minimum}{' or None' * none_ok}, got {value!r}")
+  return int(value)
+
 
 def check_index(index, length: int, what: str) -> int:
   """`index` as an int in [0, length), else IndexError: a source's records repeat for its epochs

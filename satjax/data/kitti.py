@@ -28,7 +28,7 @@ import re
 import cv2
 import numpy as np
 
-from satjax.data import BadSampleError, check_index, check_noise
+from satjax.data import BadSampleError, check_index, check_int, check_noise
 from satjax.data import geo, imageio
 from satjax.data.depth import resize_depth, splat_depth
 
@@ -330,8 +330,11 @@ class CrossViewKitti:
     if self.noise == "eval" and any(e.offsets is None for e in self.entries):
       bad = next(e for e in self.entries if e.offsets is None)
       raise ValueError(f"{bad.where}: noise='eval' needs offsets u v theta on every line")
-    self.image_hw, self.satellite_size = tuple(image_hw), satellite_size
-    self.num_views, self.view_stride = num_views, view_stride
+    self.image_hw = tuple(image_hw)
+    self.satellite_size = check_int(satellite_size, "satellite_size", none_ok=True)
+    # (0 views read every earlier frame but one, a stride < 1 none)
+    self.num_views, self.view_stride = check_int(num_views, "num_views"), check_int(
+        view_stride, "view_stride")
     self.depth, self.peer_compatible_intrinsics, self.seed = depth, peer_compatible_intrinsics, seed
     self._calib = {}
 

@@ -50,7 +50,7 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
-from satjax.data import BadSampleError, check_index, check_noise
+from satjax.data import BadSampleError, check_index, check_int, check_noise
 from satjax.data import geo, imageio
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT",
@@ -421,15 +421,19 @@ class NuScenesSource:
     self.satmap_dir = pathlib.Path(satmap_dir or pathlib.Path(self.nusc.dataroot) / "satmap")
     if not self.satmap_dir.is_dir():
       raise _missing("satellite folder", self.satmap_dir)
-    self.cameras = tuple(cameras)
+    self.cameras = (cameras,) if isinstance(cameras, str) else tuple(cameras)
+    if not self.cameras:
+      raise ValueError(f"nuScenes: cameras names none; choose from {CAMERAS}")
     bad = [c for c in self.cameras if c not in CAMERAS]
     if bad:
       raise ValueError(f"nuScenes: unknown cameras {bad}; choose from {CAMERAS}")
     if noise is None:
       noise = "train" if isinstance(split, str) and "train" in split else "eval"
     self.noise, self.seed, self.epochs = noise, int(seed), check_noise(noise, epochs, "nuScenes")
-    self.history, self.nsweeps, self.min_dist = int(history), int(nsweeps), float(min_dist)
-    self.satellite_size, self.earth_radius_m = satellite_size, float(earth_radius_m)
+    self.history, self.nsweeps = check_int(history, "history", 0), check_int(nsweeps, "nsweeps")
+    self.min_dist = float(min_dist)
+    self.satellite_size = check_int(satellite_size, "satellite_size", none_ok=True)
+    self.earth_radius_m = float(earth_radius_m)
     self.scenes = self._select_scenes(split)
     self.samples = []            # [(scene_name, [sample tokens, query first, then older])]
     for scene in self.scenes:

@@ -29,7 +29,7 @@ import re
 import cv2
 import numpy as np
 
-from satjax.data import BadSampleError, check_index, check_noise
+from satjax.data import BadSampleError, check_index, check_int, check_noise
 from satjax.data import geo, imageio
 
 UTM_ZONE = 30
@@ -223,7 +223,8 @@ class CrossViewOxford:
     self.split = split
     self.noise = noise or ("train" if split == "train" else "eval")
     self.epochs = check_noise(self.noise, epochs, "Oxford")
-    self.image_hw, self.satellite_size = tuple(image_hw), satellite_size
+    self.image_hw = tuple(image_hw)
+    self.satellite_size = check_int(satellite_size, "satellite_size", none_ok=True)
     self.heading_up = heading_up
     self.peer_compatible_intrinsics, self.seed = peer_compatible_intrinsics, seed
     self.camera_height_m = camera_height_m
