@@ -397,6 +397,8 @@ class _Transform(grain.transforms.Map):
     self._seed = int(seed)
     self._size = image_size(config)
     self._sat_size, self._mpp = int(config.satellite_size), float(config.meters_per_pixel)
+    if self._sat_size < 1:  # else the first sample's warp fails, after the run's first writes
+      raise ValueError(f"config.data.satellite_size must be >= 1 pixels, got {self._sat_size}")
     if not (math.isfinite(self._mpp) and self._mpp > 0):
       raise ValueError(f"config.data.meters_per_pixel must be finite and > 0, got {self._mpp}")
     self._alignment = str(config.satellite_alignment)
@@ -408,7 +410,8 @@ class _Transform(grain.transforms.Map):
     self._extra_keys = tuple(config.extra_keys)
     self._extra_view_keys = tuple(config.extra_view_keys)
     if not 1 <= self._min_views <= self._num_views:
-      raise ValueError(f"need 1 <= min_views <= num_views, got {self._min_views}, {self._num_views}")
+      raise ValueError(f"need 1 <= config.data.min_views <= config.data.num_views, got "
+                       f"{self._min_views}, {self._num_views}")
 
   def map(self, element):
     if isinstance(element, _Skipped):
