@@ -277,6 +277,8 @@ def test_a_config_that_cannot_run_is_refused_before_anything_is_written(tmp_path
       ({"data.batch_size": 0}, r"config.data.batch_size must be >= 1 samples, got 0"),
       ({"data.batch_size": 0, "total_steps": -1}, r"data.batch_size must be >= 1 samples, got 0"),
       ({"data.satellite_size": 0}, r"config.data.satellite_size must be >= 1 pixels, got 0"),
+      ({"train_data.synthetic.weight": 0.0},
+       r"config.train_data.synthetic.weight must be a finite number > 0 .*, got 0.0"),
       ({"eval.protocols": ("localization",), "eval.batch_size": 0},
        r"config.eval.batch_size must be >= 1 samples, got 0"),
       ({"mesh_shape": (-1, 3)}, r"mesh \(-1, 3\): 8 devices are not divisible by 3"),

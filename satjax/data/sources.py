@@ -12,6 +12,7 @@ splits). A missing dataset root stops the run before anything compiles, with wha
 and where to put it.
 """
 
+import math
 import os
 from typing import Any
 
@@ -111,10 +112,18 @@ def check_paths(config: ml_collections.ConfigDict,
 
 
 def check_trains(config: ml_collections.ConfigDict) -> None:
-  """ValueError unless config.train_data names a source (train.py asks before the data's paths)."""
-  if not _blocks(config, "train_data"):
+  """ValueError unless config.train_data names a source, each of a finite weight > 0 (train.py
+  asks before the data's paths; grain's mixing would divide by zero or refuse without a name)."""
+  blocks = _blocks(config, "train_data")
+  if not blocks:
     raise ValueError("config.train_data names no source: this config trains nothing (an "
                      "`eval_on=` variant scores a run's checkpoint: give it to eval.py)")
+  for name, block in blocks.items():
+    weight = block.get("weight", 1.0)
+    if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not (
+        math.isfinite(weight) and weight > 0):
+      raise ValueError(f"config.train_data.{name}.weight must be a finite number > 0 (leave a "
+                       f"source out to drop it), got {weight!r}")
 
 
 def train_sources(config: ml_collections.ConfigDict) -> tuple[dict[str, Any], dict[str, float]]:
