@@ -210,6 +210,13 @@ def test_a_satellite_size_that_is_no_size_is_refused(root, size):
     oxford.CrossViewOxford(root, "test1", satellite_size=size)
 
 
+def test_yaws_in_degrees_are_refused(broken):
+  path = broken / "test_yaw.npy"
+  np.save(path, np.degrees(np.load(path)))
+  with pytest.raises(ValueError, match=re.escape(f"{path}: yaw 0 is ") + ".* the yaws are radians"):
+    oxford.CrossViewOxford(broken, "test1")
+
+
 def test_missing_root_and_files(tmp_path, broken):
   with pytest.raises(FileNotFoundError, match=r"(?s)nowhere.*satellite_map_new\.png"):
     oxford.CrossViewOxford(tmp_path / "nowhere", "val")

@@ -141,6 +141,11 @@ def read_yaws(list_dir, split, lengths) -> np.ndarray:
     yaw = np.delete(yaw, BROKEN_TRAIN_LINES)  # Boosting's list beside ECCV's yaws
   if yaw.shape != (need,):
     raise ValueError(f"{path} holds {yaw.shape} yaws, but the lists need ({need},)")
+  beyond = np.abs(yaw) > 2 * np.pi  # (NaN is not: __getitem__ names its line)
+  if beyond.any():
+    i = int(np.flatnonzero(beyond)[0])
+    raise ValueError(f"{path}: yaw {i} is {yaw[i]:g}, beyond +-2 pi: the yaws are radians "
+                     "(degrees would turn every patch and heading)")
   return yaw[start:start + lengths[split]]
 
 
