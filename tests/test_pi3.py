@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from satjax.models import attention, convert, precision
+from satjax.models import pi3 as pi3_lib
 from satjax.models.attention import dot_product_attention
 from satjax.models.pi3 import (HEAD_DECODERS, Pi3, Pi3Config, check_image_shape,
                                flat_intermediates)
@@ -64,6 +65,17 @@ def test_view_mask_must_be_batch_by_views_bool(fixture_model):
   for bad in (np.ones((2, 2), bool), np.ones((2, 3), np.float32)):
     with pytest.raises(ValueError, match=rf"view_mask must be \(2, 3\) bool .*{bad.dtype}"):
       Pi3(config).apply({"params": params}, images, bad)
+
+
+def test_the_trunk_alone_is_the_full_models_trunk_without_the_heads_params(fixture_model):
+  config, params = fixture_model
+  images = jax.random.uniform(jax.random.key(3), (1, 2, 28, 42, 3))
+  trunk = pi3_lib.trunk_params(params)
+  assert set(params) - set(trunk) == set(pi3_lib.HEADS)
+  out = jax.jit(Pi3(config, trunk_only=True).apply)({"params": trunk}, images)
+  assert set(out) == {"decoder_features"}
+  np.testing.assert_allclose(out["decoder_features"],  # to XLA's rounding of another program
+                             forward(config, params, images)["decoder_features"], atol=2e-6)
 
 
 def test_a_compute_dtype_it_cannot_run_is_refused_by_name():

@@ -19,6 +19,7 @@ from satjax import geometry, optim
 from satjax.data.geo import level_camera_to_world
 from satjax.models import convert, satmetric
 from satjax.models.heads import OffsetHead, ScaleHead, masked_mean
+from satjax.models.pi3 import HEADS, trunk_params
 from satjax.models.satmetric import SatMetricConfig
 
 B, N, H, W, S = 4, 3, 28, 42, 42
@@ -98,8 +99,11 @@ def test_clone_is_exact_at_init_and_independent_after_one_step(model, grad_fn):
   assert set(params) == {"ground", "satellite", "fusion", "beta_head", "offset_head",
                          "correction_head", "align", "baseline"}
   assert set(params["baseline"]) == set(satmetric.BASELINE_KEYS)
-  assert jax.tree.structure(params["satellite"]) == jax.tree.structure(params["ground"])
-  for g, s in zip(jax.tree.leaves(params["ground"]), jax.tree.leaves(params["satellite"])):
+  # The clone is the trunk: its point/conf/camera heads would feed nothing, so it has none.
+  trunk = trunk_params(params["ground"])
+  assert set(params["ground"]) - set(trunk) == set(HEADS)
+  assert jax.tree.structure(params["satellite"]) == jax.tree.structure(trunk)
+  for g, s in zip(jax.tree.leaves(trunk), jax.tree.leaves(params["satellite"])):
     np.testing.assert_array_equal(g, s)
     assert g.unsafe_buffer_pointer() != s.unsafe_buffer_pointer()  # own buffers, not aliases
 
@@ -113,12 +117,10 @@ def test_clone_is_exact_at_init_and_independent_after_one_step(model, grad_fn):
   new = {**frozen, **step(trainable, grads)}
 
   jax.tree.map(np.testing.assert_array_equal, new["ground"], ground_before)
-  # Every trunk leaf moves; the satellite's own point/conf/camera heads feed nothing and stay put.
-  for name, sub in new["satellite"].items():
+  for name, sub in new["satellite"].items():  # every leaf of the clone moves
     moved = [not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(sub),
                                                       jax.tree.leaves(ground_before[name]))]
-    trunk = name in ("encoder", "register_token") or name.startswith("decoder_")
-    assert all(moved) if trunk else not any(moved), (name, moved)
+    assert all(moved), (name, moved)
 
 
 # ---------------------------------------------------------------------------------------------------

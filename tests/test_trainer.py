@@ -22,6 +22,7 @@ import pytest
 
 from satjax import checkpoint, objective, optim, sharding, sweep, trainer, writer
 from satjax.data import BadSampleError, sources
+from satjax.models import pi3 as pi3_lib
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SMOKE = str(REPO / "configs" / "synthetic.py") + ":smoke"
@@ -781,7 +782,8 @@ def test_the_base_loads_from_model_safetensors_or_a_converted_folder(pi3_fixture
     for got, want, target in zip(*map(jax.tree.leaves, (ground, expected, targets))):
       assert got.sharding == target.sharding, base
       np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
-    jax.tree.map(np.testing.assert_array_equal, clone, ground)  # the trainable clone starts equal
+    jax.tree.map(np.testing.assert_array_equal, clone,  # the trainable clone starts equal
+                 pi3_lib.trunk_params(ground))
     assert all(a.is_deleted() for a in jax.tree.leaves(loaded.pop()))
     digests.append(checkpoint.fingerprint(trainer.load_base(setup, config)))
   convert.save_converted(str(folder), pi3_config, expected, overwrite=True)  # other file names

@@ -33,6 +33,7 @@ class HeadDecoderConfig:
 
 
 HEAD_DECODERS = ("point_decoder", "conf_decoder", "camera_decoder")  # Pi3Config fields, param names
+HEADS = HEAD_DECODERS + ("point_head", "conf_head", "camera_head")  # what decodes the trunk's tokens
 
 
 COMPUTE_DTYPES = ("float32", "bfloat16", "float16")
@@ -221,9 +222,12 @@ class Pi3(nn.Module):
     camera_poses  (B, N, 4, 4)    camera-to-shared-frame; no view is pinned to the identity
     decoder_features (B, N, T, 2*dec_width) `[block L-2 | block L-1]` decoder tokens, the first
                   `dec_registers` of the T being register tokens: what the heads decode from.
+  With `trunk_only` it returns decoder_features alone, and has no params of the HEADS
+  (`trunk_params`): the satellite clone, whose heads nothing reads (satmetric).
   Applying with `mutable="intermediates"` also returns the upstream intermediates by name.
   """
   config: Pi3Config
+  trunk_only: bool = False
 
   @nn.compact
   def __call__(self, images: jax.Array, view_mask: jax.Array | None = None) -> dict[str, jax.Array]:
@@ -277,6 +281,8 @@ class Pi3(nn.Module):
         last_two.append(x)
     hidden = jnp.concatenate(last_two, axis=-1)  # (BN, T, 2C)
     self.sow("intermediates", "hidden", hidden)
+    if self.trunk_only:
+      return {"decoder_features": hidden.reshape(B, N, T, 2 * C)}
 
     def head_decoder(name):
       out = TransformerDecoder(getattr(cfg, name), cfg.rope_base, dtype, cfg.remat,
@@ -299,6 +305,11 @@ class Pi3(nn.Module):
         "camera_poses": camera_poses,
         "decoder_features": hidden.reshape(B, N, T, 2 * C),
     }
+
+
+def trunk_params(params: dict[str, Any]) -> dict[str, Any]:
+  """The params `Pi3(config, trunk_only=True)` takes: all but the HEADS'."""
+  return {k: v for k, v in params.items() if k not in HEADS}
 
 
 def flat_intermediates(state: dict[str, Any]) -> dict[str, jax.Array]:

@@ -51,7 +51,7 @@ from satjax.models.blocks import BidirectionalBlock, Block, gelu, layer_norm
 from satjax.models.heads import CorrectionHead, OffsetHead, ScaleHead
 from satjax.models.pi3 import (Pi3, Pi3Config, check_finite, check_image_shape,
                                check_image_values, flat_intermediates, is_concrete,
-                               normalize_images)
+                               normalize_images, trunk_params)
 from satjax.models.vit import DinoV2, ViTConfig
 
 
@@ -261,7 +261,9 @@ def _init_new_modules(rng: jax.Array, config: SatMetricConfig) -> dict[str, Any]
 
 
 def init_params(rng: jax.Array, config: SatMetricConfig, pi3_params: Any) -> dict[str, Any]:
-  """{ground: pi3_params, satellite: an exact copy in its own buffers, fusion, *_head, align}.
+  """{ground: pi3_params, satellite: an exact copy of its trunk (`pi3.trunk_params`: the clone's
+  heads would be trained for nothing, as nothing reads them) in its own buffers, fusion, *_head,
+  align}.
 
   Without the satellite there is no clone, without the correction no correction_head; with the
   baseline, `baseline` holds its own fusion, beta_head and offset_head.
@@ -269,7 +271,8 @@ def init_params(rng: jax.Array, config: SatMetricConfig, pi3_params: Any) -> dic
   ground_params = jax.tree.map(jnp.asarray, pi3_params)
   params = {"ground": ground_params}
   if config.use_satellite:
-    params["satellite"] = jax.tree.map(lambda x: jnp.array(x, copy=True), ground_params)
+    params["satellite"] = jax.tree.map(lambda x: jnp.array(x, copy=True),
+                                       trunk_params(ground_params))
   return {**params, **_init_new_modules(rng, config)}
 
 
@@ -440,7 +443,8 @@ def forward(config: SatMetricConfig, params: dict[str, Any], images: jax.Array,
   if cfg.use_satellite:
     S, s = satellite.shape[1], cfg.satellite_input_size
     sat_image = jax.image.resize(satellite.astype(jnp.float32), (B, s, s, 3), "linear")
-    sat_out = Pi3(cfg.pi3).apply({"params": params["satellite"]}, sat_image[:, None])
+    sat_out = Pi3(cfg.pi3, trunk_only=True).apply({"params": params["satellite"]},
+                                                  sat_image[:, None])
     sat_tokens = sat_out["decoder_features"][:, 0, R:].astype(jnp.float32)  # (B, M, 2C)
 
   beta, C_r, C_t, fused_ground = _fuse_and_regress(mods, params, ground_tokens, view_mask, prior,
