@@ -67,7 +67,7 @@ def groups_of(config, params):
   return out
 
 
-synthetic_source = sources.KINDS["synthetic"]
+synthetic_source = sources.KINDS["synthetic"]()
 
 
 class CorruptSynthetic:
@@ -90,7 +90,7 @@ SKIPPING = {"data.skip_bad_samples": True}
 
 
 def with_corrupt_records(mp):
-  mp.setitem(sources.KINDS, "synthetic", CorruptSynthetic)
+  mp.setitem(sources.KINDS, "synthetic", lambda: CorruptSynthetic)
 
 
 @pytest.fixture(scope="module")
@@ -280,6 +280,11 @@ def test_a_config_that_cannot_run_is_refused_before_anything_is_written(tmp_path
       ({"data.satellite_size": 0}, r"config.data.satellite_size must be >= 1 pixels, got 0"),
       ({"train_data.synthetic.weight": 0.0},
        r"config.train_data.synthetic.weight must be a finite number > 0 .*, got 0.0"),
+      ({"train_data.synthetic.args.num_sample": 4},  # a typo in a config file's source args
+       r"config.train_data.synthetic.args: SyntheticSource takes no \['num_sample'\]; it takes "
+       r"\['split', 'num_samples', "),
+      ({"train_data.synthetic.args.epochs": 0},
+       r"config.train_data.synthetic: synthetic: epochs must be a whole number >= 1, got 0"),
       ({"eval.protocols": ("localization",), "eval.batch_size": 0},
        r"config.eval.batch_size must be >= 1 samples, got 0"),
       ({"mesh_shape": (-1, 3)}, r"mesh \(-1, 3\): 8 devices are not divisible by 3"),
@@ -329,7 +334,7 @@ def test_a_stream_ending_in_bad_samples_stops_at_the_same_step_straight_or_resum
                                                                                    monkeypatch):
   # The straight run's iterator pads a batch for the bad tail (its samples were counted), the
   # resumed one has no sample to pad with: neither trains a step on padding, both stop at step 3.
-  monkeypatch.setitem(sources.KINDS, "synthetic", BadTail)
+  monkeypatch.setitem(sources.KINDS, "synthetic", lambda: BadTail)
   config = lambda: smoke(**SKIPPING, **{
       "train_data.synthetic.args.num_samples": 6, "train_data.synthetic.args.epochs": 1,
       "data.num_epochs": 1, "data.shuffle": False, "data.drop_remainder": False})
@@ -383,7 +388,7 @@ KILL_DURING_SAVE = textwrap.dedent("""
     from satjax import checkpoint, trainer
     from tests.test_trainer import SKIPPING, CorruptSynthetic, smoke
     from satjax.data import sources
-    sources.KINDS["synthetic"] = CorruptSynthetic
+    sources.KINDS["synthetic"] = lambda: CorruptSynthetic
     real = checkpoint.Checkpointer.save
     def save(self, step, *args, **kwargs):
       real(self, step, *args, **kwargs)

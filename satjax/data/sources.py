@@ -12,6 +12,7 @@ splits). A missing dataset root stops the run before anything compiles, with wha
 and where to put it.
 """
 
+import inspect
 import math
 import os
 from typing import Any
@@ -23,30 +24,28 @@ import numpy as np
 from satjax import static_config
 
 
-def _synthetic(**args):
-  from satjax.data import synthetic
-  settings = args.pop("settings", None)
-  if settings is not None:
-    args["settings"] = static_config.to_dataclass(synthetic.SyntheticSettings, settings)
-  return synthetic.SyntheticSource(**args)
+def _synthetic():
+  from satjax.data.synthetic import SyntheticSource
+  return SyntheticSource
 
 
-def _kitti(**args):
+def _kitti():
   from satjax.data.kitti import CrossViewKitti
-  return CrossViewKitti(**args)
+  return CrossViewKitti
 
 
-def _oxford(**args):
+def _oxford():
   from satjax.data.oxford import CrossViewOxford
-  return CrossViewOxford(**args)
+  return CrossViewOxford
 
 
-def _nuscenes(**args):
+def _nuscenes():
   from satjax.data.nuscenes import NuScenesSource
-  return NuScenesSource(**args)
+  return NuScenesSource
 
 
-KINDS = {"synthetic": _synthetic, "kitti": _kitti, "oxford": _oxford, "nuscenes": _nuscenes}
+KINDS = {"synthetic": _synthetic, "kitti": _kitti, "oxford": _oxford,  # kind: its class, imported
+         "nuscenes": _nuscenes}                                          # when asked for
 
 # What a user must fetch for each real dataset, and where it goes (docs/datasets.md has the layouts).
 WHERE_TO_GET = {
@@ -63,12 +62,25 @@ WHERE_TO_GET = {
 }
 
 
-def make_source(kind: str, args: Any):
-  """The source of `kind` built with the constructor arguments `args`."""
+def make_source(kind: str, args: Any, where: str = "data source"):
+  """The source of `kind` built with the constructor arguments `args`; a ValueError that names
+  `where` (its config block) for an argument the constructor has not, or one it refuses."""
   if kind not in KINDS:
-    raise ValueError(f"unknown data source kind {kind!r}; known: {sorted(KINDS)}")
+    raise ValueError(f"{where}: unknown data source kind {kind!r}; known: {sorted(KINDS)}")
   args = args.to_dict() if isinstance(args, ml_collections.ConfigDict) else dict(args)
-  return KINDS[kind](**args)
+  cls = KINDS[kind]()
+  params = inspect.signature(cls).parameters
+  known = [n for n, p in params.items() if p.kind != p.VAR_KEYWORD]
+  unknown = sorted(set(args) - set(known))
+  if unknown and len(known) == len(params):  # else a TypeError's traceback, naming no field
+    raise ValueError(f"{where}.args: {cls.__name__} takes no {unknown}; it takes {known}")
+  if kind == "synthetic" and args.get("settings") is not None:
+    from satjax.data import synthetic
+    args["settings"] = static_config.to_dataclass(synthetic.SyntheticSettings, args["settings"])
+  try:
+    return cls(**args)
+  except ValueError as e:
+    raise type(e)(f"{where}: {e}") from e
 
 
 def _blocks(config: ml_collections.ConfigDict, key: str) -> dict[str, Any]:
@@ -130,13 +142,14 @@ def train_sources(config: ml_collections.ConfigDict) -> tuple[dict[str, Any], di
   """({name: source}, {name: weight}) of config.train_data."""
   check_trains(config)
   blocks = _blocks(config, "train_data")
-  sources = {n: make_source(b["kind"], source_args(config, b)) for n, b in blocks.items()}
+  sources = {n: make_source(b["kind"], source_args(config, b), f"config.train_data.{n}")
+             for n, b in blocks.items()}
   return sources, {n: float(b.get("weight", 1.0)) for n, b in blocks.items()}
 
 
 def eval_sources(config: ml_collections.ConfigDict) -> dict[str, Any]:
   """{name: source} of config.eval_data."""
-  return {n: make_source(b["kind"], source_args(config, b))
+  return {n: make_source(b["kind"], source_args(config, b), f"config.eval_data.{n}")
           for n, b in _blocks(config, "eval_data").items()}
 
 
