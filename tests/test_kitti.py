@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from satjax.data import BadSampleError, kitti
+from satjax.data import sources as data_sources
 
 SPLITS = {"train_files": "train", "test1_files": "test1", "test2_files": "test2"}
 PX_TOL = 1.0   # the fixture's stated tolerance for marker / pixel locations
@@ -438,6 +439,15 @@ def test_counts_below_one_are_refused_naming_the_word(root, word, value):
   """num_views=0 read every earlier frame of the drive but one; a stride < 1 read none."""
   with pytest.raises(ValueError, match=rf"{word} must be an integer >= 1.*, got {value}"):
     kitti.CrossViewKitti(root, "test1", **{word: value})
+
+
+def test_a_split_file_that_is_not_text_names_its_config_block(broken):
+  """make_source names the block of an error the constructor raised as its own type, and a type
+  that takes other arguments (UnicodeDecodeError: 5) as a ValueError, not a TypeError."""
+  (broken / "splits" / "test1_files.txt").write_bytes(b"\xff\xfe\x00 not text")
+  with pytest.raises(ValueError, match=r"^config.eval_data.test1: 'utf-8' codec can't decode"):
+    data_sources.make_source("kitti", {"root": str(broken), "split": "test1"},
+                             "config.eval_data.test1")
 
 
 def test_split_line_that_does_not_parse(broken):

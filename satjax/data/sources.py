@@ -80,7 +80,11 @@ def make_source(kind: str, args: Any, where: str = "data source"):
   try:
     return cls(**args)
   except ValueError as e:
-    raise type(e)(f"{where}: {e}") from e
+    try:  # the same type, so a caller's `except BadSampleError` still holds
+      named = type(e)(f"{where}: {e}")
+    except TypeError:  # a type of other arguments (UnicodeDecodeError: 5, from a split file)
+      named = ValueError(f"{where}: {e}")
+    raise named from e
 
 
 def _blocks(config: ml_collections.ConfigDict, key: str) -> dict[str, Any]:
