@@ -5,6 +5,7 @@
 Two tasks share this loop:
   "metric"  the satellite-guided metric model (paper): the ground Pi3 frozen, stage 1 trains the
             satellite clone, fusion, beta and C heads and the alignment FPN, stage 2 the correction
+            (D_dX and the part of the fusion only it reads)
   "base"    the Pi3 base alone, with Pi3's own scale-invariant loss and its confidence term (the
             embedded synthetic world has no pretrained Pi3, so its demo trains one first: stage 0)
 Which parameters train when is data (`config.optim`, see satjax.optim).

@@ -189,8 +189,9 @@ def test_depth_bad_input():
 
 
 def test_depth_half_precision_or_integer_prediction_scores_as_float32(metric_fixtures):
-  # A prediction file may hold float16 (or integer) depth: it is scored as its values in float32,
-  # not with float16 sums (which overflow) or a dtype clash in the Adam fit.
+  # A prediction file may hold float16 depth (evaluate refuses integer files; a direct caller may
+  # pass integers): it is scored as its values in float32, not with float16 sums (which overflow)
+  # or a dtype clash in the Adam fit.
   _, arrays = _load(metric_fixtures, "depth_mono")
   pred, gt = arrays["pred"], arrays["gt"]
   for dtype in (np.float16, np.int32):
