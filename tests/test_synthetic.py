@@ -305,8 +305,11 @@ def test_source_protocol_and_errors():
   for noise in ("train", "eval", "none"):
     with pytest.raises(ValueError, match="split"):
       syn.SyntheticSource("val", num_samples=3, noise=noise)
-  with pytest.raises(ValueError, match="num_samples"):
-    syn.SyntheticSource("train", num_samples=-1)
+  for bad in (-1, 2.5):  # (2.5 was accepted, and len() raised a TypeError)
+    with pytest.raises(ValueError, match=rf"num_samples must be an integer >= 0, got {bad}"):
+      syn.SyntheticSource("train", num_samples=bad)
+  with pytest.raises(ValueError, match=r"seed must be an integer >= 0, got -1"):
+    syn.SyntheticSource("train", num_samples=3, seed=-1)  # it raised at the first item
   with pytest.raises(ValueError, match="epochs"):
     syn.SyntheticSource("train", num_samples=3, epochs=0)
   # A patch smaller than the noise square cannot hold every camera: named, never silently wrong.

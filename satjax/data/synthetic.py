@@ -36,7 +36,7 @@ import math
 
 import numpy as np
 
-from satjax.data import NOISE_MODES, BadSampleError, check_index, check_noise, geo
+from satjax.data import NOISE_MODES, BadSampleError, check_index, check_int, check_noise, geo
 
 SPLITS = ("train", "test_same_area", "test_cross_area")
 _SPLIT_IDS = {name: i for i, name in enumerate(SPLITS)}
@@ -773,8 +773,8 @@ class SyntheticSource:
                settings: SyntheticSettings = SyntheticSettings(), noise: str | None = None,
                epochs: int = 1, cache: bool = False):
     _check_split(split)  # here, not at the first item: an explicit noise skips default_noise
-    if num_samples < 0:
-      raise ValueError(f"synthetic: num_samples must be >= 0, got {num_samples}")
+    # (2.5 samples failed in len(), a seed < 0 at the first item)
+    num_samples, seed = check_int(num_samples, "num_samples", 0), check_int(seed, "seed", 0)
     self.noise = default_noise(split) if noise is None else noise
     epochs = check_noise(self.noise, epochs, "synthetic")
     self.split, self.num_samples, self.seed = split, num_samples, seed
