@@ -283,6 +283,8 @@ def test_a_config_that_cannot_run_is_refused_before_anything_is_written(tmp_path
       ({"train_data.synthetic.args.num_sample": 4},  # a typo in a config file's source args
        r"config.train_data.synthetic.args: SyntheticSource takes no \['num_sample'\]; it takes "
        r"\['split', 'num_samples', "),
+      ({"train_data.synthetic.args": {"num_samples": 4}},  # no split: a TypeError naming no block
+       r"config.train_data.synthetic.args: SyntheticSource needs \['split'\]"),
       ({"train_data.synthetic.args.epochs": 0},
        r"config.train_data.synthetic: synthetic: epochs must be a whole number >= 1, got 0"),
       ({"eval.protocols": ("localization",), "eval.batch_size": 0},

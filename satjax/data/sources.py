@@ -64,7 +64,7 @@ WHERE_TO_GET = {
 
 def make_source(kind: str, args: Any, where: str = "data source"):
   """The source of `kind` built with the constructor arguments `args`; a ValueError that names
-  `where` (its config block) for an argument the constructor has not, or one it refuses."""
+  `where` (its config block) for an argument the constructor has not, lacks, or refuses."""
   if kind not in KINDS:
     raise ValueError(f"{where}: unknown data source kind {kind!r}; known: {sorted(KINDS)}")
   args = args.to_dict() if isinstance(args, ml_collections.ConfigDict) else dict(args)
@@ -74,6 +74,10 @@ def make_source(kind: str, args: Any, where: str = "data source"):
   unknown = sorted(set(args) - set(known))
   if unknown and len(known) == len(params):  # else a TypeError's traceback, naming no field
     raise ValueError(f"{where}.args: {cls.__name__} takes no {unknown}; it takes {known}")
+  missing = [n for n, p in params.items() if p.default is p.empty and n not in args
+             and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+  if missing:  # as well a TypeError naming no field
+    raise ValueError(f"{where}.args: {cls.__name__} needs {missing}")
   if kind == "synthetic" and args.get("settings") is not None:
     from satjax.data import synthetic
     args["settings"] = static_config.to_dataclass(synthetic.SyntheticSettings, args["settings"])
