@@ -198,7 +198,7 @@ def test_epochs_give_fresh_training_noise_through_plain_indices(root):
   assert not np.allclose(first["labels"], second["labels"])
   with pytest.raises(ValueError, match="fixed per sample; epochs must be 1"):
     kitti.CrossViewKitti(root, "test1", epochs=2)
-  for epochs in (0, 1.5):  # an empty or fractional pass, refused when built
+  for epochs in (0, 1.5, float("inf")):  # no pass, part of one, no end: refused when built
     with pytest.raises(ValueError, match="KITTI: epochs must be a whole number >= 1"):
       kitti.CrossViewKitti(root, "train", epochs=epochs)
 

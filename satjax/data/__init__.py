@@ -47,7 +47,7 @@ def check_noise(noise: str, epochs: int, what: str) -> int:
   train noise, drawn afresh per pass, has more than one."""
   if noise not in NOISE_MODES:
     raise ValueError(f"{what}: noise must be one of {NOISE_MODES}, got {noise!r}")
-  if int(epochs) != epochs or epochs < 1:
+  if isinstance(epochs, bool) or not float(epochs).is_integer() or epochs < 1:  # inf, nan too
     raise ValueError(f"{what}: epochs must be a whole number >= 1, got {epochs!r}")
   if noise != "train" and epochs != 1:
     raise ValueError(f"{what}: noise={noise!r} is fixed per sample; epochs must be 1, got {epochs}")
