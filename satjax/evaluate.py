@@ -531,7 +531,7 @@ def _gather_list(arrays: list[np.ndarray]) -> np.ndarray:
 
 def _objective_config(config) -> objective.ObjectiveConfig:
   from satjax import static_config
-  return static_config.to_dataclass(objective.ObjectiveConfig, config.objective)
+  return static_config.to_dataclass(objective.ObjectiveConfig, config.objective, "config.objective")
 
 
 def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
@@ -550,7 +550,7 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
   mesh = sharding.make_mesh(tuple(config.mesh_shape)) if mesh is None else mesh
   files = check_config(config, protocols, mesh)
   pooled = _pooled_sources(config)
-  model = static_config.to_dataclass(satmetric.SatMetricConfig, config.model)
+  model = static_config.to_dataclass(satmetric.SatMetricConfig, config.model, "config.model")
   obj = _objective_config(config)
   batch_sh = sharding.batch_sharding(mesh)
   predict = make_predict(model, obj, batch_sh, config.eval.max_depth or None)

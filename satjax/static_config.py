@@ -23,11 +23,13 @@ def _freeze(value: Any) -> Any:
   return value
 
 
-def to_dataclass(cls: type[T], config: Mapping[str, Any] | ml_collections.ConfigDict) -> T:
+def to_dataclass(cls: type[T], config: Mapping[str, Any] | ml_collections.ConfigDict,
+                 where: str | None = None) -> T:
   """Builds `cls` from a ConfigDict or mapping.
 
   Nested dataclass fields are built recursively, lists become tuples, keys the config leaves out take
-  the dataclass defaults, and a key the dataclass does not have is an error naming it.
+  the dataclass defaults, and a key the dataclass does not have is an error naming it. With `where`
+  (the block's path, "config.model"), a value the dataclass refuses is a ValueError naming it.
   """
   data = config.to_dict() if isinstance(config, ml_collections.ConfigDict) else dict(config)
   hints = typing.get_type_hints(cls)
@@ -35,13 +37,18 @@ def to_dataclass(cls: type[T], config: Mapping[str, Any] | ml_collections.Config
   unknown = sorted(set(data) - names)
   if unknown:
     raise KeyError(f"{cls.__name__} has no field(s) {unknown}; its fields are {sorted(names)}")
-  kwargs = {}
-  for name, value in data.items():
-    hint = hints[name]
-    if dataclasses.is_dataclass(hint) and not dataclasses.is_dataclass(value):
-      value = to_dataclass(hint, value)
-    kwargs[name] = _freeze(value)
-  return cls(**kwargs)
+  try:
+    kwargs = {}
+    for name, value in data.items():
+      hint = hints[name]
+      if dataclasses.is_dataclass(hint) and not dataclasses.is_dataclass(value):
+        value = to_dataclass(hint, value)
+      kwargs[name] = _freeze(value)
+    return cls(**kwargs)
+  except ValueError as e:  # a nested dataclass's too: its message names its class or field
+    if where is None:
+      raise
+    raise ValueError(f"{where}: {e}") from e
 
 
 def to_config(instance: Any) -> ml_collections.ConfigDict:

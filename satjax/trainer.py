@@ -99,8 +99,8 @@ BASE_TERMS = ("local_pts_loss", "normal_loss", "trans_loss", "rot_loss", "conf_l
 def make_task(config: ml_collections.ConfigDict) -> Task:
   if config.task not in TASKS:
     raise ValueError(f"config.task must be one of {TASKS}, got {config.task!r}")
-  model = static_config.to_dataclass(satmetric.SatMetricConfig, config.model)
-  obj = static_config.to_dataclass(objective.ObjectiveConfig, config.objective)
+  model = static_config.to_dataclass(satmetric.SatMetricConfig, config.model, "config.model")
+  obj = static_config.to_dataclass(objective.ObjectiveConfig, config.objective, "config.objective")
   if not math.isclose(obj.meters_per_pixel, config.data.meters_per_pixel):
     raise ValueError(f"config.objective.meters_per_pixel ({obj.meters_per_pixel}) must equal "
                      f"config.data.meters_per_pixel ({config.data.meters_per_pixel}): the BEV grid "

@@ -292,7 +292,10 @@ def test_a_config_that_cannot_run_is_refused_before_anything_is_written(tmp_path
       ({"mesh_shape": (-1, 3)}, r"mesh \(-1, 3\): 8 devices are not divisible by 3"),
       ({"data.image_size": (30, 56)}, r"config.data.image_size = \(30, 56\): Pi3 needs "
                                       r"multiples of its patch, 14 px"),
-      ({"model.satellite_input_size": 20}, r"satellite_input_size must be a multiple of 14"),
+      ({"model.satellite_input_size": 20},
+       r"config.model: satellite_input_size must be a multiple of 14"),
+      ({"model.beta_prior": 0.0}, r"config.model: beta_prior must be a finite number > 0"),
+      ({"model.pi3.compute_dtype": "bf16"}, r"config.model: Pi3Config.compute_dtype must be"),
       ({"eval.protocols": ("localization",), "eval.baselines": {"Other": str(tmp_path / "x.npz")}},
        r"config.eval.baselines.Other = '.*x.npz': no such file"),
       ({"init.pi3_checkpoint": str(tmp_path)}, r"holds no pi3_config.json: not a converted Pi3")):
