@@ -40,8 +40,8 @@ class GroupConfig:
   learning_rate: float = 1e-4
   warmup_fraction: float = 0.05      # of the stage's steps
   final_lr_fraction: float = 0.01    # of the peak, at the stage's end (cosine)
-  weight_decay: float = 0.05         # decoupled (AdamW), on leaves of 2+ dims only (no biases,
-                                     # norms or 1-D embeddings)
+  weight_decay: float = 0.05         # decoupled (AdamW), on Dense/Conv kernels only (no biases,
+                                     # norms, LayerScale, tokens or position embeddings)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -206,7 +206,10 @@ def learning_rates(cfg: OptimConfig, total_steps: int, step) -> dict[str, jax.Ar
 
 
 def _decay_mask(params: Any) -> Any:
-  return jax.tree.map(lambda p: p.ndim > 1, params)
+  # Kernels only, as ViT fine-tuning does: the cls/register tokens and the position embedding are
+  # 2+-D too, but decaying them pulls learned positions and tokens towards zero.
+  return jax.tree_util.tree_map_with_path(
+      lambda path, p: getattr(path[-1], "key", None) == "kernel", params)
 
 
 # Top-level params trained beside the model, on a loss of their own: the in-run "w/o Sat" baseline

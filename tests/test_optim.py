@@ -166,3 +166,20 @@ def test_config_round_trip_and_errors():
   c.stages = (("stage1", 0.5), ("stage2", 0.2))
   with pytest.raises(ValueError, match="sum to 1"):
     optim.from_config(c)
+
+
+def test_weight_decay_reaches_kernels_only():
+  """A zero gradient leaves only AdamW's decoupled decay: kernels shrink; tokens, position
+  embeddings (also 2+-D), LayerScale gammas and biases keep their values."""
+  cfg = optim.OptimConfig()
+  params = {"satellite": {"encoder": {"pos_embed": jnp.ones((1, 5, 4)),
+                                      "register_tokens": jnp.ones((1, 2, 4)),
+                                      "proj": {"kernel": jnp.ones((4, 4)), "bias": jnp.ones(4)},
+                                      "ls": {"gamma": jnp.ones(4)}}}}
+  labels = optim.group_labels(cfg, params)
+  trainable, _ = optim.split(params, labels, [g for g, _ in cfg.groups])
+  tx = optim.make_optimizer(cfg, labels, 10)
+  updates, _ = tx.update(jax.tree.map(jnp.zeros_like, trainable), tx.init(trainable), trainable)
+  moved = {k: float(jnp.abs(v).max()) for k, v in optim.flat(updates).items()}
+  assert moved.pop("satellite/encoder/proj/kernel") > 0
+  assert moved == dict.fromkeys(moved, 0.0) and len(moved) == 4
