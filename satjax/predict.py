@@ -346,6 +346,11 @@ def run(config: ml_collections.ConfigDict, workdir: str, images: Sequence[str], 
   batch = jax.device_put(inputs.batch, sharding.replicated(setup.mesh))
   pred = jax.device_get(_predict(setup.task.model, obj, params, batch))
   results = tile_frame_results(inputs, pred, obj, min_confidence)
+  broken = [name for name, value in (("beta", results["beta"]), ("poses", results["cam_to_tile"]))
+            if not np.isfinite(value).all()]
+  if broken:  # a diverged run: poses.json would hold NaN (not JSON) and the PNGs garbage
+    raise ValueError(f"--workdir={workdir}: the checkpoint of step {step} predicts non-finite "
+                     f"{' and '.join(broken)}; nothing written")
   meta = {"workdir": os.path.abspath(workdir), "checkpoint_step": step,
           "min_confidence": float(min_confidence)}
   return write_outputs(out, inputs, results, meta, obj)

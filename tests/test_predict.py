@@ -14,6 +14,7 @@ import subprocess
 import sys
 
 import cv2
+import jax
 import numpy as np
 import pytest
 
@@ -66,6 +67,21 @@ def at_init(tmp_path_factory):
   state, _ = trainer.init_state(trainer.make_setup(config, config.total_steps), config)
   ckpt = checkpoint.Checkpointer(workdir / "checkpoints")
   ckpt.save(0, state.params, state.opt_state, {"step": state.step}, None, {"step": 0})
+  ckpt.wait()
+  ckpt.close()
+  return workdir
+
+
+@pytest.fixture(scope="module")
+def diverged(tmp_path_factory):
+  """A workdir whose checkpoint's beta head holds NaN, as a diverged run's would."""
+  workdir = tmp_path_factory.mktemp("diverged")
+  config = smoke_config()
+  state, _ = trainer.init_state(trainer.make_setup(config, config.total_steps), config)
+  params = {**state.params, "beta_head": jax.tree.map(lambda p: p * np.nan,
+                                                      state.params["beta_head"])}
+  ckpt = checkpoint.Checkpointer(workdir / "checkpoints")
+  ckpt.save(0, params, state.opt_state, {"step": state.step}, None, {"step": 0})
   ckpt.wait()
   ckpt.close()
   return workdir
@@ -219,6 +235,13 @@ def test_bad_input_is_named(case, trained, user_files, tmp_path):
   with pytest.raises((ValueError, FileNotFoundError), match=message):
     _run(workdir, user_files, overrides.pop("out", tmp_path / "out"), **overrides)
   assert not (tmp_path / "out").exists()  # nothing half-written
+
+
+def test_a_diverged_checkpoint_is_named_and_nothing_is_written(diverged, user_files, tmp_path):
+  out = tmp_path / "out"
+  with pytest.raises(ValueError, match=r"step 0 predicts non-finite beta and poses; nothing"):
+    _run(diverged, user_files, out)
+  assert not out.exists()
 
 
 @pytest.mark.parametrize("value", [2.0, -0.5, float("nan")])
