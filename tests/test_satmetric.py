@@ -435,6 +435,8 @@ def test_config_round_trip_and_its_errors():
     SatMetricConfig.tiny(height_prior=float("inf"))
   with pytest.raises(ValueError, match="fusion_dim 30 must be a multiple of fusion_heads 4"):
     SatMetricConfig.tiny(fusion_dim=30, fusion_heads=4)
+  with pytest.raises(ValueError, match="fusion_layers must be >= 1 .* got 0"):
+    SatMetricConfig.tiny(fusion_layers=0)
   with pytest.raises(ValueError, match="use_satellite=False the model is that baseline"):
     SatMetricConfig.tiny(use_satellite=False, ground_only_baseline=True)
 

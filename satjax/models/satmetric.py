@@ -95,6 +95,9 @@ class SatMetricConfig:
     if self.fusion_heads <= 0 or self.fusion_dim % self.fusion_heads:
       raise ValueError(f"fusion_dim {self.fusion_dim} must be a multiple of fusion_heads "
                        f"{self.fusion_heads} > 0")
+    if self.fusion_layers < 1:  # beta and C read the satellite stream: with no layer, no ground
+      raise ValueError(f"fusion_layers must be >= 1 (for a model without the satellite use "
+                       f"use_satellite=False), got {self.fusion_layers}")
     if len(self.align_blocks) != len(self.align_scales) or not self.align_blocks:
       raise ValueError(f"align_blocks {self.align_blocks} and align_scales {self.align_scales} "
                        "must be non-empty and of the same length")
