@@ -76,7 +76,7 @@ def evaluate_on(config: ml_collections.ConfigDict, other: ml_collections.ConfigD
   """The paper's cross-dataset evaluation: eval.py on this config's run scores the eval splits of
   `other` (another dataset's config) with `protocols`. The model and its satellite patch stay the
   run's; the images come at the other's size, their whole frame as its own runs see them (a
-  centre crop to this run's aspect would score 45 % of KITTI's columns, 44 % of nuScenes' rows),
+  centre crop to this run's aspect would score 55 % of KITTI's columns, 54 % of nuScenes' rows),
   and depth counts to the other's cap. Such a config trains nothing: its train_data is empty."""
   config.train_data = ml_collections.ConfigDict()
   config.eval_data = other.eval_data
