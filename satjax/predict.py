@@ -29,16 +29,19 @@ Outputs in OUT/ (a pixel is valid where its point is finite, in front of the cam
 confidence sigmoid(conf) >= --min_confidence, by default Pi3's own threshold):
   points.ply           the metric point cloud of every valid pixel, view after view, each in row-
                        major order, coloured by the model's input image (binary PLY, viz.read_ply)
-  poses.json           per camera its pose (4x4 camera -> tile, OpenCV camera axes) and x, y, yaw,
-                       the pixel map from its file to the model's input, the input's intrinsics
+  poses.json           `cameras`, per camera its `image` file, its pose `cam_to_tile` (4x4
+                       camera -> tile, OpenCV camera axes), `x`, `y`, `yaw` and `height`, the
+                       `pixel_map` from its file to the model's input, the input's `intrinsics`
                        (both in the contract's pixels, docs/conventions.md: pixel (j, i) centred at
                        (j + 1/2, i + 1/2), so cx and cy are 1/2 more than the OpenCV values that
-                       --intrinsics takes) and the count of valid pixels; beta (metres per Pi3
-                       unit); the correlation's
-                       pose (x, y, yaw) of camera 0, its confidence and the beta it found
-                       (the points stay at the model's beta); C's own pose of camera 0
-                       (regression); the estimate (camera 0's pose above); the prior. With the
-                       satellite branch every pose and point is placed by the correlation
+                       --intrinsics takes) and the count of `valid_pixels`; `beta` (metres per Pi3
+                       unit); `correlation`, the correlation's pose (x, y, yaw) of camera 0, its
+                       confidence and the beta it found (the points stay at the model's beta);
+                       `regression`, C's own pose of camera 0; `estimate` (camera 0's pose above);
+                       the `prior`; and what made them: `frame` (in words), `workdir`,
+                       `checkpoint_step`, `min_confidence`, `tile` (its meters_per_pixel and
+                       size_px) and the model's input `image_size`. With the satellite branch every
+                       pose and point is placed by the correlation
   overlay.png          viz.localization_figure on the tile: the points seen from above, the
                        estimate (red) and the prior (yellow)
   depth_<i>.png        view i's metric depth at the model's input size, a 16-bit PNG of metres *
