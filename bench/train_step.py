@@ -57,7 +57,7 @@ MEMORY = {
 }
 DEFAULT_ROWS = [r for r in TIMED if r != "large_224_b8_n3_remat"] + list(MEMORY)
 _ROWS = flags.DEFINE_list("rows", DEFAULT_ROWS, "rows to run")
-_STEPS = flags.DEFINE_integer("steps", 5, "timed steps per row (after one warm-up)")
+_STEPS = flags.DEFINE_integer("steps", 5, "timed steps per row (after one warm-up)", lower_bound=1)
 _ONE = flags.DEFINE_string("one", None, "internal: run one row in this process")
 _DTYPE = flags.DEFINE_enum("dtype", "float32", ["float32", "bfloat16"], "Pi3's compute dtype")
 
@@ -158,6 +158,9 @@ def main(argv):
     row = _ONE.value
     print(json.dumps(run_memory(row) if row in MEMORY else run_timed(row, _STEPS.value)))
     return
+  unknown = [r for r in _ROWS.value if r not in TIMED and r not in MEMORY]
+  if unknown:  # else skipped without a word: a typo ran nothing and exited 0
+    raise app.UsageError(f"unknown rows {unknown}; the rows are {list(TIMED) + list(MEMORY)}")
   load = os.getloadavg()[0]
   device = "?"
   timed = [r for r in _ROWS.value if r in TIMED]
