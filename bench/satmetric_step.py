@@ -37,10 +37,12 @@ ROWS = {  # name: (preset, B, N, H, W, satellite px, remat)
 }
 DEFAULT_ROWS = ["tiny_n1", "tiny_n2", "tiny_n3", "tiny_n3_s518", "large_224_s224_n1",
                 "large_224_s224_n2", "large_224_s518_n1"]
+MODES, DTYPES = ("fwd", "fwd_bwd"), ("float32", "bfloat16")
 _ROWS = flags.DEFINE_list("rows", DEFAULT_ROWS, "rows to run")
-_MODES = flags.DEFINE_list("modes", ["fwd", "fwd_bwd"], "fwd and/or fwd_bwd")
+_MODES = flags.DEFINE_list("modes", list(MODES), "fwd and/or fwd_bwd")
 _DTYPES = flags.DEFINE_list("dtypes", ["float32"], "Pi3 compute dtypes (float32, bfloat16)")
-_RUNS = flags.DEFINE_integer("runs", 3, "timed calls per cell (after one warm-up)")
+_RUNS = flags.DEFINE_integer("runs", 3, "timed calls per cell (after one warm-up)",
+                            lower_bound=1)
 _ONE = flags.DEFINE_string("one", None, "internal: run one 'row:mode:dtype' in this process")
 
 
@@ -93,6 +95,12 @@ def main(argv):
     row, mode, dtype = _ONE.value.split(":")
     print(json.dumps(run_one(row, mode, dtype, _RUNS.value)))
     return
+  # Refused here, not per cell: run_one times any mode but "fwd" as fwd_bwd, under its name.
+  unknown = ([r for r in _ROWS.value if r not in ROWS] + [m for m in _MODES.value if m not in MODES]
+             + [d for d in _DTYPES.value if d not in DTYPES])
+  if unknown:
+    raise app.UsageError(f"unknown rows, modes or dtypes {unknown}; the rows are {list(ROWS)}, "
+                         f"the modes {list(MODES)}, the dtypes {list(DTYPES)}")
   print("| preset | N | ground HxW | satellite px | remat | dtype | mode | trainable M | frozen M "
         "| init s | compile s | median s | peak RSS GiB |")
   print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
