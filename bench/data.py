@@ -4,7 +4,8 @@
   python bench/data.py --samples 10   # quicker, noisier
 
 Prints one row per source: median and p90 wall ms per sample, CPU ms per sample (what the work costs
-when the machine is shared), and samples/s from the median wall time; then the synthetic world's
+when the machine is shared; a pipeline row's counts its worker processes too), and samples/s from
+the median wall time; then the synthetic world's
 default sample (3 frames of 112x224 + a 128 px satellite) against its 50 ms budget
 (docs/synthetic.md, Rendering).
 Then the real loaders on the dataset fixtures, the full grain pipeline with and without worker
@@ -89,6 +90,31 @@ def real_loader_rows(samples: int) -> list[tuple[str, dict]]:
   return [(name, measured(lambda: time_source(make(), samples))) for name, make in cases]
 
 
+def cpu_seconds() -> float:
+  """CPU seconds of this process (all its threads) and of its live descendants (grain's worker
+  processes), from Linux's /proc; this process's alone where there is none. `process_time()`
+  alone would leave the workers' work out of a pipeline row's CPU."""
+  own = time.process_time()
+  if not os.path.isdir("/proc/self"):
+    return own
+  parent, used, tick = {}, {}, os.sysconf("SC_CLK_TCK")
+  for pid in (int(e) for e in os.listdir("/proc") if e.isdigit()):
+    try:
+      with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()  # after "pid (comm)": state, ppid, ...
+    except OSError:  # gone since the listing
+      continue
+    parent[pid] = int(fields[1])
+    used[pid] = (int(fields[11]) + int(fields[12])) / tick  # utime + stime
+  children, todo = [], [os.getpid()]
+  while todo:
+    of = todo.pop()
+    kids = [pid for pid, ppid in parent.items() if ppid == of]
+    children += kids
+    todo += kids
+  return own + sum(used[pid] for pid in children)
+
+
 def pipeline_rows(samples: int, batch_size: int = 8) -> list[tuple[str, dict]]:
   """The full grain pipeline over the synthetic train source, per sample, without and with
   multiprocessing (grain mp_prefetch workers)."""
@@ -104,11 +130,11 @@ def pipeline_rate(workers: int, samples: int, batch_size: int) -> dict:
   it = iter(ds)
   next(it)  # start-up (worker processes, first batches)
   batches = max(2, samples // batch_size)
-  t0, c0 = time.perf_counter(), time.process_time()
+  t0, c0 = time.perf_counter(), cpu_seconds()
   for _ in range(batches):
     next(it)
   wall = (time.perf_counter() - t0) / (batches * batch_size) * 1e3
-  cpu = (time.process_time() - c0) / (batches * batch_size) * 1e3
+  cpu = (cpu_seconds() - c0) / (batches * batch_size) * 1e3
   return {"median_ms": wall, "p90_ms": float("nan"), "cpu_ms": cpu, "per_s": 1e3 / wall}
 
 
