@@ -35,8 +35,8 @@ ROWS = {  # name: (sequences, tokens per sequence, masked); 261 tokens a 224x224
 }
 _ROWS = flags.DEFINE_list("rows", [r for r in ROWS if r != "tiny"], "rows to run")
 _DTYPE = flags.DEFINE_enum("dtype", "bfloat16", ["bfloat16", "float32"], "q, k, v dtype")
-_ROUNDS = flags.DEFINE_integer("rounds", 3, "alternations of the variants")
-_CALLS = flags.DEFINE_integer("calls", 10, "timed calls per variant and round")
+_ROUNDS = flags.DEFINE_integer("rounds", 3, "alternations of the variants", lower_bound=1)
+_CALLS = flags.DEFINE_integer("calls", 10, "timed calls per variant and round", lower_bound=1)
 
 
 def variants() -> dict:

@@ -29,8 +29,8 @@ from bench import timing  # noqa: E402
 # Pi3-large's trunk at 1x224^2 (261 tokens): qkv, fc1, fc2; and fc1 at 2x224^2.
 _SHAPES = flags.DEFINE_list("shapes", ["261x1024x3072", "261x1024x4096", "261x4096x1024",
                                        "522x1024x4096"], "M x K x N")
-_ROUNDS = flags.DEFINE_integer("rounds", 3, "alternations of the variants")
-_CALLS = flags.DEFINE_integer("calls", 10, "timed calls per variant and round")
+_ROUNDS = flags.DEFINE_integer("rounds", 3, "alternations of the variants", lower_bound=1)
+_CALLS = flags.DEFINE_integer("calls", 10, "timed calls per variant and round", lower_bound=1)
 
 
 def _split(x):
@@ -91,6 +91,8 @@ def parse_shape(text: str) -> tuple[int, int, int]:
     m, k, n = (int(v) for v in text.lower().split("x"))
   except ValueError:
     raise ValueError(f"--shapes: {text!r} is not MxKxN (e.g. 261x1024x4096)") from None
+  if min(m, k, n) < 1:  # else numpy's "negative dimensions", or a table of an empty product
+    raise ValueError(f"--shapes: {text!r} has a size below 1")
   return m, k, n
 
 

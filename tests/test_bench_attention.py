@@ -28,3 +28,9 @@ def test_the_backends_agree_and_a_missing_one_says_why():
 def test_an_unknown_row_is_named():
   out = run("--rows=tiny,huge")
   assert out.returncode and "unknown rows ['huge']" in out.stderr
+
+
+def test_no_round_or_call_is_a_usage_error():  # --rounds=0 printed nan times and exited 0
+  for flag in ("--rounds=0", "--calls=0"):
+    out = run("--rows=tiny", "--dtype=float32", flag)
+    assert out.returncode and f"flag {flag}" in out.stderr, (flag, out.stdout, out.stderr)

@@ -1,5 +1,9 @@
 """bench/gemm.py: the variants compute the same product, each to its precision."""
 
+import pathlib
+import subprocess
+import sys
+
 import pytest
 
 from bench import gemm
@@ -20,3 +24,14 @@ def test_a_bad_shape_is_named():
   assert gemm.parse_shape("261x1024x4096") == (261, 1024, 4096)
   with pytest.raises(ValueError, match="'261x1024' is not MxKxN"):
     gemm.parse_shape("261x1024")
+  with pytest.raises(ValueError, match="'0x1024x4096' has a size below 1"):
+    gemm.parse_shape("0x1024x4096")
+
+
+def test_no_round_or_call_is_a_usage_error():
+  """--rounds=0 printed a table of nan (the median of no rounds) and exited 0."""
+  script = pathlib.Path(__file__).resolve().parents[1] / "bench" / "gemm.py"
+  for flag in ("--rounds=0", "--calls=0"):
+    out = subprocess.run([sys.executable, str(script), "--shapes=8x8x8", flag],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode and f"flag {flag}" in out.stderr, (flag, out.stdout, out.stderr)
