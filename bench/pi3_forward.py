@@ -98,13 +98,14 @@ def main(argv):
   print("| preset | N | HxW | dtype | compile s | median fwd s | GFLOP | GFLOP/s | matmul peak GFLOP/s "
         "| % of peak | peak RSS GiB | device peak GiB |")
   print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-  device = "?"
+  device, failures = "?", []
   for dtype in _DTYPES.value:
     for row in _ROWS.value:
       r = timing.run_isolated(__file__, [f"--one={row}:{dtype}", f"--runs={_RUNS.value}",
                                          f"--hold_as_read={_HOLD.value}"], _XLA_FLAGS.value)
       if isinstance(r, str):
         print(f"| {row} | {dtype} | failed: {r} |")
+        failures.append(f"{row} {dtype}: {r}")
         continue
       device = r["device"]
       print(f"| {r['preset']} | {r['N']} | {r['HxW']} | {dtype} | {r['compile_s']:.1f} | "
@@ -113,6 +114,7 @@ def main(argv):
             f"{timing.gib(r['peak_device_gib'])} |", flush=True)
   print(f"device: {device}; XLA_FLAGS: '{_XLA_FLAGS.value}'; hold_as_read: {_HOLD.value}; "
         f"load average before: {load[0]:.2f}, after: {os.getloadavg()[0]:.2f}")
+  timing.exit_on_failures(failures)
 
 
 if __name__ == "__main__":

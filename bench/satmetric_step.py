@@ -104,19 +104,21 @@ def main(argv):
   print("| preset | N | ground HxW | satellite px | remat | dtype | mode | trainable M | frozen M "
         "| init s | compile s | median s | peak RSS GiB |")
   print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-  device = "?"
+  device, failures = "?", []
   for row in _ROWS.value:
     for mode in _MODES.value:
       for dtype in _DTYPES.value:
         r = timing.run_isolated(__file__, [f"--one={row}:{mode}:{dtype}", f"--runs={_RUNS.value}"])
         if isinstance(r, str):
           print(f"| {row} | {dtype} | {mode} | failed: {r} |", flush=True)
+          failures.append(f"{row} {dtype} {mode}: {r}")
           continue
         device = r["device"]
         print(f"| {r['preset']} | {r['N']} | {r['HxW']} | {r['S']} | {r['remat']} | {dtype} | "
               f"{mode} | {r['trainable_m']:.1f} | {r['frozen_m']:.1f} | {r['init_s']:.1f} | "
               f"{r['compile_s']:.1f} | {r['seconds']:.3f} | {r['peak_rss_gib']:.2f} |", flush=True)
   print(f"device: {device}")
+  timing.exit_on_failures(failures)
 
 
 if __name__ == "__main__":

@@ -162,7 +162,7 @@ def main(argv):
   if unknown:  # else skipped without a word: a typo ran nothing and exited 0
     raise app.UsageError(f"unknown rows {unknown}; the rows are {list(TIMED) + list(MEMORY)}")
   load = os.getloadavg()[0]
-  device = "?"
+  device, failures = "?", []
   timed = [r for r in _ROWS.value if r in TIMED]
   if timed:
     print("| row | B | N | HxW | sat px | remat | compile s | step s | steps/s | examples/s | "
@@ -174,6 +174,7 @@ def main(argv):
                                        f"--dtype={_DTYPE.value}"])
     if isinstance(r, str):
       print(f"| {row} | failed: {r} |", flush=True)
+      failures.append(f"{row}: {r}")
       continue
     print(f"| {row} | {r['B']} | {r['N']} | {r['HxW']} | {r['S']} | {r['remat']} | "
           f"{r['compile_s']:.1f} | {r['step_s']:.3f} | {r['steps_per_s']:.2f} | "
@@ -191,12 +192,14 @@ def main(argv):
                             xla_flags="--xla_force_host_platform_device_count=8")
     if isinstance(r, str):
       print(f"| {row} | failed: {r} |", flush=True)
+      failures.append(f"{row}: {r}")
       continue
     print(f"| {row} | {tuple(r['mesh'])} | {r['B']} | {r['N']} | {r['remat']} | "
           f"{r['total_gib']:.2f} | {r['argument_gib']:.2f} | "
           f"{r['temp_gib']:.2f} | {r['compile_s']:.1f} |", flush=True)
   print(f"Pi3 compute dtype {_DTYPE.value}; timed rows on {device}; load average at start: "
         f"{load:.2f}")
+  timing.exit_on_failures(failures)
 
 
 if __name__ == "__main__":
