@@ -41,7 +41,8 @@ def main(argv):
     sys.exit(f"eval.py: unknown --protocol {unknown}; known: {sorted(evaluate.PROTOCOLS)}")
   cli.join_processes("eval.py")
   try:
-    evaluate.check_config(config, protocols, sharding.make_mesh(tuple(config.mesh_shape)))
+    mesh = sharding.make_mesh(tuple(config.mesh_shape))
+    files = evaluate.check_config(config, protocols, mesh)  # the baselines' files: read once
   except ValueError as e:
     sys.exit(f"eval.py: {e}")
   # What restoring needs, checked first: a message and exit 1, not a traceback. Without opening
@@ -67,7 +68,7 @@ def main(argv):
     params, step, setup = trainer.restore_for_eval(config, FLAGS.workdir, FLAGS.checkpoint_step)
   except (trainer.RunMismatchError, checkpoint.IncompleteCheckpointError) as e:
     sys.exit(f"eval.py: {e}")
-  results = evaluate.evaluate(config, params, FLAGS.workdir, protocols, step, setup.mesh)
+  results = evaluate.evaluate(config, params, FLAGS.workdir, protocols, step, setup.mesh, files)
   for name in protocols:
     print(evaluate.markdown_table(name, results[name]))
   if config.eval.result_line:

@@ -536,11 +536,15 @@ def _objective_config(config) -> objective.ObjectiveConfig:
 
 def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
              protocols: tuple[str, ...] | None = None, step: int | None = None,
-             mesh: jax.sharding.Mesh | None = None) -> dict[str, dict[str, Any]]:
+             mesh: jax.sharding.Mesh | None = None,
+             prediction_files: dict[str, dict[str, Any]] | None = None
+             ) -> dict[str, dict[str, Any]]:
   """Runs `protocols` (default config.eval.protocols) on every config.eval_data source, and on
   each group of config.eval.pooled as one more block (its sources' samples together).
 
-  params: the full parameters (trainable and frozen). Writes DIR/eval/<protocol>.json (every
+  params: the full parameters (trainable and frozen). prediction_files: what
+  check_config(config, protocols, mesh) returned, if the caller checked already (else checked and
+  read here). Writes DIR/eval/<protocol>.json (every
   number, per source and row; null where a number is not defined) and <protocol>.md (the table),
   and pictures under DIR/eval/pictures. Returns {protocol: {source: {row: {metric: value}}}}.
   """
@@ -548,7 +552,8 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
   from satjax.data import sources as data_sources
   protocols = tuple(config.eval.protocols if protocols is None else protocols)
   mesh = sharding.make_mesh(tuple(config.mesh_shape)) if mesh is None else mesh
-  files = check_config(config, protocols, mesh)
+  files = (check_config(config, protocols, mesh) if prediction_files is None
+           else prediction_files)
   pooled = _pooled_sources(config)
   model = static_config.to_dataclass(satmetric.SatMetricConfig, config.model, "config.model")
   obj = _objective_config(config)

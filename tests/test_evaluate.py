@@ -843,8 +843,9 @@ def test_in_process_evaluation_matches_eval_py_and_scores_a_prediction_file(eval
   config.eval.baselines = {"Other": path}
   reads, read = [], evaluate._read_npz
   monkeypatch.setattr(evaluate, "_read_npz", lambda *a: reads.append(a) or read(*a))
-  results = evaluate.evaluate(config, params, str(tmp_path), tuple(evaluate.PROTOCOLS), step,
-                              mesh)
+  protocols = tuple(evaluate.PROTOCOLS)
+  files = evaluate.check_config(config, protocols, mesh)  # as eval.py: checked before restoring
+  results = evaluate.evaluate(config, params, str(tmp_path), protocols, step, mesh, files)
   assert len(reads) == 1  # checked and used: a large file is read once
   for name, by_source in results.items():  # the synthetic world has dense depth: all defined
     for row, values in by_source[SOURCE].items():
