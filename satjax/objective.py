@@ -178,12 +178,21 @@ def predict(model_config: satmetric.SatMetricConfig, config: ObjectiveConfig, pa
     return out
   B, N = batch["images"].shape[:2]
   grid, search = bev_search(config, batch["satellite"].shape[1])
-  centred = out["points_sat"] - jnp.concatenate(
-      [out["C_t"][:, :2], jnp.zeros((B, 1))], axis=-1)[:, None, None, None]  # camera 0 at (0, 0)
   view_mask = batch.get("view_mask", jnp.ones((B, N), bool))
+  # points_sat composed again with a padded view's pose and points replaced (I, 0): its weight 0
+  # keeps it out of the BEV, and this its non-finite values out of the gradients of beta, C and
+  # dX (0 * NaN is NaN), as in the loss; the real views' points are out["points_sat"].
+  real = view_mask[:, :, None, None, None]
+  points_sat = satmetric.compose_metric(
+      jnp.where(real, out["local_points"], 0.0),
+      jnp.where(view_mask[..., None, None], out["relative_poses"], jnp.eye(4)),
+      jnp.where(real, out["delta_points"], 0.0), out["beta"], out["C_r"], out["C_t"],
+      model_config.pose_composition)["points_sat"]
+  centred = points_sat - jnp.concatenate(
+      [out["C_t"][:, :2], jnp.zeros((B, 1))], axis=-1)[:, None, None, None]  # camera 0 at (0, 0)
   weights = jnp.broadcast_to(view_mask[:, :, None, None], centred.shape[:-1]).astype(jnp.float32)
   if config.bev_confidence:
-    weights = weights * jax.nn.sigmoid(out["conf"][..., 0])
+    weights = weights * jax.nn.sigmoid(jnp.where(real[..., 0], out["conf"][..., 0], 0.0))
   if not localize:
     feats, occupancy = bev.splat(out["f_ground"], centred, weights, grid)
     corr = bev.correlate(feats, out["f_sat"], jnp.minimum(occupancy, 1.0), search)

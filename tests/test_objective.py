@@ -10,6 +10,7 @@ import pytest
 
 from satjax import geometry, losses, objective, static_config
 from satjax.data import geo
+from satjax.models import satmetric
 
 close = np.testing.assert_allclose
 B, N, H, W = 2, 3, 4, 6
@@ -237,3 +238,41 @@ def test_localisation_searches_reject_empty_ranges():
       search(config)
   np.testing.assert_allclose(objective.scale_factors(objective.ObjectiveConfig()),
                              np.linspace(0.85, 1.15, 7), atol=1e-6)
+
+
+def test_a_padded_views_garbage_leaves_no_nan_in_the_triplets_gradients(monkeypatch):
+  # The BEV of predict splats T' X' of every view; a padded view weighs 0 there, but its Pi3
+  # outputs composed with beta and C before the splat dropped them, so a NaN among them made
+  # beta's, C_r's and dX's gradients NaN (0 * NaN). They must be those of finite garbage.
+  batch, tgt, pred = _toy()
+  S, cfg = 24, dataclasses.replace(CFG, search_radius_m=3.0)
+  rng = np.random.default_rng(1)
+  f_ground = jnp.asarray(rng.normal(size=(B, N, H, W, 4)), jnp.float32)
+  f_sat = jnp.asarray(rng.normal(size=(B, S, S, 4)), jnp.float32)
+  vm = batch["view_mask"].at[:, 2].set(False)
+  batch = {**batch, "view_mask": vm, "images": jnp.zeros((B, N, H, W, 3)),
+           "satellite": jnp.zeros((B, S, S, 3)), "gps_noisy": jnp.zeros((B, 3))}
+  tgt = objective.targets(batch)
+
+  def total(p, garbage):
+    fake = {k: v.at[:, 2].set(garbage) for k, v in pred.items()
+            if k in ("local_points", "relative_poses")}
+    def forward(config, params, images, satellite, prior, view_mask=None):
+      metric = satmetric.compose_metric(fake["local_points"], fake["relative_poses"], p["dx"],
+                                        p["beta"], p["C_r"], p["C_t"])
+      return {**pred, **fake, **p, **metric, "delta_points": p["dx"],
+              "conf": jnp.zeros((B, N, H, W, 1)), "f_ground": f_ground, "f_sat": f_sat}
+    monkeypatch.setattr(satmetric, "forward", forward)
+    out = objective.predict(_Model(), cfg, None, batch)
+    weights = objective.LossWeights(scale=0, rot=0, trans=0, triplet=1, points=0)
+    return objective.loss(_Model(), dataclasses.replace(cfg, weights=weights), out, tgt)[0]
+
+  p = {k: pred[k] for k in ("beta", "C_r", "C_t")}
+  p = {**p, "dx": pred["delta_points"].at[:, 2].set(jnp.nan) + 0.01}
+  want, got = (jax.grad(total)(p, garbage) for garbage in (3.0, jnp.nan))
+  for key in ("beta", "C_r", "dx"):
+    g = np.asarray(got[key])[:, :2] if key == "dx" else np.asarray(got[key])
+    w = np.asarray(want[key])[:, :2] if key == "dx" else np.asarray(want[key])
+    assert np.isfinite(g).all(), key
+    close(g, w, rtol=1e-5, atol=1e-7, err_msg=key)
+  assert float(jnp.abs(want["beta"]).max()) > 0
