@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The GPU rows bench/RESULTS.md lacks, in one run that fits a short lease of a card (at most
-# 8.5 minutes; each step has its own limit, so one that fails or hangs leaves the others theirs):
+# 8.8 minutes: 500 s of step limits and 10 s of kill-after each; each step has its own limit, so
+# one that fails or hangs leaves the others theirs):
 # the attention backends, the bf16 train step with its MFU, and the Pi3 forward against upstream
 # torch on the same card (or satjax's side alone, without an upstream checkout).
 #

@@ -6,7 +6,7 @@
 
 The first run writes a random-weight checkpoint in upstream's format (key names, layouts, float32,
 the normalisation buffers) to --workdir/<preset>/model.safetensors, and satjax's conversion of it
-(`python -m satjax.models.convert`) to --workdir/<preset>/converted; later runs reuse both (3.6 GB
+(`python -m satjax.models.convert`) to --workdir/<preset>/converted; later runs reuse both (3.6 GiB
 each for Pi3-large). Then every measurement is a fresh process, the three sides alternated:
 
 * torch: upstream's model built and the file loaded into it (`Pi3()`, then
