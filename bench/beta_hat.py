@@ -25,10 +25,11 @@ from absl import app, flags
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root
 from bench import timing  # noqa: E402
 
-_BATCH = flags.DEFINE_integer("batch", 8, "samples")
-_POINTS = flags.DEFINE_integer("points", 2 * 112 * 224, "points per sample (N x H x W)")
-_ROUNDS = flags.DEFINE_integer("rounds", 5, "alternations of the variants")
-_CALLS = flags.DEFINE_integer("calls", 5, "timed calls per variant and round")
+_BATCH = flags.DEFINE_integer("batch", 8, "samples", lower_bound=1)
+_POINTS = flags.DEFINE_integer("points", 2 * 112 * 224, "points per sample (N x H x W)",
+                               lower_bound=1)
+_ROUNDS = flags.DEFINE_integer("rounds", 5, "alternations of the variants", lower_bound=1)
+_CALLS = flags.DEFINE_integer("calls", 5, "timed calls per variant and round", lower_bound=1)
 _TRAIN_STEP = flags.DEFINE_bool("train_step", False, "also time the synthetic train step with each")
 
 

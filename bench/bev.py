@@ -28,9 +28,10 @@ from satjax import bev  # noqa: E402
 _SIZES = flags.DEFINE_list("sizes", ["64", "128", "256"], "grid cells per side")
 _CHANNELS = flags.DEFINE_list("channels", ["16", "64"], "feature channels")
 _RADII = flags.DEFINE_list("radii", ["20", "30"], "search radius in metres")
-_VIEWS = flags.DEFINE_integer("views", 3, "ground views of 64 x 128 points each")
-_BATCH = flags.DEFINE_integer("batch", 1, "batch size")
-_RUNS = flags.DEFINE_integer("runs", 5, "timed calls per row (after one warm-up)")
+_VIEWS = flags.DEFINE_integer("views", 3, "ground views of 64 x 128 points each", lower_bound=1)
+_BATCH = flags.DEFINE_integer("batch", 1, "batch size", lower_bound=1)
+_RUNS = flags.DEFINE_integer("runs", 5, "timed calls per row (after one warm-up)",
+                             lower_bound=1)
 _CONV = flags.DEFINE_bool("conv", True, "also time the grouped-convolution correlation")
 
 

@@ -28,6 +28,7 @@ sys.path.insert(0, str(REPO))
 
 import numpy as np  # noqa: E402
 
+from bench import timing  # noqa: E402
 from satjax.data import synthetic  # noqa: E402
 
 BUDGET_MS = 50.0  # a 3-frame 112x224 sample + 128 px satellite on one core (docs/synthetic.md)
@@ -149,7 +150,7 @@ def train_step_rate() -> float:
 
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  parser.add_argument("--samples", type=int, default=40, help="timed samples per row")
+  parser.add_argument("--samples", type=timing.count, default=40, help="timed samples per row")
   args = parser.parse_args()
 
   cpu = platform.processor() or platform.machine()

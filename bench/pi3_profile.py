@@ -29,7 +29,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 from bench import pi3_model, timing  # noqa: E402
 
 _ROW = flags.DEFINE_enum("row", "large_224_n1", list(timing.PI3_ROWS), "the forward to profile")
-_FORWARDS = flags.DEFINE_integer("forwards", 2, "traced forwards (after one untimed)")
+_FORWARDS = flags.DEFINE_integer("forwards", 2, "traced forwards (after one untimed)",
+                                 lower_bound=1)
 _DTYPE = flags.DEFINE_enum("dtype", "float32", ["float32", "bfloat16"], "Pi3's compute dtype")
 _HOLD = flags.DEFINE_bool("hold_as_read", False, "hold the weights in the dtype the forward reads "
                           "them in (precision.cast_as_read), as bench/pi3_forward.py does")

@@ -63,8 +63,10 @@ _TORCH_PYTHON = flags.DEFINE_string("torch_python", None, "a python with torch (
 _UPSTREAM_DIR = flags.DEFINE_string("upstream_dir", None, "an upstream Pi3 checkout (yyfz/Pi3)")
 _ROWS = flags.DEFINE_list("rows", ["large_224_n1", "large_224_n2", "large_280x504_n1"],
                           f"rows to run, of {list(ROWS)}")
-_ALTERNATIONS = flags.DEFINE_integer("alternations", 2, "times the whole torch/satjax round runs")
-_RUNS = flags.DEFINE_integer("runs", 5, "timed forwards per process (after one warm-up)")
+_ALTERNATIONS = flags.DEFINE_integer("alternations", 2, "times the whole torch/satjax round runs",
+                                     lower_bound=1)
+_RUNS = flags.DEFINE_integer("runs", 5, "timed forwards per process (after one warm-up)",
+                             lower_bound=1)
 _THREADS = flags.DEFINE_integer("threads", 2, "cores both processes are pinned to")
 _DTYPE = flags.DEFINE_enum("dtype", "float32", ["float32", "bfloat16"],
                            "compute dtype of both sides (weights stay float32)")

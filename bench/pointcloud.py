@@ -33,6 +33,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # run as a script
+from bench import timing  # noqa: E402
 from satjax import metrics  # noqa: E402
 from satjax.data import synthetic  # noqa: E402
 
@@ -122,10 +123,11 @@ def table(batch, ways: dict, repeats: int, header: str) -> None:
 
 def main(argv=None):
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  parser.add_argument("--scenes", type=int, default=8, help="scenes in the batch")
-  parser.add_argument("--views", type=int, default=2, help="views per scene")
+  parser.add_argument("--scenes", type=timing.count, default=8, help="scenes in the batch")
+  parser.add_argument("--views", type=timing.count, default=2, help="views per scene")
   parser.add_argument("--image", default="112,224", help="H,W of each view")
-  parser.add_argument("--repeats", type=int, default=3, help="alternations of the three ways")
+  parser.add_argument("--repeats", type=timing.count, default=3,
+                      help="alternations of the three ways")
   args = parser.parse_args(argv)
   image_hw = tuple(int(x) for x in args.image.split(","))
   batch = scenes(args.scenes, image_hw, args.views)

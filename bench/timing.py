@@ -4,6 +4,7 @@ the cards' bf16 peaks.
 Only the standard library: bench/_torch_pi3_row.py imports it in a torch environment too.
 """
 
+import argparse
 import json
 import os
 import statistics
@@ -85,6 +86,14 @@ def run_isolated(script: str, args: list[str], xla_flags: str = "", python: str 
   if out.returncode:
     return (out.stderr.strip().splitlines() or [f"exit {out.returncode}"])[-1][:200]
   return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def count(text: str) -> int:
+  """argparse type of a count flag: an integer >= 1 (0 gave a table of NaN or an empty median)."""
+  value = int(text)
+  if value < 1:
+    raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+  return value
 
 
 def exit_on_failures(failures: list[str]) -> None:

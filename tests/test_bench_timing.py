@@ -2,6 +2,7 @@
 
 import os
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -62,3 +63,20 @@ def test_a_bench_whose_row_failed_exits_1_after_its_table(args):
                        text=True, timeout=300, env={**os.environ, "XLA_FLAGS": "--xla_no_such_flag"})
   assert out.returncode == 1, out
   assert "| failed: " in out.stdout and "--xla_no_such_flag" in out.stdout
+
+
+def test_a_count_flag_below_1_is_refused_by_name_before_any_work():
+  """0 runs, rounds or samples printed tables of NaN or died in an empty median; every bench's
+  count flags are bounded (absl's lower_bound, argparse's timing.count). Run side by side."""
+  bench = pathlib.Path(__file__).resolve().parents[1] / "bench"
+  cases = {"data.py": "--samples=0", "pointcloud.py": "--repeats=0", "bev.py": "--runs=0",
+           "beta_hat.py": "--rounds=0", "pi3_profile.py": "--forwards=0",
+           "pi3_vs_torch.py": "--alternations=0"}
+  running = {script: subprocess.Popen([sys.executable, str(bench / script), flag],
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for script, flag in cases.items()}
+  for script, proc in running.items():
+    _, err = proc.communicate(timeout=300)
+    name = cases[script].split("=")[0]
+    assert proc.returncode and re.search(rf"{name}(=0)?: (must be >= 1|0 is not a positive)",
+                                         err), (script, err[-500:])
