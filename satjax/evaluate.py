@@ -667,13 +667,26 @@ class _First:
 def _host_batches(name: str, source, data_config):
   """This host's batches of `source` (numpy), every record once, then all-padding batches
   (sample_mask False) up to the count of the host with the most: the sharded predict and the
-  stats gathers need every host at every batch."""
+  stats gathers need every host at every batch. A record one host cannot read stops every host
+  at that batch (the others would wait for it in the predict's collectives until JAX's
+  coordinator aborts them, minutes later, without the reason). Asked before the first predict,
+  this also sets up CPU hosts' gloo collectives before the predict compiles: their first use
+  fails when a peer is 30 s late, and one host may compile 30 s longer than another."""
   hosts = jax.process_count()
   per_host = -(-len(source) // hosts)  # host 0 has the most records
   count = -(-per_host // (data_config.batch_size // hosts))
   batches, last = iter(pipeline.build_dataset(source, data_config)), None
   for _ in range(count):
-    batch = next(batches, None)
+    try:
+      batch, error = next(batches, None), None
+    except Exception as e:  # raised below, once every host knows
+      batch, error = None, e
+    failed = _hosts_where(error is not None)
+    if error is not None:
+      raise error
+    if failed:
+      raise RuntimeError(f"eval source {name!r}: host(s) {failed} could not read a record of "
+                         "their shard (their log names it)")
     if batch is None:
       if last is None:
         raise ValueError(f"eval source {name!r}: no readable sample on host {jax.process_index()}")
@@ -681,6 +694,15 @@ def _host_batches(name: str, source, data_config):
     batch.pop(pipeline.STATS_KEY, None)
     last = batch = {k: np.asarray(v) for k, v in batch.items()}
     yield batch
+
+
+def _hosts_where(flag: bool) -> list[int]:
+  """The process indices whose `flag` is True (a collective: every host calls it)."""
+  if jax.process_count() == 1:
+    return [0] if flag else []
+  from jax.experimental import multihost_utils
+  flags = np.asarray(multihost_utils.process_allgather(np.int32(flag))).reshape(-1)
+  return np.flatnonzero(flags).tolist()
 
 
 def _host_rows(pred: dict) -> dict:

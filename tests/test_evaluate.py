@@ -16,6 +16,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import textwrap
 
 import jax
 import jax.numpy as jnp
@@ -434,6 +435,7 @@ def test_every_host_runs_as_many_batches_and_every_record_counts_once(monkeypatc
   # Two hosts: host 0 reads records 0, 2, 4 and host 1 records 1, 3, yet both run two batches
   # (the sharded predict and the gathers need every host), host 1's second one all padding.
   monkeypatch.setattr(jax, "process_count", lambda: 2)
+  monkeypatch.setattr(evaluate, "_hosts_where", lambda flag: [])  # no other host to ask
   per_host = []
   for host in range(2):
     monkeypatch.setattr(jax, "process_index", lambda host=host: host)
@@ -441,6 +443,84 @@ def test_every_host_runs_as_many_batches_and_every_record_counts_once(monkeypatc
   assert [len(b) for b in per_host] == [2, 2]
   assert not per_host[1][1]["sample_mask"].any()
   assert counted(per_host[0] + per_host[1]) == [0, 1, 2, 3, 4]
+
+
+class Corrupt:
+  """A source whose record `bad` cannot be read."""
+
+  def __init__(self, source, bad):
+    self.source, self.bad = source, bad
+
+  def __len__(self):
+    return len(self.source)
+
+  def __getitem__(self, i):
+    if i == self.bad:
+      from satjax.data import BadSampleError
+      raise BadSampleError(f"{SOURCE}/{i:06d}.png: truncated")
+    return self.source[i]
+
+
+TWO_HOSTS_READING = textwrap.dedent("""
+    import json, sys, time
+    sys.path.insert(0, {repo!r})
+    import numpy as np
+    from satjax import evaluate, trainer
+    trainer.initialize_distributed("127.0.0.1:{port}", 2, int(sys.argv[1]))
+    from satjax.data import sources
+    from tests.test_evaluate import SOURCE, Corrupt, smoke_config
+    config = smoke_config()
+    config.eval_data.test_cross_area.args.num_samples = 5
+    config.eval.batch_size = 2  # one record per host and batch
+    data_config = evaluate.eval_data_config(config)
+    source = sources.eval_sources(config)[SOURCE]
+    counted = lambda b: b["index"][b["sample_mask"]].tolist()
+    print("READ", json.dumps([counted(b) for b in evaluate._host_batches(SOURCE, source,
+                                                                         data_config)]))
+    if sys.argv[1] == "1":  # 35 s late to the first gather after the reads, as a host that
+      time.sleep(35)        # compiles the predict slower is (a first gloo use waits 30 s)
+    print("LATE", json.dumps(evaluate._gather_list([np.array([int(sys.argv[1])])]).tolist()))
+    read = []
+    try:
+      for b in evaluate._host_batches(SOURCE, Corrupt(source, 3), data_config):
+        read.append(counted(b))
+    except Exception as e:
+      print("STOPPED", json.dumps([read, type(e).__name__, str(e)]))
+""")
+
+
+def test_two_real_hosts_read_every_record_once_wait_for_a_late_one_and_stop_together():
+  """Host 0 reads records 0, 2, 4 and host 1 records 1, 3, then a batch of padding; the reads set
+  up the hosts' collectives, so a host 35 s late afterwards (compiling) is waited for. Where host
+  1 cannot read record 3, both stop at that batch: host 0 would otherwise go on into the
+  predict's collectives and wait there for host 1 until JAX's coordinator aborted both."""
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+  script = TWO_HOSTS_READING.format(repo=str(REPO), port=port)
+  procs = [subprocess.Popen([sys.executable, "-c", script, str(i)], env=user_env(), cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+           for i in range(2)]
+  try:
+    outs = [p.communicate(timeout=200)[0] for p in procs]
+  finally:  # hosts that wait for each other in vain would outlive the test
+    for p in procs:
+      p.kill()
+  said = []
+  for p, out in zip(procs, outs):
+    assert p.returncode == 0, out[-3000:]
+    lines = {line.split(" ", 1)[0]: json.loads(line.split(" ", 1)[1])
+             for line in out.splitlines() if line.startswith(("READ ", "LATE ", "STOPPED "))}
+    assert "STOPPED" in lines, out[-3000:]
+    said.append(lines)
+  assert [s["READ"] for s in said] == [[[0], [2], [4]], [[1], [3], []]]
+  assert [s["LATE"] for s in said] == [[0, 1], [0, 1]]
+  (read0, kind0, message0), (read1, kind1, message1) = (s["STOPPED"] for s in said)
+  assert read0 == [[0]] and read1 == [[1]]
+  assert kind1 == "BadSampleError" and f"{SOURCE}/000003.png: truncated" in message1
+  assert kind0 == "RuntimeError" and message0 == (
+      f"eval source {SOURCE!r}: host(s) [1] could not read a record of their shard (their log "
+      "names it)")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -781,22 +861,9 @@ def test_a_step_folder_that_holds_no_checkpoint_is_named(tmp_path, trained):
 
 def test_evaluation_reads_every_record_or_stops_naming_the_one_it_cannot():
   from satjax.data import BadSampleError
-
-  class Corrupt:
-    def __init__(self, source):
-      self.source = source
-
-    def __len__(self):
-      return len(self.source)
-
-    def __getitem__(self, i):
-      if i == 1:
-        raise BadSampleError(f"{SOURCE}/{i:06d}.png: truncated")
-      return self.source[i]
-
   config = smoke_config()
   config.data.skip_bad_samples = True  # training's choice; an evaluation counts every record
-  source = Corrupt(data_sources.eval_sources(config)[SOURCE])
+  source = Corrupt(data_sources.eval_sources(config)[SOURCE], 1)
   with pytest.raises(BadSampleError, match="000001.png: truncated"):
     list(pipeline.build_dataset(source, evaluate.eval_data_config(config)))
 
