@@ -675,7 +675,8 @@ def _host_batches(name: str, source, data_config):
   hosts = jax.process_count()
   per_host = -(-len(source) // hosts)  # host 0 has the most records
   count = -(-per_host // (data_config.batch_size // hosts))
-  batches, last = iter(pipeline.build_dataset(source, data_config)), None
+  # Under its name: the pipeline's errors name it (a bare source would be 'source').
+  batches, last = iter(pipeline.build_dataset({name: source}, data_config)), None
   for _ in range(count):
     try:
       batch, error = next(batches, None), None

@@ -443,6 +443,9 @@ def test_every_host_runs_as_many_batches_and_every_record_counts_once(monkeypatc
   assert [len(b) for b in per_host] == [2, 2]
   assert not per_host[1][1]["sample_mask"].any()
   assert counted(per_host[0] + per_host[1]) == [0, 1, 2, 3, 4]
+  # Fewer records than hosts: refused alike on every host, naming the eval source.
+  with pytest.raises(ValueError, match=f"source '{SOURCE}' has 1 samples, fewer than the 2 hosts"):
+    next(evaluate._host_batches(SOURCE, evaluate._First(source, 1), data_config))
 
 
 class Corrupt:
@@ -866,6 +869,9 @@ def test_evaluation_reads_every_record_or_stops_naming_the_one_it_cannot():
   source = Corrupt(data_sources.eval_sources(config)[SOURCE], 1)
   with pytest.raises(BadSampleError, match="000001.png: truncated"):
     list(pipeline.build_dataset(source, evaluate.eval_data_config(config)))
+  # The evaluation's reader names the record by its eval source, as the config does.
+  with pytest.raises(BadSampleError, match=rf"^{SOURCE}\[1\]: {SOURCE}/000001.png: truncated"):
+    list(evaluate._host_batches(SOURCE, source, evaluate.eval_data_config(config)))
 
 
 def test_what_evaluate_refuses_is_found_before_a_checkpoint_is_read():
