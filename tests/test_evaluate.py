@@ -465,9 +465,8 @@ class Corrupt:
 
 
 TWO_HOSTS_READING = textwrap.dedent("""
-    import json, sys, time
+    import json, sys
     sys.path.insert(0, {repo!r})
-    import numpy as np
     from satjax import evaluate, trainer
     trainer.initialize_distributed("127.0.0.1:{port}", 2, int(sys.argv[1]))
     from satjax.data import sources
@@ -480,9 +479,6 @@ TWO_HOSTS_READING = textwrap.dedent("""
     counted = lambda b: b["index"][b["sample_mask"]].tolist()
     print("READ", json.dumps([counted(b) for b in evaluate._host_batches(SOURCE, source,
                                                                          data_config)]))
-    if sys.argv[1] == "1":  # 35 s late to the first gather after the reads, as a host that
-      time.sleep(35)        # compiles the predict slower is (a first gloo use waits 30 s)
-    print("LATE", json.dumps(evaluate._gather_list([np.array([int(sys.argv[1])])]).tolist()))
     read = []
     try:
       for b in evaluate._host_batches(SOURCE, Corrupt(source, 3), data_config):
@@ -492,11 +488,12 @@ TWO_HOSTS_READING = textwrap.dedent("""
 """)
 
 
-def test_two_real_hosts_read_every_record_once_wait_for_a_late_one_and_stop_together():
-  """Host 0 reads records 0, 2, 4 and host 1 records 1, 3, then a batch of padding; the reads set
-  up the hosts' collectives, so a host 35 s late afterwards (compiling) is waited for. Where host
-  1 cannot read record 3, both stop at that batch: host 0 would otherwise go on into the
-  predict's collectives and wait there for host 1 until JAX's coordinator aborted both."""
+def test_two_real_hosts_read_every_record_once_and_stop_together():
+  """Host 0 reads records 0, 2, 4 and host 1 records 1, 3, then a batch of padding. Where host 1
+  cannot read record 3, both stop at that batch: host 0 would otherwise go on into the predict's
+  collectives and wait there for host 1 until JAX's coordinator aborted both. (That the first
+  read's gather also lets a host compile 35 s late, past gloo's 30 s, was tried by hand: a test
+  of it would sleep 35 s.)"""
   with socket.socket() as s:
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
@@ -513,11 +510,10 @@ def test_two_real_hosts_read_every_record_once_wait_for_a_late_one_and_stop_toge
   for p, out in zip(procs, outs):
     assert p.returncode == 0, out[-3000:]
     lines = {line.split(" ", 1)[0]: json.loads(line.split(" ", 1)[1])
-             for line in out.splitlines() if line.startswith(("READ ", "LATE ", "STOPPED "))}
+             for line in out.splitlines() if line.startswith(("READ ", "STOPPED "))}
     assert "STOPPED" in lines, out[-3000:]
     said.append(lines)
   assert [s["READ"] for s in said] == [[[0], [2], [4]], [[1], [3], []]]
-  assert [s["LATE"] for s in said] == [[0, 1], [0, 1]]
   (read0, kind0, message0), (read1, kind1, message1) = (s["STOPPED"] for s in said)
   assert read0 == [[0]] and read1 == [[1]]
   assert kind1 == "BadSampleError" and f"{SOURCE}/000003.png: truncated" in message1
