@@ -543,10 +543,10 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
   each group of config.eval.pooled as one more block (its sources' samples together).
 
   params: the full parameters (trainable and frozen). prediction_files: what
-  check_config(config, protocols, mesh) returned, if the caller checked already (else checked and
-  read here). Writes DIR/eval/<protocol>.json (every
-  number, per source and row; null where a number is not defined) and <protocol>.md (the table),
-  and pictures under DIR/eval/pictures. Returns {protocol: {source: {row: {metric: value}}}}.
+  check_config(config, protocols, mesh) returned, where the caller checked already (else checked
+  and read here). Writes DIR/eval/<protocol>.json (every number, per source and row; null where a
+  number is not defined) and <protocol>.md (the table), and pictures under DIR/eval/pictures.
+  Returns {protocol: {source: {row: {metric: value}}}}.
   """
   from satjax import static_config
   from satjax.data import sources as data_sources
