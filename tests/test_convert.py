@@ -79,8 +79,14 @@ def test_unknown_missing_and_misshapen_keys_are_all_named(fixture_tensors, fixtu
   assert f"shape mismatch for {reshaped}: checkpoint {bigger}, model {original_shape}" in message
 
 
-def test_wrong_config_is_summarised_with_what_the_shapes_say(fixture_tensors):
+def fixture_dims(pi3_fixtures):
+  """The `dims` section of the folder's config.json, as its builder wrote it."""
+  return json.loads((pi3_fixtures / "config.json").read_text())["dims"]
+
+
+def test_wrong_config_is_summarised_with_what_the_shapes_say(pi3_fixtures, fixture_tensors):
   path, tensors = fixture_tensors
+  enc, dec = (fixture_dims(pi3_fixtures)[k] for k in ("encoder", "decoder"))
   with pytest.raises(ValueError) as e:
     convert.load_pi3(path, Pi3Config.large())
   message = str(e.value)
@@ -90,23 +96,30 @@ def test_wrong_config_is_summarised_with_what_the_shapes_say(fixture_tensors):
   assert count > 1000
   assert message.count("shape mismatch for") == 10
   assert f"... and {count - 10} more" in message
-  assert "dec_width=64" in message and "encoder=ViTConfig(width=64, depth=2, num_heads=?" in message
+  assert f"dec_width={dec['dim']}" in message
+  assert f"encoder=ViTConfig(width={enc['embed_dim']}, depth={enc['depth']}, num_heads=?" in message
   assert len(message.splitlines()) < 30
 
 
-def test_no_config_on_another_checkpoint_names_its_dims(fixture_tensors):
+def test_no_config_on_another_checkpoint_names_its_dims(pi3_fixtures, fixture_tensors):
   path, _ = fixture_tensors
   with pytest.raises(ValueError) as e:
     convert.load_pi3(path)
   message = str(e.value)
   assert f"{path} is not the released Pi3" in message
   assert "this looks like a" in message and "pass config=Pi3Config(...)" in message
-  for dims in ("ViTConfig(width=64, depth=2, num_heads=?, mlp_dim=256, num_registers=4, "
-               "pos_grid=5, patch_size=14)", "dec_depth=4", "dec_heads=2", "dec_registers=5",
-               "rope_base=?",
-               "point_decoder=HeadDecoderConfig(width=48, depth=2, num_heads=?, mlp_dim=192, "
-               "out_dim=40)", "camera_decoder=HeadDecoderConfig(width=48, depth=2, num_heads=?, "
-               "mlp_dim=192, out_dim=32)"):
+  d = fixture_dims(pi3_fixtures)
+  enc, dec = d["encoder"], d["decoder"]
+  head = lambda name: (f"{name}=HeadDecoderConfig(width={d[name]['dec_embed_dim']}, "
+                       f"depth={d[name]['depth']}, num_heads=?, "
+                       f"mlp_dim={int(d[name]['dec_embed_dim'] * d[name]['mlp_ratio'])}, "
+                       f"out_dim={d[name]['out_dim']})")
+  for dims in (f"ViTConfig(width={enc['embed_dim']}, depth={enc['depth']}, num_heads=?, "
+               f"mlp_dim={enc['mlp_hidden']}, num_registers={enc['num_register_tokens']}, "
+               f"pos_grid={enc['pos_embed_grid'][0]}, patch_size={d['patch_size']})",
+               f"dec_depth={dec['depth']}", f"dec_heads={dec['num_heads']}",
+               f"dec_registers={dec['num_register_tokens']}", "rope_base=?",
+               head("point_decoder"), head("camera_decoder")):
     assert dims in message, dims
   assert "cannot tell the ? fields (encoder.num_heads, point_decoder.num_heads" in message
 
@@ -131,22 +144,29 @@ def test_inferred_config_is_the_fixture_up_to_what_shapes_cannot_tell(fixture_te
 def test_head_decoders_have_their_own_dims(pi3_fixtures, tmp_path):
   d = json.loads((pi3_fixtures / "config.json").read_text())
   dims = d["dims"]
-  dims["camera_decoder"].update(dec_embed_dim=24, depth=1, dec_num_heads=2, out_dim=16)
+  point = dims["point_decoder"]  # kept; the other two are given dims of their own
+  point_config = HeadDecoderConfig(width=point["dec_embed_dim"], depth=point["depth"],
+                                   num_heads=point["dec_num_heads"],
+                                   mlp_dim=int(point["dec_embed_dim"] * point["mlp_ratio"]),
+                                   out_dim=point["out_dim"])
+  dims["camera_decoder"].update(dec_embed_dim=24, depth=1, dec_num_heads=2, out_dim=16,
+                                mlp_ratio=4)
   dims["camera_head"]["dim"] = 16
-  dims["conf_decoder"] = dict(dims["point_decoder"], out_dim=8, depth=3)
+  conf_depth = point["depth"] + 1
+  dims["conf_decoder"] = dict(point, out_dim=8, depth=conf_depth)
   dims["conf_head"]["dec_embed_dim"] = 8
   (tmp_path / "config.json").write_text(json.dumps(d))
   config = convert.config_from_fixture_json(tmp_path / "config.json")
   assert config.camera_decoder == HeadDecoderConfig(width=24, depth=1, num_heads=2, mlp_dim=96,
                                                     out_dim=16)
-  assert config.conf_decoder == HeadDecoderConfig(width=48, depth=3, num_heads=3, mlp_dim=192,
-                                                  out_dim=8)
-  assert config.point_decoder == Pi3Config.tiny().point_decoder
+  assert config.conf_decoder == dataclasses.replace(point_config, depth=conf_depth, out_dim=8)
+  assert config.point_decoder == point_config
   shapes = {k: shape for k, (_, shape) in convert.rename_table(config).items()}
-  assert shapes["camera_decoder.projects.weight"] == (24, 128)
+  assert shapes["camera_decoder.projects.weight"] == (24, 2 * dims["decoder"]["dim"])
   assert "camera_decoder.blocks.1.norm1.weight" not in shapes
-  assert "conf_decoder.blocks.2.norm1.weight" in shapes
-  assert shapes["conf_head.proj.weight"] == (196, 8)
+  assert f"conf_decoder.blocks.{conf_depth - 1}.norm1.weight" in shapes
+  assert f"conf_decoder.blocks.{conf_depth}.norm1.weight" not in shapes
+  assert shapes["conf_head.proj.weight"] == (dims["patch_size"] ** 2, 8)
   assert shapes["camera_head.fc_t.weight"] == (3, 16)
   inferred, _ = convert.infer_config(shapes)  # and the shapes tell these dims back
   assert inferred.camera_decoder == dataclasses.replace(config.camera_decoder, num_heads=16)
