@@ -295,6 +295,13 @@ def test_query_view_padded_views_and_the_set_of_other_views(model):
   """
   config, params, forward = model
   params = perturb_heads(params)
+  # A trained-like query marker, not its N(0, 0.02) init: at init, how far moving a view into slot
+  # 0 moves C depends on the base's features (the baseline's C: 3e-3 on one fixture Pi3, 7e-4 on
+  # another); at N(0, 1) it is 1e-2 or more, far above the rounding the equalities here allow.
+  for tree in (params, params["baseline"]):
+    embed = tree["fusion"]["query_view_embed"]
+    tree["fusion"] = {**tree["fusion"],
+                      "query_view_embed": jax.random.normal(jax.random.key(21), embed.shape)}
   x, s, prior, mask = inputs()
   x, s, prior = x[:1], jnp.broadcast_to(s[:1], (B, S, S, 3)), jnp.broadcast_to(prior[:1], (B, 3))
   garbage = 5 * jax.random.normal(jax.random.key(20), x[:, 0].shape)
