@@ -7,7 +7,6 @@ import subprocess
 import sys
 
 import jax
-import pytest
 
 from bench.timing import gib, git_commit, peak_device_gib, utilisation
 
@@ -51,18 +50,22 @@ def test_device_peak_is_the_accelerators_count_and_none_on_the_cpu(monkeypatch):
     assert gib(peak_device_gib()) == want
 
 
-@pytest.mark.parametrize("args", [
-    ["pi3_forward.py", "--rows=tiny_n1", "--dtypes=float32"],
-    ["satmetric_step.py", "--rows=tiny_n1", "--modes=fwd", "--dtypes=float32"],
-    ["train_step.py", "--rows=synthetic", "--steps=1"]])
-def test_a_bench_whose_row_failed_exits_1_after_its_table(args):
+def test_a_bench_whose_row_failed_exits_1_after_its_table():
   """A row's process that dies (here: XLA refuses a flag the rows inherit) is a table row saying
-  so, and the bench's exit status says it too, as a script or CI running it reads it."""
+  so, and the bench's exit status says it too, as a script or CI running it reads it. Run side by
+  side."""
   bench = pathlib.Path(__file__).resolve().parents[1] / "bench"
-  out = subprocess.run([sys.executable, str(bench / args[0]), *args[1:]], capture_output=True,
-                       text=True, timeout=300, env={**os.environ, "XLA_FLAGS": "--xla_no_such_flag"})
-  assert out.returncode == 1, out
-  assert "| failed: " in out.stdout and "--xla_no_such_flag" in out.stdout
+  cases = [["pi3_forward.py", "--rows=tiny_n1", "--dtypes=float32"],
+           ["satmetric_step.py", "--rows=tiny_n1", "--modes=fwd", "--dtypes=float32"],
+           ["train_step.py", "--rows=synthetic", "--steps=1"]]
+  env = {**os.environ, "XLA_FLAGS": "--xla_no_such_flag"}
+  running = [subprocess.Popen([sys.executable, str(bench / args[0]), *args[1:]], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for args in cases]
+  for args, proc in zip(cases, running):
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 1, (args, out, err[-500:])
+    assert "| failed: " in out and "--xla_no_such_flag" in out, (args, out)
 
 
 def test_a_count_flag_below_1_is_refused_by_name_before_any_work():
