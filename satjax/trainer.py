@@ -116,11 +116,16 @@ def make_task(config: ml_collections.ConfigDict) -> Task:
   return Task(config.task, model, obj, terms)
 
 
+# One function object per task (and per setup below): JAX keeps traces by the function traced, so
+# a second run of the same setup in this process (a resume, a sweep, the tests) traces its
+# initialisers no more than `_COMPILED_STEPS` its steps.
+@functools.cache
 def _pi3_init(task: Task):
   p = task.model.pi3.encoder.patch_size
   return lambda r: Pi3(task.model.pi3).init(r, jnp.zeros((1, 1, p, p, 3)))["params"]
 
 
+@functools.cache
 def _build_params(task: Task):
   """(rng, pi3 params) -> the full params of the task."""
   if task.kind == "base":
@@ -144,6 +149,12 @@ class Setup:
   @property
   def trainable_groups(self) -> tuple[str, ...]:
     return tuple(g for g, _ in self.optim.groups)
+
+  def program_key(self) -> tuple:
+    """Everything the setup's programs depend on, hashable: equal setups, equal programs."""
+    trees = (self.param_shapes, self.state_shapes, self.frozen_shapes)
+    return (self.task, self.optim, self.total_steps, self.mesh, tuple(sorted(self.labels.items())),
+            *((jax.tree.structure(t), tuple(jax.tree.leaves(t))) for t in trees))
 
 
 def make_setup(config: ml_collections.ConfigDict, total_steps: int,
@@ -202,8 +213,21 @@ def load_base(setup: Setup, config: ml_collections.ConfigDict) -> Any:
   base = config.init.pi3_checkpoint
   if base:
     return convert.load_base(base, setup.task.model.pi3, setup.param_shapes["ground"])
-  return jax.jit(_pi3_init(setup.task), out_shardings=_shardings(setup.param_shapes["ground"]))(
-      jax.random.key(config.seed))
+  draw = _once((setup.program_key(), "base"), lambda: jax.jit(
+      _pi3_init(setup.task), out_shardings=_shardings(setup.param_shapes["ground"])))
+  return draw(jax.random.key(config.seed))
+
+
+_INITIALISERS: dict[tuple, Any] = {}
+
+
+def _once(key: tuple, make) -> Any:
+  """make(), made once for `key` among the last few keys asked for (see `_pi3_init`)."""
+  if key not in _INITIALISERS:
+    if len(_INITIALISERS) >= 3 * _KEEP_COMPILED:
+      del _INITIALISERS[next(iter(_INITIALISERS))]  # the oldest
+    _INITIALISERS[key] = make()
+  return _INITIALISERS[key]
 
 
 def init_params(setup: Setup, config: ml_collections.ConfigDict, trainable: bool = True,
@@ -226,8 +250,8 @@ def init_params(setup: Setup, config: ml_collections.ConfigDict, trainable: bool
   # frozen Pi3 is them), not a second copy of Pi3 held while they are made. On the CPU a base read
   # from safetensors is host pages the arrays adopted without a copy, which XLA cannot write
   # into: there the build copies it once (the input is still freed after).
-  return jax.jit(build, out_shardings=(live_sh, _shardings(setup.frozen_shapes)),
-                 donate_argnums=1)(rng, pi3)
+  return _once((setup.program_key(), "params", trainable), lambda: jax.jit(
+      build, out_shardings=(live_sh, _shardings(setup.frozen_shapes)), donate_argnums=1))(rng, pi3)
 
 
 def init_state(setup: Setup, config: ml_collections.ConfigDict, pi3: Any = None
@@ -237,8 +261,8 @@ def init_state(setup: Setup, config: ml_collections.ConfigDict, pi3: Any = None
   task = setup.task
   rng = jax.random.key(config.seed)
   trainable, frozen = init_params(setup, config, pi3=pi3)
-  opt_state = jax.jit(setup.tx.init, out_shardings=_shardings(setup.state_shapes.opt_state))(
-      trainable)
+  opt_state = _once((setup.program_key(), "opt_state"), lambda: jax.jit(
+      setup.tx.init, out_shardings=_shardings(setup.state_shapes.opt_state)))(trainable)
   state = TrainState(step=jnp.zeros((), jnp.int32), params=trainable, opt_state=opt_state,
                      rng=jax.random.key_data(rng), bad_step=jnp.full((), -1, jnp.int32),
                      bad_terms=jnp.zeros((len(task.terms),), bool))
@@ -267,9 +291,8 @@ _KEEP_COMPILED = 4  # two runs of two stages
 def compiled_train_step(setup: Setup, stage: str, batch_shapes: dict[str, Any]):
   """`jit_train_step` lowered on the setup's shapes and compiled, or the one compiled before."""
   trees = (setup.state_shapes, setup.frozen_shapes, batch_shapes)
-  key = (setup.task, setup.optim, setup.total_steps, setup.mesh, stage,
-         tuple(sorted(setup.labels.items())),
-         *((jax.tree.structure(t), tuple(jax.tree.leaves(t))) for t in trees))
+  key = (setup.program_key(), stage, jax.tree.structure(batch_shapes),
+         tuple(jax.tree.leaves(batch_shapes)))
   if key not in _COMPILED_STEPS:
     if len(_COMPILED_STEPS) >= _KEEP_COMPILED:
       del _COMPILED_STEPS[next(iter(_COMPILED_STEPS))]  # the oldest

@@ -562,6 +562,29 @@ def test_frozen_parameters_cost_no_backward():
   assert cost["trained"] - cost["frozen"] > 1.5 * ground_forward, (cost, ground_forward)
 
 
+def test_a_second_setup_of_a_config_traces_no_initialiser_again():
+  """A run's initialisers (the random base, the params built from it, the AdamW moments) are
+  traced once per setup in a process, as its steps are: a resume or a sweep's next run of the
+  same model traces nothing again (JAX says each trace it makes), and still draws its seed."""
+  traced = []
+  listen = lambda event, secs, **info: traced.append(info.get("fun_name")) if (
+      event == "/jax/core/compile/jaxpr_trace_duration") else None
+  runs = []
+  for seed in (0, 0, 1):
+    config = smoke(seed=seed, total_steps=7)  # a setup no other test here builds first
+    setup = trainer.make_setup(config, int(config.total_steps))
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+      runs.append(jax.tree.map(np.asarray, trainer.init_state(setup, config)))
+    finally:
+      jax.monitoring.unregister_event_duration_listener(listen)
+    first = len(traced) if len(runs) == 1 else first
+  assert first >= 3 and len(traced) == first, traced[first:]
+  jax.tree.map(np.testing.assert_array_equal, runs[0], runs[1])
+  kernel = lambda run: run[0].params["satellite"]["encoder"]["patch_embed"]["proj"]["kernel"]
+  assert not np.array_equal(kernel(runs[0]), kernel(runs[2]))
+
+
 def test_the_step_updates_parameters_and_moments_in_place():
   """The jitted step's only trainable-sized temporaries are the gradients: parameters and AdamW
   moments are written over their donated buffers (no new state held beside the old to select
