@@ -1,8 +1,8 @@
 """satjax.sweep: every run's config fails early, printed commands rebuild the same configs, and a
 tiny real sweep trains, summarizes and, run again, redoes nothing.
 
-The real sweep trains two runs of the synthetic smoke config, two and three steps of stage 1 (one
-of them the nocorrection ablation, of another seed).
+The real sweep trains two runs of the synthetic smoke config, two steps of stage 1 each, of two
+seeds: one model, so the second run compiles nothing the first did not.
 """
 
 import json
@@ -188,9 +188,7 @@ def test_a_tiny_sweep_trains_summarizes_and_resumes_without_redoing(tmp_path, mo
   common = {"eval.protocols": ("localization",), "mesh_shape": (1, 1), "total_steps": 2}
   spec = write_sweep(tmp_path / "sweep.py", [
       dict(name="a", config="configs/synthetic.py:smoke", overrides=common),
-      # w/o Correction, 3 steps: stage 1 is [0, 2), and stage 2 would train nothing: b ends at 2
-      dict(name="b", config="configs/synthetic.py:smoke,ablation=nocorrection",
-           overrides={**common, "seed": 1, "total_steps": 3})])
+      dict(name="b", config="configs/synthetic.py:smoke", overrides={**common, "seed": 1})])
   workdir = tmp_path / "runs"
   sweep.run_sweep(spec, str(workdir))
 

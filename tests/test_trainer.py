@@ -579,7 +579,8 @@ def test_a_second_setup_of_a_config_traces_no_initialiser_again():
     finally:
       jax.monitoring.unregister_event_duration_listener(listen)
     first = len(traced) if len(runs) == 1 else first
-  assert first >= 3 and len(traced) == first, traced[first:]
+  assert {"build", "init_fn"} <= set(traced)  # what only this setup had to trace
+  assert len(traced) == first, traced[first:]
   jax.tree.map(np.testing.assert_array_equal, runs[0], runs[1])
   kernel = lambda run: run[0].params["satellite"]["encoder"]["patch_embed"]["proj"]["kernel"]
   assert not np.array_equal(kernel(runs[0]), kernel(runs[2]))
