@@ -419,14 +419,25 @@ def test_a_process_killed_while_saving_resumes_from_the_previous_checkpoint(stra
                checkpoint_params(workdir, 4)[0])
 
 
-def test_a_non_finite_loss_stops_naming_the_step_and_keeps_the_last_checkpoint(tmp_path):
-  # A learning rate that blows the parameters up after the first update.
-  config = smoke(**{"optim.groups.metric.learning_rate": 1e30, "log_every_steps": 1})
-  with pytest.raises(FloatingPointError, match=r"non-finite (loss|gradient) at step \d") as info:
+class HugeDepth(CorruptSynthetic):
+  """Depth maps from the third record on 1e30 times too far: finite, so the pipeline passes them,
+  but the scale loss of the batch they are in overflows (a corrupt file can do that)."""
+
+  def __getitem__(self, index):
+    sample = self._source[index]
+    return {**sample, "depth": sample["depth"] * np.float32(1e30)} if index >= 2 else sample
+
+
+def test_a_non_finite_loss_stops_naming_the_step_and_keeps_the_last_checkpoint(tmp_path,
+                                                                             monkeypatch):
+  # The model of the other runs here, so its steps are compiled already.
+  monkeypatch.setitem(sources.KINDS, "synthetic", lambda: HugeDepth)
+  config = smoke(**{"data.shuffle": False})  # the second batch holds records 2 and 3
+  with pytest.raises(FloatingPointError, match=r"non-finite loss at step 1: scale") as info:
     trainer.train_and_evaluate(config, str(tmp_path))
-  assert any(t in str(info.value) for t in trainer.make_task(config).terms + ("gradient",))
-  latest = checkpoint.Checkpointer(tmp_path / "checkpoints").latest_step()
-  params, _ = checkpoint_params(tmp_path, latest)
+  assert "the last checkpoint (step 1) is intact" in str(info.value)
+  assert checkpoint.Checkpointer(tmp_path / "checkpoints").latest_step() == 1
+  params, _ = checkpoint_params(tmp_path, 1)
   assert all(np.isfinite(leaf).all() for leaf in jax.tree.leaves(params))
 
 
