@@ -505,18 +505,6 @@ def test_a_sweep_counts_a_base_run_finished_once_its_export_is_whole(one_device_
     sweep.is_finished(sweep.Run("base", (), other, str(workdir)))
 
 
-def test_one_step_is_the_same_on_a_data_and_fsdp_mesh(one_device_step, tmp_path):
-  # (8, 1), data parallel alone, is test_two_processes_train_like_one's mesh (over two hosts).
-  got = _one_step(tmp_path, (4, 2))
-  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=1e-5), got,
-               one_device_step)
-  # The regex list trains the ground Pi3 here: it moved.
-  init = init_params(base_config((1, 1)))["ground"]
-  moved = [not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(got["ground"]),
-                                                     jax.tree.leaves(init))]
-  assert sum(moved) > len(moved) // 2
-
-
 TWO_PROCESSES = textwrap.dedent("""
     import os, sys, time
     os.environ["XLA_FLAGS"] += " --xla_force_host_platform_device_count=4"
@@ -528,11 +516,13 @@ TWO_PROCESSES = textwrap.dedent("""
       compile = jax.stages.Lowered.compile
       jax.stages.Lowered.compile = lambda *a, **k: (compile(*a, **k), time.sleep(35))[0]
     from tests.test_trainer import base_config
-    trainer.train_and_evaluate(base_config((8, 1)), sys.argv[2])
+    trainer.train_and_evaluate(base_config((4, 2)), sys.argv[2])
 """)
 
 
-def test_two_processes_train_like_one(one_device_step, tmp_path):
+def test_two_processes_on_a_data_and_fsdp_mesh_train_like_one(one_device_step, tmp_path):
+  """A (4, 2) mesh over two hosts of 4 devices: the data axis across them, the fsdp axis within;
+  one step of the base (the ground Pi3 trained) equals the one-device step."""
   with socket.socket() as s:
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
@@ -550,6 +540,11 @@ def test_two_processes_train_like_one(one_device_step, tmp_path):
   got = jax.tree.map(np.asarray, ckpt.restore_params(1, target)[0])
   jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=1e-5), got,
                one_device_step)
+  # The regex list trains the ground Pi3 here: it moved.
+  init = init_params(base_config((1, 1)))["ground"]
+  moved = [not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(got["ground"]),
+                                                     jax.tree.leaves(init))]
+  assert sum(moved) > len(moved) // 2
 
 
 def test_frozen_parameters_cost_no_backward():
