@@ -207,6 +207,20 @@ def _shardings(shapes: Any) -> Any:
   return jax.tree.map(lambda s: s.sharding, shapes)
 
 
+# The jitted initialisers of the last few setups, by Setup.program_key (see `_pi3_init`).
+_INITIALISERS: dict[tuple, Any] = {}
+_KEEP_INITIALISERS = 16  # the four kinds (base, params, frozen params, moments) of four setups
+
+
+def _once(key: tuple, make) -> Any:
+  """make() the first time `key` is asked for, the same object after (while kept)."""
+  if key not in _INITIALISERS:
+    if len(_INITIALISERS) >= _KEEP_INITIALISERS:
+      del _INITIALISERS[next(iter(_INITIALISERS))]  # the oldest
+    _INITIALISERS[key] = make()
+  return _INITIALISERS[key]
+
+
 def load_base(setup: Setup, config: ml_collections.ConfigDict) -> Any:
   """The base Pi3's params, placed with the mesh's shardings: config.init.pi3_checkpoint's, or
   drawn from config.seed without one."""
@@ -216,18 +230,6 @@ def load_base(setup: Setup, config: ml_collections.ConfigDict) -> Any:
   draw = _once((setup.program_key(), "base"), lambda: jax.jit(
       _pi3_init(setup.task), out_shardings=_shardings(setup.param_shapes["ground"])))
   return draw(jax.random.key(config.seed))
-
-
-_INITIALISERS: dict[tuple, Any] = {}
-
-
-def _once(key: tuple, make) -> Any:
-  """make(), made once for `key` among the last few keys asked for (see `_pi3_init`)."""
-  if key not in _INITIALISERS:
-    if len(_INITIALISERS) >= 3 * _KEEP_COMPILED:
-      del _INITIALISERS[next(iter(_INITIALISERS))]  # the oldest
-    _INITIALISERS[key] = make()
-  return _INITIALISERS[key]
 
 
 def init_params(setup: Setup, config: ml_collections.ConfigDict, trainable: bool = True,
