@@ -583,12 +583,15 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
     for name, run in runs.items():
       results[name][source_name] = run.result()
     runs_of[source_name] = runs
-    if jax.process_index() == 0 and pictures is not None:
-      draw_pictures(os.path.join(out_dir, "pictures", source_name), config, *pictures)
+    if pictures is not None:  # (on every host or none: they read as many batches)
+      folder = os.path.join(out_dir, "pictures", source_name)
+      _on_host_0(f"drawing the pictures in {folder}",
+                 lambda: draw_pictures(folder, config, *pictures))
   for pool, members in pooled.items():
     for name in protocols:
       results[name][pool] = PROTOCOLS[name].pooled([runs_of[m][name] for m in members]).result()
-  if jax.process_index() == 0:
+
+  def write_tables():
     os.makedirs(out_dir, exist_ok=True)
     for name in protocols:
       with open(os.path.join(out_dir, f"{name}.json"), "w") as f:
@@ -596,6 +599,8 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
                   allow_nan=False)
       with open(os.path.join(out_dir, f"{name}.md"), "w") as f:
         f.write(markdown_table(name, results[name]))
+
+  _on_host_0(f"writing the tables in {out_dir}", write_tables)
   return results
 
 
@@ -704,6 +709,24 @@ def _hosts_where(flag: bool) -> list[int]:
   from jax.experimental import multihost_utils
   flags = np.asarray(multihost_utils.process_allgather(np.int32(flag))).reshape(-1)
   return np.flatnonzero(flags).tolist()
+
+
+def _on_host_0(what: str, fn) -> None:
+  """fn() on process 0, then every host hears whether it failed (a collective: every host calls
+  it). Process 0 raises its error, the others a RuntimeError saying what failed, instead of going
+  on into the next collective (the next source's, or a training step's) and waiting there until
+  JAX's coordinator aborts them."""
+  error = None
+  if jax.process_index() == 0:
+    try:
+      fn()
+    except Exception as e:  # raised below, once every host knows
+      error = e
+  failed = _hosts_where(error is not None)
+  if error is not None:
+    raise error
+  if failed:
+    raise RuntimeError(f"{what} failed on host 0 (its log says why)")
 
 
 def _host_rows(pred: dict) -> dict:

@@ -485,13 +485,18 @@ TWO_HOSTS_READING = textwrap.dedent("""
         read.append(counted(b))
     except Exception as e:
       print("STOPPED", json.dumps([read, type(e).__name__, str(e)]))
+    try:  # what process 0 alone does (pictures, tables) failing there
+      evaluate._on_host_0("drawing", lambda: open("/nonexistent/sample0.png", "wb"))
+    except Exception as e:
+      print("HOST0", json.dumps([type(e).__name__, str(e)]))
 """)
 
 
 def test_two_real_hosts_read_every_record_once_and_stop_together():
   """Host 0 reads records 0, 2, 4 and host 1 records 1, 3, then a batch of padding. Where host 1
   cannot read record 3, both stop at that batch: host 0 would otherwise go on into the predict's
-  collectives and wait there for host 1 until JAX's coordinator aborted both. (That the first
+  collectives and wait there for host 1 until JAX's coordinator aborted both. What host 0 alone
+  does failing (pictures, tables) stops host 1 too. (That the first
   read's gather also lets a host compile 35 s late, past gloo's 30 s, was tried by hand: a test
   of it would sleep 35 s.)"""
   with socket.socket() as s:
@@ -510,8 +515,8 @@ def test_two_real_hosts_read_every_record_once_and_stop_together():
   for p, out in zip(procs, outs):
     assert p.returncode == 0, out[-3000:]
     lines = {line.split(" ", 1)[0]: json.loads(line.split(" ", 1)[1])
-             for line in out.splitlines() if line.startswith(("READ ", "STOPPED "))}
-    assert "STOPPED" in lines, out[-3000:]
+             for line in out.splitlines() if line.startswith(("READ ", "STOPPED ", "HOST0 "))}
+    assert "STOPPED" in lines and "HOST0" in lines, out[-3000:]
     said.append(lines)
   assert [s["READ"] for s in said] == [[[0], [2], [4]], [[1], [3], []]]
   (read0, kind0, message0), (read1, kind1, message1) = (s["STOPPED"] for s in said)
@@ -520,6 +525,8 @@ def test_two_real_hosts_read_every_record_once_and_stop_together():
   assert kind0 == "RuntimeError" and message0 == (
       f"eval source {SOURCE!r}: host(s) [1] could not read a record of their shard (their log "
       "names it)")
+  assert said[0]["HOST0"][0] == "FileNotFoundError" and "/nonexistent" in said[0]["HOST0"][1]
+  assert said[1]["HOST0"] == ["RuntimeError", "drawing failed on host 0 (its log says why)"]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -912,10 +919,19 @@ def test_in_process_evaluation_matches_eval_py_and_scores_a_prediction_file(eval
   config.eval.baselines = {"Other": path}
   reads, read = [], evaluate._read_npz
   monkeypatch.setattr(evaluate, "_read_npz", lambda *a: reads.append(a) or read(*a))
+  host_0, on_host_0 = [], evaluate._on_host_0
+  monkeypatch.setattr(evaluate, "_on_host_0", lambda what, fn: (host_0.append(what),
+                                                               on_host_0(what, fn)))
   protocols = tuple(evaluate.PROTOCOLS)
   files = evaluate.check_config(config, protocols, mesh)  # as eval.py: checked before restoring
   results = evaluate.evaluate(config, params, str(tmp_path), protocols, step, mesh, files)
   assert len(reads) == 1  # checked and used: a large file is read once
+  # What process 0 alone does, every host told whether it failed (two hosts: test above).
+  eval_dir = tmp_path / "eval"
+  assert host_0 == [f"drawing the pictures in {eval_dir / 'pictures' / SOURCE}",
+                    f"writing the tables in {eval_dir}"]
+  assert list((eval_dir / "pictures" / SOURCE).glob("*.png"))
+  assert (eval_dir / "ablation.md").exists()
   for name, by_source in results.items():  # the synthetic world has dense depth: all defined
     for row, values in by_source[SOURCE].items():
       assert all(math.isfinite(v) for v in values.values()), (name, row, values)
