@@ -496,9 +496,8 @@ def test_two_real_hosts_read_every_record_once_and_stop_together():
   """Host 0 reads records 0, 2, 4 and host 1 records 1, 3, then a batch of padding. Where host 1
   cannot read record 3, both stop at that batch: host 0 would otherwise go on into the predict's
   collectives and wait there for host 1 until JAX's coordinator aborted both. What host 0 alone
-  does failing (pictures, tables) stops host 1 too. (That the first
-  read's gather also lets a host compile 35 s late, past gloo's 30 s, was tried by hand: a test
-  of it would sleep 35 s.)"""
+  does failing (pictures, tables) stops host 1 too. (That the first read's gather also lets a
+  host compile 35 s late, past gloo's 30 s, was tried by hand: a test of it would sleep 35 s.)"""
   with socket.socket() as s:
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]

@@ -575,7 +575,7 @@ def test_a_second_setup_of_a_config_traces_no_initialiser_again():
   traced = []
   listen = lambda event, secs, **info: traced.append(info.get("fun_name")) if (
       event == "/jax/core/compile/jaxpr_trace_duration") else None
-  runs = []
+  runs, counts = [], []
   for seed in (0, 0, 1):
     config = smoke(seed=seed, total_steps=7)  # a setup no other test here builds first
     setup = trainer.make_setup(config, int(config.total_steps))
@@ -584,9 +584,9 @@ def test_a_second_setup_of_a_config_traces_no_initialiser_again():
       runs.append(jax.tree.map(np.asarray, trainer.init_state(setup, config)))
     finally:
       jax.monitoring.unregister_event_duration_listener(listen)
-    first = len(traced) if len(runs) == 1 else first
+    counts.append(len(traced))
   assert {"build", "init_fn"} <= set(traced)  # what only this setup had to trace
-  assert len(traced) == first, traced[first:]
+  assert counts[0] == counts[-1], traced[counts[0]:]
   jax.tree.map(np.testing.assert_array_equal, runs[0], runs[1])
   kernel = lambda run: run[0].params["satellite"]["encoder"]["patch_embed"]["proj"]["kernel"]
   assert not np.array_equal(kernel(runs[0]), kernel(runs[2]))
