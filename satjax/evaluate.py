@@ -683,16 +683,9 @@ def _host_batches(name: str, source, data_config):
   # Under its name: the pipeline's errors name it (a bare source would be 'source').
   batches, last = iter(pipeline.build_dataset({name: source}, data_config)), None
   for _ in range(count):
-    try:
-      batch, error = next(batches, None), None
-    except Exception as e:  # raised below, once every host knows
-      batch, error = None, e
-    failed = _hosts_where(error is not None)
-    if error is not None:
-      raise error
-    if failed:
-      raise RuntimeError(f"eval source {name!r}: host(s) {failed} could not read a record of "
-                         "their shard (their log names it)")
+    batch = _together(lambda: next(batches, None), lambda failed: (
+        f"eval source {name!r}: host(s) {failed} could not read a record of their shard (their "
+        "log names it)"))
     if batch is None:
       if last is None:
         raise ValueError(f"eval source {name!r}: no readable sample on host {jax.process_index()}")
@@ -711,22 +704,28 @@ def _hosts_where(flag: bool) -> list[int]:
   return np.flatnonzero(flags).tolist()
 
 
-def _on_host_0(what: str, fn) -> None:
-  """fn() on process 0, then every host hears whether it failed (a collective: every host calls
-  it). Process 0 raises its error, the others a RuntimeError saying what failed, instead of going
-  on into the next collective (the next source's, or a training step's) and waiting there until
-  JAX's coordinator aborts them."""
-  error = None
-  if jax.process_index() == 0:
+def _together(fn, says, on_host_0_only: bool = False) -> Any:
+  """fn()'s value, where every host hears whether it raised (a collective: every host calls it):
+  the host it raised on raises it, the others a RuntimeError of says(the failed hosts), instead of
+  going on into the next collective (the predict's, the next source's, a training step's) and
+  waiting there until JAX's coordinator aborts them."""
+  value, error = None, None
+  if not on_host_0_only or jax.process_index() == 0:
     try:
-      fn()
+      value = fn()
     except Exception as e:  # raised below, once every host knows
       error = e
   failed = _hosts_where(error is not None)
   if error is not None:
     raise error
   if failed:
-    raise RuntimeError(f"{what} failed on host 0 (its log says why)")
+    raise RuntimeError(says(failed))
+  return value
+
+
+def _on_host_0(what: str, fn) -> None:
+  """fn() on process 0 alone (pictures, tables), every host stopping if it raised."""
+  _together(fn, lambda _: f"{what} failed on host 0 (its log says why)", on_host_0_only=True)
 
 
 def _host_rows(pred: dict) -> dict:
