@@ -207,18 +207,23 @@ def _shardings(shapes: Any) -> Any:
   return jax.tree.map(lambda s: s.sharding, shapes)
 
 
+def _kept(cache: dict, keep: int, key: tuple, make) -> Any:
+  """cache[key], made by make() the first time it is asked for; beyond `keep` keys the oldest
+  goes."""
+  if key not in cache:
+    if len(cache) >= keep:
+      del cache[next(iter(cache))]
+    cache[key] = make()
+  return cache[key]
+
+
 # The jitted initialisers of the last few setups, by Setup.program_key (see `_pi3_init`).
 _INITIALISERS: dict[tuple, Any] = {}
 _KEEP_INITIALISERS = 16  # the four kinds (base, params, frozen params, moments) of four setups
 
 
 def _once(key: tuple, make) -> Any:
-  """make() the first time `key` is asked for, the same object after (while kept)."""
-  if key not in _INITIALISERS:
-    if len(_INITIALISERS) >= _KEEP_INITIALISERS:
-      del _INITIALISERS[next(iter(_INITIALISERS))]  # the oldest
-    _INITIALISERS[key] = make()
-  return _INITIALISERS[key]
+  return _kept(_INITIALISERS, _KEEP_INITIALISERS, key, make)
 
 
 def load_base(setup: Setup, config: ml_collections.ConfigDict) -> Any:
@@ -295,11 +300,8 @@ def compiled_train_step(setup: Setup, stage: str, batch_shapes: dict[str, Any]):
   trees = (setup.state_shapes, setup.frozen_shapes, batch_shapes)
   key = (setup.program_key(), stage, jax.tree.structure(batch_shapes),
          tuple(jax.tree.leaves(batch_shapes)))
-  if key not in _COMPILED_STEPS:
-    if len(_COMPILED_STEPS) >= _KEEP_COMPILED:
-      del _COMPILED_STEPS[next(iter(_COMPILED_STEPS))]  # the oldest
-    _COMPILED_STEPS[key] = jit_train_step(setup, stage, batch_shapes).lower(*trees).compile()
-  return _COMPILED_STEPS[key]
+  return _kept(_COMPILED_STEPS, _KEEP_COMPILED, key,
+               lambda: jit_train_step(setup, stage, batch_shapes).lower(*trees).compile())
 
 
 def first_batch(config: ml_collections.ConfigDict, mesh: jax.sharding.Mesh
