@@ -107,7 +107,10 @@ class Checkpointer:
 
   def __init__(self, directory: str | os.PathLike, keep: int = 2, keep_steps: Sequence[int] = (),
                read_only: bool = False):
-    """read_only: for evaluation: writes nothing, not even a missing folder."""
+    """read_only: for readers (evaluation, a sweep asking what is done): writes nothing, not even
+    a missing folder, nor deletes a torn save's folder: a writable one starts that deletion in the
+    background, and two at once on one folder race (the second fails on what the first removed).
+    """
     policy = pp.AnyPreservationPolicy([pp.LatestN(max(int(keep), 1)),
                                        pp.CustomSteps([int(s) for s in keep_steps])])
     options = ocp.CheckpointManagerOptions(preservation_policy=policy,

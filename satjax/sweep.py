@@ -174,7 +174,9 @@ def is_finished(run: Run) -> bool:
   directory = os.path.join(run.workdir, "checkpoints")
   if not os.path.isdir(directory):
     return False
-  ckpt = checkpoint.Checkpointer(directory)
+  # Read-only: a writable one would start deleting a torn save's folder in the background,
+  # racing the cleanup of the training run that follows it.
+  ckpt = checkpoint.Checkpointer(directory, read_only=True)
   step = ckpt.latest_step()
   saved = None if step is None else ckpt.meta(step)
   ckpt.close()

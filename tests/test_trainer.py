@@ -10,10 +10,12 @@ import importlib
 import json
 import os
 import pathlib
+import shutil
 import socket
 import subprocess
 import sys
 import textwrap
+import time
 
 import jax
 import jax.numpy as jnp
@@ -46,7 +48,7 @@ def smoke(**overrides):
 
 
 def checkpoint_params(workdir, step):
-  ckpt = checkpoint.Checkpointer(os.path.join(workdir, "checkpoints"))
+  ckpt = checkpoint.Checkpointer(os.path.join(workdir, "checkpoints"), read_only=True)
   params, meta = ckpt.restore_params(step)
   ckpt.close()
   return jax.tree.map(np.asarray, params), meta
@@ -161,7 +163,7 @@ def test_resume_is_bit_identical(straight, tmp_path, monkeypatch):
   workdir, _ = straight
   with_corrupt_records(monkeypatch)
   trainer.train_and_evaluate(smoke(**SKIPPING), str(tmp_path), stop_after=2)
-  assert checkpoint.Checkpointer(tmp_path / "checkpoints").latest_step() == 2
+  assert checkpoint.Checkpointer(tmp_path / "checkpoints", read_only=True).latest_step() == 2
   with pytest.raises(ValueError, match=r"config.optim.groups.metric.learning_rate = 0.0\d+ there, "
                                        r"1.0 now"):
     trainer.train_and_evaluate(
@@ -412,7 +414,7 @@ def test_a_process_killed_while_saving_resumes_from_the_previous_checkpoint(stra
   run = subprocess.run([sys.executable, "-c", KILL_DURING_SAVE.format(repo=str(REPO)),
                         str(tmp_path)], env=env, capture_output=True, text=True, timeout=600)
   assert run.returncode == 17, run.stderr[-3000:]
-  latest = checkpoint.Checkpointer(tmp_path / "checkpoints").latest_step()
+  latest = checkpoint.Checkpointer(tmp_path / "checkpoints", read_only=True).latest_step()
   assert latest in (2, 3)  # 3 only if the write had finished; a torn one is never "latest"
   trainer.train_and_evaluate(smoke(**SKIPPING), str(tmp_path))
   jax.tree.map(np.testing.assert_array_equal, checkpoint_params(tmp_path, 4)[0],
@@ -436,7 +438,7 @@ def test_a_non_finite_loss_stops_naming_the_step_and_keeps_the_last_checkpoint(t
   with pytest.raises(FloatingPointError, match=r"non-finite loss at step 1: scale") as info:
     trainer.train_and_evaluate(config, str(tmp_path))
   assert "the last checkpoint (step 1) is intact" in str(info.value)
-  assert checkpoint.Checkpointer(tmp_path / "checkpoints").latest_step() == 1
+  assert checkpoint.Checkpointer(tmp_path / "checkpoints", read_only=True).latest_step() == 1
   params, _ = checkpoint_params(tmp_path, 1)
   assert all(np.isfinite(leaf).all() for leaf in jax.tree.leaves(params))
 
@@ -446,7 +448,7 @@ def test_the_non_finite_message_says_when_no_checkpoint_exists_yet(tmp_path):
   state = trainer.TrainState(step=jnp.int32(1), params={}, opt_state={},
                              rng=jnp.zeros(2, jnp.uint32), bad_step=jnp.int32(0),
                              bad_terms=jnp.ones(len(task.terms), bool))
-  ckpt = checkpoint.Checkpointer(tmp_path / "checkpoints")
+  ckpt = checkpoint.Checkpointer(tmp_path / "checkpoints", read_only=True)
   with pytest.raises(FloatingPointError, match="step 0: .*no checkpoint had been written yet"):
     trainer._check_finite(state, task, ckpt)
   ckpt.close()
@@ -471,7 +473,7 @@ def _one_step(workdir, mesh_shape):
   config = base_config(mesh_shape)
   trainer.train_and_evaluate(config, str(workdir))
   target = trainer.make_setup(base_config((1, 1)), 1).state_shapes.params  # restored on 1 device
-  ckpt = checkpoint.Checkpointer(os.path.join(workdir, "checkpoints"))
+  ckpt = checkpoint.Checkpointer(os.path.join(workdir, "checkpoints"), read_only=True)
   params, _ = ckpt.restore_params(1, target)
   ckpt.close()
   return jax.tree.map(np.asarray, params)
@@ -499,6 +501,16 @@ def test_a_sweep_counts_a_base_run_finished_once_its_export_is_whole(one_device_
     assert not sweep.is_finished(run)
   finally:
     cut_short.rename(params)
+  # A training save torn by a kill: asking reads, and leaves its folder to the run that resumes
+  # (a second deletion of it at once, started by a writable reader, raced the run's and failed).
+  torn = workdir / "checkpoints" / "7.orbax-checkpoint-tmp" / "params"
+  torn.mkdir(parents=True)
+  try:
+    assert sweep.is_finished(run)
+    time.sleep(1)  # a deletion in the background would have run by now
+    assert torn.is_dir()
+  finally:
+    shutil.rmtree(torn.parent, ignore_errors=True)
   other = base_config((1, 1))
   other.seed = 3
   with pytest.raises(trainer.RunMismatchError, match=r"config.seed = 0 there, 3 now"):
@@ -536,7 +548,7 @@ def test_two_processes_on_a_data_and_fsdp_mesh_train_like_one(one_device_step, t
   for p, out in zip(procs, outs):
     assert p.returncode == 0, out[-3000:]
   target = trainer.make_setup(base_config((1, 1)), 1).state_shapes.params
-  ckpt = checkpoint.Checkpointer(tmp_path / "run" / "checkpoints")
+  ckpt = checkpoint.Checkpointer(tmp_path / "run" / "checkpoints", read_only=True)
   got = jax.tree.map(np.asarray, ckpt.restore_params(1, target)[0])
   jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=1e-5), got,
                one_device_step)
