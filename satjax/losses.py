@@ -407,7 +407,9 @@ def pi3_loss(pred_local_points: jnp.ndarray, pred_c2w: jnp.ndarray, gt_world_poi
   poses = poses.at[..., :3, 3].divide(nf[:, None, None])
   gt_local = geometry.transform_points(geometry.invert_pose(poses), gt_pts)  # (B, N, H, W, 3)
   # Prediction to unit mean norm of its valid local points.
-  nf_pred = _mean_valid_norm(pred_local_points, gt_valid)
+  # A sample without a valid pixel (padding, or no depth) keeps its scale: 0 / 0 would send NaN
+  # into its camera pairs and, through the masks' zero cotangents, into every gradient.
+  nf_pred = jnp.where(has, _mean_valid_norm(pred_local_points, gt_valid), 1)
   pred_pts = pred_local_points / nf_pred[:, None, None, None, None]
   pred_poses = pred_c2w.at[..., :3, 3].divide(nf_pred[:, None, None])
 

@@ -458,6 +458,40 @@ def test_pi3_loss_padded_views_change_nothing(fx):
     close(float(got[key]), float(want[key]), rtol=1e-5, atol=1e-7, err_msg=key)
 
 
+def test_pi3_loss_a_padded_sample_changes_nothing_not_even_the_gradients(fx):
+  # A padded sample (the trainer's view_mask is False on all its views) holds no valid pixel: the
+  # loss, and every gradient, must be those of the batch without it. Its prediction's mean norm
+  # is 0 / 0: a NaN of it, times the masks' zero cotangents, would reach every weight of Pi3.
+  pred, pred_c2w, gt, valid, gt_c2w = _pi3_inputs(fx, jnp.float32)
+  b, n = pred.shape[:2]
+  extra = lambda a: jnp.concatenate([a, a[:1]])  # one more sample, a copy of the first
+  vm = jnp.ones((b + 1, n), bool).at[b].set(False)
+
+  def loss(p, c, args):
+    return losses.pi3_loss(p, c, *args)
+
+  want_args = (gt, valid, gt_c2w, jnp.ones(b, bool))
+  args = (extra(gt), extra(valid), extra(gt_c2w), jnp.ones(b + 1, bool), 4096, vm)
+  want_total, want = loss(pred, pred_c2w, want_args)
+  got_total, got = loss(extra(pred), extra(pred_c2w), args)
+  close(float(got_total), float(want_total), rtol=1e-5)
+  for key in ("local_pts_loss", "normal_loss", "trans_loss", "rot_loss"):
+    close(float(got[key]), float(want[key]), rtol=1e-5, atol=1e-7, err_msg=key)
+  grad = lambda p, c, a: jax.grad(lambda p, c: loss(p, c, a)[0], argnums=(0, 1))(p, c)
+  want_grads = grad(pred, pred_c2w, want_args)
+  got_grads = grad(extra(pred), extra(pred_c2w), args)
+  for name, g, w in zip(("points", "poses"), got_grads, want_grads):
+    assert np.isfinite(np.asarray(g)).all(), name
+    close(np.asarray(g[:b]), np.asarray(w), rtol=1e-4, atol=1e-8, err_msg=name)
+    assert not np.asarray(g[b:]).any(), name
+  # A real sample without depth (its views real, no valid pixel): finite too, value and gradient.
+  no_depth = (extra(gt), extra(valid).at[b].set(False), extra(gt_c2w), jnp.ones(b + 1, bool))
+  total, _ = loss(extra(pred), extra(pred_c2w), no_depth)
+  assert np.isfinite(float(total))
+  for name, g in zip(("points", "poses"), grad(extra(pred), extra(pred_c2w), no_depth)):
+    assert np.isfinite(np.asarray(g)).all(), name
+
+
 def test_pi3_loss_gradients_are_finite_with_invalid_pixels(fx):
   # Invalid pixels hold GT points at 0, so their normals are 0: the masked terms must not send a
   # NaN gradient back (jnp's norm has one at 0; torch's does not).
