@@ -367,7 +367,8 @@ def pi3_loss(pred_local_points: jnp.ndarray, pred_c2w: jnp.ndarray, gt_world_poi
   prediction is divided by the mean norm of its valid *local* points. A per-sample L1 scale S
   (`beta_hat` on `align_res` nearest-resampled valid points, weights 1 / max(z, 0.1 mean z)) aligns
   the prediction; the camera term compares all ordered relative poses inv(P_i) P_j (i != j), with
-  predicted translations times S: 100 Huber_0.1(t) + mean clamped geodesic(R).
+  predicted translations times S: 100 Huber_0.1(t) + mean clamped geodesic(R). A sample without a
+  valid pixel has no scale on either side: its rotations count, its translations do not.
 
   With `conf` (the confidence logits), Pi3's confidence term joins the total with weight 0.05:
   binary cross-entropy towards "this pixel's weighted point error is below `conf_threshold`" on
@@ -442,8 +443,11 @@ def pi3_loss(pred_local_points: jnp.ndarray, pred_c2w: jnp.ndarray, gt_world_poi
   rp, rg = rel(pred_poses), rel(poses)
   pairs = ~jnp.eye(n, dtype=bool) & view_mask[:, :, None] & view_mask[:, None, :]  # (B, N, N)
   n_pairs = jnp.maximum(pairs.sum(), 1).astype(dt)  # no pair (one view): both terms are 0
+  # Translations only where a valid pixel gave both sides a scale (else Pi3 units vs metres).
+  t_pairs = pairs & has[:, None, None]
   t_err = huber(rp[..., :3, 3] - rg[..., :3, 3], 0.1, reduction="none")  # (B, N, N, 3)
-  trans_loss = jnp.where(pairs[..., None], t_err, 0).sum() / (3 * n_pairs)
+  trans_loss = (jnp.where(t_pairs[..., None], t_err, 0).sum()
+                / (3 * jnp.maximum(t_pairs.sum(), 1).astype(dt)))
   r_err = geodesic_angle_clamped(rp[..., :3, :3], rg[..., :3, :3])  # (B, N, N)
   rot_loss = jnp.where(pairs, r_err, 0).sum() / n_pairs
   point_loss = local_pts_loss + normal_loss

@@ -484,10 +484,14 @@ def test_pi3_loss_a_padded_sample_changes_nothing_not_even_the_gradients(fx):
     assert np.isfinite(np.asarray(g)).all(), name
     close(np.asarray(g[:b]), np.asarray(w), rtol=1e-4, atol=1e-8, err_msg=name)
     assert not np.asarray(g[b:]).any(), name
-  # A real sample without depth (its views real, no valid pixel): finite too, value and gradient.
+  # A real sample without depth (its views real, no valid pixel): finite too, value and gradient,
+  # and no translation term (no scale relates its prediction to metres); its rotations count.
   no_depth = (extra(gt), extra(valid).at[b].set(False), extra(gt_c2w), jnp.ones(b + 1, bool))
-  total, _ = loss(extra(pred), extra(pred_c2w), no_depth)
+  total, terms = loss(extra(pred), extra(pred_c2w), no_depth)
   assert np.isfinite(float(total))
+  close(float(terms["trans_loss"]), float(want["trans_loss"]), rtol=1e-5, atol=1e-7)
+  _, with_depth = loss(extra(pred), extra(pred_c2w), args[:4])
+  close(float(terms["rot_loss"]), float(with_depth["rot_loss"]), rtol=1e-6)
   for name, g in zip(("points", "poses"), grad(extra(pred), extra(pred_c2w), no_depth)):
     assert np.isfinite(np.asarray(g)).all(), name
 
