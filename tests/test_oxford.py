@@ -275,6 +275,23 @@ def test_corrupt_ground_image(broken):
     src[0]
 
 
+def test_a_truncated_map_stops_the_run_instead_of_skipping_every_sample(broken):
+  # The one map serves every sample: were it a BadSampleError, skip_bad_samples would skip them
+  # all (an endless stream never filling a batch), decoding the whole map again for each.
+  from satjax.data import pipeline
+  path = broken / "satellite_map_new.png"
+  data = path.read_bytes()
+  path.write_bytes(data[: len(data) // 2])
+  src = oxford.CrossViewOxford(broken, "val")
+  with pytest.raises(ValueError, match=re.escape(str(path))) as e:
+    src[0]
+  assert not isinstance(e.value, BadSampleError)
+  cfg = pipeline.default_config()
+  cfg.update(batch_size=1, num_epochs=1, skip_bad_samples=True, num_views=1, num_threads=0)
+  with pytest.raises(ValueError, match=re.escape(str(path))):
+    next(iter(pipeline.build_dataset(src, cfg, shard_count=1)))
+
+
 def test_list_line_that_does_not_parse(broken):
   path = broken / "validation.txt"
   lines = path.read_text().splitlines()

@@ -186,8 +186,15 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
 
 @functools.lru_cache(maxsize=2)
 def _read_map(path: str, mtime_ns: int) -> np.ndarray:
+  """The decoded map. A corrupt or truncated one is the dataset's fault, not one sample's: a
+  ValueError, never the BadSampleError that `skip_bad_samples` would skip for every sample (and
+  decode the whole map again for each)."""
   del mtime_ns  # part of the cache key only: a rewritten file is read again
-  return read_image(path)
+  try:
+    return read_image(path)
+  except BadSampleError as e:
+    raise ValueError(f"Cross-View Oxford map {path} cannot be read, so no sample can: "
+                     f"{e}") from None
 
 
 class CrossViewOxford:
