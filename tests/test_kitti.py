@@ -433,6 +433,25 @@ def test_calibration_without_p_rect_02_names_the_file(broken):
     kitti.CrossViewKitti(broken, "test1", depth="none")[0]
 
 
+@pytest.mark.parametrize("field", ["lat", "lon", "yaw"])
+def test_a_field_that_is_not_finite_names_its_file(broken, field):
+  # float() reads 'nan' and 'inf': the sample's poses and lat/lon would be NaN, naming no file.
+  src = kitti.CrossViewKitti(broken, "test1", depth="none")
+  e = src.entries[0]
+  oxts = broken / "raw_data" / e.date / e.drive / "oxts" / "data" / f"{e.frame:010d}.txt"
+  values = oxts.read_text().split()
+  values[kitti.OXTS_FIELDS.index(field)] = "nan"
+  oxts.write_text(" ".join(values) + "\n")
+  with pytest.raises(BadSampleError, match=re.escape(f"oxts file {oxts}: {field} is nan")):
+    src[0]
+  calib = broken / "raw_data" / e.date / "calib_cam_to_cam.txt"
+  lines = [l.replace(l.split()[1], "inf", 1) if l.startswith("P_rect_02:") else l
+           for l in calib.read_text().splitlines()]
+  calib.write_text("\n".join(lines) + "\n")
+  with pytest.raises(ValueError, match=re.escape(f"{calib}: P_rect_02 holds non-finite")):
+    kitti.CrossViewKitti(broken, "test1", depth="none")[0]  # the calibration is read first
+
+
 @pytest.mark.parametrize("word, value", [("num_views", 0), ("num_views", -1), ("view_stride", 0),
                                          ("view_stride", -1), ("satellite_size", 0)])
 def test_counts_below_one_are_refused_naming_the_word(root, word, value):

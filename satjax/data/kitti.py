@@ -45,6 +45,7 @@ DEFAULT_IMAGE_HW = (256, 1024)      # the peers' ground-image size
 OXTS_FIELDS = ("lat", "lon", "alt", "roll", "pitch", "yaw", "vn", "ve", "vf", "vl", "vu", "ax", "ay",
                "az", "af", "al", "au", "wx", "wy", "wz", "wf", "wl", "wu", "pos_accuracy",
                "vel_accuracy", "navstat", "numsats", "posmode", "velmode", "orimode")
+READ_OXTS_FIELDS = (0, 1, 5)        # lat, lon, yaw: the fields a sample reads
 SPLIT_FILES = {"train": "train_files.txt", "test1": "test1_files.txt", "test2": "test2_files.txt"}
 
 LAYOUT = """expected Cross-View KITTI layout (docs/datasets.md, KITTI: files on disk):
@@ -107,6 +108,9 @@ def read_oxts(path) -> np.ndarray:
     raise BadSampleError(f"oxts file {path} holds non-numeric fields") from None
   if values.shape != (len(OXTS_FIELDS),):
     raise BadSampleError(f"oxts file {path} has {values.size} fields, expected {len(OXTS_FIELDS)}")
+  for i in READ_OXTS_FIELDS:  # float() reads 'nan': it would give NaN poses naming no file
+    if not np.isfinite(values[i]):
+      raise BadSampleError(f"oxts file {path}: {OXTS_FIELDS[i]} is {values[i]}, expected finite")
   return values
 
 
@@ -129,6 +133,9 @@ def read_calib(path, required: dict[str, int] | None = None) -> dict[str, np.nda
       raise ValueError(f"calibration file {path} has no {key} entry ({size} numbers)")
     if out[key].size != size:
       raise ValueError(f"calibration file {path}: {key} has {out[key].size} numbers, expected {size}")
+    if not np.all(np.isfinite(out[key])):
+      raise ValueError(f"calibration file {path}: {key} holds non-finite numbers: "
+                       f"{out[key].tolist()}")
   return out
 
 
