@@ -8,6 +8,7 @@ nuscenes_mini), so the same tests run on another root of the same layout. Tolera
 import json
 import math
 import os
+import re
 
 import cv2
 import numpy as np
@@ -608,6 +609,21 @@ def test_missing_satmap_and_tile(copy, version, expected):
   with pytest.raises(BadSampleError, match="satellite sidecar not found") as e:
     src[_index_of(src, token)]
   assert str(side) in str(e.value) and "expected nuScenes layout" in str(e.value)
+
+
+@pytest.mark.parametrize("key, value", [("metres_per_pixel", 0), ("metres_per_pixel", -1.0),
+                                        ("earth_radius_m", 0), ("centre_lat_deg", float("nan")),
+                                        ("metres_per_pixel", None)])
+def test_a_sidecar_number_that_places_nothing_names_the_sidecar(copy, version, expected, key,
+                                                                value):
+  # A radius of 0 put the tile centre on the ego and a negative resolution mirrored the tile,
+  # each a sample that looked fine; a NaN centre read as ground truth outside the tile.
+  token = sorted(expected["samples"])[0]
+  src = nus.NuScenesSource(copy, version)
+  _, side = nus.tile_paths(copy / "satmap", expected["samples"][token]["scene_name"], token)
+  side.write_text(json.dumps({**json.loads(side.read_text()), key: value}))
+  with pytest.raises(BadSampleError, match=re.escape(f"sidecar {side}: {key} is {value!r}")):
+    src[_index_of(src, token)]
 
 
 def test_truncated_table_names_the_file(copy, version):

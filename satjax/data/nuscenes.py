@@ -304,6 +304,24 @@ def tile_paths(satmap_dir: os.PathLike, scene_name: str, sample_token: str):
   return folder / f"{sample_token}.png", folder / f"{sample_token}.json"
 
 
+def _check_sidecar_numbers(meta: dict, side: pathlib.Path) -> None:
+  """BadSampleError naming the sidecar and field unless its numbers can place a point: a
+  metres_per_pixel or earth_radius_m of 0 or < 0 put every pose at the tile centre or mirror it
+  (a sample that looks fine), a NaN centre reads as ground truth outside the tile."""
+  for key, low, high in (("centre_lat_deg", -90.0, 90.0), ("centre_lon_deg", -180.0, 180.0),
+                         ("metres_per_pixel", 0.0, math.inf), ("earth_radius_m", 0.0, math.inf)):
+    value = meta.get(key, EARTH_RADIUS_M)  # only earth_radius_m may be absent
+    try:
+      ok = math.isfinite(float(value)) and low <= float(value) <= high and (
+          low < 0 or float(value) > 0)
+    except (TypeError, ValueError):
+      ok = False
+    if not ok:
+      want = f"in [{low:g}, {high:g}]" if low < 0 else "> 0"
+      raise BadSampleError(f"nuScenes: satellite sidecar {side}: {key} is {value!r}, expected a "
+                           f"finite number {want}")
+
+
 def read_tile(satmap_dir: os.PathLike, scene_name: str, sample_token: str):
   """(image (H, W, 3) uint8 RGB, Tile) of a sample. A missing, unreadable or inconsistent tile is
   a BadSampleError naming the file (the layout too when missing), so the pipeline can skip it."""
@@ -321,6 +339,7 @@ def read_tile(satmap_dir: os.PathLike, scene_name: str, sample_token: str):
     raise BadSampleError(f"nuScenes: satellite sidecar {side}: only north-up tiles are supported")
   if meta["width_px"] != meta["height_px"]:
     raise BadSampleError(f"nuScenes: satellite sidecar {side}: tiles must be square")
+  _check_sidecar_numbers(meta, side)
   image_path = side.parent / meta.get("image", png.name)
   if not image_path.is_file():
     raise BadSampleError(f"nuScenes: satellite tile not found: {image_path} (named by {side})\n{LAYOUT}")
