@@ -420,6 +420,19 @@ def test_a_depth_map_of_another_size_than_its_image_is_refused(broken):
     kitti.CrossViewKitti(broken, "test1", depth="png")[0]
 
 
+def test_an_image_of_another_size_than_its_calibration_is_refused(broken):
+  # P_rect_02 is K of the S_rect_02 grid; scaled from a smaller image's size it came out wrong
+  # by that factor, as did the projected velodyne depth, with no error.
+  e = kitti.CrossViewKitti(broken, "test1", depth="none").entries[0]
+  path = broken / "raw_data" / e.date / e.drive / "image_02" / "data" / f"{e.frame:010d}.png"
+  image = cv2.imread(str(path))
+  h, w = image.shape[:2]
+  cv2.imwrite(str(path), cv2.resize(image, (w // 2, h // 2), interpolation=cv2.INTER_AREA))
+  with pytest.raises(BadSampleError, match=re.escape(f"image {path} is {w // 2}x{h // 2} px, but "
+                                                     "S_rect_02 of") + f".* is {w}x{h}"):
+    kitti.CrossViewKitti(broken, "test1", depth="none")[0]
+
+
 def test_calibration_without_p_rect_02_names_the_file(broken):
   e = kitti.CrossViewKitti(broken, "test1", depth="none").entries[0]
   path = broken / "raw_data" / e.date / "calib_cam_to_cam.txt"

@@ -440,8 +440,16 @@ class CrossViewKitti:
 
     images, depths, ks, poses, sources = [], [], [], [], []
     for f, o in zip(frames, oxts):
-      image = read_image(drive / "image_02" / "data" / f"{f:010d}.png")
+      path = drive / "image_02" / "data" / f"{f:010d}.png"
+      image = read_image(path)
       wh = (image.shape[1], image.shape[0])
+      # P_rect_02 is K of the S_rect_02 grid: an image of another size (one resized on disk)
+      # would get K and the projected depth scaled from the wrong size.
+      rect = calib_cam.get("S_rect_02")
+      if rect is not None and rect.size == 2 and tuple(rect) != wh:
+        raise BadSampleError(f"image {path} is {wh[0]}x{wh[1]} px, but S_rect_02 of "
+                             f"{self.root / 'raw_data' / e.date / 'calib_cam_to_cam.txt'} is "
+                             f"{rect[0]:g}x{rect[1]:g}: P_rect_02 describes that grid")
       images.append(cv2.resize(image, self.image_hw[::-1], interpolation=cv2.INTER_AREA))
       ks.append(intrinsics(calib_cam, wh, self.image_hw, self.peer_compatible_intrinsics))
       d, src = self._depth(e, f, wh, calib_cam, calib_velo)
