@@ -563,7 +563,11 @@ SPOILERS = {1: (_nan_image, "images[1]"), 2: (_scale_255, "images[0]"),
                  "intrinsics"),
             16: (_set("gps_true", lambda s: s["gps_true"] + [5.0, 0.0, 0.0]), "gps_true"),
             17: (_set("lat_lon", np.array([np.nan, 8.4])), "lat_lon"),
-            18: (lambda s: s.pop("lat_lon"), "missing key(s) ['lat_lon']")}
+            18: (lambda s: s.pop("lat_lon"), "missing key(s) ['lat_lon']"),
+            # No pixels at all (a crop outside its image): np.min raised a plain ValueError.
+            19: (_set("images", lambda s: [s["images"][0], s["images"][1][:0], *s["images"][2:]]),
+                 "images[1]"),
+            20: (_set("satellite", np.zeros((0, 0, 3), np.float32)), "satellite")}
 
 
 class SpoiledSource(FakeSource):
@@ -575,7 +579,7 @@ class SpoiledSource(FakeSource):
 
 
 def test_bad_values_are_bad_samples_naming_source_index_and_key():
-  src = SpoiledSource(20)
+  src = SpoiledSource(24)
   cfg = _config(num_epochs=1, drop_remainder=False, skip_bad_samples=True, random_views=False)
   batches = list(pipeline.build_dataset(src, cfg, shard_count=1))
   seen = sum((b["index"][b["sample_mask"]].tolist() for b in batches), [])

@@ -271,7 +271,10 @@ def canonicalize(sample: Mapping[str, Any], satellite_size: int, meters_per_pixe
 
 
 def check_range(x: Array, key: str, high: float | None = None) -> None:
-  """BadSampleError naming `key` unless x is finite, >= 0 and (with `high`) <= high."""
+  """BadSampleError naming `key` unless x is finite, >= 0 and (with `high`) <= high, and not empty
+  (np.min of no values is a ValueError that skip_bad_samples would not skip)."""
+  if np.size(x) == 0:
+    raise BadSampleError(f"{key}: no values, shape {np.shape(x)}")
   low, top = float(np.min(x)), float(np.max(x))  # NaN propagates through both
   ok = low >= 0.0 and (top <= high if high is not None else math.isfinite(top))
   if ok:
