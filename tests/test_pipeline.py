@@ -769,6 +769,24 @@ def test_every_source_without_noise_gives_the_prior_at_the_truth(name, alignment
   assert seen == len(src)
 
 
+@pytest.mark.parametrize("in_hw, out_hw", [((900, 1600), (56, 98)), ((370, 1226), (42, 140))])
+def test_resizing_a_saturated_frame_stays_in_0_1(in_hw, out_hw):
+  # INTER_AREA averaged an all-white frame (a saturated sky) to 1.0000001 at these sizes
+  # (nuScenes' and KITTI's frames at the tiny configs' sizes), which forward refuses ("0..255?").
+  image = np.ones((*in_hw, 3), np.float32)
+  out, *_ = pipeline.resize_and_crop(image, np.eye(3), out_hw)
+  assert out.min() == out.max() == 1.0
+  assert pipeline.resize_and_crop(image * 255, np.eye(3), out_hw)[0].max() >= 254.9  # no clip
+
+
+def test_resampling_a_saturated_patch_stays_in_0_1():
+  # INTER_AREA and the warp rounded an all-white patch to 1.0000002 here; black stays outside.
+  white = np.ones((106, 106, 3), np.float32)
+  sample = {"satellite": white, "meters_per_pixel": 0.8289873530975784, "gps_noisy": np.zeros(3)}
+  out = pipeline.canonicalize(sample, 135, 1.994698877999501)["satellite"]
+  assert out.max() == 1.0 and out.min() == 0.0 and out.dtype == np.float32
+
+
 def test_shrinking_keeps_sparse_depth_points():
   # Lidar depth covers a few % of the pixels: a nearest resize would sample almost none of them.
   rng = np.random.default_rng(3)

@@ -180,7 +180,11 @@ def resize_and_crop(image: Array, intrinsics: Array, size: Sequence[int],
   nearest = list(nearest)
   if (new_h, new_w) != (h, w):
     interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
-    image = cv2.resize(image, (new_w, new_h), interpolation=interp)
+    # Both average their input, yet round past its range by an ulp: a saturated sky in [0, 1]
+    # came out at 1.0000001, which the model's value check refuses ("0..255?"). Clipped, an
+    # image in [0, 1] stays in it (and one in another range keeps that).
+    low, high = min(0.0, float(np.min(image))), max(1.0, float(np.max(image)))
+    image = np.clip(cv2.resize(image, (new_w, new_h), interpolation=interp), low, high)
     nearest = [cv2.resize(m, (new_w, new_h), interpolation=cv2.INTER_NEAREST_EXACT) for m in nearest]
     if depth is not None:
       depth = resize_depth(depth, (new_h, new_w))
@@ -239,6 +243,10 @@ def canonicalize(sample: Mapping[str, Any], satellite_size: int, meters_per_pixe
   to_new[:2, :2] = [[c, s], [-s, c]]
   to_new[:2, 3] = -to_new[:2, :2] @ (x, y)
 
+  # INTER_AREA and the warp average the patch and the black outside it, yet round past that
+  # range by an ulp: clipped, a patch in [0, 1] stays in it (the model checks it), one in
+  # another range keeps that.
+  low, high = min(0.0, float(np.min(satellite))), max(1.0, float(np.max(satellite)))
   if mpp > m * (1 + 1e-6):
     small = max(1, round(S * m / mpp))
     satellite = cv2.resize(satellite, (small, small), interpolation=cv2.INTER_AREA)
@@ -254,7 +262,8 @@ def canonicalize(sample: Mapping[str, Any], satellite_size: int, meters_per_pixe
     return np.array([xy[0], xy[1], geo.wrap_angle(pose[2] - turn)], np.float32)
 
   out = dict(sample)
-  out["satellite"] = geo.warp_patch(satellite, affine, size).reshape(size, size, -1)
+  out["satellite"] = np.clip(geo.warp_patch(satellite, affine, size).reshape(size, size, -1),
+                             low, high)
   out["meters_per_pixel"] = np.float32(mpp)
   out["gps_noisy"] = np.array([0.0, 0.0, geo.wrap_angle(yaw - turn)], np.float32)
   if "gps_true" in sample:
