@@ -486,7 +486,8 @@ def test_split_line_that_does_not_parse(broken):
   path = broken / "splits" / "test1_files.txt"
   lines = path.read_text().splitlines()
   for bad in (lines[0].split()[0] + " 0.1 0.2", "2011_09_26/drive_0001/72.png 0 0 0",
-              lines[0].split()[0] + " 0.1 zero 0.3"):
+              lines[0].split()[0] + " 0.1 zero 0.3", lines[0].split()[0] + " 0.1 nan 0.3",
+              lines[0].split()[0] + " inf 0.2 0.3"):
     path.write_text("\n".join(lines + [bad]) + "\n")
     with pytest.raises(ValueError, match=re.escape(f"{path}:{len(lines) + 1}")):
       kitti.CrossViewKitti(broken, "test1")

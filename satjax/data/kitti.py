@@ -86,6 +86,8 @@ def parse_split_line(line: str, where: str) -> SplitEntry:
     offsets = tuple(float(x) for x in parts[1:]) or None
   except ValueError:
     raise ValueError(f"{where}: offsets of {line.strip()!r} are not numbers") from None
+  if offsets and not np.all(np.isfinite(offsets)):  # float() reads 'nan': no patch, no label
+    raise ValueError(f"{where}: offsets of {line.strip()!r} are not finite")
   return SplitEntry(m.group(1), m.group(2), int(m.group(3)), offsets, where)
 
 
