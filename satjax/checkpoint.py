@@ -173,4 +173,9 @@ class Checkpointer:
     self._manager.wait_until_finished()
 
   def close(self) -> None:
+    """Waits for the saves in flight and for the deletion of torn saves' folders that opening a
+    writable one started: Orbax's close waits for the former alone, and a Checkpointer opened
+    next on this folder (the rerun of a run that stopped before its first save, in this process)
+    started the same deletion beside it, the second failing on what the first removed."""
+    self._manager._maybe_await_cleanup_tmp_directory()  # (no public call waits for it)
     self._manager.close()

@@ -454,6 +454,25 @@ def test_the_non_finite_message_says_when_no_checkpoint_exists_yet(tmp_path):
   ckpt.close()
 
 
+def test_closing_a_checkpointer_waits_for_the_deletion_of_torn_saves_it_started(tmp_path):
+  """Opening one writable deletes torn saves' folders in the background. Orbax's close did not
+  wait for it, and the next writable one opened on the folder (a rerun, in this process, of a
+  run that stopped before its first save) deleted them beside it: its first save failed on a
+  file the first had removed (FileNotFoundError in rmtree)."""
+  torn = tmp_path / "3.orbax-checkpoint-tmp"
+  for i in range(50):  # enough files that deleting them outlasts a close that does not wait
+    (torn / f"d{i}").mkdir(parents=True)
+    for j in range(100):
+      (torn / f"d{i}" / f"f{j}").touch()
+  checkpoint.Checkpointer(tmp_path).close()
+  assert not torn.exists()
+  ckpt = checkpoint.Checkpointer(tmp_path)
+  x = {"w": jnp.ones(3)}
+  ckpt.save(1, x, x, {"step": jnp.int32(1)}, None, {})
+  ckpt.close()
+  assert sorted(os.listdir(tmp_path)) == ["1"]
+
+
 def base_config(mesh_shape):
   """Stage 0 of the smoke config (the Pi3 base with Pi3's own loss, all of it trained: the regex
   says so), one step of a batch of 8 on `mesh_shape`."""
