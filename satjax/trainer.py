@@ -535,92 +535,93 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
     raise ConfigError(f"workdir {workdir}: cannot write {e.filename}: {e.strerror}") from None
   ckpt = checkpoint.Checkpointer(folder, config.checkpoint.keep,
                                  keep_steps=[end for _, end in bounds.values()][:-1])
-  meta = {**_run_meta(config, pi3), "task": task.kind, "total_steps": total_steps,
-          "processes": jax.process_count()}
-  start = ckpt.latest_step()
-  skipped_before = 0  # samples the pipeline skipped before `start`, over all hosts
-  if start is None:
-    state, frozen = init_state(setup, config, pi3)
-  else:  # only the frozen params are built: the trainable state is read into its shapes
-    shapes = setup.state_shapes
-    try:
-      _check_resumable(ckpt.meta(start), meta, folder, start)
-    except RunMismatchError:
-      ckpt.close()
-      raise
-    params, opt_state, train_item, saved = ckpt.restore(start, shapes.params, shapes.opt_state,
-                                                        _train_item(shapes), data_it)
-    _, frozen = init_params(setup, config, trainable=False, pi3=pi3)
-    state = TrainState(params=params, opt_state=opt_state, **train_item)
-    skipped_before = int(saved.get("num_skipped", 0))
-    logging.info("resumed from step %d", start)
-  start = int(start or 0)
-  # (A run of an older version may have trained on past last_step: it is finished where it is.)
-  end = max(start, last_step if stop_after is None else min(last_step, int(stop_after)))
-  final = end >= last_step
-  again = start == end and final  # a finished run run again: its final evaluation runs again
-  # TensorBoard shows what the logs hold: an earlier run's event files are hidden from step 1 on
-  # and the rows kept are written again. (Those files may lack rows the logs have: a killed
-  # process loses the events its writer had not flushed yet, up to two minutes of them.)
-  tensorboard = os.path.join(workdir, "tensorboard")
-  earlier = bool(start) or (os.path.isdir(tensorboard) and bool(os.listdir(tensorboard)))
-  log = writer.MetricWriter(workdir, purge_step=1 if earlier else None)
-  log.write_config(config)
-  # The logs hold what the steps up to `start` wrote (a run that died wrote more), and no
-  # evaluation that will run again (a finished run's final one).
-  metrics_path = os.path.join(workdir, "metrics.jsonl")
-  _truncate_log(metrics_path, start)
-  _truncate_log(os.path.join(workdir, "eval_metrics.jsonl"), start - again)
-  for name in ("metrics.jsonl", "eval_metrics.jsonl") if earlier and log.active else ():
-    path = os.path.join(workdir, name)
-    for row in writer.read_metrics(path) if os.path.exists(path) else ():
-      log.tensorboard(row, name)
-
-  batch_sh = sharding.batch_sharding(setup.mesh)
-  # Finite data: each host's shard ends on its own (shards differ by a record, and by the bad
-  # samples skipped), so the hosts agree on every step that all of them have a batch.
-  finite = config.data.num_epochs is not None and config.data.num_epochs >= 0
-
-  def next_batch(step: int) -> dict:
-    host, skipped = next(data_it, None), 0
-    while host is not None and not host["sample_mask"].any():
-      # Padding only: the stream's last samples were bad. It trains nothing, and a resumed
-      # iterator ends there instead, so neither run takes that step.
-      skipped += int(host[pipeline.STATS_KEY]["num_skipped"])
-      host = next(data_it, None)
-    if finite and data_sources.sum_over_hosts(host is None):  # one host: no collective
-      host = None
-    if host is None:
-      raise DataExhaustedError(
-          f"the training data ran out before step {step + 1} of {last_step}: "
-          f"config.data.num_epochs = {config.data.num_epochs} passes over the "
-          f"{sum(len(s) for s in train.values())} training samples; raise it (-1 repeats "
-          "forever) or lower config.total_steps. Every checkpoint saved is complete.")
-    host[pipeline.STATS_KEY]["num_skipped"] += skipped
-    return pipeline.make_global_batch(host, batch_sh)
-
-  evaluates = task.kind == "metric" and bool(config.eval.protocols)
-  # Every eval_every_steps, but the last step's, which the final evaluation is.
-  eval_due = lambda step: bool(evaluates and config.eval_every_steps
-                               and step % config.eval_every_steps == 0 and step != last_step)
-  if start and eval_due(start) and _eval_missing(workdir, start):  # it died evaluating `start`
-    _evaluate(config, workdir, optim.merge(state.params, frozen), start, setup.mesh, log)
-  batch = next_batch(start) if start < end else None
-  steps = {}  # every stage still to run, compiled before the first step
-  to_run = [stage for stage, (first, stage_end) in bounds.items()
-            if start < end and stage_end > max(first, start) and first < end]
-  if to_run:
-    logging.info("compiling the train step of %s", ", ".join(to_run))
-  t_compile = time.perf_counter()
-  for stage in to_run:
-    shapes = _abstract({k: v for k, v in batch.items() if k != pipeline.STATS_KEY})
-    steps[stage] = compiled_train_step(setup, stage, shapes)
-  if to_run:
-    logging.info("compiled in %.0f s", time.perf_counter() - t_compile)
-  checkpoint.wait_for_every_process()  # the hosts start stepping together, whoever compiled slower
-
-  skipped, t_log, step_log, metrics = 0, time.perf_counter(), start, None
+  # From here on, whatever stops the run (a mismatched config, a compile error, Ctrl-C, data
+  # that runs out) closes the checkpoints, a save in flight completed: the next run resumes from
+  # it, and a rerun in this process opens them after this one's background work has ended.
+  log = None
   try:
+    meta = {**_run_meta(config, pi3), "task": task.kind, "total_steps": total_steps,
+            "processes": jax.process_count()}
+    start = ckpt.latest_step()
+    skipped_before = 0  # samples the pipeline skipped before `start`, over all hosts
+    if start is None:
+      state, frozen = init_state(setup, config, pi3)
+    else:  # only the frozen params are built: the trainable state is read into its shapes
+      shapes = setup.state_shapes
+      _check_resumable(ckpt.meta(start), meta, folder, start)
+      params, opt_state, train_item, saved = ckpt.restore(start, shapes.params, shapes.opt_state,
+                                                          _train_item(shapes), data_it)
+      _, frozen = init_params(setup, config, trainable=False, pi3=pi3)
+      state = TrainState(params=params, opt_state=opt_state, **train_item)
+      skipped_before = int(saved.get("num_skipped", 0))
+      logging.info("resumed from step %d", start)
+    start = int(start or 0)
+    # (A run of an older version may have trained on past last_step: it is finished where it is.)
+    end = max(start, last_step if stop_after is None else min(last_step, int(stop_after)))
+    final = end >= last_step
+    again = start == end and final  # a finished run run again: its final evaluation runs again
+    # TensorBoard shows what the logs hold: an earlier run's event files are hidden from step 1 on
+    # and the rows kept are written again. (Those files may lack rows the logs have: a killed
+    # process loses the events its writer had not flushed yet, up to two minutes of them.)
+    tensorboard = os.path.join(workdir, "tensorboard")
+    earlier = bool(start) or (os.path.isdir(tensorboard) and bool(os.listdir(tensorboard)))
+    log = writer.MetricWriter(workdir, purge_step=1 if earlier else None)
+    log.write_config(config)
+    # The logs hold what the steps up to `start` wrote (a run that died wrote more), and no
+    # evaluation that will run again (a finished run's final one).
+    metrics_path = os.path.join(workdir, "metrics.jsonl")
+    _truncate_log(metrics_path, start)
+    _truncate_log(os.path.join(workdir, "eval_metrics.jsonl"), start - again)
+    for name in ("metrics.jsonl", "eval_metrics.jsonl") if earlier and log.active else ():
+      path = os.path.join(workdir, name)
+      for row in writer.read_metrics(path) if os.path.exists(path) else ():
+        log.tensorboard(row, name)
+
+    batch_sh = sharding.batch_sharding(setup.mesh)
+    # Finite data: each host's shard ends on its own (shards differ by a record, and by the bad
+    # samples skipped), so the hosts agree on every step that all of them have a batch.
+    finite = config.data.num_epochs is not None and config.data.num_epochs >= 0
+
+    def next_batch(step: int) -> dict:
+      host, skipped = next(data_it, None), 0
+      while host is not None and not host["sample_mask"].any():
+        # Padding only: the stream's last samples were bad. It trains nothing, and a resumed
+        # iterator ends there instead, so neither run takes that step.
+        skipped += int(host[pipeline.STATS_KEY]["num_skipped"])
+        host = next(data_it, None)
+      if finite and data_sources.sum_over_hosts(host is None):  # one host: no collective
+        host = None
+      if host is None:
+        raise DataExhaustedError(
+            f"the training data ran out before step {step + 1} of {last_step}: "
+            f"config.data.num_epochs = {config.data.num_epochs} passes over the "
+            f"{sum(len(s) for s in train.values())} training samples; raise it (-1 repeats "
+            "forever) or lower config.total_steps. Every checkpoint saved is complete.")
+      host[pipeline.STATS_KEY]["num_skipped"] += skipped
+      return pipeline.make_global_batch(host, batch_sh)
+
+    evaluates = task.kind == "metric" and bool(config.eval.protocols)
+    # Every eval_every_steps, but the last step's, which the final evaluation is.
+    eval_due = lambda step: bool(evaluates and config.eval_every_steps
+                                 and step % config.eval_every_steps == 0 and step != last_step)
+    if start and eval_due(start) and _eval_missing(workdir, start):  # it died evaluating `start`
+      _evaluate(config, workdir, optim.merge(state.params, frozen), start, setup.mesh, log)
+    batch = next_batch(start) if start < end else None
+    steps = {}  # every stage still to run, compiled before the first step
+    to_run = [stage for stage, (first, stage_end) in bounds.items()
+              if start < end and stage_end > max(first, start) and first < end]
+    if to_run:
+      logging.info("compiling the train step of %s", ", ".join(to_run))
+    t_compile = time.perf_counter()
+    for stage in to_run:
+      shapes = _abstract({k: v for k, v in batch.items() if k != pipeline.STATS_KEY})
+      steps[stage] = compiled_train_step(setup, stage, shapes)
+    if to_run:
+      logging.info("compiled in %.0f s", time.perf_counter() - t_compile)
+    # The hosts start stepping together, whoever compiled slower.
+    checkpoint.wait_for_every_process()
+
+    skipped, t_log, step_log, metrics = 0, time.perf_counter(), start, None
     for step in range(start, end):
       stage = optim.stage_at(setup.optim, total_steps, step)
       stats = batch.pop(pipeline.STATS_KEY)
@@ -653,21 +654,27 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
         t_eval = time.perf_counter()
         _evaluate(config, workdir, optim.merge(state.params, frozen), done, setup.mesh, log)
         t_log += time.perf_counter() - t_eval  # the steps' rate leaves the evaluation out
-  finally:  # whatever stopped the loop, a save in flight completes: the next run resumes from it
+  except BaseException:
+    if log is not None:  # its events flushed, its writer's thread ended
+      log.close()
+    raise
+  finally:
     ckpt.wait()
     ckpt.close()
-  if jax.process_index() == 0 and os.path.exists(os.path.join(workdir, "metrics.jsonl")):
-    viz.plot_curves(os.path.join(workdir, "metrics.jsonl"), os.path.join(workdir, "curves.png"))
-  if task.kind == "base" and final:
-    export_base(os.path.join(workdir, "pi3"), task, optim.merge(state.params, frozen))
-  results = {}
-  if final and evaluates:
-    results = _evaluate(config, workdir, optim.merge(state.params, frozen), end, setup.mesh, log)
-    for name in config.eval.protocols:
-      print(evaluate.markdown_table(name, results[name]))
-    if config.eval.result_line:
-      print(evaluate.result_line(results, time.perf_counter() - t_start))
-  log.close()
+  try:
+    if jax.process_index() == 0 and os.path.exists(os.path.join(workdir, "metrics.jsonl")):
+      viz.plot_curves(os.path.join(workdir, "metrics.jsonl"), os.path.join(workdir, "curves.png"))
+    if task.kind == "base" and final:
+      export_base(os.path.join(workdir, "pi3"), task, optim.merge(state.params, frozen))
+    results = {}
+    if final and evaluates:
+      results = _evaluate(config, workdir, optim.merge(state.params, frozen), end, setup.mesh, log)
+      for name in config.eval.protocols:
+        print(evaluate.markdown_table(name, results[name]))
+      if config.eval.result_line:
+        print(evaluate.result_line(results, time.perf_counter() - t_start))
+  finally:
+    log.close()
   out = {} if metrics is None else {k: float(v) for k, v in jax.device_get(metrics).items()}
   return {"train": out, "eval": results}
 

@@ -473,6 +473,29 @@ def test_closing_a_checkpointer_waits_for_the_deletion_of_torn_saves_it_started(
   assert sorted(os.listdir(tmp_path)) == ["1"]
 
 
+def test_a_run_stopped_before_its_first_save_closes_its_checkpoints(tmp_path, monkeypatch):
+  """An error after the checkpoints were opened and before the loop (a step folder without its
+  items, as here; a compile error; Ctrl-C) left them open, Orbax's deletion of torn saves going
+  on: a rerun in the process, once the folder was deleted as the message says, raced it."""
+  opened = []
+
+  class Recorded(checkpoint.Checkpointer):
+    def __init__(self, *args, **kwargs):
+      super().__init__(*args, **kwargs)
+      self.closed = False
+      opened.append(self)
+
+    def close(self):
+      super().close()
+      self.closed = True
+
+  monkeypatch.setattr(checkpoint, "Checkpointer", Recorded)
+  (tmp_path / "checkpoints" / "9").mkdir(parents=True)
+  with pytest.raises(checkpoint.IncompleteCheckpointError, match="checkpoints/9 is not a complete"):
+    trainer.train_and_evaluate(smoke(), str(tmp_path))
+  assert opened and all(c.closed for c in opened)
+
+
 def base_config(mesh_shape):
   """Stage 0 of the smoke config (the Pi3 base with Pi3's own loss, all of it trained: the regex
   says so), one step of a batch of 8 on `mesh_shape`."""
