@@ -873,8 +873,7 @@ def _truncate_log(path: str, step: int) -> None:
   if jax.process_index() != 0 or not os.path.exists(path):
     return
   rows = [r for r in writer.read_metrics(path) if r["step"] <= step]
-  with open(path, "w") as f:
-    f.writelines(json.dumps(r) + "\n" for r in rows)
+  writer.write_whole(path, "".join(json.dumps(r) + "\n" for r in rows))  # the rows kept, if cut
 
 
 def export_base(directory: str, task: Task, params: Any) -> None:

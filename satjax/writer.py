@@ -74,6 +74,22 @@ class MetricWriter:
       self._tb = None
 
 
+def write_whole(path: str | os.PathLike, text: str) -> None:
+  """Writes `text` to `path` whole or not at all: into a file beside it, then renamed over it. A
+  reader (a resumed run reading its log, a sweep asking which results exist) never finds it cut
+  short by a kill or a full disk, nor an earlier whole version lost."""
+  path = os.fspath(path)
+  partial = f"{path}.partial"
+  try:
+    with open(partial, "w") as f:
+      f.write(text)
+    os.replace(partial, path)
+  except BaseException:
+    if os.path.exists(partial):
+      os.remove(partial)
+    raise
+
+
 def tag(name: str) -> str:
   """A TensorBoard tag: letters, digits and . _ - / only (rows like "Start (GPS prior)" have more)."""
   return re.sub(r"[^A-Za-z0-9._/-]+", "_", name).strip("_")

@@ -154,3 +154,35 @@ def tensorboard_scalars(folder):
         out = [(tag, step) for tag, step in out if step < event.step]
       out += [(value.tag, event.step) for value in event.summary.value]
   return out
+
+
+def fill_the_disk(monkeypatch, *modules):
+  """open() in `modules` as on a disk that fills up: a file opened for writing takes half of the
+  first text written to it, then raises ENOSPC (what a kill mid-write leaves, too)."""
+  import errno
+  real = open
+
+  class Filling:
+    def __init__(self, f):
+      self._f = f
+
+    def write(self, text):
+      self._f.write(text[:len(text) // 2])
+      self._f.flush()
+      raise OSError(errno.ENOSPC, "No space left on device")
+
+    def writelines(self, lines):
+      self.write("".join(lines))
+
+    def __enter__(self):
+      return self
+
+    def __exit__(self, *exc):
+      self._f.close()
+
+  def filling_open(path, mode="r", *args, **kwargs):
+    f = real(path, mode, *args, **kwargs)
+    return Filling(f) if "w" in mode else f
+
+  for module in modules:
+    monkeypatch.setattr(module, "open", filling_open, raising=False)

@@ -496,6 +496,24 @@ def test_a_run_stopped_before_its_first_save_closes_its_checkpoints(tmp_path, mo
   assert opened and all(c.closed for c in opened)
 
 
+def test_a_log_rewritten_on_a_full_disk_keeps_its_rows(tmp_path, monkeypatch):
+  """A resume drops the rows that a dead run wrote after its last save by writing the log again.
+  A disk that filled (or a kill) in the middle left the file cut short: the rows of the steps
+  before the resume, which the run trusts to be there, were lost with it."""
+  from conftest import fill_the_disk
+  path = tmp_path / "metrics.jsonl"
+  text = "".join(json.dumps({"step": s, "loss": 1.0 / s}) + "\n" for s in range(1, 5))
+  path.write_text(text)
+  with pytest.MonkeyPatch.context() as mp:
+    fill_the_disk(mp, trainer, writer)
+    with pytest.raises(OSError, match="No space left"):
+      trainer._truncate_log(str(path), 2)
+  assert path.read_text() == text and os.listdir(tmp_path) == ["metrics.jsonl"]
+  trainer._truncate_log(str(path), 2)
+  assert path.read_text() == text[:text.index('{"step": 3')]
+  assert os.listdir(tmp_path) == ["metrics.jsonl"]
+
+
 def base_config(mesh_shape):
   """Stage 0 of the smoke config (the Pi3 base with Pi3's own loss, all of it trained: the regex
   says so), one step of a batch of 8 on `mesh_shape`."""
