@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from satjax import bev, geometry, losses, metrics, objective, sharding, viz
+from satjax import bev, geometry, losses, metrics, objective, sharding, viz, writer
 from satjax.data import geo, pipeline
 from satjax.models import precision, satmetric
 
@@ -591,14 +591,12 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
     for name in protocols:
       results[name][pool] = PROTOCOLS[name].pooled([runs_of[m][name] for m in members]).result()
 
-  def write_tables():
+  def write_tables():  # each whole or not at all: a sweep trusts the .json of a finished run
     os.makedirs(out_dir, exist_ok=True)
     for name in protocols:
-      with open(os.path.join(out_dir, f"{name}.json"), "w") as f:
-        json.dump({"step": step, "results": _finite_or_none(results[name])}, f, indent=2,
-                  allow_nan=False)
-      with open(os.path.join(out_dir, f"{name}.md"), "w") as f:
-        f.write(markdown_table(name, results[name]))
+      writer.write_whole(os.path.join(out_dir, f"{name}.json"), json.dumps(
+          {"step": step, "results": _finite_or_none(results[name])}, indent=2, allow_nan=False))
+      writer.write_whole(os.path.join(out_dir, f"{name}.md"), markdown_table(name, results[name]))
 
   _on_host_0(f"writing the tables in {out_dir}", write_tables)
   return results

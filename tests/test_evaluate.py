@@ -1064,6 +1064,25 @@ def test_every_protocol_runs_on_the_dataset_fixtures(dataset_fixtures, restored,
       assert data["results"]["oxford"]["Ours"]["acc_mean"] is None
 
 
+def test_tables_written_on_a_full_disk_leave_the_earlier_ones_whole(tmp_path, monkeypatch):
+  """A sweep reads eval/<protocol>.json to know a run finished: one cut short by a full disk (or a
+  kill) made it raise a JSONDecodeError on every resume, instead of evaluating again."""
+  from conftest import fill_the_disk
+  from satjax import optim, writer
+  config = smoke_config()
+  setup = trainer.make_setup(config, 1)
+  params = optim.merge(*trainer.init_params(setup, config))
+  earlier = {"step": 1, "results": {}}
+  (tmp_path / "eval").mkdir()
+  (tmp_path / "eval" / "localization.json").write_text(json.dumps(earlier))
+  fill_the_disk(monkeypatch, evaluate, writer)
+  with pytest.raises(OSError, match="No space left"):
+    evaluate.evaluate(config, params, str(tmp_path), ("localization",), 2, setup.mesh)
+  assert json.loads((tmp_path / "eval" / "localization.json").read_text()) == earlier
+  assert sorted(p.name for p in (tmp_path / "eval").iterdir()) == ["localization.json",
+                                                                  "pictures"]
+
+
 def test_pictures_draw_the_views_the_model_saw(tmp_path):
   """With only view-0 protocols the pictures come from a prediction on view 0 alone: the point
   cloud holds that view's points, not those of views the model never saw."""
