@@ -48,6 +48,10 @@ NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 SUMMARY_FILES = ("summary.json", "summary.md")  # what the sweep writes beside the runs' folders
 # A run's own model is its "Ours" row; without a satellite, localisation has only the regression C.
 HEADLINE_ROWS = ("Ours", "Ours (regression C)")
+# What train.py says in one line (a config that cannot run, data that ran out, a non-finite loss,
+# a step folder that holds no checkpoint), said for the run it is about.
+USER_ERRORS = (trainer.ConfigError, trainer.DataExhaustedError, FloatingPointError,
+               checkpoint.IncompleteCheckpointError)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,9 +181,11 @@ def is_finished(run: Run) -> bool:
   # Read-only: a writable one would start deleting a torn save's folder in the background,
   # racing the cleanup of the training run that follows it.
   ckpt = checkpoint.Checkpointer(directory, read_only=True)
-  step = ckpt.latest_step()
-  saved = None if step is None else ckpt.meta(step)
-  ckpt.close()
+  try:
+    step = ckpt.latest_step()
+    saved = None if step is None else ckpt.meta(step)  # IncompleteCheckpointError: a bare folder
+  finally:
+    ckpt.close()
   if saved is not None:
     trainer.check_trained_with(run.config, saved, directory, step)
   final = trainer.final_step(run.config)
@@ -274,7 +280,7 @@ def run_built(runs: list[Run], sweep: str, workdir: str, print_commands: bool = 
         continue
       logging.info("sweep run %d/%d %s: %s", i + 1, len(runs), run.name, run.command)
       trainer.train_and_evaluate(run.config, run.workdir)
-    except (trainer.ConfigError, trainer.DataExhaustedError, FloatingPointError) as e:
+    except USER_ERRORS as e:
       raise type(e)(f"sweep run {run.name!r}: {e}") from e  # what train.py says in one line
   print(summarize(runs, sweep, workdir)[1])
   return runs
@@ -292,7 +298,7 @@ def main(argv: list[str]) -> None:
     sys.exit(f"satjax.sweep: --workdir={FLAGS.workdir} is a file, not a folder")
   try:
     run_built(runs, FLAGS.sweep, FLAGS.workdir, FLAGS.print_commands)
-  except (trainer.ConfigError, trainer.DataExhaustedError, FloatingPointError) as e:
+  except USER_ERRORS as e:
     sys.exit(f"satjax.sweep: {e}")  # the runs before it keep what they wrote
 
 

@@ -8,6 +8,7 @@ seeds: one model, so the second run compiles nothing the first did not.
 import json
 import os
 import pathlib
+import re
 import shlex
 import subprocess
 import sys
@@ -148,6 +149,16 @@ def test_a_bad_sweep_file_or_run_is_said_in_one_line(tmp_path):
   assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr[-3000:]
   assert out.stderr.startswith("satjax.sweep: sweep run 'a' (--config="), out.stderr
   assert out.stderr.strip().splitlines()[-1] == "config.log_every_steps must be >= 1, got 0"
+  # A run's step folder that holds no checkpoint (train.py says to delete it): the same.
+  spec = write_sweep(tmp_path / "sweep.py", [dict(name="a", config="configs/synthetic.py:smoke",
+                                                  overrides=ONE)])
+  (tmp_path / "runs" / "a" / "checkpoints" / "9").mkdir(parents=True)
+  out = subprocess.run([sys.executable, "-m", "satjax.sweep", f"--sweep={spec}",
+                        f"--workdir={tmp_path / 'runs'}"], cwd=REPO, capture_output=True, text=True,
+                       env={**os.environ, "PYTHONPATH": str(REPO)})
+  assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr[-3000:]
+  assert re.search(r"satjax.sweep: sweep run 'a': \S+/checkpoints/9 is not a complete checkpoint",
+                   out.stderr), out.stderr[-3000:]
 
 
 def test_printed_commands_parse_back_to_the_sweeps_configs(tmp_path):
