@@ -565,17 +565,32 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
     # process loses the events its writer had not flushed yet, up to two minutes of them.)
     tensorboard = os.path.join(workdir, "tensorboard")
     earlier = bool(start) or (os.path.isdir(tensorboard) and bool(os.listdir(tensorboard)))
-    log = writer.MetricWriter(workdir, purge_step=1 if earlier else None)
-    log.write_config(config)
-    # The logs hold what the steps up to `start` wrote (a run that died wrote more), and no
-    # evaluation that will run again (a finished run's final one).
-    metrics_path = os.path.join(workdir, "metrics.jsonl")
-    _truncate_log(metrics_path, start)
-    _truncate_log(os.path.join(workdir, "eval_metrics.jsonl"), start - again)
-    for name in ("metrics.jsonl", "eval_metrics.jsonl") if earlier and log.active else ():
-      path = os.path.join(workdir, name)
-      for row in writer.read_metrics(path) if os.path.exists(path) else ():
-        log.tensorboard(row, name)
+
+    def open_logs() -> writer.MetricWriter:
+      log = writer.MetricWriter(workdir, purge_step=1 if earlier else None)
+      try:
+        log.write_config(config)
+        # The logs hold what the steps up to `start` wrote (a run that died wrote more), and no
+        # evaluation that will run again (a finished run's final one).
+        _truncate_log(os.path.join(workdir, "metrics.jsonl"), start)
+        _truncate_log(os.path.join(workdir, "eval_metrics.jsonl"), start - again)
+        for name in ("metrics.jsonl", "eval_metrics.jsonl") if earlier and log.active else ():
+          path = os.path.join(workdir, name)
+          for row in writer.read_metrics(path) if os.path.exists(path) else ():
+            log.tensorboard(row, name)
+      except BaseException:
+        log.close()
+        raise
+      return log
+
+    # Process 0 writes them, and every host hears whether that failed: the others went on to
+    # wait in the barrier below for a host that had left, until JAX aborted them all (minutes
+    # later, a fatal error of its shutdown barrier on every host). Hosts first meet in a barrier:
+    # that is a collective, and a CPU one over gloo fails on a peer 30 s late (restoring or
+    # initialising the state may take one host that much longer).
+    checkpoint.wait_for_every_process()
+    log = evaluate._together(open_logs, lambda hosts: (
+        f"writing the logs in {workdir} failed on host(s) {hosts} (their log says why)"))
 
     batch_sh = sharding.batch_sharding(setup.mesh)
     # Finite data: each host's shard ends on its own (shards differ by a record, and by the bad
@@ -642,7 +657,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
         rate = (done - step_log) / max(now - t_log, 1e-9)
         row = _log_row(jax.device_get(metrics), stage, rate, (last_step - done) / rate)
         row["num_skipped"] = skipped_total
-        log.write(done, row)
+        _write_row(log, done, row)
         logging.info(_progress(done, last_step, row, task.terms))
         t_log, step_log = now, done
       if save_now:
@@ -662,8 +677,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
     ckpt.wait()
     ckpt.close()
   try:
-    if jax.process_index() == 0 and os.path.exists(os.path.join(workdir, "metrics.jsonl")):
-      viz.plot_curves(os.path.join(workdir, "metrics.jsonl"), os.path.join(workdir, "curves.png"))
+    def draw_curves():
+      if os.path.exists(os.path.join(workdir, "metrics.jsonl")):
+        viz.plot_curves(os.path.join(workdir, "metrics.jsonl"), os.path.join(workdir, "curves.png"))
+
+    # On process 0, every host hearing whether it failed: the export and the evaluation that
+    # follow wait for every host.
+    evaluate._on_host_0(f"drawing the curves in {workdir}", draw_curves)
     if task.kind == "base" and final:
       export_base(os.path.join(workdir, "pi3"), task, optim.merge(state.params, frozen))
     results = {}
@@ -691,8 +711,17 @@ def _evaluate(config, workdir, params, step, mesh, log) -> dict:
   results = evaluate.evaluate(config, params, workdir, step=step, mesh=mesh)
   flat = {f"{p}/{src}/{row}/{k}": v for p, by_src in results.items() for src, rows in by_src.items()
           for row, vals in rows.items() for k, v in vals.items()}
-  log.write(step, flat, "eval_metrics.jsonl")
+  _write_row(log, step, flat, "eval_metrics.jsonl")
   return results
+
+
+def _write_row(log: writer.MetricWriter, step: int, row: dict,
+               filename: str = "metrics.jsonl") -> None:
+  """log.write, by process 0, every host hearing whether it failed (a full disk): the others
+  would go on into the next step's collectives and wait there for a host that had left."""
+  evaluate._together(lambda: log.write(step, row, filename), lambda hosts: (
+      f"writing {os.path.join(log.workdir, filename)} failed on host(s) {hosts} (their log says "
+      "why)"))
 
 
 def restore_for_eval(config: ml_collections.ConfigDict, workdir: str, step: int | None = None,

@@ -619,6 +619,63 @@ def test_two_processes_on_a_data_and_fsdp_mesh_train_like_one(one_device_step, t
   assert sum(moved) > len(moved) // 2
 
 
+HOST_0_CANNOT_LOG = textwrap.dedent("""
+    import os, sys
+    os.environ["XLA_FLAGS"] += " --xla_force_host_platform_device_count=4"
+    sys.path.insert(0, {repo!r})
+    from satjax import trainer
+    trainer.initialize_distributed("127.0.0.1:{port}", 2, int(sys.argv[1]))
+    from satjax import writer
+    from tests.test_trainer import base_config
+    if sys.argv[3] == "step" and sys.argv[1] == "0":  # the disk fills at the first step's row
+      def write(self, step, row, filename="metrics.jsonl"):
+        raise OSError(28, "No space left on device")
+      writer.MetricWriter.write = write
+    try:
+      trainer.train_and_evaluate(base_config((4, 2)), sys.argv[2])
+    except Exception as e:
+      print("RAISED", type(e).__name__, e, flush=True)
+""")
+
+
+def _two_hosts_said(script: str, *args: str) -> list[list[str]]:
+  """The RAISED lines of each of two hosts running `script` (both must exit cleanly)."""
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+  env = {**os.environ, "PYTHONPATH": str(REPO), "XLA_FLAGS": " ".join(
+      f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f)}
+  procs = [subprocess.Popen([sys.executable, "-c", script.format(repo=str(REPO), port=port),
+                             str(i), *args], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True) for i in range(2)]
+  try:
+    outs = [p.communicate(timeout=240)[0] for p in procs]
+  finally:  # hosts that wait for each other in vain would outlive the test
+    for p in procs:
+      p.kill()
+  for p, out in zip(procs, outs):
+    assert p.returncode == 0, out[-3000:]
+  return [[line for line in out.splitlines() if line.startswith("RAISED ")] for out in outs]
+
+
+def test_hosts_stop_together_where_host_0_cannot_write_the_logs(tmp_path):
+  """Process 0 alone writes the logs. Where it could not (config.json a folder; a full disk), it
+  raised while the other host went on to wait for it (in the barrier before the first step, in
+  the step's collectives) until JAX's shutdown barrier aborted both five minutes later, with a
+  fatal error on each, the other host's naming no cause. Now both stop there, saying why."""
+  run = tmp_path / "run"
+  (run / "config.json").mkdir(parents=True)
+  assert _two_hosts_said(HOST_0_CANNOT_LOG, str(run), "config") == [
+      [f"RAISED IsADirectoryError [Errno 21] Is a directory: '{run / 'config.json'}'"],
+      [f"RAISED RuntimeError writing the logs in {run} failed on host(s) [0] (their log says "
+       "why)"]]
+  run = tmp_path / "full"
+  assert _two_hosts_said(HOST_0_CANNOT_LOG, str(run), "step") == [
+      ["RAISED OSError [Errno 28] No space left on device"],
+      [f"RAISED RuntimeError writing {run / 'metrics.jsonl'} failed on host(s) [0] (their log "
+       "says why)"]]
+
+
 def test_frozen_parameters_cost_no_backward():
   """The train step differentiates only what the config trains: freezing the ground Pi3 removes
   its backward (about twice its forward) from the program, training it adds it back."""
