@@ -908,6 +908,4 @@ def _truncate_log(path: str, step: int) -> None:
 def export_base(directory: str, task: Task, params: Any) -> None:
   """A trained base as a converted-Pi3 folder (params + pi3_config.json), what
   config.init.pi3_checkpoint of a metric run takes."""
-  if jax.process_index() == 0:
-    os.makedirs(directory, exist_ok=True)
-  convert.save_converted(directory, task.model.pi3, params["ground"], overwrite=True)
+  convert.save_converted(directory, task.model.pi3, params["ground"], overwrite=True)  # (makes it)

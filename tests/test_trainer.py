@@ -676,6 +676,18 @@ def test_hosts_stop_together_where_host_0_cannot_write_the_logs(tmp_path):
        "says why)"]]
 
 
+def test_hosts_stop_together_where_host_0_cannot_prepare_the_exported_base(tmp_path):
+  """A base run ends by exporting its Pi3; process 0 alone empties the folder and writes its
+  pi3_config.json between two barriers. Where that raised (a full disk; a folder in its place
+  here), the other host waited for it in the second until JAX aborted both minutes later."""
+  run = tmp_path / "run"
+  (run / "pi3" / "pi3_config.json").mkdir(parents=True)
+  assert _two_hosts_said(HOST_0_CANNOT_LOG, str(run), "export") == [
+      [f"RAISED IsADirectoryError [Errno 21] Is a directory: '{run / 'pi3' / 'pi3_config.json'}'"],
+      [f"RAISED RuntimeError writing {run / 'pi3'}/pi3_config.json on host 0 failed on another "
+       "host (its log says why)"]]
+
+
 def test_frozen_parameters_cost_no_backward():
   """The train step differentiates only what the config trains: freezing the ground Pi3 removes
   its backward (about twice its forward) from the program, training it adds it back."""
