@@ -21,9 +21,7 @@ from typing import Any
 import grain
 import jax
 import jax.numpy as jnp
-import numpy as np
 import orbax.checkpoint as ocp
-from jax.experimental import multihost_utils
 from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
 
 
@@ -94,21 +92,6 @@ def wait_for_every_process(timeout_s: int = 3600) -> None:
   the coordination service, not in a collective: a CPU collective over gloo fails when a peer is
   30 s late, and one host may well compile 30 s longer than another."""
   ocp.multihost.get_barrier_sync_fn()(key=f"satjax_{next(_BARRIERS)}", timeout_ms=timeout_s * 1000)
-
-
-def raise_where_any_failed(error: Exception | None, what: str) -> None:
-  """A barrier (`wait_for_every_process`) that also tells every process whether work that one of
-  them did alone before it raised (`error`, None where it did not): there it is raised, on the
-  others a RuntimeError naming `what`. Without it, those went on to wait for a process that had
-  left, until JAX aborted them all minutes later. (The barrier comes first: the gather is a
-  collective, and a CPU one over gloo fails on a peer 30 s late.)"""
-  wait_for_every_process()
-  failed = jax.process_count() > 1 and bool(np.asarray(
-      multihost_utils.process_allgather(np.int32(error is not None))).any())
-  if error is not None:
-    raise error
-  if failed:
-    raise RuntimeError(f"{what} failed on another host (its log says why)")
 
 
 class IncompleteCheckpointError(ValueError):

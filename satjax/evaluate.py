@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from satjax import bev, geometry, losses, metrics, objective, sharding, viz, writer
+from satjax import bev, geometry, hosts, losses, metrics, objective, sharding, viz, writer
 from satjax.data import geo, pipeline
 from satjax.models import precision, satmetric
 
@@ -585,7 +585,7 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
     runs_of[source_name] = runs
     if pictures is not None:  # (on every host or none: they read as many batches)
       folder = os.path.join(out_dir, "pictures", source_name)
-      _on_host_0(f"drawing the pictures in {folder}",
+      hosts.on_host_0(f"drawing the pictures in {folder}",
                  lambda: draw_pictures(folder, config, *pictures))
   for pool, members in pooled.items():
     for name in protocols:
@@ -598,7 +598,7 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
           {"step": step, "results": _finite_or_none(results[name])}, indent=2, allow_nan=False))
       writer.write_whole(os.path.join(out_dir, f"{name}.md"), markdown_table(name, results[name]))
 
-  _on_host_0(f"writing the tables in {out_dir}", write_tables)
+  hosts.on_host_0(f"writing the tables in {out_dir}", write_tables)
   return results
 
 
@@ -673,15 +673,14 @@ def _host_batches(name: str, source, data_config):
   stats gathers need every host at every batch. A record one host cannot read stops every host
   at that batch (the others would wait for it in the predict's collectives until JAX's
   coordinator aborts them, minutes later, without the reason). Asked before the first predict,
-  this also sets up CPU hosts' gloo collectives before the predict compiles: their first use
-  fails when a peer is 30 s late, and one host may compile 30 s longer than another."""
-  hosts = jax.process_count()
-  per_host = -(-len(source) // hosts)  # host 0 has the most records
-  count = -(-per_host // (data_config.batch_size // hosts))
+  this also sets up CPU hosts' gloo collectives before the predict compiles."""
+  processes = jax.process_count()
+  per_host = -(-len(source) // processes)  # host 0 has the most records
+  count = -(-per_host // (data_config.batch_size // processes))
   # Under its name: the pipeline's errors name it (a bare source would be 'source').
   batches, last = iter(pipeline.build_dataset({name: source}, data_config)), None
   for _ in range(count):
-    batch = _together(lambda: next(batches, None), lambda failed: (
+    batch = hosts.together(lambda: next(batches, None), lambda failed: (
         f"eval source {name!r}: host(s) {failed} could not read a record of their shard (their "
         "log names it)"))
     if batch is None:
@@ -691,39 +690,6 @@ def _host_batches(name: str, source, data_config):
     batch.pop(pipeline.STATS_KEY, None)
     last = batch = {k: np.asarray(v) for k, v in batch.items()}
     yield batch
-
-
-def _hosts_where(flag: bool) -> list[int]:
-  """The process indices whose `flag` is True (a collective: every host calls it)."""
-  if jax.process_count() == 1:
-    return [0] if flag else []
-  from jax.experimental import multihost_utils
-  flags = np.asarray(multihost_utils.process_allgather(np.int32(flag))).reshape(-1)
-  return np.flatnonzero(flags).tolist()
-
-
-def _together(fn, says, on_host_0_only: bool = False) -> Any:
-  """fn()'s value, where every host hears whether it raised (a collective: every host calls it):
-  the host it raised on raises it, the others a RuntimeError of says(the failed hosts), instead of
-  going on into the next collective (the predict's, the next source's, a training step's) and
-  waiting there until JAX's coordinator aborts them."""
-  value, error = None, None
-  if not on_host_0_only or jax.process_index() == 0:
-    try:
-      value = fn()
-    except Exception as e:  # raised below, once every host knows
-      error = e
-  failed = _hosts_where(error is not None)
-  if error is not None:
-    raise error
-  if failed:
-    raise RuntimeError(says(failed))
-  return value
-
-
-def _on_host_0(what: str, fn) -> None:
-  """fn() on process 0 alone (pictures, tables), every host stopping if it raised."""
-  _together(fn, lambda _: f"{what} failed on host 0 (its log says why)", on_host_0_only=True)
 
 
 def _host_rows(pred: dict) -> dict:

@@ -38,7 +38,7 @@ import ml_collections
 import numpy as np
 import optax
 
-from satjax import (checkpoint, evaluate, geometry, losses, objective, optim, sharding,
+from satjax import (checkpoint, evaluate, geometry, hosts, losses, objective, optim, sharding,
                     static_config, viz, writer)
 from satjax.data import pipeline, sources as data_sources
 from satjax.models import convert, precision, satmetric
@@ -585,12 +585,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
 
     # Process 0 writes them, and every host hears whether that failed: the others went on to
     # wait in the barrier below for a host that had left, until JAX aborted them all (minutes
-    # later, a fatal error of its shutdown barrier on every host). Hosts first meet in a barrier:
-    # that is a collective, and a CPU one over gloo fails on a peer 30 s late (restoring or
-    # initialising the state may take one host that much longer).
-    checkpoint.wait_for_every_process()
-    log = evaluate._together(open_logs, lambda hosts: (
-        f"writing the logs in {workdir} failed on host(s) {hosts} (their log says why)"))
+    # later, a fatal error of its shutdown barrier on every host).
+    log = hosts.together(open_logs, lambda failed: (
+        f"writing the logs in {workdir} failed on host(s) {failed} (their log says why)"))
 
     batch_sh = sharding.batch_sharding(setup.mesh)
     # Finite data: each host's shard ends on its own (shards differ by a record, and by the bad
@@ -683,7 +680,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
 
     # On process 0, every host hearing whether it failed: the export and the evaluation that
     # follow wait for every host.
-    evaluate._on_host_0(f"drawing the curves in {workdir}", draw_curves)
+    hosts.on_host_0(f"drawing the curves in {workdir}", draw_curves)
     if task.kind == "base" and final:
       export_base(os.path.join(workdir, "pi3"), task, optim.merge(state.params, frozen))
     results = {}
@@ -719,8 +716,8 @@ def _write_row(log: writer.MetricWriter, step: int, row: dict,
                filename: str = "metrics.jsonl") -> None:
   """log.write, by process 0, every host hearing whether it failed (a full disk): the others
   would go on into the next step's collectives and wait there for a host that had left."""
-  evaluate._together(lambda: log.write(step, row, filename), lambda hosts: (
-      f"writing {os.path.join(log.workdir, filename)} failed on host(s) {hosts} (their log says "
+  hosts.together(lambda: log.write(step, row, filename), lambda failed: (
+      f"writing {os.path.join(log.workdir, filename)} failed on host(s) {failed} (their log says "
       "why)"))
 
 

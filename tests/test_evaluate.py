@@ -24,7 +24,7 @@ import ml_collections
 import numpy as np
 import pytest
 
-from satjax import checkpoint, evaluate, metrics, objective, sharding, trainer
+from satjax import checkpoint, evaluate, hosts, metrics, objective, sharding, trainer
 from satjax.data import geo, pipeline, sources as data_sources
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -435,7 +435,7 @@ def test_every_host_runs_as_many_batches_and_every_record_counts_once(monkeypatc
   # Two hosts: host 0 reads records 0, 2, 4 and host 1 records 1, 3, yet both run two batches
   # (the sharded predict and the gathers need every host), host 1's second one all padding.
   monkeypatch.setattr(jax, "process_count", lambda: 2)
-  monkeypatch.setattr(evaluate, "_hosts_where", lambda flag: [])  # no other host to ask
+  monkeypatch.setattr(hosts, "where", lambda flag: [])  # no other host to ask
   per_host = []
   for host in range(2):
     monkeypatch.setattr(jax, "process_index", lambda host=host: host)
@@ -467,7 +467,7 @@ class Corrupt:
 TWO_HOSTS_READING = textwrap.dedent("""
     import json, sys
     sys.path.insert(0, {repo!r})
-    from satjax import evaluate, trainer
+    from satjax import evaluate, hosts, trainer
     trainer.initialize_distributed("127.0.0.1:{port}", 2, int(sys.argv[1]))
     from satjax.data import sources
     from tests.test_evaluate import SOURCE, Corrupt, smoke_config
@@ -486,7 +486,7 @@ TWO_HOSTS_READING = textwrap.dedent("""
     except Exception as e:
       print("STOPPED", json.dumps([read, type(e).__name__, str(e)]))
     try:  # what process 0 alone does (pictures, tables) failing there
-      evaluate._on_host_0("drawing", lambda: open("/nonexistent/sample0.png", "wb"))
+      hosts.on_host_0("drawing", lambda: open("/nonexistent/sample0.png", "wb"))
     except Exception as e:
       print("HOST0", json.dumps([type(e).__name__, str(e)]))
 """)
@@ -918,9 +918,9 @@ def test_in_process_evaluation_matches_eval_py_and_scores_a_prediction_file(eval
   config.eval.baselines = {"Other": path}
   reads, read = [], evaluate._read_npz
   monkeypatch.setattr(evaluate, "_read_npz", lambda *a: reads.append(a) or read(*a))
-  host_0, on_host_0 = [], evaluate._on_host_0
-  monkeypatch.setattr(evaluate, "_on_host_0", lambda what, fn: (host_0.append(what),
-                                                               on_host_0(what, fn)))
+  host_0, on_host_0 = [], hosts.on_host_0
+  monkeypatch.setattr(hosts, "on_host_0", lambda what, fn: (host_0.append(what),
+                                                           on_host_0(what, fn)))
   protocols = tuple(evaluate.PROTOCOLS)
   files = evaluate.check_config(config, protocols, mesh)  # as eval.py: checked before restoring
   results = evaluate.evaluate(config, params, str(tmp_path), protocols, step, mesh, files)

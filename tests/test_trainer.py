@@ -588,25 +588,63 @@ TWO_PROCESSES = textwrap.dedent("""
       compile = jax.stages.Lowered.compile
       jax.stages.Lowered.compile = lambda *a, **k: (compile(*a, **k), time.sleep(35))[0]
     from tests.test_trainer import base_config
-    trainer.train_and_evaluate(base_config((4, 2)), sys.argv[2])
+    trainer.train_and_evaluate(base_config((4, 2)), sys.argv[2] + "/run")
+    # Where process 0 alone cannot write (the step is compiled already): both hosts stop there.
+    from satjax import writer
+    def cannot_write(self, step, row, filename="metrics.jsonl"):
+      raise OSError(28, "No space left on device")
+    for case in ("config", "row", "export"):
+      kept = writer.MetricWriter.write
+      if case == "row" and sys.argv[1] == "0":
+        writer.MetricWriter.write = cannot_write
+      try:
+        trainer.train_and_evaluate(base_config((4, 2)), f"{{sys.argv[2]}}/{{case}}")
+      except Exception as e:
+        print("RAISED", case, type(e).__name__, e, flush=True)
+      writer.MetricWriter.write = kept
 """)
 
 
 def test_two_processes_on_a_data_and_fsdp_mesh_train_like_one(one_device_step, tmp_path):
   """A (4, 2) mesh over two hosts of 4 devices: the data axis across them, the fsdp axis within;
-  one step of the base (the ground Pi3 trained) equals the one-device step."""
+  one step of the base (the ground Pi3 trained) equals the one-device step.
+
+  Then, in the same processes, where process 0 alone cannot write (config.json a folder; the
+  disk full at the first row of the logs; the exported base's pi3_config.json a folder): it
+  raised, while the other host went on to wait for it (in a barrier, the step's collectives)
+  until JAX's shutdown barrier aborted both minutes later, the other host's error naming no
+  cause. Now both stop there, saying why, and can go on to the next run."""
   with socket.socket() as s:
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
   env = {**os.environ, "PYTHONPATH": str(REPO), "XLA_FLAGS": " ".join(
       f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f)}
+  (tmp_path / "config" / "config.json").mkdir(parents=True)
+  (tmp_path / "export" / "pi3" / "pi3_config.json").mkdir(parents=True)
   script = TWO_PROCESSES.format(repo=str(REPO), port=port)
-  procs = [subprocess.Popen([sys.executable, "-c", script, str(i), str(tmp_path / "run")], env=env,
+  procs = [subprocess.Popen([sys.executable, "-c", script, str(i), str(tmp_path)], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
            for i in range(2)]
-  outs = [p.communicate(timeout=900)[0] for p in procs]
+  try:
+    outs = [p.communicate(timeout=900)[0] for p in procs]
+  finally:  # hosts that wait for each other in vain would outlive the test
+    for p in procs:
+      p.kill()
   for p, out in zip(procs, outs):
     assert p.returncode == 0, out[-3000:]
+  said = [[line for line in out.splitlines() if line.startswith("RAISED ")] for out in outs]
+  config, row, export = (tmp_path / "config", tmp_path / "row", tmp_path / "export" / "pi3")
+  assert said[0] == [
+      f"RAISED config IsADirectoryError [Errno 21] Is a directory: '{config / 'config.json'}'",
+      "RAISED row OSError [Errno 28] No space left on device",
+      f"RAISED export IsADirectoryError [Errno 21] Is a directory: '{export / 'pi3_config.json'}'"]
+  assert said[1] == [
+      f"RAISED config RuntimeError writing the logs in {config} failed on host(s) [0] (their log "
+      "says why)",
+      f"RAISED row RuntimeError writing {row / 'metrics.jsonl'} failed on host(s) [0] (their log "
+      "says why)",
+      f"RAISED export RuntimeError writing {export}/pi3_config.json failed on host 0 (its log says "
+      "why)"]
   target = trainer.make_setup(base_config((1, 1)), 1).state_shapes.params
   ckpt = checkpoint.Checkpointer(tmp_path / "run" / "checkpoints", read_only=True)
   got = jax.tree.map(np.asarray, ckpt.restore_params(1, target)[0])
@@ -617,75 +655,6 @@ def test_two_processes_on_a_data_and_fsdp_mesh_train_like_one(one_device_step, t
   moved = [not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(got["ground"]),
                                                      jax.tree.leaves(init))]
   assert sum(moved) > len(moved) // 2
-
-
-HOST_0_CANNOT_LOG = textwrap.dedent("""
-    import os, sys
-    os.environ["XLA_FLAGS"] += " --xla_force_host_platform_device_count=4"
-    sys.path.insert(0, {repo!r})
-    from satjax import trainer
-    trainer.initialize_distributed("127.0.0.1:{port}", 2, int(sys.argv[1]))
-    from satjax import writer
-    from tests.test_trainer import base_config
-    if sys.argv[3] == "step" and sys.argv[1] == "0":  # the disk fills at the first step's row
-      def write(self, step, row, filename="metrics.jsonl"):
-        raise OSError(28, "No space left on device")
-      writer.MetricWriter.write = write
-    try:
-      trainer.train_and_evaluate(base_config((4, 2)), sys.argv[2])
-    except Exception as e:
-      print("RAISED", type(e).__name__, e, flush=True)
-""")
-
-
-def _two_hosts_said(script: str, *args: str) -> list[list[str]]:
-  """The RAISED lines of each of two hosts running `script` (both must exit cleanly)."""
-  with socket.socket() as s:
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-  env = {**os.environ, "PYTHONPATH": str(REPO), "XLA_FLAGS": " ".join(
-      f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f)}
-  procs = [subprocess.Popen([sys.executable, "-c", script.format(repo=str(REPO), port=port),
-                             str(i), *args], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True) for i in range(2)]
-  try:
-    outs = [p.communicate(timeout=240)[0] for p in procs]
-  finally:  # hosts that wait for each other in vain would outlive the test
-    for p in procs:
-      p.kill()
-  for p, out in zip(procs, outs):
-    assert p.returncode == 0, out[-3000:]
-  return [[line for line in out.splitlines() if line.startswith("RAISED ")] for out in outs]
-
-
-def test_hosts_stop_together_where_host_0_cannot_write_the_logs(tmp_path):
-  """Process 0 alone writes the logs. Where it could not (config.json a folder; a full disk), it
-  raised while the other host went on to wait for it (in the barrier before the first step, in
-  the step's collectives) until JAX's shutdown barrier aborted both five minutes later, with a
-  fatal error on each, the other host's naming no cause. Now both stop there, saying why."""
-  run = tmp_path / "run"
-  (run / "config.json").mkdir(parents=True)
-  assert _two_hosts_said(HOST_0_CANNOT_LOG, str(run), "config") == [
-      [f"RAISED IsADirectoryError [Errno 21] Is a directory: '{run / 'config.json'}'"],
-      [f"RAISED RuntimeError writing the logs in {run} failed on host(s) [0] (their log says "
-       "why)"]]
-  run = tmp_path / "full"
-  assert _two_hosts_said(HOST_0_CANNOT_LOG, str(run), "step") == [
-      ["RAISED OSError [Errno 28] No space left on device"],
-      [f"RAISED RuntimeError writing {run / 'metrics.jsonl'} failed on host(s) [0] (their log "
-       "says why)"]]
-
-
-def test_hosts_stop_together_where_host_0_cannot_prepare_the_exported_base(tmp_path):
-  """A base run ends by exporting its Pi3; process 0 alone empties the folder and writes its
-  pi3_config.json between two barriers. Where that raised (a full disk; a folder in its place
-  here), the other host waited for it in the second until JAX aborted both minutes later."""
-  run = tmp_path / "run"
-  (run / "pi3" / "pi3_config.json").mkdir(parents=True)
-  assert _two_hosts_said(HOST_0_CANNOT_LOG, str(run), "export") == [
-      [f"RAISED IsADirectoryError [Errno 21] Is a directory: '{run / 'pi3' / 'pi3_config.json'}'"],
-      [f"RAISED RuntimeError writing {run / 'pi3'}/pi3_config.json on host 0 failed on another "
-       "host (its log says why)"]]
 
 
 def test_frozen_parameters_cost_no_backward():

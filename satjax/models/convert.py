@@ -29,6 +29,7 @@ import ml_dtypes
 import numpy as np
 from safetensors import SafetensorError, safe_open
 
+from satjax import hosts
 from satjax.models.pi3 import (HEAD_DECODERS, IMAGENET_MEAN, IMAGENET_STD, HeadDecoderConfig, Pi3,
                                Pi3Config)
 from satjax.models.vit import ViTConfig
@@ -355,17 +356,15 @@ def save_converted(out_dir: str, config: Pi3Config, params: Any, overwrite: bool
   _refuse_existing(out_dir, overwrite)
   params_dir = os.path.join(out_dir, "params")
   ckpt.wait_for_every_process()  # every host has looked before the primary changes anything
-  error = None
-  if jax.process_index() == 0:
-    try:
-      if os.path.isdir(params_dir):
-        shutil.rmtree(params_dir)
-      os.makedirs(out_dir, exist_ok=True)
-      with open(os.path.join(out_dir, "pi3_config.json"), "w") as f:
-        json.dump(config.to_dict(), f, indent=2)
-    except Exception as e:  # raised on every host, not left for them to wait on
-      error = e
-  ckpt.raise_where_any_failed(error, f"writing {out_dir}/pi3_config.json on host 0")
+
+  def prepare():
+    if os.path.isdir(params_dir):
+      shutil.rmtree(params_dir)
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, "pi3_config.json"), "w") as f:
+      json.dump(config.to_dict(), f, indent=2)
+
+  hosts.on_host_0(f"writing {out_dir}/pi3_config.json", prepare)
   ckpt.save_params(params_dir, params)  # every host writes its shards
 
 
