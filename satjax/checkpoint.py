@@ -3,12 +3,12 @@
 Two kinds:
 * a params folder (`save_params` / `restore_params`): one pytree, e.g. a converted Pi3 or a trained
   base, what `convert.py` writes and what a config's `init.pi3_checkpoint` names;
-* a training run (`Checkpointer`): one Orbax `CheckpointManager` step per save, holding the trainable
-  `params`, the optimiser state `opt_state`, the small `train` state (step, rng, ...), the grain
-  iterator state of this host's input pipeline under `data`, and a JSON `meta` item (config, stage,
-  the frozen base's path and `fingerprint`). Frozen parameters are not written: `meta` says where
-  they come from. Saves are asynchronous; Orbax writes into a temporary folder and renames it when
-  complete, so a process killed mid-save leaves the previous step as the latest usable one.
+* a training run (`Checkpointer`): one Orbax `CheckpointManager` step per save, holding the
+  trainable `params`, the optimiser state `opt_state`, the small `train` state (step, rng, ...), the
+  grain iterator state of this host's input pipeline under `data`, and a JSON `meta` item (config,
+  stage, the frozen base's path and `fingerprint`). Frozen parameters are not written: `meta` says
+  where they come from. Saves are asynchronous; Orbax writes into a temporary folder and renames it
+  when complete, so a process killed mid-save leaves the previous step as the latest usable one.
 """
 
 import hashlib

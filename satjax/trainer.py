@@ -107,7 +107,8 @@ def make_task(config: ml_collections.ConfigDict) -> Task:
                      "is the satellite patch's")
   unknown = [p for p in config.eval.protocols if p not in evaluate.PROTOCOLS]
   if unknown:  # found now, not after training
-    raise ValueError(f"config.eval.protocols: unknown {unknown}; known: {sorted(evaluate.PROTOCOLS)}")
+    raise ValueError(f"config.eval.protocols: unknown {unknown}; known: "
+                     f"{sorted(evaluate.PROTOCOLS)}")
   if config.task == "base":
     terms = BASE_TERMS
   else:

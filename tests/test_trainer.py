@@ -227,8 +227,8 @@ def test_a_resume_checks_the_base_by_its_values_and_allows_moved_data():
                                        "'/y/model.safetensors', has other weights"):
     trainer._check_resumable(saved, {**now, "base_fingerprint": "cd"}, "ckpts", 5)
   random = {**saved, "pi3_checkpoint": ""}  # one seed drawn under other XLA flags
-  with pytest.raises(ValueError, match=r"trained on a random base \(config.seed = 0\); .* has other "
-                                       r"weights .*drawn again from the seed.*XLA_FLAGS"):
+  with pytest.raises(ValueError, match=r"trained on a random base \(config.seed = 0\); .* has "
+                                       r"other weights .*drawn again from the seed.*XLA_FLAGS"):
     trainer._check_resumable(random, {**random, "base_fingerprint": "cd"}, "ckpts", 5)
   with pytest.raises(ValueError, match=r"'/x/model.safetensors', has other weights "
                                        r"\(checkpoint.fingerprint\): the file has changed") as info:

@@ -211,7 +211,8 @@ _FLOAT_DTYPES = {"F32": np.float32, "F16": np.float16, "BF16": ml_dtypes.bfloat1
 
 
 def _read_params(path: str, table: dict, dtypes: dict[str, str], shardings=None) -> dict:
-  """The checkpoint's tensors as float32 jax arrays in Flax's layout, one tensor in memory at a time.
+  """The checkpoint's tensors as float32 jax arrays in Flax's layout, one tensor in memory at a
+  time.
 
   safetensors' own reader maps the file, and every page it touches counts in the process's RSS
   until the file closes: a second copy of the weights at the peak (7.4 GiB for Pi3-large's 3.6).
