@@ -652,7 +652,7 @@ def test_missing_and_truncated_image(copy, version, expected):
   with pytest.raises(BadSampleError, match="cannot be decoded"):
     src[_index_of(src, token)]
   path.unlink()
-  with pytest.raises(FileNotFoundError, match="image") as e:
+  with pytest.raises(BadSampleError, match="image .*not found") as e:  # skippable, as KITTI's
     src[_index_of(src, token)]
   assert str(path) in str(e.value)
 
@@ -663,6 +663,10 @@ def test_corrupt_lidar(copy, version, expected):
   path = copy / expected["samples"][token]["LIDAR_TOP"]["filename"]
   path.write_bytes(path.read_bytes()[:-3])
   with pytest.raises(BadSampleError, match="lidar") as e:
+    src[_index_of(src, token)]
+  assert str(path) in str(e.value)
+  path.unlink()  # one sample's sweep absent: skippable too
+  with pytest.raises(BadSampleError, match="lidar file not found") as e:
     src[_index_of(src, token)]
   assert str(path) in str(e.value)
 

@@ -76,6 +76,12 @@ def _missing(what: str, path: os.PathLike) -> FileNotFoundError:
   return FileNotFoundError(f"nuScenes: {what} not found: {path}\n{LAYOUT}")
 
 
+def _sample_file_missing(what: str, path: os.PathLike) -> BadSampleError:
+  """One sample's file (a camera image, a lidar sweep) absent: a bad sample, skipped with
+  `skip_bad_samples` as KITTI's and Oxford's are (a missing table stops the source)."""
+  return BadSampleError(f"nuScenes: {what} not found: {path}\n{LAYOUT}")
+
+
 # --- devkit access ---
 
 def open_nuscenes(dataroot: os.PathLike, version: str = "v1.0-trainval", verbose: bool = False):
@@ -203,7 +209,7 @@ def lidar_points(nusc, lidar_sd_token: str, nsweeps: int = 1, min_distance: floa
   sd = nusc.get("sample_data", lidar_sd_token)
   path = pathlib.Path(nusc.dataroot) / sd["filename"]
   if not path.is_file():
-    raise _missing("lidar file", path)
+    raise _sample_file_missing("lidar file", path)
   if path.stat().st_size % (5 * 4):
     raise BadSampleError(f"nuScenes: lidar file {path} is truncated or corrupt "
                          f"({path.stat().st_size} bytes is not a multiple of 5 float32)")
@@ -260,11 +266,10 @@ def depth_image(uv: np.ndarray, depth: np.ndarray, height: int, width: int) -> n
 # --- images ---
 
 def read_image(path: os.PathLike) -> np.ndarray:
-  """(H, W, 3) uint8 RGB; a missing file raises FileNotFoundError, a corrupt or truncated one
-  BadSampleError, each naming the file."""
+  """(H, W, 3) uint8 RGB; a missing, corrupt or truncated file raises BadSampleError naming it."""
   path = pathlib.Path(path)
   if not path.is_file():
-    raise _missing("image", path)
+    raise _sample_file_missing("image", path)
   return imageio.read_image(path)
 
 
