@@ -586,7 +586,7 @@ def evaluate(config: ml_collections.ConfigDict, params: Any, workdir: str,
     if pictures is not None:  # (on every host or none: they read as many batches)
       folder = os.path.join(out_dir, "pictures", source_name)
       hosts.on_host_0(f"drawing the pictures in {folder}",
-                 lambda: draw_pictures(folder, config, *pictures))
+                      lambda: draw_pictures(folder, config, *pictures))
   for pool, members in pooled.items():
     for name in protocols:
       results[name][pool] = PROTOCOLS[name].pooled([runs_of[m][name] for m in members]).result()
