@@ -12,7 +12,7 @@ from absl import app, flags, logging
 from ml_collections import config_flags
 
 from satjax import checkpoint, cli, trainer
-from satjax.data import sources
+from satjax.data import BadSampleError, pipeline, sources
 
 config_flags.DEFINE_config_file("config", None, "the training config file", lock_config=True)
 flags.DEFINE_string("workdir", None, "where checkpoints, logs and results go")
@@ -36,9 +36,11 @@ def main(argv):
     sys.exit(f"train.py: {e}")
   try:
     trainer.train_and_evaluate(FLAGS.config, FLAGS.workdir)
-  except (trainer.ConfigError, trainer.DataExhaustedError, FloatingPointError,
+  except (trainer.ConfigError, trainer.DataExhaustedError, BadSampleError,
+          pipeline.NoGoodSampleError, FloatingPointError,
           checkpoint.IncompleteCheckpointError) as e:
-    sys.exit(f"train.py: {e}")  # a config that cannot run, data that ran out, a non-finite loss
+    # A config that cannot run, data that ran out or cannot be read, a non-finite loss.
+    sys.exit(f"train.py: {e}")
   except KeyboardInterrupt:
     # XLA may be compiling on threads of its own: a normal interpreter exit tears them down
     # mid-work (a segfault). The step loop has already let a save in flight finish.

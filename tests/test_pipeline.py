@@ -322,6 +322,32 @@ def test_skip_bad_samples_counts_and_skips_else_raises_naming_the_file():
     list(pipeline.build_dataset(src, _config(num_epochs=1), shard_count=1))
 
 
+def test_a_source_all_bad_stops_a_repeated_stream_naming_its_first_and_last_bad_sample():
+  """Were every record bad, a repeated stream would skip forever, or a mixture train without that
+  source: a run of a source's samples, all bad, stops it at two passes' worth of it (or
+  MAX_BAD_IN_A_ROW). A lone good record is enough to go on, wherever the reshuffles put it."""
+  cfg = _config(num_epochs=-1, skip_bad_samples=True)
+  with pytest.raises(pipeline.NoGoodSampleError,
+                     match=r"^12 samples of a source in a row.*The first, source\[\d\]: /data.*the "
+                           r"last, source\[\d\]: /data/drive_0001/image_02/frame_00000\d.png"):
+    next(iter(pipeline.build_dataset(FakeSource(6, bad=range(6)), cfg, shard_count=1)))
+  n = pipeline.MAX_BAD_IN_A_ROW  # a long source stops there, not two passes (2n) on
+  with pytest.raises(pipeline.NoGoodSampleError, match=rf"^{n} samples"):
+    next(iter(pipeline.build_dataset(FakeSource(n, bad=range(n)), cfg, shard_count=1)))
+  with pytest.raises(pipeline.NoGoodSampleError, match=r"^6 samples"):  # 3 records per pass
+    next(iter(pipeline.build_dataset(FakeSource(6, bad=range(6)), cfg, shard_index=1,
+                                     shard_count=2)))
+  one_good = iter(pipeline.build_dataset(FakeSource(6, bad=range(1, 6)), cfg, shard_count=1))
+  for _ in range(10):  # record 0 of 40 passes, up to 10 bad samples between two of them
+    batch = next(one_good)
+    assert batch["index"].tolist() == [0] * 4 and batch["sample_mask"].all()
+  mixed = iter(pipeline.build_dataset({"good": FakeSource(3), "bad": FakeSource(6, bad=range(6))},
+                                      cfg, shard_count=1))
+  with pytest.raises(pipeline.NoGoodSampleError, match=r"^12 samples of a source.*the last, bad\["):
+    for _ in range(10):
+      next(mixed)
+
+
 class FileSource(FakeSource):
   """Images and depth as files on disk; some of them missing, truncated or garbage."""
 

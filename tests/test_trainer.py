@@ -10,6 +10,7 @@ import importlib
 import json
 import os
 import pathlib
+import re
 import shutil
 import socket
 import subprocess
@@ -21,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import dataset_roots
 
 from satjax import checkpoint, objective, optim, sharding, sweep, trainer, writer
 from satjax.data import BadSampleError, sources
@@ -863,6 +865,15 @@ def test_train_py_says_what_to_mend_in_one_line(tmp_path):
   out = run(f"--workdir={tmp_path / 'run'}", f"--config.data_root={tmp_path / 'nowhere'}")
   assert out.returncode == 1 and "train.py: config.data_root = " in out.stderr
   assert "Traceback" not in out.stderr and not (tmp_path / "run").exists(), out.stderr[-2000:]
+  # A sample it cannot read (no skip_bad_samples, the default) is named, not a traceback.
+  kitti = shutil.copytree(dataset_roots()[0] / "kitti_cvl_mini", tmp_path / "kitti")
+  for image in kitti.glob("raw_data/*/*/image_02/data/*.png"):
+    image.write_bytes(image.read_bytes()[:300])
+  out = run(f"--workdir={tmp_path / 'bad_data'}", f"--config.data_root={kitti}")
+  assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr[-2000:]
+  assert re.fullmatch(rf"train.py: kitti\[\d+\]: {kitti}/raw_data/\S+/image_02/data/\d+.png: "
+                      r"truncated PNG \(no IEND chunk\), 300 bytes",
+                      out.stderr.strip().splitlines()[-1]), out.stderr[-2000:]
   # A cross-dataset evaluation config is for eval.py: said before its (missing) data is.
   cross = f"--config={REPO / 'configs' / 'kitti.py'}:variant=tiny,eval_on=nuscenes"
   out = subprocess.run([sys.executable, str(REPO / "train.py"), cross, f"--workdir={tmp_path}/run"],

@@ -31,7 +31,11 @@ meters_per_pixel not > 0, ground-truth camera outside the satellite patch) is, w
 `skip_bad_samples`, skipped and counted: `batch["stats"]["num_skipped"]` is the number of samples
 dropped while filling that batch (sum it on the host; with mp workers it is still exact;
 if only bad samples are left at the end of a finite stream, a batch of padding, `sample_mask` all
-False, still reports them; training takes no step on it).
+False, still reports them; training takes no step on it). A run of a source's samples all bad, two
+passes' worth of it on this host (so one whole pass was: reshuffled, a lone good record can sit
+at one pass's start and the next's end) or `MAX_BAD_IN_A_ROW`, stops the stream with a
+`NoGoodSampleError` naming the first and the last: a repeated stream would otherwise skip forever,
+or train a mixture without that source.
 Without `skip_bad_samples` the error propagates, its message naming the source, index and file.
 
 State. Everything is a pure function of (seed, position), so `iterator.get_state()` (a small JSON dict)
@@ -348,11 +352,22 @@ def check_poses(sample: Mapping[str, Any], tol: float = 1e-4) -> None:
 # Per-sample transforms (grain transforms are classes so that mp_prefetch can pickle them)
 
 
-class _Skipped:
-  """Stands in for a sample that raised BadSampleError under `skip_bad_samples`."""
+class NoGoodSampleError(ValueError):
+  """Under `skip_bad_samples`, a source's samples were all bad for a pass or `MAX_BAD_IN_A_ROW`."""
 
-  def __init__(self, message: str):
-    self.message = message
+
+# Shuffled, a source with a share p of good records draws this many bad ones in a row with
+# chance (1 - p)^1000: about 4e-5 at p = 1 %, so such a run says it is (nearly) all bad. A source
+# whose records repeat for its epochs (KITTI's 100) is then not read for passes before it stops.
+MAX_BAD_IN_A_ROW = 1000
+
+
+class _Skipped:
+  """Stands in for a sample of source `source_id` that raised BadSampleError under
+  `skip_bad_samples`."""
+
+  def __init__(self, message: str, source_id: int):
+    self.message, self.source_id = message, source_id
 
 
 class _Load(grain.transforms.MapWithIndex):
@@ -371,7 +386,7 @@ class _Load(grain.transforms.MapWithIndex):
     except BadSampleError as e:
       message = f"{self._name}[{index}]: {e}"
       if self._skip:
-        return _Skipped(message)
+        return _Skipped(message, self._source_id)
       raise BadSampleError(message) from e
     except Exception as e:
       e.add_note(f"while reading {self._name}[{index}]")
@@ -435,7 +450,7 @@ class _Transform(grain.transforms.Map):
     except BadSampleError as e:
       message = f"{element['_name']}: {e}"
       if self._skip:
-        return _Skipped(message)
+        return _Skipped(message, element["source_id"])
       raise BadSampleError(message) from e
     except Exception as e:  # not the sample's fault, as far as we know: say which one it was
       e.add_note(f"while transforming {element['_name']}")
@@ -519,10 +534,14 @@ def _collate(samples: list[dict[str, Any]], batch_size: int, num_skipped: int) -
 
 class _SkipAndBatchIterator(grain.DatasetIterator):
 
-  def __init__(self, parent: grain.DatasetIterator, batch_size: int, drop_remainder: bool):
+  def __init__(self, parent: grain.DatasetIterator, batch_size: int, drop_remainder: bool,
+               pass_lengths: Sequence[int]):
     super().__init__(parent)
     self._batch_size, self._drop_remainder = batch_size, drop_remainder
     self._last = None  # the last good sample, to pad an all-skipped final batch
+    # Per source, its bad samples since its last good one, and the first of them.
+    self._pass_lengths = pass_lengths
+    self._bad_in_a_row, self._first_bad = [0] * len(pass_lengths), [None] * len(pass_lengths)
 
   def __next__(self):
     samples, skipped = [], 0
@@ -543,10 +562,21 @@ class _SkipAndBatchIterator(grain.DatasetIterator):
       if isinstance(element, _Skipped):
         skipped += 1
         logging.warning("skipping bad sample: %s", element.message)
+        self._check_not_all_bad(element)
         continue
+      self._bad_in_a_row[element["source_id"]], self._first_bad[element["source_id"]] = 0, None
       samples.append(element)
     self._last = samples[-1]
     return _collate(samples, self._batch_size, skipped)
+
+  def _check_not_all_bad(self, skipped: _Skipped) -> None:
+    k = skipped.source_id
+    self._bad_in_a_row[k] += 1
+    self._first_bad[k] = self._first_bad[k] or skipped.message
+    if self._bad_in_a_row[k] >= min(2 * self._pass_lengths[k], MAX_BAD_IN_A_ROW):
+      raise NoGoodSampleError(
+          f"{self._bad_in_a_row[k]} samples of a source in a row were bad: its records are all "
+          f"or nearly all unusable. The first, {self._first_bad[k]}; the last, {skipped.message}")
 
   def get_state(self) -> dict[str, Any]:
     # Batches are filled within one __next__, so between batches the parent's position is all.
@@ -558,12 +588,15 @@ class _SkipAndBatchIterator(grain.DatasetIterator):
 
 class _SkipAndBatchIterDataset(grain.IterDataset):
 
-  def __init__(self, parent: grain.IterDataset, batch_size: int, drop_remainder: bool):
+  def __init__(self, parent: grain.IterDataset, batch_size: int, drop_remainder: bool,
+               pass_lengths: Sequence[int]):
     super().__init__(parent)
     self._batch_size, self._drop_remainder = batch_size, drop_remainder
+    self._pass_lengths = tuple(pass_lengths)  # each source's records per pass on this host
 
   def __iter__(self) -> grain.DatasetIterator:
-    return _SkipAndBatchIterator(self._parent.__iter__(), self._batch_size, self._drop_remainder)
+    return _SkipAndBatchIterator(self._parent.__iter__(), self._batch_size, self._drop_remainder,
+                                 self._pass_lengths)
 
   def __str__(self) -> str:
     return f"SkipAndBatch(batch_size={self._batch_size}, drop_remainder={self._drop_remainder})"
@@ -611,7 +644,7 @@ def build_dataset(sources: Mapping[str, Sequence] | Sequence, config, *,
     raise ValueError(f"weights name {sorted(weights)}, the sources are {sorted(names)}")
   num_epochs = None if config.num_epochs is None or config.num_epochs < 0 else int(config.num_epochs)
 
-  per_source = []
+  per_source, pass_lengths = [], []
   for k, name in enumerate(names):
     length = len(sources[name])
     if length < shard_count:
@@ -621,6 +654,7 @@ def build_dataset(sources: Mapping[str, Sequence] | Sequence, config, *,
       ds = ds.shuffle(seed=_derived_seed(config.seed, 0, k))  # the seed is folded with the epoch
     ds = ds[shard_index::shard_count]  # same permutation on every host -> disjoint shards
     pass_length = len(ds)
+    pass_lengths.append(pass_length)
     ds = ds.repeat(num_epochs)
     per_source.append(ds.map_with_index(
         _Load(sources[name], k, name, bool(config.skip_bad_samples), pass_length)))
@@ -634,7 +668,8 @@ def build_dataset(sources: Mapping[str, Sequence] | Sequence, config, *,
   if config.num_workers > 0:  # per sample, so the batches are the same for any worker count
     ds = ds.mp_prefetch(grain.MultiprocessingOptions(
         num_workers=int(config.num_workers), per_worker_buffer_size=int(config.worker_buffer_size)))
-  return _SkipAndBatchIterDataset(ds, config.batch_size // shard_count, bool(config.drop_remainder))
+  return _SkipAndBatchIterDataset(ds, config.batch_size // shard_count, bool(config.drop_remainder),
+                                  pass_lengths)
 
 
 # ---------------------------------------------------------------------------------------------
