@@ -626,6 +626,16 @@ def test_a_sidecar_number_that_places_nothing_names_the_sidecar(copy, version, e
     src[_index_of(src, token)]
 
 
+@pytest.mark.parametrize("value", [False, "false", 0])
+def test_a_sidecar_that_is_not_north_up_names_the_sidecar(copy, version, expected, value):
+  token = sorted(expected["samples"])[0]
+  src = nus.NuScenesSource(copy, version)
+  _, side = nus.tile_paths(copy / "satmap", expected["samples"][token]["scene_name"], token)
+  side.write_text(json.dumps({**json.loads(side.read_text()), "north_up": value}))
+  with pytest.raises(BadSampleError, match=re.escape(f"sidecar {side}: north_up is {value!r}")):
+    src[_index_of(src, token)]
+
+
 def test_truncated_table_names_the_file(copy, version):
   path = copy / version / "sample_data.json"
   data = path.read_bytes()

@@ -593,7 +593,10 @@ SPOILERS = {1: (_nan_image, "images[1]"), 2: (_scale_255, "images[0]"),
             # No pixels at all (a crop outside its image): np.min raised a plain ValueError.
             19: (_set("images", lambda s: [s["images"][0], s["images"][1][:0], *s["images"][2:]]),
                  "images[1]"),
-            20: (_set("satellite", np.zeros((0, 0, 3), np.float32)), "satellite")}
+            20: (_set("satellite", np.zeros((0, 0, 3), np.float32)), "satellite"),
+            # Integers in [0, 1] (or bools) passed as floats: their scale is anyone's guess.
+            21: (_set("images", lambda s: np.round(s["images"]).astype(np.int64)), "images[0]"),
+            22: (_set("satellite", lambda s: s["satellite"] > 0.5), "satellite")}
 
 
 class SpoiledSource(FakeSource):

@@ -340,8 +340,10 @@ def read_tile(satmap_dir: os.PathLike, scene_name: str, sample_token: str):
   absent = [k for k in _SIDECAR_KEYS if k not in meta]
   if absent:
     raise BadSampleError(f"nuScenes: satellite sidecar {side} lacks {absent}")
-  if not meta.get("north_up", True):
-    raise BadSampleError(f"nuScenes: satellite sidecar {side}: only north-up tiles are supported")
+  north_up = meta.get("north_up", True)
+  if north_up is not True:  # the string "false" is truthy: only JSON's true passes
+    raise BadSampleError(f"nuScenes: satellite sidecar {side}: north_up is {north_up!r}; only "
+                         "north-up tiles (true) are supported")
   if meta["width_px"] != meta["height_px"]:
     raise BadSampleError(f"nuScenes: satellite sidecar {side}: tiles must be square")
   _check_sidecar_numbers(meta, side)

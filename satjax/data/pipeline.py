@@ -130,6 +130,9 @@ def load_image(item, what: str = "image", upright: bool = False) -> Array:
     return image.astype(np.float32) / 255.0
   if image.dtype == np.uint16:
     return image.astype(np.float32) / 65535.0
+  if not np.issubdtype(image.dtype, np.floating):  # an int or bool array's scale is a guess
+    raise BadSampleError(f"{name}: dtype {image.dtype}; an image is float RGB in [0, 1], uint8 or "
+                         "uint16 (docs/conventions.md)")
   return np.asarray(image, np.float32)
 
 
