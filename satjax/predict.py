@@ -63,7 +63,7 @@ import ml_collections
 import numpy as np
 from absl import logging
 
-from satjax import cli, evaluate, objective, sharding, trainer, viz
+from satjax import cli, evaluate, objective, sharding, trainer, viz, writer
 from satjax.data import geo, pipeline
 from satjax.models import satmetric
 
@@ -314,8 +314,7 @@ def write_outputs(out_dir: str, inputs: Inputs, results: dict[str, Any], meta: d
       "prior": _pose(*inputs.prior), "beta": results["beta"], "cameras": cameras,
       "correlation": results["correlation"], "regression": results["regression"],
       "estimate": results["estimate"]}
-  with open(os.path.join(out_dir, "poses.json"), "w") as f:
-    json.dump(poses, f, indent=2)
+  writer.write_whole(os.path.join(out_dir, "poses.json"), json.dumps(poses, indent=2))
   estimate = results["estimate"]
   figure = viz.localization_figure(
       images[0], inputs.tile, inputs.tile_meters_per_pixel, results["points"][valid],

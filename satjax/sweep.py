@@ -40,7 +40,7 @@ import ml_collections
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from satjax import checkpoint, cli, evaluate, trainer
+from satjax import checkpoint, cli, evaluate, trainer, writer
 from satjax.data import sources as data_sources
 
 RUN_KEYS = ("name", "config", "overrides")
@@ -229,10 +229,8 @@ def summarize(runs: list[Run], sweep: str, workdir: str) -> tuple[dict[str, Any]
           summary["headline"].setdefault(protocol, {}).setdefault(source, {})[run.name] = own
   markdown = summary_markdown(summary, runs)
   os.makedirs(workdir, exist_ok=True)
-  with open(os.path.join(workdir, SUMMARY_FILES[0]), "w") as f:
-    json.dump(summary, f, indent=2)
-  with open(os.path.join(workdir, SUMMARY_FILES[1]), "w") as f:
-    f.write(markdown)
+  writer.write_whole(os.path.join(workdir, SUMMARY_FILES[0]), json.dumps(summary, indent=2))
+  writer.write_whole(os.path.join(workdir, SUMMARY_FILES[1]), markdown)
   return summary, markdown
 
 

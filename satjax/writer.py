@@ -47,8 +47,8 @@ class MetricWriter:
   def write_config(self, config) -> None:
     """The resolved config as config.json (what was run, overrides included)."""
     if self.active:
-      with open(os.path.join(self.workdir, "config.json"), "w") as f:
-        f.write(config.to_json_best_effort(indent=2, sort_keys=True))
+      write_whole(os.path.join(self.workdir, "config.json"),
+                  config.to_json_best_effort(indent=2, sort_keys=True))
 
   def write(self, step: int, row: dict[str, Any], filename: str = "metrics.jsonl") -> None:
     """Appends {"step": step, **row} to workdir/filename and logs the numbers to TensorBoard."""

@@ -17,8 +17,8 @@ import pytest
 from absl import flags
 from ml_collections import config_flags
 
-from conftest import tensorboard_scalars
-from satjax import sweep, trainer
+from conftest import fill_the_disk, tensorboard_scalars
+from satjax import sweep, trainer, writer
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -220,6 +220,14 @@ def test_a_tiny_sweep_trains_summarizes_and_resumes_without_redoing(tmp_path, mo
   sweep.run_sweep(spec, str(workdir))
   assert calls == []  # both finished: nothing trains or evaluates again
   assert (workdir / "summary.md").read_text() == markdown
+  # A disk that fills while the summaries are written keeps the last whole ones.
+  before = {name: (workdir / name).read_text() for name in sweep.SUMMARY_FILES}
+  with pytest.MonkeyPatch.context() as mp:
+    fill_the_disk(mp, writer)
+    with pytest.raises(OSError, match="No space left"):
+      sweep.summarize(sweep.build_runs(sweep.load_sweep(spec), str(workdir))[:1], "b", str(workdir))
+  assert {name: (workdir / name).read_text() for name in sweep.SUMMARY_FILES} == before
+  assert not list(workdir.glob("*.partial"))
   # The same folders under another config are not finished runs of it, as train.py would say.
   for flag, error in [("--config.optim.groups.metric.learning_rate=0.5",
                        r"config.optim.groups.metric.learning_rate = .* there, 0.5 now"),

@@ -22,7 +22,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import dataset_roots
 
 from satjax import checkpoint, objective, optim, sharding, sweep, trainer, writer
 from satjax.data import BadSampleError, sources
@@ -514,6 +513,19 @@ def test_a_log_rewritten_on_a_full_disk_keeps_its_rows(tmp_path, monkeypatch):
   trainer._truncate_log(str(path), 2)
   assert path.read_text() == text[:text.index('{"step": 3')]
   assert os.listdir(tmp_path) == ["metrics.jsonl"]
+  # So is config.json, what the run trained with: a resume's rewrite of it, cut short, lost it.
+  log = writer.MetricWriter(tmp_path / "run")
+  try:
+    log.write_config(smoke())
+    config = (tmp_path / "run" / "config.json").read_text()
+    with pytest.MonkeyPatch.context() as mp:
+      fill_the_disk(mp, writer)
+      with pytest.raises(OSError, match="No space left"):
+        log.write_config(smoke(seed=1))
+  finally:
+    log.close()
+  assert (tmp_path / "run" / "config.json").read_text() == config
+  assert sorted(os.listdir(tmp_path / "run")) == ["config.json", "tensorboard"]
 
 
 def base_config(mesh_shape):
@@ -637,7 +649,8 @@ def test_two_processes_on_a_data_and_fsdp_mesh_train_like_one(one_device_step, t
   said = [[line for line in out.splitlines() if line.startswith("RAISED ")] for out in outs]
   config, row, export = (tmp_path / "config", tmp_path / "row", tmp_path / "export" / "pi3")
   assert said[0] == [
-      f"RAISED config IsADirectoryError [Errno 21] Is a directory: '{config / 'config.json'}'",
+      f"RAISED config IsADirectoryError [Errno 21] Is a directory: '{config / 'config.json'}."
+      f"partial' -> '{config / 'config.json'}'",
       "RAISED row OSError [Errno 28] No space left on device",
       f"RAISED export IsADirectoryError [Errno 21] Is a directory: '{export / 'pi3_config.json'}'"]
   assert said[1] == [
@@ -866,6 +879,7 @@ def test_train_py_says_what_to_mend_in_one_line(tmp_path):
   assert out.returncode == 1 and "train.py: config.data_root = " in out.stderr
   assert "Traceback" not in out.stderr and not (tmp_path / "run").exists(), out.stderr[-2000:]
   # A sample it cannot read (no skip_bad_samples, the default) is named, not a traceback.
+  from conftest import dataset_roots
   kitti = shutil.copytree(dataset_roots()[0] / "kitti_cvl_mini", tmp_path / "kitti")
   for image in kitti.glob("raw_data/*/*/image_02/data/*.png"):
     image.write_bytes(image.read_bytes()[:300])
