@@ -527,15 +527,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   task = setup.task
   logging.info("parameter groups:\n%s", optim.describe(setup.param_shapes, setup.labels))
   bounds = optim.stage_bounds(setup.optim, total_steps)
-  folder = os.path.join(workdir, "checkpoints")
-  try:  # the run's first write: a workdir below a file or on a read-only disk, said in one line
-    os.makedirs(folder, exist_ok=True)
-    if not os.access(folder, os.W_OK | os.X_OK):
-      raise PermissionError(13, "not writable", folder)
-  except OSError as e:
-    raise ConfigError(f"workdir {workdir}: cannot write {e.filename}: {e.strerror}") from None
-  ckpt = checkpoint.Checkpointer(folder, config.checkpoint.keep,
-                                 keep_steps=[end for _, end in bounds.values()][:-1])
+  ckpt = _open_checkpoints(workdir, config, bounds)
   # From here on, whatever stops the run (a mismatched config, a compile error, Ctrl-C, data
   # that runs out) closes the checkpoints, a save in flight completed: the next run resumes from
   # it, and a rerun in this process opens them after this one's background work has ended.
@@ -543,94 +535,22 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   try:
     meta = {**_run_meta(config, pi3), "task": task.kind, "total_steps": total_steps,
             "processes": jax.process_count()}
-    start = ckpt.latest_step()
-    skipped_before = 0  # samples the pipeline skipped before `start`, over all hosts
-    if start is None:
-      state, frozen = init_state(setup, config, pi3)
-    else:  # only the frozen params are built: the trainable state is read into its shapes
-      shapes = setup.state_shapes
-      _check_resumable(ckpt.meta(start), meta, folder, start)
-      params, opt_state, train_item, saved = ckpt.restore(start, shapes.params, shapes.opt_state,
-                                                          _train_item(shapes), data_it)
-      _, frozen = init_params(setup, config, trainable=False, pi3=pi3)
-      state = TrainState(params=params, opt_state=opt_state, **train_item)
-      skipped_before = int(saved.get("num_skipped", 0))
-      logging.info("resumed from step %d", start)
-    start = int(start or 0)
+    state, frozen, start, skipped_before = _resume_or_init(setup, config, pi3, ckpt, data_it,
+                                                           meta)
     # (A run of an older version may have trained on past last_step: it is finished where it is.)
     end = max(start, last_step if stop_after is None else min(last_step, int(stop_after)))
     final = end >= last_step
     again = start == end and final  # a finished run run again: its final evaluation runs again
-    # TensorBoard shows what the logs hold: an earlier run's event files are hidden from step 1 on
-    # and the rows kept are written again. (Those files may lack rows the logs have: a killed
-    # process loses the events its writer had not flushed yet, up to two minutes of them.)
-    tensorboard = os.path.join(workdir, "tensorboard")
-    earlier = bool(start) or (os.path.isdir(tensorboard) and bool(os.listdir(tensorboard)))
-
-    def open_logs() -> writer.MetricWriter:
-      log = writer.MetricWriter(workdir, purge_step=1 if earlier else None)
-      try:
-        log.write_config(config)
-        # The logs hold what the steps up to `start` wrote (a run that died wrote more), and no
-        # evaluation that will run again (a finished run's final one).
-        _truncate_log(os.path.join(workdir, "metrics.jsonl"), start)
-        _truncate_log(os.path.join(workdir, "eval_metrics.jsonl"), start - again)
-        for name in ("metrics.jsonl", "eval_metrics.jsonl") if earlier and log.active else ():
-          path = os.path.join(workdir, name)
-          for row in writer.read_metrics(path) if os.path.exists(path) else ():
-            log.tensorboard(row, name)
-      except BaseException:
-        log.close()
-        raise
-      return log
-
-    # Process 0 writes them, and every host hears whether that failed: the others went on to
-    # wait in the barrier below for a host that had left, until JAX aborted them all (minutes
-    # later, a fatal error of its shutdown barrier on every host).
-    log = hosts.together(open_logs, lambda failed: (
-        f"writing the logs in {workdir} failed on host(s) {failed} (their log says why)"))
-
-    batch_sh = sharding.batch_sharding(setup.mesh)
-    # Finite data: each host's shard ends on its own (shards differ by a record, and by the bad
-    # samples skipped), so the hosts agree on every step that all of them have a batch.
-    finite = config.data.num_epochs is not None and config.data.num_epochs >= 0
-
-    def next_batch(step: int) -> dict:
-      host, skipped = next(data_it, None), 0
-      while host is not None and not host["sample_mask"].any():
-        # Padding only: the stream's last samples were bad. It trains nothing, and a resumed
-        # iterator ends there instead, so neither run takes that step.
-        skipped += int(host[pipeline.STATS_KEY]["num_skipped"])
-        host = next(data_it, None)
-      if finite and data_sources.sum_over_hosts(host is None):  # one host: no collective
-        host = None
-      if host is None:
-        raise DataExhaustedError(
-            f"the training data ran out before step {step + 1} of {last_step}: "
-            f"config.data.num_epochs = {config.data.num_epochs} passes over the "
-            f"{sum(len(s) for s in train.values())} training samples; raise it (-1 repeats "
-            "forever) or lower config.total_steps. Every checkpoint saved is complete.")
-      host[pipeline.STATS_KEY]["num_skipped"] += skipped
-      return pipeline.make_global_batch(host, batch_sh)
-
+    log = _open_logs(config, workdir, start, again)
+    batches = _TrainBatches(data_it, config, train, last_step, setup.mesh)
     evaluates = task.kind == "metric" and bool(config.eval.protocols)
     # Every eval_every_steps, but the last step's, which the final evaluation is.
     eval_due = lambda step: bool(evaluates and config.eval_every_steps
                                  and step % config.eval_every_steps == 0 and step != last_step)
     if start and eval_due(start) and _eval_missing(workdir, start):  # it died evaluating `start`
       _evaluate(config, workdir, optim.merge(state.params, frozen), start, setup.mesh, log)
-    batch = next_batch(start) if start < end else None
-    steps = {}  # every stage still to run, compiled before the first step
-    to_run = [stage for stage, (first, stage_end) in bounds.items()
-              if start < end and stage_end > max(first, start) and first < end]
-    if to_run:
-      logging.info("compiling the train step of %s", ", ".join(to_run))
-    t_compile = time.perf_counter()
-    for stage in to_run:
-      shapes = _abstract({k: v for k, v in batch.items() if k != pipeline.STATS_KEY})
-      steps[stage] = compiled_train_step(setup, stage, shapes)
-    if to_run:
-      logging.info("compiled in %.0f s", time.perf_counter() - t_compile)
+    batch = batches.next(start) if start < end else None
+    steps = _compile_stages(setup, bounds, start, end, batch)
     # The hosts start stepping together, whoever compiled slower.
     checkpoint.wait_for_every_process()
 
@@ -662,7 +582,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
         ckpt.save(done, state.params, state.opt_state, _train_item(state), data_it,
                   {**meta, "step": done, "stage": stage, "num_skipped": skipped_total})
       if not finish:
-        batch = next_batch(done)
+        batch = batches.next(done)
       if eval_now:
         t_eval = time.perf_counter()
         _evaluate(config, workdir, optim.merge(state.params, frozen), done, setup.mesh, log)
@@ -675,26 +595,152 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
     ckpt.wait()
     ckpt.close()
   try:
-    def draw_curves():
-      if os.path.exists(os.path.join(workdir, "metrics.jsonl")):
-        viz.plot_curves(os.path.join(workdir, "metrics.jsonl"), os.path.join(workdir, "curves.png"))
-
-    # On process 0, every host hearing whether it failed: the export and the evaluation that
-    # follow wait for every host.
-    hosts.on_host_0(f"drawing the curves in {workdir}", draw_curves)
-    if task.kind == "base" and final:
-      export_base(os.path.join(workdir, "pi3"), task, optim.merge(state.params, frozen))
-    results = {}
-    if final and evaluates:
-      results = _evaluate(config, workdir, optim.merge(state.params, frozen), end, setup.mesh, log)
-      for name in config.eval.protocols:
-        print(evaluate.markdown_table(name, results[name]))
-      if config.eval.result_line:
-        print(evaluate.result_line(results, time.perf_counter() - t_start))
+    results = _finish(config, workdir, setup, optim.merge(state.params, frozen), log,
+                      end if final else None, t_start)
   finally:
     log.close()
   out = {} if metrics is None else {k: float(v) for k, v in jax.device_get(metrics).items()}
   return {"train": out, "eval": results}
+
+
+def _open_checkpoints(workdir: str, config: ml_collections.ConfigDict,
+                      bounds: dict[str, tuple[int, int]]) -> checkpoint.Checkpointer:
+  """The run's checkpoints, every stage's last step but the run's kept; the run's first write,
+  so a workdir below a file or on a read-only disk is said in one line (ConfigError)."""
+  folder = os.path.join(workdir, "checkpoints")
+  try:
+    os.makedirs(folder, exist_ok=True)
+    if not os.access(folder, os.W_OK | os.X_OK):
+      raise PermissionError(13, "not writable", folder)
+  except OSError as e:
+    raise ConfigError(f"workdir {workdir}: cannot write {e.filename}: {e.strerror}") from None
+  return checkpoint.Checkpointer(folder, config.checkpoint.keep,
+                                 keep_steps=[end for _, end in bounds.values()][:-1])
+
+
+def _resume_or_init(setup: Setup, config: ml_collections.ConfigDict, pi3: Any,
+                    ckpt: checkpoint.Checkpointer, data_it, meta: dict[str, Any]
+                    ) -> tuple[TrainState, Any, int, int]:
+  """(state, frozen params, step, samples skipped before it over all hosts): from the latest
+  checkpoint, the data iterator set to its position, or a fresh state at step 0."""
+  start = ckpt.latest_step()
+  if start is None:
+    state, frozen = init_state(setup, config, pi3)
+    return state, frozen, 0, 0
+  # Only the frozen params are built: the trainable state is read into its shapes.
+  shapes = setup.state_shapes
+  _check_resumable(ckpt.meta(start), meta, ckpt.directory, start)
+  params, opt_state, train_item, saved = ckpt.restore(start, shapes.params, shapes.opt_state,
+                                                      _train_item(shapes), data_it)
+  _, frozen = init_params(setup, config, trainable=False, pi3=pi3)
+  logging.info("resumed from step %d", start)
+  return (TrainState(params=params, opt_state=opt_state, **train_item), frozen, int(start),
+          int(saved.get("num_skipped", 0)))
+
+
+def _open_logs(config: ml_collections.ConfigDict, workdir: str, start: int,
+               again: bool) -> writer.MetricWriter:
+  """The run's writer, config.json written and the logs cut to what the steps up to `start`
+  wrote (a run that died wrote more), less the evaluation that runs `again` (a finished run's
+  final one). Process 0 writes, and every host hears whether that failed: the others went on to
+  wait in the next barrier for a host that had left, until JAX aborted them all (minutes later,
+  a fatal error of its shutdown barrier on every host)."""
+  # TensorBoard shows what the logs hold: an earlier run's event files are hidden from step 1 on
+  # and the rows kept are written again. (Those files may lack rows the logs have: a killed
+  # process loses the events its writer had not flushed yet, up to two minutes of them.)
+  tensorboard = os.path.join(workdir, "tensorboard")
+  earlier = bool(start) or (os.path.isdir(tensorboard) and bool(os.listdir(tensorboard)))
+
+  def open_logs() -> writer.MetricWriter:
+    log = writer.MetricWriter(workdir, purge_step=1 if earlier else None)
+    try:
+      log.write_config(config)
+      _truncate_log(os.path.join(workdir, "metrics.jsonl"), start)
+      _truncate_log(os.path.join(workdir, "eval_metrics.jsonl"), start - again)
+      for name in ("metrics.jsonl", "eval_metrics.jsonl") if earlier and log.active else ():
+        path = os.path.join(workdir, name)
+        for row in writer.read_metrics(path) if os.path.exists(path) else ():
+          log.tensorboard(row, name)
+    except BaseException:
+      log.close()
+      raise
+    return log
+
+  return hosts.together(open_logs, lambda failed: (
+      f"writing the logs in {workdir} failed on host(s) {failed} (their log says why)"))
+
+
+class _TrainBatches:
+  """This host's batches as global arrays over the mesh, a batch of padding only skipped."""
+
+  def __init__(self, data_it, config: ml_collections.ConfigDict, train: dict, last_step: int,
+               mesh: jax.sharding.Mesh):
+    self._it, self._config, self._last_step = data_it, config, last_step
+    self._num_samples = sum(len(s) for s in train.values())
+    self._sharding = sharding.batch_sharding(mesh)
+    # Finite data: each host's shard ends on its own (shards differ by a record, and by the bad
+    # samples skipped), so the hosts agree on every step that all of them have a batch.
+    self._finite = config.data.num_epochs is not None and config.data.num_epochs >= 0
+
+  def next(self, step: int) -> dict:
+    """The batch of `step`; DataExhaustedError where a finite stream ran out on any host."""
+    host, skipped = next(self._it, None), 0
+    while host is not None and not host["sample_mask"].any():
+      # Padding only: the stream's last samples were bad. It trains nothing, and a resumed
+      # iterator ends there instead, so neither run takes that step.
+      skipped += int(host[pipeline.STATS_KEY]["num_skipped"])
+      host = next(self._it, None)
+    if self._finite and data_sources.sum_over_hosts(host is None):  # one host: no collective
+      host = None
+    if host is None:
+      raise DataExhaustedError(
+          f"the training data ran out before step {step + 1} of {self._last_step}: "
+          f"config.data.num_epochs = {self._config.data.num_epochs} passes over the "
+          f"{self._num_samples} training samples; raise it (-1 repeats forever) or lower "
+          "config.total_steps. Every checkpoint saved is complete.")
+    host[pipeline.STATS_KEY]["num_skipped"] += skipped
+    return pipeline.make_global_batch(host, self._sharding)
+
+
+def _compile_stages(setup: Setup, bounds: dict[str, tuple[int, int]], start: int, end: int,
+                    batch: dict | None) -> dict[str, Any]:
+  """The compiled train step of every stage with a step in [start, end), before the first."""
+  to_run = [stage for stage, (first, stage_end) in bounds.items()
+            if start < end and stage_end > max(first, start) and first < end]
+  if not to_run:
+    return {}
+  logging.info("compiling the train step of %s", ", ".join(to_run))
+  t_compile = time.perf_counter()
+  shapes = _abstract({k: v for k, v in batch.items() if k != pipeline.STATS_KEY})
+  steps = {stage: compiled_train_step(setup, stage, shapes) for stage in to_run}
+  logging.info("compiled in %.0f s", time.perf_counter() - t_compile)
+  return steps
+
+
+def _finish(config: ml_collections.ConfigDict, workdir: str, setup: Setup, params: Any,
+            log: writer.MetricWriter, final_step: int | None, t_start: float) -> dict:
+  """After the last step: the curves, and at the run's final step (None: not reached) a base's
+  export and the final evaluation, its tables printed; returns the evaluation's results."""
+  def draw_curves():
+    if os.path.exists(os.path.join(workdir, "metrics.jsonl")):
+      viz.plot_curves(os.path.join(workdir, "metrics.jsonl"), os.path.join(workdir, "curves.png"))
+
+  # On process 0, every host hearing whether it failed: the export and the evaluation that
+  # follow wait for every host.
+  hosts.on_host_0(f"drawing the curves in {workdir}", draw_curves)
+  if final_step is None:
+    return {}
+  task = setup.task
+  if task.kind == "base":
+    export_base(os.path.join(workdir, "pi3"), task, params)
+  if task.kind != "metric" or not config.eval.protocols:
+    return {}
+  results = _evaluate(config, workdir, params, final_step, setup.mesh, log)
+  for name in config.eval.protocols:
+    print(evaluate.markdown_table(name, results[name]))
+  if config.eval.result_line:
+    print(evaluate.result_line(results, time.perf_counter() - t_start))
+  return results
 
 
 def _eval_missing(workdir: str, step: int) -> bool:
