@@ -16,7 +16,7 @@ import time
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from satjax import checkpoint, cli, evaluate, sharding, trainer
+from satjax import checkpoint, cli, evaluate, hosts, sharding, trainer
 from satjax.data import sources
 
 config_flags.DEFINE_config_file("config", None, "the run's config file", lock_config=True)
@@ -64,11 +64,13 @@ def main(argv):
     sources.check_paths(config, data=("eval_data",))  # the eval data and the frozen base
   except FileNotFoundError as e:
     sys.exit(f"eval.py: {e}")
-  try:
-    params, step, setup = trainer.restore_for_eval(config, FLAGS.workdir, FLAGS.checkpoint_step)
-  except (trainer.RunMismatchError, checkpoint.IncompleteCheckpointError) as e:
-    sys.exit(f"eval.py: {e}")
-  results = evaluate.evaluate(config, params, FLAGS.workdir, protocols, step, setup.mesh, files)
+  with hosts.stop_others_on_failure():  # on several hosts: the others stop too, saying why
+    try:
+      params, step, setup = trainer.restore_for_eval(config, FLAGS.workdir,
+                                                     FLAGS.checkpoint_step)
+    except (trainer.RunMismatchError, checkpoint.IncompleteCheckpointError) as e:
+      sys.exit(f"eval.py: {e}")
+    results = evaluate.evaluate(config, params, FLAGS.workdir, protocols, step, setup.mesh, files)
   for name in protocols:
     print(evaluate.markdown_table(name, results[name]))
   if config.eval.result_line:

@@ -11,7 +11,7 @@ import sys
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from satjax import checkpoint, cli, trainer
+from satjax import checkpoint, cli, hosts, trainer
 from satjax.data import BadSampleError, pipeline, sources
 
 config_flags.DEFINE_config_file("config", None, "the training config file", lock_config=True)
@@ -35,7 +35,8 @@ def main(argv):
   except (ValueError, FileNotFoundError) as e:
     sys.exit(f"train.py: {e}")
   try:
-    trainer.train_and_evaluate(FLAGS.config, FLAGS.workdir)
+    with hosts.stop_others_on_failure():  # on several hosts: the others stop too, saying why
+      trainer.train_and_evaluate(FLAGS.config, FLAGS.workdir)
   except (trainer.ConfigError, trainer.DataExhaustedError, BadSampleError,
           pipeline.NoGoodSampleError, FloatingPointError,
           checkpoint.IncompleteCheckpointError) as e:
@@ -46,7 +47,7 @@ def main(argv):
     # mid-work (a segfault). The step loop has already let a save in flight finish.
     print("train.py: interrupted; the same command resumes from the last checkpoint",
           file=sys.stderr, flush=True)
-    os._exit(130)
+    hosts.exit_now(130)  # (on several hosts, the others stop too)
 
 
 if __name__ == "__main__":

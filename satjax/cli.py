@@ -103,8 +103,9 @@ def join_processes(program: str) -> None:
                "--coordinator_address=host:port (or --multihost, where JAX finds the cluster) "
                "to join the other processes")
     return
-  from satjax import trainer
+  from satjax import hosts, trainer
   trainer.initialize_distributed(f.coordinator_address, f.num_processes, f.process_id)
+  hosts.watch_for_failures(program)
 
 
 def parse_flags(argv: list[str], values: flags.FlagValues | None = None) -> list[str]:
