@@ -1,7 +1,9 @@
 """What the processes of a multi-host run do together besides their collectives: hear where one
 of them failed. A process that raises alone leaves the others waiting in the next collective or
 barrier until JAX's coordinator aborts them all, minutes later and without the reason; so every
-process calls these at the same points, and all stop there, each saying why."""
+process calls `where`, `together` and `on_host_0` at the same points, and all stop there, each
+saying why. Anywhere else, a command line's process that fails stops the others as it exits
+(`watch_for_failures`, `stop_others_on_failure`)."""
 
 import contextlib
 import os
