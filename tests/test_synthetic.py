@@ -317,6 +317,15 @@ def test_source_protocol_and_errors():
   with pytest.raises(BadSampleError, match="outside"):
     for index in range(20):
       syn.sample("train", index, settings=tiny)
+  # The cached source too, on the same items (it cut a wide patch, which held every camera).
+  def said(source, index):
+    try:
+      source[index]
+    except BadSampleError as e:
+      return str(e)
+  plain, cached = (syn.SyntheticSource("train", 6, settings=tiny, cache=c) for c in (False, True))
+  errors = [said(plain, i) for i in range(6)]
+  assert any(errors) and errors == [said(cached, i) for i in range(6)]
 
 
 def test_cached_source_is_the_same_world_rendered_once(monkeypatch):

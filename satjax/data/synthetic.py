@@ -654,17 +654,22 @@ def patch_centre(scene: Scene, scale: float, noise: np.ndarray) -> np.ndarray:
   return scale * scene.cam_xy[0] + noise[0] * fwd + noise[1] * left
 
 
+def _check_in_patch(true0: np.ndarray, settings: SyntheticSettings) -> None:
+  """BadSampleError unless camera 0, `true0` (2,) metres from the patch centre, lies on the
+  patch: only a patch smaller than the noise square (half-size < max_shift * sqrt 2) misses it."""
+  half = settings.sat_size * settings.meters_per_pixel / 2
+  if np.abs(true0).max() >= half:
+    raise BadSampleError(f"satellite: camera 0 at {np.round(true0, 2).tolist()} m lies outside "
+                         f"the {settings.sat_size} px patch of +-{half:.1f} m")
+
+
 def render(scene: Scene, scale: float, noise: np.ndarray, settings: SyntheticSettings,
            reference_lat_lon: tuple[float, float] = REFERENCE_LAT_LON["train"]) -> dict:
   """The sample dict of `scene` at global scale `scale` with GPS `noise` (3,) (see `draw_noise`)."""
   N, (H, W) = settings.num_frames, settings.image_hw
   psi0 = scene.cam_yaw[0]
   centre = patch_centre(scene, scale, noise)
-  half, true0 = settings.sat_size * settings.meters_per_pixel / 2, scale * scene.cam_xy[0] - centre
-  if np.abs(true0).max() >= half:
-    # Only with a patch smaller than the noise square (half-size < max_shift * sqrt 2).
-    raise BadSampleError(f"satellite: camera 0 at {true0.round(2).tolist()} m lies outside the "
-                         f"{settings.sat_size} px patch of +-{half:.1f} m")
+  _check_in_patch(scale * scene.cam_xy[0] - centre, settings)
   world = _to_metric(scene, scale, centre)
   K = settings.intrinsics()
   corners = _object_corners(world)                                   # (B+T, 8, 3)
@@ -797,6 +802,7 @@ class SyntheticSource:
     c, s = math.cos(yaw), math.sin(yaw)
     prior = [x + noise[0] * c - noise[1] * s, y + noise[0] * s + noise[1] * c,
              geo.wrap_angle(yaw + noise[2])]
+    _check_in_patch(np.array([x - prior[0], y - prior[1]]), self.settings)  # as uncached
     return {**base, "satellite": self._as_rendered_around(base["satellite"], prior),
             "gps_noisy": np.array(prior, np.float32), "noise": noise.astype(np.float32)}
 
