@@ -530,7 +530,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   ckpt = _open_checkpoints(workdir, config, bounds)
   # From here on, whatever stops the run (a mismatched config, a compile error, Ctrl-C, data
   # that runs out) closes the checkpoints, a save in flight completed: the next run resumes from
-  # it, and a rerun in this process opens them after this one's background work has ended.
+  # it, and a rerun in this process opens them after this one's background work has ended. The
+  # data's threads and worker processes end with it, too.
   log = None
   try:
     meta = {**_run_meta(config, pi3), "task": task.kind, "total_steps": total_steps,
@@ -594,6 +595,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   finally:
     ckpt.wait()
     ckpt.close()
+    data_it.close()
   try:
     results = _finish(config, workdir, setup, optim.merge(state.params, frozen), log,
                       end if final else None, t_start)

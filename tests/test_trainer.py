@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from satjax import checkpoint, objective, optim, sharding, sweep, trainer, writer
-from satjax.data import BadSampleError, sources
+from satjax.data import BadSampleError, pipeline, sources
 from satjax.models import pi3 as pi3_lib
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -491,10 +491,25 @@ def test_a_run_stopped_before_its_first_save_closes_its_checkpoints(tmp_path, mo
       self.closed = True
 
   monkeypatch.setattr(checkpoint, "Checkpointer", Recorded)
+  iterators, build = [], pipeline.build_dataset  # and its data: threads, worker processes
+  monkeypatch.setattr(pipeline, "build_dataset", lambda *a, **k: RecordedData(
+      build(*a, **k), iterators))
   (tmp_path / "checkpoints" / "9").mkdir(parents=True)
   with pytest.raises(checkpoint.IncompleteCheckpointError, match="checkpoints/9 is not a complete"):
     trainer.train_and_evaluate(smoke(), str(tmp_path))
   assert opened and all(c.closed for c in opened)
+  assert len(iterators) == 1
+  with pytest.raises(ValueError, match="closed"):  # what grain says of a closed iterator
+    next(iterators[0])
+
+
+class RecordedData:
+  def __init__(self, dataset, iterators):
+    self._dataset, self._iterators = dataset, iterators
+
+  def __iter__(self):
+    self._iterators.append(iter(self._dataset))
+    return self._iterators[-1]
 
 
 def test_a_log_rewritten_on_a_full_disk_keeps_its_rows(tmp_path, monkeypatch):
