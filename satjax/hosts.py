@@ -27,10 +27,14 @@ def where(flag: bool) -> list[int]:
   return np.flatnonzero(flags).tolist()
 
 
+class FailedElsewhereError(RuntimeError):
+  """What `together` raises on the processes where fn did not fail."""
+
+
 def together(fn: Callable[[], Any], says: Callable[[list[int]], str],
              on_host_0_only: bool = False) -> Any:
   """fn()'s value, every process hearing whether it raised (every process calls it): where it
-  raised it is raised, on the others a RuntimeError of says(the processes it raised on).
+  raised it is raised, on the others a FailedElsewhereError of says(the processes it raised on).
   on_host_0_only: fn runs on process 0 alone (the others get None)."""
   value, error = None, None
   if not on_host_0_only or jax.process_index() == 0:
@@ -42,7 +46,7 @@ def together(fn: Callable[[], Any], says: Callable[[list[int]], str],
   if error is not None:
     raise error
   if failed:
-    raise RuntimeError(says(failed))
+    raise FailedElsewhereError(says(failed))
   return value
 
 
@@ -58,11 +62,14 @@ def on_host_0(what: str, fn: Callable[[], Any]) -> None:
 # or an evaluation's statistics failing on one host, Ctrl-C on one), the others wait in their next
 # collective, and the failed process itself in JAX's shutdown barrier, until the coordination
 # service gives up on them (minutes), the reason in one host's log only. So each process of a
-# command line watches a key of its own in the coordination service's store, in a thread, and a
-# process that failed writes the others' keys as it exits: they print its reason and exit too.
+# command line watches a key of its own in the coordination service's store, in a thread; one
+# that failed writes the others' keys as it exits, and each of them prints the reason, gives its
+# own error (if it has one coming) GRACE_S to surface, and exits too. Process 0, which holds the
+# service, leaves last: were it gone, the others would abort on its absence, reason unprinted.
 
-_STOP_KEY = "satjax/stop/{}"
-_watch: dict[str, Any] = {}  # the watching thread; this process's failure, once it has one
+_STOP, _LEFT = "satjax/stop/{}", "satjax/left/{}"
+GRACE_S = 5
+_state: dict[str, Any] = {}  # the watcher, the exiting event, this process's failure (code, why)
 
 
 def _client():
@@ -72,43 +79,64 @@ def _client():
 
 def watch_for_failures(program: str) -> None:
   """After jax.distributed.initialize, in a command line: this process exits (status 1), saying
-  which host failed and why, as soon as another one leaves failed (`stop_others_on_failure`)."""
+  which host failed and why, once another one leaves failed (`stop_others_on_failure`)."""
   import atexit
   import threading
   me = jax.process_index()
 
   def watch():
     try:
-      message = _client().blocking_key_value_get(_STOP_KEY.format(me), 2**31 - 1)
+      message = _client().blocking_key_value_get(_STOP.format(me), 2**31 - 1)
     except Exception:  # the service shut down
       return
     if message:  # (empty: woken by this process's own exit)
       print(f"{program}: stopping: {message}", file=sys.stderr, flush=True)
-      os._exit(1)
+      if not _state["exiting"].wait(GRACE_S):
+        _leave(1)
 
-  _watch["thread"] = threading.Thread(target=watch, daemon=True)
-  _watch["thread"].start()
+  _state.update(thread=threading.Thread(target=watch, daemon=True), exiting=threading.Event())
+  _state["thread"].start()
   atexit.register(exit_now)  # after JAX's own handler, so it runs before JAX shuts down
 
 
+def _leave(code: int) -> None:
+  """os._exit(code) without JAX's shutdown barrier (it would wait for hosts that left), process 0
+  after the others have said they leave (or GRACE_S and a little more)."""
+  client, me = _client(), jax.process_index()
+  try:
+    if me:
+      client.key_value_set(_LEFT.format(me), "", allow_overwrite=True)
+    for other in range(1, jax.process_count()) if me == 0 else ():
+      client.blocking_key_value_get(_LEFT.format(other), (GRACE_S + 5) * 1000)
+  except Exception:  # the service is gone, or a host did not say: leave all the same
+    pass
+  sys.stdout.flush()
+  sys.stderr.flush()
+  os._exit(code)
+
+
 def exit_now(code: int | None = None) -> None:
-  """Where this process failed (`stop_others_on_failure`), tells the others why and exits with
-  `code` (default: its failure's) without JAX's shutdown barrier, which would wait for the hosts
-  it just stopped; else wakes and joins the watcher (a thread blocked in the client when JAX
-  shuts it down aborts the process) and returns, or exits with `code` if one is given. Runs at
-  exit; call it for an exit that skips atexit (os._exit)."""
-  failure = _watch.get("failure")
-  if "thread" in _watch:
-    me = jax.process_index()
-    keys = ([_STOP_KEY.format(p) for p in range(jax.process_count()) if p != me] if failure
-            else [_STOP_KEY.format(me)])
+  """This process's exit, at exit (or called before an os._exit, with its `code`). Where it failed
+  inside `stop_others_on_failure`, the others hear why and it leaves with its failure's code (or
+  `code`); else its watcher is woken and joined (a thread blocked in the client when JAX shuts
+  it down aborts the process) and it exits with `code`, or returns to JAX's shutdown."""
+  failure = _state.get("failure")
+  if "thread" in _state:
+    _state["exiting"].set()
+    client, me = _client(), jax.process_index()
+    if failure:
+      for other in range(jax.process_count()) if failure[1] else ():
+        if other != me:
+          try:
+            client.key_value_set(_STOP.format(other), failure[1], allow_overwrite=True)
+          except Exception:  # the service is gone, and so are the others
+            pass
+      _leave(failure[0] if code is None else code)
     try:
-      for key in keys:
-        _client().key_value_set(key, failure[1] if failure else "", allow_overwrite=True)
-    except Exception:  # the service is gone, and so are the others
+      client.key_value_set(_STOP.format(me), "", allow_overwrite=True)
+    except Exception:
       pass
-    if not failure:
-      _watch["thread"].join(timeout=5)
+    _state["thread"].join(timeout=5)
   if failure or code is not None:
     sys.stdout.flush()
     sys.stderr.flush()
@@ -118,12 +146,14 @@ def exit_now(code: int | None = None) -> None:
 @contextlib.contextmanager
 def stop_others_on_failure():
   """Whatever leaves the block raising (but a clean exit) is this process's failure: as it exits
-  it stops every other process that `watch_for_failures`; a no-op in a single process."""
+  it stops every other process that `watch_for_failures` (a FailedElsewhereError says nothing
+  they have not heard from the host it names); a no-op in a single process."""
   try:
     yield
   except BaseException as e:
     if not (isinstance(e, SystemExit) and e.code in (None, 0)):
       code = 130 if isinstance(e, KeyboardInterrupt) else 1
-      _watch.setdefault("failure", (code, f"host {jax.process_index()} failed: "
-                                          f"{str(e) or type(e).__name__}"))
+      why = (None if isinstance(e, FailedElsewhereError) else
+             f"host {jax.process_index()} failed: {str(e) or type(e).__name__}")
+      _state.setdefault("failure", (code, why))
     raise

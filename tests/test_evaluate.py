@@ -521,11 +521,12 @@ def test_two_real_hosts_read_every_record_once_and_stop_together():
   (read0, kind0, message0), (read1, kind1, message1) = (s["STOPPED"] for s in said)
   assert read0 == [[0]] and read1 == [[1]]
   assert kind1 == "BadSampleError" and f"{SOURCE}/000003.png: truncated" in message1
-  assert kind0 == "RuntimeError" and message0 == (
+  assert kind0 == "FailedElsewhereError" and message0 == (
       f"eval source {SOURCE!r}: host(s) [1] could not read a record of their shard (their log "
       "names it)")
   assert said[0]["HOST0"][0] == "FileNotFoundError" and "/nonexistent" in said[0]["HOST0"][1]
-  assert said[1]["HOST0"] == ["RuntimeError", "drawing failed on host 0 (its log says why)"]
+  assert said[1]["HOST0"] == ["FailedElsewhereError",
+                            "drawing failed on host 0 (its log says why)"]
 
 
 # --------------------------------------------------------------------------------------------------

@@ -1,6 +1,6 @@
-"""satjax.hosts across two real processes: a process that fails alone stops the other at once,
-saying which and why, and neither waits in JAX's shutdown; a run that ends well exits cleanly.
-(hosts.where / together / on_host_0 run inside tests/test_trainer.py's two-process test.)"""
+"""satjax.hosts across two real processes: a process that fails alone stops the other, saying
+which and why, and neither waits in JAX's shutdown; a run that ends well exits cleanly. (Where
+`together` and `on_host_0` stop every host at once: tests/test_trainer.py's two-process test.)"""
 
 import os
 import pathlib
@@ -18,13 +18,17 @@ SCRIPT = textwrap.dedent("""
     sys.path.insert(0, {repo!r})
     from jax.experimental import multihost_utils
     from satjax import hosts, trainer
-    me, failing = int(sys.argv[1]), int(sys.argv[2])  # the host that fails (-1: none)
+    me, failing, together = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3] == "together"
     trainer.initialize_distributed("127.0.0.1:{port}", 2, me)
     hosts.watch_for_failures("two.py")
     multihost_utils.sync_global_devices("started")
-    with hosts.stop_others_on_failure():
+    def read():
       if me == failing:
         raise ValueError("kitti[7]: image_02/0000000071.png: truncated")
+    with hosts.stop_others_on_failure():
+      if together:  # both hear it at once: one raises its error, the other says where it was
+        hosts.together(read, lambda failed: f"host(s) {{failed}} could not read")
+      read()
       if failing >= 0:  # waits for the failed host, which will not come
         multihost_utils.sync_global_devices("never")
     multihost_utils.sync_global_devices("finished")
@@ -32,14 +36,15 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-def _two_processes(failing: int) -> list[subprocess.CompletedProcess]:
+def _two_processes(failing: int, together: bool) -> list[subprocess.CompletedProcess]:
   with socket.socket() as s:
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
   env = {**os.environ, "XLA_FLAGS": " ".join(
       f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f)}
   script = SCRIPT.format(repo=str(REPO), port=port)
-  procs = [subprocess.Popen([sys.executable, "-c", script, str(i), str(failing)], env=env,
+  procs = [subprocess.Popen([sys.executable, "-c", script, str(i), str(failing),
+                             "together" if together else "alone"], env=env,
                             text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
            for i in range(2)]
   try:  # (it was: the other host waited ~100 s for JAX to give up, then aborted unsaid)
@@ -50,9 +55,10 @@ def _two_processes(failing: int) -> list[subprocess.CompletedProcess]:
   return [subprocess.CompletedProcess(p.args, p.returncode, *out) for p, out in zip(procs, outs)]
 
 
-@pytest.mark.parametrize("failing", [0, 1, -1], ids=["host0", "host1", "none"])
-def test_a_process_failing_alone_stops_the_other_saying_why(failing):
-  runs = _two_processes(failing)
+@pytest.mark.parametrize("failing, together", [(0, False), (1, False), (1, True), (-1, False)],
+                         ids=["host0", "host1", "together", "none"])
+def test_a_process_failing_alone_stops_the_other_saying_why(failing, together):
+  runs = _two_processes(failing, together)
   if failing < 0:  # the watchers let JAX shut down as ever
     for i, run in enumerate(runs):
       assert run.returncode == 0, run.stderr[-3000:]
@@ -63,6 +69,9 @@ def test_a_process_failing_alone_stops_the_other_saying_why(failing):
   assert failed.stderr.strip().splitlines()[-1] == (
       "ValueError: kitti[7]: image_02/0000000071.png: truncated"), failed.stderr[-3000:]
   assert other.returncode == 1 and "finished" not in other.stdout, other.stderr[-3000:]
-  assert other.stderr.strip().splitlines()[-1] == (
-      f"two.py: stopping: host {failing} failed: kitti[7]: image_02/0000000071.png: "
-      "truncated"), other.stderr[-3000:]
+  if together:  # its own error, not lost to the watcher
+    assert "hosts.FailedElsewhereError: host(s) [1] could not read" in other.stderr, \
+        other.stderr[-3000:]
+  else:  # (then, on gloo, its own collective may fail as the other host leaves)
+    assert (f"two.py: stopping: host {failing} failed: kitti[7]: image_02/0000000071.png: "
+            "truncated") in other.stderr.splitlines(), other.stderr[-3000:]

@@ -669,12 +669,12 @@ def test_two_processes_on_a_data_and_fsdp_mesh_train_like_one(one_device_step, t
       "RAISED row OSError [Errno 28] No space left on device",
       f"RAISED export IsADirectoryError [Errno 21] Is a directory: '{export / 'pi3_config.json'}'"]
   assert said[1] == [
-      f"RAISED config RuntimeError writing the logs in {config} failed on host(s) [0] (their log "
-      "says why)",
-      f"RAISED row RuntimeError writing {row / 'metrics.jsonl'} failed on host(s) [0] (their log "
-      "says why)",
-      f"RAISED export RuntimeError writing {export}/pi3_config.json failed on host 0 (its log says "
-      "why)"]
+      f"RAISED config FailedElsewhereError writing the logs in {config} failed on host(s) [0] "
+      "(their log says why)",
+      f"RAISED row FailedElsewhereError writing {row / 'metrics.jsonl'} failed on host(s) [0] "
+      "(their log says why)",
+      f"RAISED export FailedElsewhereError writing {export}/pi3_config.json failed on host 0 "
+      "(its log says why)"]
   target = trainer.make_setup(base_config((1, 1)), 1).state_shapes.params
   ckpt = checkpoint.Checkpointer(tmp_path / "run" / "checkpoints", read_only=True)
   got = jax.tree.map(np.asarray, ckpt.restore_params(1, target)[0])
