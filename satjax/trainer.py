@@ -907,6 +907,19 @@ def _check_evaluable(saved: dict, meta: dict, folder: str, step: int) -> None:
 
 def _check_same_run(saved: dict, meta: dict, where: str, must_match: tuple[str, ...],
                     may_change: tuple[str, ...], advice: str) -> None:
+  # The config first: another model (a config of another dataset, say) also draws a random base
+  # of other weights, and the fields it differs in say why.
+  if "config" in saved:
+    flat = lambda c: {k: v for k, v in _flatten(json.loads(c)).items()
+                      if any(k == m or k.startswith(m + ".") for m in must_match)}
+    old, new = flat(saved["config"]), flat(meta["config"])
+    moved = lambda k: k.endswith((".root", "_dir"))  # where data lives, not what it is
+    differ = sorted(k for k in set(old) | set(new)
+                    if old.get(k) != new.get(k) and k not in may_change and not moved(k))
+    if differ:
+      raise RunMismatchError(f"{where} was trained with another config: " + "; ".join(
+          f"config.{k} = {old.get(k)!r} there, {new.get(k)!r} now" for k in differ[:5]) +
+          (" ..." if len(differ) > 5 else "") + f". {advice}")
   if saved.get("base_fingerprint", meta["base_fingerprint"]) != meta["base_fingerprint"]:
     def base(m):
       seed = json.loads(m["config"]).get("seed") if "config" in m else "?"
@@ -921,18 +934,6 @@ def _check_same_run(saved: dict, meta: dict, where: str, must_match: tuple[str, 
     elif base(saved) == base(meta):
       message += ": the file has changed since the run was trained"
     raise RunMismatchError(message)
-  if "config" not in saved:
-    return
-  flat = lambda c: {k: v for k, v in _flatten(json.loads(c)).items()
-                    if any(k == m or k.startswith(m + ".") for m in must_match)}
-  old, new = flat(saved["config"]), flat(meta["config"])
-  moved = lambda k: k.endswith((".root", "_dir"))  # where data lives, not what it is
-  differ = sorted(k for k in set(old) | set(new)
-                  if old.get(k) != new.get(k) and k not in may_change and not moved(k))
-  if differ:
-    raise RunMismatchError(f"{where} was trained with another config: " + "; ".join(
-        f"config.{k} = {old.get(k)!r} there, {new.get(k)!r} now" for k in differ[:5]) +
-        (" ..." if len(differ) > 5 else "") + f". {advice}")
 
 
 def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:

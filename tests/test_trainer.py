@@ -231,6 +231,15 @@ def test_a_resume_checks_the_base_by_its_values_and_allows_moved_data():
   with pytest.raises(ValueError, match=r"trained on a random base \(config.seed = 0\); .* has "
                                        r"other weights .*drawn again from the seed.*XLA_FLAGS"):
     trainer._check_resumable(random, {**random, "base_fingerprint": "cd"}, "ckpts", 5)
+  # A config of another model (another dataset's, say) draws a random base of other weights too:
+  # the fields say why, not the XLA flags.
+  other = json.loads(config)
+  other["model"] = {"pi3": {"dec_depth": 8}}
+  random = {**random, "config": json.dumps({**other, "model": {"pi3": {"dec_depth": 4}}})}
+  with pytest.raises(ValueError, match="config.model.pi3.dec_depth = 4 there, 8 now") as info:
+    trainer._check_evaluable(random, {**random, "base_fingerprint": "cd",
+                                      "config": json.dumps(other)}, "ckpts", 5)
+  assert "XLA_FLAGS" not in str(info.value)
   with pytest.raises(ValueError, match=r"'/x/model.safetensors', has other weights "
                                        r"\(checkpoint.fingerprint\): the file has changed") as info:
     trainer._check_resumable(saved, {**saved, "base_fingerprint": "cd"}, "ckpts", 5)
