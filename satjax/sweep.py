@@ -28,12 +28,14 @@ per protocol and eval source, a row per run, its headline row (HEADLINE_ROWS).
 """
 
 import dataclasses
+import importlib.machinery
 import importlib.util
 import json
 import os
 import re
 import shlex
 import sys
+import traceback
 from typing import Any
 
 import ml_collections
@@ -71,29 +73,54 @@ class Run:
 
 
 def load_sweep(spec: str) -> list[dict[str, Any]]:
-  """The runs of a sweep file `path[:arg]`: its get_sweep(arg), each checked for its keys."""
+  """The runs of a sweep file `path[:arg]`: its get_sweep(arg), each checked for its keys. The
+  file's own error (a syntax error, an import that fails, get_sweep raising) is a ValueError
+  naming the file and its line."""
   path, _, arg = spec.partition(":")
   if not os.path.isfile(path):
     raise FileNotFoundError(f"sweep file {path!r} not found")
-  module_spec = importlib.util.spec_from_file_location("satjax_sweep_file", path)
-  module = importlib.util.module_from_spec(module_spec)
-  module_spec.loader.exec_module(module)
-  if not hasattr(module, "get_sweep"):
+  # Of any name, as --config reads its file (spec_from_file_location takes only *.py).
+  loader = importlib.machinery.SourceFileLoader("satjax_sweep_file", path)
+  module = importlib.util.module_from_spec(importlib.util.spec_from_loader(loader.name, loader))
+  try:
+    loader.exec_module(module)
+  except Exception as e:
+    raise ValueError(f"sweep file {_file_error(path, e)}") from e
+  if not callable(getattr(module, "get_sweep", None)):
     raise AttributeError(f"sweep file {path} defines no get_sweep(arg=None)")
-  runs = module.get_sweep(arg or None)
+  try:
+    runs = module.get_sweep(arg or None)
+  except Exception as e:
+    raise ValueError(f"sweep file {_file_error(path, e)} (in get_sweep({arg or None!r}))") from e
   if not runs:
     raise ValueError(f"{path}: get_sweep({arg!r}) returned no runs")
+  if not isinstance(runs, (list, tuple)):
+    raise ValueError(f"{path}: get_sweep({arg or None!r}) returned a {type(runs).__name__}, not "
+                     "a list of runs, each a dict")
   names = set()
   for i, run in enumerate(runs):
-    unknown = set(run) - set(RUN_KEYS)
-    if unknown or "name" not in run or "config" not in run:
-      raise ValueError(f"{path}: run {i} is {run!r}; a run is a dict with 'name', 'config' and "
-                       f"optionally 'overrides' (unknown: {sorted(unknown)})")
+    unknown = set(run) - set(RUN_KEYS) if isinstance(run, dict) else set()
+    if (not isinstance(run, dict) or unknown or not isinstance(run.get("name"), str)
+        or not isinstance(run.get("config"), str)
+        or not isinstance(run.get("overrides") or {}, dict)):
+      raise ValueError(f"{path}: run {i} is {run!r}; a run is a dict with 'name' and 'config' "
+                       "(strings) and optionally 'overrides' (a dict)"
+                       + (f"; unknown: {sorted(unknown)}" if unknown else ""))
     if not NAME.fullmatch(run["name"]) or run["name"] in names | set(SUMMARY_FILES):
       raise ValueError(f"{path}: run {i} has the name {run['name']!r}; names are unique folder "
                        f"names of letters, digits, '.', '_' and '-', and not {SUMMARY_FILES}")
     names.add(run["name"])
   return runs
+
+
+def _file_error(path: str, error: Exception) -> str:
+  """'path, line N: Error: text' of an error raised by (or, a syntax error, in) the file path."""
+  if isinstance(error, SyntaxError):  # no line for a file of null bytes (not Python at all)
+    return f"{path}{f', line {error.lineno}' if error.lineno else ''}: SyntaxError: {error.msg}"
+  lines = [frame.lineno for frame in traceback.extract_tb(error.__traceback__)
+           if os.path.abspath(frame.filename) == os.path.abspath(path)]
+  where = f", line {lines[-1]}" if lines else ""
+  return f"{path}{where}: {type(error).__name__}: {error}"
 
 
 def override_flag(key: str, value: Any) -> str:

@@ -80,6 +80,24 @@ def test_sweep_files_are_checked(tmp_path):
     sweep.load_sweep(write_sweep(tmp_path / "s.py", [dict(name="../up", config="c")]))
   with pytest.raises(ValueError, match=r"run 0 has the name 'summary.md'; .* not \('summary"):
     sweep.load_sweep(write_sweep(tmp_path / "s.py", [dict(name="summary.md", config="c")]))
+  # The file's own errors name it and the line (they were tracebacks), and runs of other types.
+  bad = tmp_path / "bad.py"
+  for text, says in (("def get_sweep(arg=None)\n  return []\n", r"bad.py, line 1: SyntaxError"),
+                     ("\nimport no_such_module_here\n", r"bad.py, line 2: ModuleNotFoundError"),
+                     ("def get_sweep(arg=None):\n  return 1 / 0\n",
+                      r"bad.py, line 2: ZeroDivisionError: .* \(in get_sweep\(None\)\)"),
+                     ("def get_sweep(arg=None):\n  return dict(name='a', config='c')\n",
+                      r"returned a dict, not a list of runs"),
+                     ("def get_sweep(arg=None):\n  return [dict(name=3, config='c')]\n",
+                      r"run 0 is .*'name' and 'config' \(strings\)"),
+                     ("def get_sweep(arg=None):\n  return [dict(name='a', config='c', "
+                      "overrides=['seed'])]\n", r"run 0 is .*'overrides' \(a dict\)$")):
+    bad.write_text(text)
+    with pytest.raises(ValueError, match=says):
+      sweep.load_sweep(str(bad))
+  (tmp_path / "sweep.txt").write_text("def get_sweep(arg=None):\n  return [dict(name='a', "
+                                      "config='c')]\n")  # a file of any name, as --config reads
+  assert sweep.load_sweep(str(tmp_path / "sweep.txt")) == [dict(name="a", config="c")]
 
 
 def parse_like_train_py(argv):
@@ -131,10 +149,12 @@ def test_the_last_flag_of_a_key_wins_and_each_key_is_set_once():
 
 
 def test_a_bad_sweep_file_or_run_is_said_in_one_line(tmp_path):
+  (tmp_path / "typo.py").write_text("def get_sweep(arg=None)\n  return []\n")
   for sweep, says in (("configs/sweeps/ablaton.py", "sweep file 'configs/sweeps/ablaton.py' not "
                        "found"),
                       ("configs/sweeps/ablation.py:configs/synthetic.py:smok",
-                       "unknown config argument 'smok'")):
+                       "unknown config argument 'smok'"),
+                      (str(tmp_path / "typo.py"), "typo.py, line 1: SyntaxError: expected ':'")):
     out = subprocess.run([sys.executable, "-m", "satjax.sweep", f"--sweep={sweep}",
                           f"--workdir={tmp_path}", "--print_commands"], cwd=REPO,
                          capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
