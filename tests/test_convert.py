@@ -253,6 +253,18 @@ def test_cli_writes_an_orbax_checkpoint_that_restores_exactly(pi3_fixtures, fixt
   (tmp_path / "dims.txt").write_text("fx=1\n")
   with pytest.raises(ValueError, match=r"dims.txt: not a JSON config"):
     convert.load_config_json(tmp_path / "dims.txt")
+  # A config of missing or mistyped fields, or a folder, named too (they were tracebacks).
+  for text, says in (('{"dims": {}}', r"dims.txt: not a Pi3 config \(KeyError: 'encoder'\)"),
+                     ('{"encoder": 3}', r"dims.txt: not a Pi3 config \(TypeError: "),
+                     ("[1, 2]", r"dims.txt: not a Pi3 config \(a JSON list, not an object\)")):
+    (tmp_path / "dims.txt").write_text(text)
+    with pytest.raises(ValueError, match=says):
+      convert.load_config_json(tmp_path / "dims.txt")
+  with pytest.raises(ValueError, match=rf"{tmp_path} is a folder, not a JSON config"):
+    convert.load_config_json(tmp_path)
+  # An out_dir that is a file: said before the checkpoint is read, not as Errno 17 after.
+  with pytest.raises(FileExistsError, match=r"dims.txt is a file, not a folder"):
+    convert.convert(tmp_path / "absent.safetensors", str(tmp_path / "dims.txt"))
   overwritten = cli(f"--config_json={out / 'pi3_config.json'}", "--overwrite")
   assert overwritten.returncode == 0, overwritten.stderr
   config, restored = convert.load_converted(out)

@@ -321,12 +321,19 @@ def config_from_fixture_json(path: str | os.PathLike) -> Pi3Config:
 def load_config_json(path: str | os.PathLike) -> Pi3Config:
   """A Pi3Config from either JSON satjax reads: the pi3_config.json that `convert` writes
   (`Pi3Config.to_dict`) or an upstream-fixture config.json (its `dims` section)."""
+  if os.path.isdir(path):
+    raise ValueError(f"{path} is a folder, not a JSON config")
   with open(path) as f:
     try:
       d = json.load(f)
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
       raise ValueError(f"{path}: not a JSON config ({e})") from None
-  return config_from_fixture_json(path) if "dims" in d else Pi3Config.from_dict(d)
+  if not isinstance(d, dict):
+    raise ValueError(f"{path}: not a Pi3 config (a JSON {type(d).__name__}, not an object)")
+  try:
+    return config_from_fixture_json(path) if "dims" in d else Pi3Config.from_dict(d)
+  except (KeyError, TypeError, AttributeError) as e:  # a field missing or of another type
+    raise ValueError(f"{path}: not a Pi3 config ({type(e).__name__}: {e})") from None
 
 
 def convert(checkpoint: str, out_dir: str, config: Pi3Config | None = None,
@@ -342,6 +349,8 @@ def convert(checkpoint: str, out_dir: str, config: Pi3Config | None = None,
 
 
 def _refuse_existing(out_dir: str, overwrite: bool) -> None:
+  if os.path.exists(out_dir) and not os.path.isdir(out_dir):  # said before the load, not after
+    raise FileExistsError(f"{out_dir} is a file, not a folder to write the conversion into")
   existing = [name for name in ("params", "pi3_config.json")
               if os.path.exists(os.path.join(out_dir, name))]
   if existing and not overwrite:
