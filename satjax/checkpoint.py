@@ -46,7 +46,21 @@ def restore_params(directory: str | os.PathLike, target=None):
     raise FileNotFoundError(f"no params checkpoint at {directory}")
   checkpointer = ocp.StandardCheckpointer()
   target = _on_this_device(directory) if target is None else target
-  return checkpointer.restore(directory, jax.tree.map(ocp.utils.to_shape_dtype_struct, target))
+  try:
+    return checkpointer.restore(directory, jax.tree.map(ocp.utils.to_shape_dtype_struct, target))
+  except Exception as e:
+    if (cause := _read_error(e)) is None:
+      raise
+    raise IncompleteCheckpointError(f"{directory} cannot be read ({cause}): a file of it is cut "
+                                    "short or damaged; copy or write it again") from None
+
+
+def _read_error(error: Exception) -> str | None:
+  """The first line of what TensorStore said under Orbax's bare Exception for an array it cannot
+  read (a data file cut short or damaged: a multi-page message of its spec), else None."""
+  if type(error) is not Exception or not str(error).startswith("Encountered error while reading"):
+    return None
+  return str(error.__cause__ or error).splitlines()[0]
 
 
 def _on_this_device(directory: str) -> Any:
@@ -95,7 +109,8 @@ def wait_for_every_process(timeout_s: int = 3600) -> None:
 
 
 class IncompleteCheckpointError(ValueError):
-  """A step's folder without the items a save writes (copied in part, or made by hand)."""
+  """A step's folder without the items a save writes (copied in part, or made by hand), or a
+  checkpoint with a file that cannot be read."""
 
 
 class Checkpointer:
@@ -168,6 +183,12 @@ class Checkpointer:
       raise IncompleteCheckpointError(
           f"{os.path.join(self.directory, str(int(step)))} is not a complete checkpoint "
           f"({e.args[0] if e.args else e}): delete that folder, or pick another step") from None
+    except Exception as e:  # a file of it cut short or damaged (copied in part, say)
+      if (cause := _read_error(e)) is None:
+        raise
+      raise IncompleteCheckpointError(
+          f"{os.path.join(self.directory, str(int(step)))} cannot be read ({cause}): delete "
+          "that folder, or pick another step") from None
 
   def wait(self) -> None:
     self._manager.wait_until_finished()

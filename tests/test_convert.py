@@ -275,6 +275,30 @@ def test_cli_writes_an_orbax_checkpoint_that_restores_exactly(pi3_fixtures, fixt
     np.testing.assert_array_equal(np.asarray(a), b)
 
 
+def test_a_checkpoint_with_a_file_cut_short_is_named_in_one_line(tmp_path):
+  # A data file copied in part: Orbax raised a bare Exception of TensorStore's spec, pages long.
+  def cut_largest(folder):
+    largest = max((p for p in folder.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    with open(largest, "r+b") as f:
+      f.truncate(100)
+  params = {"w": jnp.arange(20000.0), "b": jnp.ones(3)}
+  checkpoint.save_params(tmp_path / "params", params)
+  cut_largest(tmp_path / "params")
+  with pytest.raises(checkpoint.IncompleteCheckpointError,
+                     match=rf"^{tmp_path / 'params'} cannot be read \(.*\): a file of it is cut "
+                           r"short or damaged; copy or write it again$"):
+    checkpoint.restore_params(tmp_path / "params")
+  run = checkpoint.Checkpointer(tmp_path / "run")
+  run.save(3, params, {"count": jnp.int32(0)}, {"step": jnp.int32(3)}, None, {"config": "{}"})
+  run.close()
+  cut_largest(tmp_path / "run" / "3" / "params")
+  run = checkpoint.Checkpointer(tmp_path / "run", read_only=True)
+  with pytest.raises(checkpoint.IncompleteCheckpointError,
+                     match=rf"^{tmp_path / 'run' / '3'} cannot be read \(.*\): delete that folder"):
+    run.restore_params(3)
+  run.close()
+
+
 def test_params_saved_over_a_mesh_restore_in_a_process_with_one_device(tmp_path):
   # A base trained over this suite's 8 CPU devices (or over several hosts) read back by a
   # process that has one: Orbax alone would place each array on devices that are not there.
