@@ -30,6 +30,8 @@ import functools
 import json
 import math
 import os
+import zipfile
+import zlib
 from typing import Any, Callable
 
 import jax
@@ -455,16 +457,20 @@ def _read_npz(field: str, path: str) -> dict[str, np.ndarray]:
   """Every array of the .npz at `path`; ValueError naming `field` and the path if it is none."""
   if not os.path.isfile(path):
     raise ValueError(f"{field} = {path!r}: no such file")
-  try:
+  try:  # the members are read here too: a zip cut short, or an object array, fails on them
     z = np.load(path, allow_pickle=False)
-  except (OSError, ValueError) as e:
+    if not isinstance(z, np.lib.npyio.NpzFile):
+      z = None
+    else:
+      with z:
+        arrays = {k: np.asarray(z[k]) for k in z.files}  # once: NpzFile reloads on every z[k]
+  except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
     raise ValueError(f"{field} = {path!r}: not a prediction file (an .npz of np.savez): "
                      f"{e}") from None
-  if not isinstance(z, np.lib.npyio.NpzFile):
+  if z is None:
     raise ValueError(f"{field} = {path!r}: a prediction file is an .npz of named arrays "
                      f"(np.savez), not one array")
-  with z:
-    return {k: np.asarray(z[k]) for k in z.files}  # read once: NpzFile reloads on every z[k]
+  return arrays
 
 
 def _predictions_for(files: dict, config, source_name: str, num_records: int) -> dict:

@@ -733,9 +733,16 @@ def test_prediction_files_that_do_not_fit_are_rejected_naming_the_file(tmp_path)
     assert path in str(info.value)
   np.save(tmp_path / "one.npy", dense[:2])
   (tmp_path / "text.npz").write_text("source,index\n")
+  # A zip cut short (it was a BadZipFile traceback) and an object array (its message named no
+  # file): members that np.load opens but cannot read.
+  whole = (tmp_path / "bad0.npz").read_bytes()
+  (tmp_path / "cut.npz").write_bytes(whole[:len(whole) // 2])
+  np.savez(tmp_path / "objects.npz", source=np.array([SOURCE, None], object), index=np.arange(2))
   for path, message in ((tmp_path / "nowhere.npz", "no such file"),
                         (tmp_path / "one.npy", "a prediction file is an .npz .*not one array"),
-                        (tmp_path / "text.npz", "not a prediction file")):
+                        (tmp_path / "text.npz", "not a prediction file"),
+                        (tmp_path / "cut.npz", "not a prediction file .*: File is not a zip file"),
+                        (tmp_path / "objects.npz", "not a prediction file .*allow_pickle=False")):
     with pytest.raises(ValueError, match=rf"config.eval.baselines.Bad = '{path}': {message}"):
       evaluate.load_prediction_files(hand_config(baselines={"Bad": str(path)}))
 
