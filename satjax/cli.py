@@ -4,9 +4,10 @@ ml_collections' config flags turn a misspelt override (`--config.data.imag_size=
 50-line traceback, wrap a config argument's error (`:smok`) in a traceback of their own, and
 defer a missing config file until the config is first read. `parse_flags`, `app.run`'s
 flags_parser in train.py, eval.py and `python -m satjax.predict`, says each in one line naming
-the flag (absl's own flag errors keep its help hint after it), and a stray positional argument,
-and exits 1; an override given twice takes its last value, as every other flag does. And the
-flags by which train.py and eval.py join the processes of a multi-host run.
+the flag (absl's own flag errors keep its help hint after it), a stray positional argument and
+an empty --workdir or --out, and exits 1; an override given twice takes its last value, as every
+other flag does. And the flags by which train.py and eval.py join the processes of a multi-host
+run.
 """
 
 import os
@@ -108,6 +109,9 @@ def join_processes(program: str) -> None:
   hosts.watch_for_failures(program)
 
 
+FOLDER_FLAGS = ("workdir", "out")  # the folders the command lines write into
+
+
 def parse_flags(argv: list[str], values: flags.FlagValues | None = None) -> list[str]:
   """absl's flag parsing of argv (program name first) into `values` (default: the process's
   flags); returns what is left, as app.run wants. A repeated --config override's last value wins:
@@ -126,6 +130,9 @@ def parse_flags(argv: list[str], values: flags.FlagValues | None = None) -> list
   except (AttributeError, KeyError, TypeError, ValueError) as e:  # an override that does not fit
     text = " ".join(error_text(e).replace("\n", "; ").split())
     sys.exit(f"{program}: {_override(argv, e)}: {text}")
+  empty = [f"--{name}" for name in FOLDER_FLAGS if name in values and values[name].value == ""]
+  if empty:  # os.path.join("", ...) is the current folder: the run would land in the repo
+    sys.exit(f"{program}: {empty[0]} is empty (an unset shell variable?): name a folder")
   if len(rest) > 1:  # `--protocol a b` would drop b: no command here takes positional arguments
     sys.exit(f"{program}: unexpected arguments {rest[1:]}: give every value with its own flag, "
              "--name=value")

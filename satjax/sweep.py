@@ -144,6 +144,8 @@ def build_runs(entries: list[dict[str, Any]], workdir: str, extra_flags: tuple[s
   """Every run's command line and config; the first bad one raises, naming its run.
   check_paths: the runs train here: their data and checkpoints must exist, and their configs pass
   `trainer.preflight` (not for commands run elsewhere)."""
+  if not workdir:  # os.path.join("", name): every run would land in the current folder
+    raise ValueError("--workdir is empty (an unset shell variable?): name the sweep's folder")
   bad = [f for f in extra_flags if not f.startswith("--config.")]
   if bad:
     raise ValueError(f"flags for every run must be --config.KEY=VALUE overrides, got {bad}")

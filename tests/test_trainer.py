@@ -1034,6 +1034,24 @@ def test_a_bad_config_flag_is_said_in_one_line(flag, says):
   assert "Traceback" not in str(exit_.value)
 
 
+def test_an_empty_folder_flag_is_refused():
+  # `--workdir=$RUN` with RUN unset trained into the current folder (the repo), silently.
+  from absl import flags
+  from ml_collections import config_flags
+  from satjax import cli, sweep
+  for name in ("workdir", "out"):
+    argv = ["train.py", f"--config={SMOKE}", f"--{name}="]
+    values = flags.FlagValues()
+    config_flags.DEFINE_config_file("config", None, "", flag_values=values, lock_config=True,
+                                    sys_argv=argv)
+    flags.DEFINE_string(name, None, "", flag_values=values)
+    with pytest.raises(SystemExit, match=rf"^train.py: --{name} is empty \(an unset shell "
+                                         r"variable\?\): name a folder$"):
+      cli.parse_flags(argv, values)
+  with pytest.raises(ValueError, match=r"^--workdir is empty \(an unset shell variable\?\)"):
+    sweep.build_runs([dict(name="a", config=SMOKE)], "")
+
+
 def test_an_override_given_twice_takes_its_last_value():
   # ml_collections alone joins a tuple field's two values, (1, 1, 1, 2), and refuses a parent
   # after its child; any other absl flag takes its last value, and so does every override.
