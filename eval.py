@@ -17,7 +17,7 @@ from absl import app, flags, logging
 from ml_collections import config_flags
 
 from satjax import checkpoint, cli, evaluate, hosts, sharding, trainer
-from satjax.data import sources
+from satjax.data import BadSampleError, sources
 
 config_flags.DEFINE_config_file("config", None, "the run's config file", lock_config=True)
 flags.DEFINE_string("workdir", None, "the run's workdir (checkpoints/ inside)")
@@ -64,13 +64,15 @@ def main(argv):
     sources.check_paths(config, data=("eval_data",))  # the eval data and the frozen base
   except FileNotFoundError as e:
     sys.exit(f"eval.py: {e}")
-  with hosts.stop_others_on_failure():  # on several hosts: the others stop too, saying why
-    try:
+  try:
+    with hosts.stop_others_on_failure():  # on several hosts: the others stop too, saying why
       params, step, setup = trainer.restore_for_eval(config, FLAGS.workdir,
                                                      FLAGS.checkpoint_step)
-    except (trainer.RunMismatchError, checkpoint.IncompleteCheckpointError) as e:
-      sys.exit(f"eval.py: {e}")
-    results = evaluate.evaluate(config, params, FLAGS.workdir, protocols, step, setup.mesh, files)
+      results = evaluate.evaluate(config, params, FLAGS.workdir, protocols, step, setup.mesh,
+                                  files)
+  except (trainer.RunMismatchError, checkpoint.IncompleteCheckpointError, BadSampleError,
+          hosts.FailedElsewhereError) as e:  # (an evaluation reads every record: none skipped)
+    sys.exit(f"eval.py: {e}")
   for name in protocols:
     print(evaluate.markdown_table(name, results[name]))
   if config.eval.result_line:

@@ -38,9 +38,10 @@ def main(argv):
     with hosts.stop_others_on_failure():  # on several hosts: the others stop too, saying why
       trainer.train_and_evaluate(FLAGS.config, FLAGS.workdir)
   except (trainer.ConfigError, trainer.DataExhaustedError, BadSampleError,
-          pipeline.NoGoodSampleError, FloatingPointError,
-          checkpoint.IncompleteCheckpointError) as e:
-    # A config that cannot run, data that ran out or cannot be read, a non-finite loss.
+          pipeline.NoGoodSampleError, FloatingPointError, checkpoint.IncompleteCheckpointError,
+          hosts.FailedElsewhereError) as e:
+    # A config that cannot run, data that ran out or cannot be read, a non-finite loss, another
+    # host's failure at a point they all stop at.
     sys.exit(f"train.py: {e}")
   except KeyboardInterrupt:
     # XLA may be compiling on threads of its own: a normal interpreter exit tears them down

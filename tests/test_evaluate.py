@@ -857,6 +857,12 @@ def test_eval_py_without_a_run_its_step_or_its_config_says_so_without_a_tracebac
   (tmp_path / "a_file").write_text("")
   run = run_eval_py(f"--workdir={tmp_path / 'a_file'}")
   assert run.returncode != 0 and "is a file" in run.stderr and "Traceback" not in run.stderr
+  # A record it cannot read (a patch too small for the camera, here): named, not a traceback.
+  run = run_eval_py(f"--workdir={trained}", "--protocol=localization",
+                    "--config.eval_data.test_cross_area.args.settings.sat_size=8")
+  assert run.returncode == 1 and "Traceback" not in run.stderr, run.stderr[-2000:]
+  assert re.fullmatch(r"eval.py: test_cross_area\[\d\]: satellite: camera 0 at .* m lies outside "
+                      r"the 8 px patch of \+-12.8 m", run.stderr.strip().splitlines()[-1])
   # A config with nothing to evaluate (evaluate.check_config's refusals): before any restore.
   run = run_eval_py(f"--workdir={trained}", "--config.eval.protocols=()")
   assert run.returncode == 1 and "Traceback" not in run.stderr, run.stderr[-2000:]
