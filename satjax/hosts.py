@@ -69,6 +69,7 @@ def on_host_0(what: str, fn: Callable[[], Any]) -> None:
 
 _STOP, _LEFT = "satjax/stop/{}", "satjax/left/{}"
 GRACE_S = 5
+_WAIT_MS = 2**31 - 1  # a watcher's longest wait (~25 days), then it asks again
 _state: dict[str, Any] = {}  # the watcher, the exiting event, this process's failure (code, why)
 
 
@@ -85,10 +86,13 @@ def watch_for_failures(program: str) -> None:
   me = jax.process_index()
 
   def watch():
-    try:
-      message = _client().blocking_key_value_get(_STOP.format(me), 2**31 - 1)
-    except Exception:  # the service shut down
-      return
+    while True:
+      try:
+        message = _client().blocking_key_value_get(_STOP.format(me), _WAIT_MS)
+        break
+      except Exception as e:
+        if "DEADLINE_EXCEEDED" not in str(e):  # the service shut down
+          return
     if message:  # (empty: woken by this process's own exit)
       print(f"{program}: stopping: {message}", file=sys.stderr, flush=True)
       if not _state["exiting"].wait(GRACE_S):

@@ -18,10 +18,13 @@ SCRIPT = textwrap.dedent("""
     sys.path.insert(0, {repo!r})
     from jax.experimental import multihost_utils
     from satjax import hosts, trainer
+    import time
     me, failing, together = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3] == "together"
     trainer.initialize_distributed("127.0.0.1:{port}", 2, me)
+    hosts._WAIT_MS = 200  # the watchers' waits run out and start again before anything fails
     hosts.watch_for_failures("two.py")
     multihost_utils.sync_global_devices("started")
+    time.sleep(1)
     def read():
       if me == failing:
         raise ValueError("kitti[7]: image_02/0000000071.png: truncated")
