@@ -141,6 +141,9 @@ def load_inputs(config: ml_collections.ConfigDict, images: Sequence[str], satell
       os.fspath(p) for p in images)
   if not paths:
     raise ValueError("--images names no image")
+  if "" in paths:  # "a.png," names a file "" (absl's list flag keeps the empty item)
+    raise ValueError(f"--images: item {paths.index('') + 1} of {len(paths)} is empty (a stray "
+                     f"comma?): {','.join(paths)}")
   if len(paths) > data.num_views:
     raise ValueError(f"--images names {len(paths)} images, the model takes at most "
                      f"config.data.num_views = {data.num_views} (the first is the query camera)")

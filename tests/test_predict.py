@@ -216,6 +216,8 @@ BAD_INPUTS = {
                              r"--prior: yaw 270 is beyond \+-2 pi; it is in radians \(270 degrees would be 4.7124"),
     "prior off the tile": (lambda f: {"prior": (60.0, 0.0, 0.0)},
                            r"--prior \(60, 0\) m lies outside the tile.*\+-51.2 m"),
+    "a stray comma": (lambda f: {"images": [f["images"][0], ""]},  # --images=a.png,
+                      r"--images: item 2 of 2 is empty \(a stray comma\?\): .*\.png,$"),
     "too many images": (lambda f: {"images": f["images"] * 2},  # 4 > the smoke config's N
                         rf"--images names 4 images, .*num_views = {smoke_config().data.num_views}"),
     "intrinsics and fov": (lambda f: {"intrinsics": "30,30,32,24"}, r"--intrinsics or --fov_deg"),
