@@ -798,8 +798,11 @@ def draw_pictures(folder: str, config, batch: dict, pred: dict, count: int = 4) 
                                   z_band=(config.objective.bev_z_min, config.objective.bev_z_max))
     viz.save_png(os.path.join(folder, f"sample{b}_localization.png"), fig)
     metric = pred["beta"][b] * (pred["local_points"][b, 0] + pred["delta_points"][b, 0])[..., 2]
+    gt = np.asarray(batch["depth"][b, 0])
+    if config.eval.max_depth:  # the truth the depth tables score, no farther
+      gt = np.where(gt < config.eval.max_depth, gt, 0.0)
     viz.save_png(os.path.join(folder, f"sample{b}_depth.png"), viz.depth_panel(
-        np.asarray(batch["images"][b, 0]), metric, np.asarray(batch["depth"][b, 0])))
+        np.asarray(batch["images"][b, 0]), metric, gt))
     if search is not None:
       viz.save_png(os.path.join(folder, f"sample{b}_correlation.png"), viz.correlation_image(
           pred["corr"][b], search, np.asarray(batch["gps_true"][b, :2]), pred["position_corr"][b]))

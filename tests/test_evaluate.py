@@ -1097,9 +1097,10 @@ def test_tables_written_on_a_full_disk_leave_the_earlier_ones_whole(tmp_path, mo
                                                                   "pictures"]
 
 
-def test_pictures_draw_the_views_the_model_saw(tmp_path):
+def test_pictures_draw_the_views_the_model_saw(tmp_path, monkeypatch):
   """With only view-0 protocols the pictures come from a prediction on view 0 alone: the point
-  cloud holds that view's points, not those of views the model never saw."""
+  cloud holds that view's points, not those of views the model never saw. The depth panel's
+  truth is what the depth tables score: none at or beyond eval.max_depth."""
   from satjax import viz
   config = hand_config()
   batch, dense = hand_batch()
@@ -1107,9 +1108,17 @@ def test_pictures_draw_the_views_the_model_saw(tmp_path):
   seen = evaluate.only_view_0(batch)
   pred = hand_pred(config, seen, dense)
   pred["conf"] = np.full((B, N, H, W), 10.0)  # every point trusted
+  truth, panel = [], viz.depth_panel
+  monkeypatch.setattr(viz, "depth_panel", lambda image, p, gt: (truth.append(gt),
+                                                                panel(image, p, gt))[1])
+  gt = np.asarray(batch["depth"][0, 0])
+  config.eval.max_depth = float(np.median(gt[gt > 0]))
   evaluate.draw_pictures(str(tmp_path), config, batch, pred, count=1)
   points, _, _ = viz.read_ply(tmp_path / "sample0_points.ply")
   assert len(points) == H * W
+  far = gt >= config.eval.max_depth
+  assert far.any() and (gt[~far] > 0).any()
+  np.testing.assert_array_equal(truth[0], np.where(far, 0.0, gt))
 
 
 def test_correlation_placement_moves_camera_0_to_the_correlations_pose():
