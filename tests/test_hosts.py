@@ -14,11 +14,10 @@ import pytest
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
 SCRIPT = textwrap.dedent("""
-    import sys
+    import sys, time
     sys.path.insert(0, {repo!r})
     from jax.experimental import multihost_utils
     from satjax import hosts, trainer
-    import time
     me, failing, together = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3] == "together"
     trainer.initialize_distributed("127.0.0.1:{port}", 2, me)
     hosts._WAIT_MS = 200  # the watchers' waits run out and start again before anything fails
