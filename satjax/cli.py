@@ -126,7 +126,10 @@ def parse_flags(argv: list[str], values: flags.FlagValues | None = None) -> list
   try:
     rest = values(argv)
   except flags.Error as e:
-    sys.exit(f"{program}: {_untraced(str(e))}\nPass --helpshort or --helpfull to see help on flags.")
+    text = _untraced(str(e))
+    if "as a ConfigDict" in text:  # a dict field (eval.baselines, say) given one value
+      text += "; that field is a dict: give it whole, as --config.a.b=\"{'key': value}\""
+    sys.exit(f"{program}: {text}\nPass --helpshort or --helpfull to see help on flags.")
   except (AttributeError, KeyError, TypeError, ValueError) as e:  # an override that does not fit
     text = " ".join(error_text(e).replace("\n", "; ").split())
     sys.exit(f"{program}: {_override(argv, e)}: {text}")

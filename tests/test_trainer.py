@@ -1052,6 +1052,21 @@ def test_an_empty_folder_flag_is_refused():
     sweep.build_runs([dict(name="a", config=SMOKE)], "")
 
 
+def test_a_dict_field_given_one_value_says_how_to_give_it():
+  # --config.eval.baselines=x.npz said only that 'x.npz' does not parse as a ConfigDict.
+  from absl import flags
+  from ml_collections import config_flags
+  from satjax import cli
+  argv = ["eval.py", f"--config={SMOKE}", "--config.eval.baselines=/data/pi3.npz"]
+  values = flags.FlagValues()
+  config_flags.DEFINE_config_file("config", None, "", flag_values=values, lock_config=True,
+                                  sys_argv=argv)
+  with pytest.raises(SystemExit, match=r"^eval.py: flag --config.eval.baselines=/data/pi3.npz: "
+                                       r"Failed to parse .* as a ConfigDict: .*; that field is a "
+                                       r"dict: give it whole, as --config.a.b=\"{'key': value}\""):
+    cli.parse_flags(argv, values)
+
+
 def test_an_override_given_twice_takes_its_last_value():
   # ml_collections alone joins a tuple field's two values, (1, 1, 1, 2), and refuses a parent
   # after its child; any other absl flag takes its last value, and so does every override.
