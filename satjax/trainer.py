@@ -919,7 +919,7 @@ def _check_same_run(saved: dict, meta: dict, where: str, must_match: tuple[str, 
     if differ:
       raise RunMismatchError(f"{where} was trained with another config: " + "; ".join(
           f"config.{k} = {old.get(k)!r} there, {new.get(k)!r} now" for k in differ[:5]) +
-          (" ..." if len(differ) > 5 else "") + f". {advice}")
+          (f"; and {len(differ) - 5} more" if len(differ) > 5 else "") + f". {advice}")
   if saved.get("base_fingerprint", meta["base_fingerprint"]) != meta["base_fingerprint"]:
     def base(m):
       seed = json.loads(m["config"]).get("seed") if "config" in m else "?"

@@ -252,6 +252,10 @@ def test_a_resume_checks_the_base_by_its_values_and_allows_moved_data():
   moved["data"]["meters_per_pixel"] = 0.4  # but not read patches of another ground resolution
   with pytest.raises(ValueError, match="config.data.meters_per_pixel = 0.2 there, 0.4 now"):
     trainer._check_evaluable(saved, {**now, "config": json.dumps(moved)}, "ckpts", 5)
+  moved["model"] = {f"field{i}": i for i in range(7)}  # many fields: the first five, then a count
+  with pytest.raises(ValueError, match=r"config.model.field3 = None there, 3 now; and 3 more\. "
+                                       r"Evaluate with the config"):
+    trainer._check_evaluable(saved, {**now, "config": json.dumps(moved)}, "ckpts", 5)
 
 
 def test_training_ends_with_the_last_stage_that_trains_something():
