@@ -8,6 +8,7 @@ saying why. Anywhere else, a command line's process that fails stops the others 
 import contextlib
 import os
 import sys
+import time
 from typing import Any, Callable
 
 import jax
@@ -107,15 +108,17 @@ def _leave(code: int) -> None:
   """os._exit(code) without JAX's shutdown barrier (it would wait for hosts that left), process 0
   after the others have said they leave (or GRACE_S and a little more)."""
   client, me = _client(), jax.process_index()
-  try:
-    if me:
-      client.key_value_set(_LEFT.format(me), "", allow_overwrite=True)
-    for other in range(1, jax.process_count()) if me == 0 else ():
-      client.blocking_key_value_get(_LEFT.format(other), (GRACE_S + 5) * 1000)
-  except Exception:  # the service is gone, or a host did not say: leave all the same
-    pass
   sys.stdout.flush()
   sys.stderr.flush()
+  try:
+    if me:  # then only the exit: process 0 may leave a moment after it reads this
+      client.key_value_set(_LEFT.format(me), "", allow_overwrite=True)
+    else:
+      for other in range(1, jax.process_count()):
+        client.blocking_key_value_get(_LEFT.format(other), (GRACE_S + 5) * 1000)
+      time.sleep(1)  # their exits, which follow their word (their own error may be printing)
+  except Exception:  # the service is gone, or a host did not say: leave all the same
+    pass
   os._exit(code)
 
 
