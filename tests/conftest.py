@@ -10,6 +10,7 @@ import json
 import os
 import pathlib
 import shutil
+import socket
 
 # 8 fake CPU devices. Most of this suite's time is XLA compiling tiny programs: LLVM at -O0 halves
 # it, and on jaxlib 0.10 the older elemental fusion emitters take ~40 % off what is left (a smoke
@@ -154,6 +155,13 @@ def tensorboard_scalars(folder):
         out = [(tag, step) for tag, step in out if step < event.step]
       out += [(value.tag, event.step) for value in event.summary.value]
   return out
+
+
+def free_port() -> int:
+  """A TCP port free on this machine now: a two-process test's coordinator address."""
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    return s.getsockname()[1]
 
 
 def fill_the_disk(monkeypatch, *modules):

@@ -13,7 +13,6 @@ import os
 import pathlib
 import re
 import shutil
-import socket
 import subprocess
 import sys
 import textwrap
@@ -498,9 +497,8 @@ def test_two_real_hosts_read_every_record_once_and_stop_together():
   collectives and wait there for host 1 until JAX's coordinator aborted both. What host 0 alone
   does failing (pictures, tables) stops host 1 too. (That the first read's gather also lets a
   host compile 35 s late, past gloo's 30 s, was tried by hand: a test of it would sleep 35 s.)"""
-  with socket.socket() as s:
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
+  from conftest import free_port
+  port = free_port()
   script = TWO_HOSTS_READING.format(repo=str(REPO), port=port)
   procs = [subprocess.Popen([sys.executable, "-c", script, str(i)], env=user_env(), cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -809,9 +807,8 @@ def test_eval_py_on_two_hosts_is_the_one_host_evaluation(eval_py, tmp_path):
   _, trained, _ = eval_py
   workdir = tmp_path / "run"
   shutil.copytree(trained / "checkpoints", workdir / "checkpoints")
-  with socket.socket() as s:
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
+  from conftest import free_port
+  port = free_port()
   args = [str(REPO / "eval.py"), f"--config={SMOKE}", f"--workdir={workdir}",
           "--protocol=mono_depth", "--protocol=localization", "--checkpoint_step=3",
           "--config.mesh_shape=(2, 1)", f"--coordinator_address=127.0.0.1:{port}",

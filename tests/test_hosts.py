@@ -4,12 +4,12 @@ which and why, and neither waits in JAX's shutdown; a run that ends well exits c
 
 import os
 import pathlib
-import socket
 import subprocess
 import sys
 import textwrap
 
 import pytest
+from conftest import free_port
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -39,9 +39,7 @@ SCRIPT = textwrap.dedent("""
 
 
 def _two_processes(failing: int, together: bool) -> list[subprocess.CompletedProcess]:
-  with socket.socket() as s:
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
+  port = free_port()
   env = {**os.environ, "XLA_FLAGS": " ".join(
       f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f)}
   script = SCRIPT.format(repo=str(REPO), port=port)

@@ -12,7 +12,6 @@ import os
 import pathlib
 import re
 import shutil
-import socket
 import subprocess
 import sys
 import textwrap
@@ -656,9 +655,8 @@ def test_two_processes_on_a_data_and_fsdp_mesh_train_like_one(one_device_step, t
   raised, while the other host went on to wait for it (in a barrier, the step's collectives)
   until JAX's shutdown barrier aborted both minutes later, the other host's error naming no
   cause. Now both stop there, saying why, and can go on to the next run."""
-  with socket.socket() as s:
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
+  from conftest import free_port
+  port = free_port()
   env = {**os.environ, "PYTHONPATH": str(REPO), "XLA_FLAGS": " ".join(
       f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f)}
   (tmp_path / "config" / "config.json").mkdir(parents=True)
